@@ -329,6 +329,18 @@ def validate(cfg: DictConfig) -> None:
             raise ConfigError(f"{key}={OmegaConf.select(cfg, key)} must be >= 0")
 
 
+def flat_tags(tags) -> dict:
+    """logger.tags as MLflow tag names: a dotted override (logger.tags.mlflow.parentRunId=ID)
+    nests in OmegaConf, and is flattened back to 'mlflow.parentRunId' here."""
+    out = {}
+    for key, value in (tags or {}).items():
+        if isinstance(value, (dict, DictConfig)):
+            out.update({f"{key}.{k}": v for k, v in flat_tags(value).items()})
+        else:
+            out[str(key)] = value
+    return out
+
+
 def updates_for(cfg: DictConfig) -> int:
     """Number of rollout+update epochs that covers `trainer.total_steps` env steps (per worker)."""
     per_update = cfg.env.num_envs * cfg.algo.num_steps
@@ -358,8 +370,7 @@ def _validate_run_limits(cfg: DictConfig) -> None:
     if uri and "://" in uri and uri.split("://", 1)[0].split("+", 1)[0] not in TRACKING_SCHEMES:
         raise ConfigError(f"logger.tracking_uri={uri!r} has an unsupported scheme; "
                           f"choose one of: {', '.join(s + '://' for s in TRACKING_SCHEMES)}")
-    for key, value in cfg.logger.tags.items():  # MLflow's rules for tag names, checked before a run exists
-        key = str(key)
+    for key, value in flat_tags(cfg.logger.tags).items():  # MLflow's rules for tag names, before a run exists
         if not re.fullmatch(r"[\w\-. :/]{1,250}", key) or key.startswith("/") or ".." in key.split("/") \
                 or len(str(value)) > 8000:
             raise ConfigError(f"logger.tags.{key}: tag names are 1-250 letters, digits, '_', '-', '.', ' ', ':' "

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from src.config import ConfigError
+from src.config import ConfigError, flat_tags
 
 DEFAULT_TRACKING_URI = "sqlite:///mlruns/mlflow.db"
 
@@ -42,7 +42,7 @@ def run_tags(cfg: DictConfig) -> dict:
     tags = {"variant": cfg.model.critic, "env": cfg.env.game, "env_family": cfg.env.name,
             "algo": cfg.algo.name, "seed": str(cfg.seed),
             "memory": "lstm" if cfg.model.recurrent else "feedforward"}
-    tags.update({str(k): str(v) for k, v in cfg.logger.tags.items()})
+    tags.update({k: str(v) for k, v in flat_tags(cfg.logger.tags).items()})
     return tags
 
 

@@ -29,7 +29,7 @@ import torch
 
 from src.diagnostics.base import DiagnosticCallback
 from src.envs import make_env
-from src.envs.multiscene import CENTER, index_state, tile_state
+from src.envs.multiscene import CENTER, index_state
 
 
 def _forward(agent, obs, prev_action, prev_reward, first, state):
@@ -51,7 +51,7 @@ def _take(state, idx):
 @torch.no_grad()
 def sample_on_policy(agent, env, stop_at: np.ndarray, generator: torch.Generator) -> dict:
     """Run `agent` on a fresh `env` (every env at t=0); env i is snapshotted at step stop_at[i]."""
-    if (env.t != 0).any():
+    if (getattr(env, "t", np.zeros(1)) != 0).any():  # Procgen: a fresh env has no t
         raise ValueError("sample_on_policy needs a freshly reset env (all t == 0)")
     N = env.num_envs
     res = env.observe()
@@ -104,13 +104,13 @@ def monte_carlo_q(agent, snapshot: dict, env, num_rollouts: int, gamma: float,
     pi [N, A], v_hat [N], q [N, A], q_se [N, A], v [N], v_se [N], and the raw returns [N, A, K].
     """
     es = snapshot["env_state"]
-    N, K = len(es["t"]), num_rollouts
+    N, K = len(es["first"]), num_rollouts
     logits, v_hat, state = _forward(agent, torch.from_numpy(es["obs"]), snapshot["prev_action"],
                                     snapshot["prev_reward"], torch.from_numpy(es["first"]), snapshot["state"])
     A = logits.shape[-1]
     if env.num_envs != N * A * K:
         raise ValueError(f"Monte Carlo env has {env.num_envs} envs, need {N} x {A} x {K}")
-    env.set_state({**tile_state(es, A * K), "first": np.repeat(es["first"], A * K)})
+    env.set_state_tiled(es, A * K)  # any env with get_state/set_state_tiled (multiscene, Procgen)
     state = None if state is None else tuple(s.repeat_interleave(A * K, dim=1) for s in state)
     action = torch.arange(A).repeat_interleave(K).repeat(N)
     returns, discount = torch.zeros(N * A * K, dtype=torch.float64), 1.0

@@ -165,6 +165,10 @@ class MultiSceneVecEnv(VecEnv):
         if "rng" in state:
             self.rng.bit_generator.state = state["rng"]
 
+    def set_state_tiled(self, state: dict, repeats: int) -> None:
+        """Each env's state repeated `repeats` times (env-major), for Monte Carlo rollouts."""
+        self.set_state({**tile_state(state, repeats), "first": np.repeat(state["first"], repeats)})
+
     def scene_values_exact(self, scene: int, gamma: float, action_probs=None) -> np.ndarray:
         """V[t, row, col] of `scene` for a Markov policy pi(a | t, pos) by backward induction.
 

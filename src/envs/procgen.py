@@ -1,4 +1,11 @@
-"""Procgen (Cobbe et al. 2019) through its native gym3 vector API, reporting level seeds."""
+"""Procgen (Cobbe et al. 2019) through its native gym3 vector API, reporting level seeds.
+
+State cloning (`get_state` / `set_state`, gym3's callmethod): a snapshot carries each env's
+level, RNG and game state, so a restored env replays bit-identically under the same actions.
+PROCGEN_SPEC keeps supports_cloning=False on purpose: that flag switches on the Monte Carlo
+TrueValueCallback in every training run (src/diagnostics/__init__.py), far too costly on Procgen;
+tools/estimate_true_values.py calls these methods directly.
+"""
 from __future__ import annotations
 
 import numpy as np
@@ -53,3 +60,26 @@ class ProcgenVecEnv(VecEnv):
         episodes = self._tracker.update(reward, first, played)
         return StepResult(obs["rgb"], reward.astype(np.float32), first.astype(bool),
                           self._level.copy(), episodes)
+
+    # ---- state cloning ---------------------------------------------------------------------
+    def get_state(self) -> dict:
+        """Every env's snapshot: the serialized game ("game", object array of bytes), the current
+        observation ("obs": gym3 does not re-render on restore), "first" and "level_seed"."""
+        _, obs, first = self._env.observe()
+        game = np.empty(self.num_envs, dtype=object)
+        game[:] = self._env.callmethod("get_state")
+        return {"game": game, "obs": obs["rgb"].copy(), "first": first.astype(bool),
+                "level_seed": self._level.copy()}
+
+    def set_state(self, state: dict) -> None:
+        """Load a snapshot batch of this env's size (each env takes the snapshot's level, whatever
+        this env's level range); the episode counters restart."""
+        if len(state["game"]) != self.num_envs:
+            raise ValueError(f"state has {len(state['game'])} envs, this env {self.num_envs}")
+        self._env.callmethod("set_state", [bytes(b) for b in state["game"]])
+        self._level = self._levels()
+        self._tracker = EpisodeTracker(self.num_envs)
+
+    def set_state_tiled(self, state: dict, repeats: int) -> None:
+        """Each snapshot repeated `repeats` times (env-major), for Monte Carlo rollouts."""
+        self.set_state({"game": np.repeat(state["game"], repeats)})
