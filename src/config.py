@@ -95,6 +95,8 @@ class AlgoConfig:
     adam_eps: float = 1e-5
     norm_adv: bool = True
     norm_reward: bool = True
+    num_workers: int = 12            # a2c: parallel env workers (= the rollout's env batch), as A3C's 12
+    amsgrad: bool = False            # Adam's AMSGrad variant (SAVN's A3C optimizer uses it)
 
 
 @dataclass
@@ -168,14 +170,14 @@ _CHOICES = {
     "env.game": ALL_PROCGEN_GAMES,
     "env.distribution_mode": DISTRIBUTION_MODES,
     "model.critic": VARIANTS,
-    "algo.name": ("ppo",),
+    "algo.name": ("ppo", "a2c"),
     "trainer.accelerator": ("cpu", "gpu", "cuda", "auto"),
     "trainer.precision": ("32-true", "bf16-mixed", "16-mixed"),
     "debug.inject_nan_into": ("loss", "grad"),
 }
 _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_size",
              "algo.num_steps", "algo.update_epochs", "algo.num_minibatches", "algo.lr",
-             "algo.clip_coef", "algo.adam_eps", "env.test_num_levels",
+             "algo.clip_coef", "algo.adam_eps", "env.test_num_levels", "algo.num_workers",
              "trainer.total_steps", "trainer.devices", "trainer.checkpoint_every_n_updates",
              "eval.num_episodes", "eval.num_envs", "eval.max_steps",
              "diagnostics.kl_envs", "diagnostics.sample_episodes", "diagnostics.true_values_states",
@@ -303,6 +305,10 @@ def validate(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not value > 0:
             raise ConfigError(f"{key}={value!r} must be > 0")
+    if cfg.algo.name == "a2c" and (cfg.algo.update_epochs, cfg.algo.num_minibatches) != (1, 1):
+        raise ConfigError(f"algo.name=a2c takes one gradient step per rollout: algo.update_epochs and "
+                          f"algo.num_minibatches must be 1, got {cfg.algo.update_epochs} and "
+                          f"{cfg.algo.num_minibatches}")
     if cfg.env.num_envs % cfg.algo.num_minibatches:
         divisors = [d for d in range(1, cfg.env.num_envs + 1) if cfg.env.num_envs % d == 0][:12]
         raise ConfigError(f"env.num_envs={cfg.env.num_envs} must be divisible by "
@@ -341,9 +347,14 @@ def flat_tags(tags) -> dict:
     return out
 
 
+def rollout_envs(cfg: DictConfig) -> int:
+    """The env batch of one rollout: algo.num_workers for a2c (A3C's workers), else env.num_envs."""
+    return cfg.algo.num_workers if cfg.algo.name == "a2c" else cfg.env.num_envs
+
+
 def updates_for(cfg: DictConfig) -> int:
     """Number of rollout+update epochs that covers `trainer.total_steps` env steps (per worker)."""
-    per_update = cfg.env.num_envs * cfg.algo.num_steps
+    per_update = rollout_envs(cfg) * cfg.algo.num_steps
     return max(1, -(-cfg.trainer.total_steps // per_update))
 
 

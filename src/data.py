@@ -15,8 +15,9 @@ from omegaconf import DictConfig
 from torch.distributions import Categorical
 from torch.utils.data import DataLoader, IterableDataset
 
-from src.config import ConfigError
+from src.config import ConfigError, rollout_envs
 from src.envs import env_spec, make_env
+from src.obs import assign_obs, map_obs, obs_from_numpy
 from src.returns import RewardNormalizer, gae
 from src.storage import RolloutStorage
 
@@ -57,18 +58,27 @@ class RolloutDataModule(L.LightningDataModule):
             return
         cfg = self.cfg
         rank = self.trainer.global_rank if self.trainer is not None else 0
-        self.env = make_env(cfg, "train", seed_offset=rank)
-        hidden = cfg.model.hidden_size if cfg.model.recurrent else None
-        self.storage = RolloutStorage(cfg.algo.num_steps, self.env.num_envs, self.spec.obs_shape, hidden)
+        self.env = make_env(cfg, "train", num_envs=rollout_envs(cfg), seed_offset=rank)
+        B = self.env.num_envs
+        state = self._initial_state(B)  # the agent's own tuple: (h, c), (h, c, prev_probs) or None
+        self.storage = RolloutStorage(cfg.algo.num_steps, B, self.spec.obs_shape, obs_dtype=self.spec.obs_dtype,
+                                      initial_state=state)
         self.normalizer = RewardNormalizer(self.env.num_envs, cfg.algo.gamma) if cfg.algo.norm_reward else None
         first = self.env.observe()
-        B = self.env.num_envs
-        self.carry = {"obs": torch.from_numpy(first.obs), "first": torch.from_numpy(first.first),
+        self.carry = {"obs": obs_from_numpy(first.obs), "first": torch.from_numpy(first.first),
                       "level_seed": torch.from_numpy(first.level_seed),
                       "prev_action": torch.zeros(B, dtype=torch.long), "prev_reward": torch.zeros(B),
-                      "state": None if hidden is None else (torch.zeros(1, B, hidden), torch.zeros(1, B, hidden))}
+                      "state": state}
         if self._pending_state is not None:
             self._restore(self._pending_state)
+
+    def _initial_state(self, B: int):
+        module = self.trainer.lightning_module if self.trainer is not None else None
+        if module is not None and hasattr(module, "agent"):
+            state = module.agent.initial_state(B)
+            return None if state is None else tuple(x.detach().float().cpu() for x in state)
+        hidden = self.cfg.model.hidden_size if self.cfg.model.recurrent else None
+        return None if hidden is None else (torch.zeros(1, B, hidden), torch.zeros(1, B, hidden))
 
     def teardown(self, stage: str = "fit") -> None:
         if self.env is not None:
@@ -94,7 +104,8 @@ class RolloutDataModule(L.LightningDataModule):
         with context:
             for t in range(s.num_steps):
                 self._check_stop()
-                s.obs[t], s.first[t], s.level_seed[t] = c["obs"], c["first"], c["level_seed"]
+                assign_obs(s.obs, t, c["obs"])
+                s.first[t], s.level_seed[t] = c["first"], c["level_seed"]
                 s.prev_action[t], s.prev_reward[t] = c["prev_action"], c["prev_reward"]
                 out = agent(*self._step_inputs(c, device), state)
                 state = out["state"]
@@ -111,7 +122,7 @@ class RolloutDataModule(L.LightningDataModule):
                 reward, first = torch.from_numpy(res.reward), torch.from_numpy(res.first)
                 s.raw_reward[t] = reward
                 s.reward[t] = self.normalizer(reward, first) if self.normalizer else reward
-                c.update(obs=torch.from_numpy(res.obs), first=first, prev_action=s.action[t].clone(),
+                c.update(obs=obs_from_numpy(res.obs), first=first, prev_action=s.action[t].clone(),
                          prev_reward=reward, level_seed=torch.from_numpy(res.level_seed))
                 episodes.extend(res.episodes)
             # Bootstrap V(o_T); the LSTM state it produces is discarded: o_T is step 0 next time.
@@ -137,7 +148,7 @@ class RolloutDataModule(L.LightningDataModule):
 
     @staticmethod
     def _step_inputs(c: dict, device) -> tuple:
-        return (c["obs"].unsqueeze(0).to(device), c["prev_action"].unsqueeze(0).to(device),
+        return (map_obs(lambda x: x.unsqueeze(0).to(device), c["obs"]), c["prev_action"].unsqueeze(0).to(device),
                 c["prev_reward"].unsqueeze(0).to(device), c["first"].unsqueeze(0).to(device))
 
     # ---- checkpointing ---------------------------------------------------------------------

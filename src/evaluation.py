@@ -1,7 +1,10 @@
-"""Policy evaluation on training levels and on unseen test levels.
+"""Policy evaluation on training levels and on unseen test levels (navigation: val and test scenes).
 
 Every eval env runs the same number of episodes (ceil(N / num_envs)); taking the first N
 episodes to finish instead would over-sample short episodes and bias the mean.
+Procgen and multiscene log eval/{train,test}_levels/{episode_return,...}; navigation logs
+eval/{val,test}/{spl,success,total_reward} and their _L5 variants (src.metrics.navigation_metrics),
+each episode capped at env.navigation.eval_max_steps by the env itself.
 """
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ from omegaconf import DictConfig
 from torch.distributions import Categorical
 
 from src.envs import make_env
+from src.obs import map_obs, obs_from_numpy
 
 
 @torch.no_grad()
@@ -21,13 +25,13 @@ def run_episodes(agent, env, episodes_per_env: int, max_steps: int) -> list:
     device = next(agent.parameters()).device
     B = env.num_envs
     obs = env.observe()
-    o, first = torch.from_numpy(obs.obs), torch.from_numpy(obs.first)
+    o, first = obs_from_numpy(obs.obs), torch.from_numpy(obs.first)
     prev_a, prev_r = torch.zeros(B, dtype=torch.long), torch.zeros(B)
     state = agent.initial_state(B, device)
     done_count = np.zeros(B, dtype=np.int64)
     episodes = []
     for _ in range(max_steps):
-        out = agent(o.unsqueeze(0).to(device), prev_a.unsqueeze(0).to(device),
+        out = agent(map_obs(lambda x: x.unsqueeze(0).to(device), o), prev_a.unsqueeze(0).to(device),
                     prev_r.unsqueeze(0).to(device), first.unsqueeze(0).to(device), state)
         state = out["state"]
         action = Categorical(logits=out["logits"][0].float()).sample().cpu()
@@ -38,20 +42,26 @@ def run_episodes(agent, env, episodes_per_env: int, max_steps: int) -> list:
             done_count[ep["env"]] += 1
         if (done_count >= episodes_per_env).all():
             break
-        o, first = torch.from_numpy(res.obs), torch.from_numpy(res.first)
+        o, first = obs_from_numpy(res.obs), torch.from_numpy(res.first)
         prev_a, prev_r = action, torch.from_numpy(res.reward)
     return episodes
+
+
+def split_episodes(agent, cfg: DictConfig, split: str, num_episodes: int, num_envs: int,
+                   max_steps: int, seed_offset: int = 10_000) -> list:
+    """The finished episodes of `num_episodes` (rounded up to a multiple of the env count) on a split."""
+    num_envs = min(num_envs, num_episodes)
+    env = make_env(cfg, split, num_envs=num_envs, seed_offset=seed_offset)
+    try:
+        return run_episodes(agent, env, math.ceil(num_episodes / num_envs), max_steps)
+    finally:
+        env.close()
 
 
 def evaluate_agent(agent, cfg: DictConfig, split: str, num_episodes: int, num_envs: int,
                    max_steps: int, seed_offset: int = 10_000) -> dict:
     """Mean undiscounted return and length of `num_episodes` episodes on the split's levels."""
-    num_envs = min(num_envs, num_episodes)
-    env = make_env(cfg, split, num_envs=num_envs, seed_offset=seed_offset)
-    try:
-        episodes = run_episodes(agent, env, math.ceil(num_episodes / num_envs), max_steps)
-    finally:
-        env.close()
+    episodes = split_episodes(agent, cfg, split, num_episodes, num_envs, max_steps, seed_offset)
     if not episodes:
         return {"episodes": 0}
     returns = np.array([e["return"] for e in episodes])
@@ -63,8 +73,16 @@ def evaluate_agent(agent, cfg: DictConfig, split: str, num_episodes: int, num_en
 
 def evaluate_splits(agent, cfg: DictConfig, num_episodes: int, num_envs: int, max_steps: int,
                     seed_offset: int) -> dict:
-    """eval/{train,test}_levels/* metrics: training levels, then unseen test levels."""
+    """eval/{train,test}_levels/* metrics: training levels, then unseen test levels;
+    navigation: eval/{val,test}/* from the val and test scenes."""
     metrics = {}
+    if cfg.env.name == "navigation":
+        from src.metrics import navigation_metrics
+
+        for split in ("val", "test"):
+            episodes = split_episodes(agent, cfg, split, num_episodes, num_envs, max_steps, seed_offset)
+            metrics.update({f"eval/{split}/{k}": float(v) for k, v in navigation_metrics(episodes).items()})
+        return metrics
     for split in ("train", "test"):
         res = evaluate_agent(agent, cfg, split, num_episodes, num_envs, max_steps, seed_offset=seed_offset)
         metrics.update({f"eval/{split}_levels/{k}": v for k, v in res.items()})

@@ -45,3 +45,16 @@ def ppo_loss(new_logprob, entropy, new_value, batch: dict, clip_coef: float, ent
     ent = entropy.mean()
     return {"loss": pg - ent_coef * ent + vf_coef * v, "policy": pg, "value": v, "entropy": ent,
             "approx_kl": approx_kl, "clipfrac": clipfrac}
+
+
+def a2c_loss(logprob, entropy, value, advantages, returns, ent_coef: float, vf_coef: float) -> dict:
+    """A3C's loss (Mnih et al. 2016; SAVN's form), as means over the rollout's T x B steps.
+
+    policy = -E[log pi(a_t|s_t) psi_t] with psi the GAE advantage (held fixed), value = 0.5 E[(R_t -
+    V_hat(s_t))^2], total = policy + vf_coef value - ent_coef H. SAVN sums over a worker's steps and
+    uses vf_coef = 0.5 on its 0.5 (R - V)^2; a mean only rescales the gradient, which Adam (nearly) undoes.
+    """
+    pg = -(logprob * advantages.detach()).mean()
+    v = 0.5 * ((returns.detach() - value) ** 2).mean()
+    ent = entropy.mean()
+    return {"loss": pg + vf_coef * v - ent_coef * ent, "policy": pg, "value": v, "entropy": ent}

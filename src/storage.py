@@ -1,27 +1,34 @@
-"""Preallocated rollout storage, time-major [T, B, ...]; observations are kept as uint8."""
+"""Preallocated rollout storage, time-major [T, B, ...]; observations keep the env's dtype (uint8
+frames, or one buffer per key of a dict observation)."""
 from __future__ import annotations
 
 from typing import Optional
 
 import torch
 
+from src.obs import allocate_obs, map_obs
+
 
 class RolloutStorage:
-    """One rollout of `num_steps` x `num_envs` transitions plus each env's LSTM state at t=0.
+    """One rollout of `num_steps` x `num_envs` transitions plus each env's recurrent state at t=0.
 
     Step t holds the observation o_t, its `first` flag, the RL^2 inputs (a_{t-1}, r_{t-1}),
     the action a_t taken from it, log pi(a_t|.), V_hat(o_t), the reward r_t (normalized; raw
     kept in `raw_reward`), the scene `level_seed` of o_t, and, after GAE, advantages and returns.
     Extra per-step critic outputs (the dynamic critic's alpha and mu) are stored by name.
+    `obs_shape`/`obs_dtype` are a tuple/str, or dicts name -> tuple/str (EnvSpec's). The initial
+    state is the agent's own tuple, each tensor [1, B, ...]: pass `initial_state` (e.g.
+    agent.initial_state(B): (h, c) or (h, c, prev_probs)), or `hidden_size` for an LSTM's (h, c).
     """
 
     SEQUENCE_KEYS = ("obs", "prev_action", "prev_reward", "first", "action", "logprob",
                      "value", "advantages", "returns")
 
-    def __init__(self, num_steps: int, num_envs: int, obs_shape: tuple, hidden_size: Optional[int]):
+    def __init__(self, num_steps: int, num_envs: int, obs_shape, hidden_size: Optional[int] = None,
+                 obs_dtype="uint8", initial_state: Optional[tuple] = None):
         T, B = num_steps, num_envs
         self.num_steps, self.num_envs = T, B
-        self.obs = torch.zeros((T, B, *obs_shape), dtype=torch.uint8)
+        self.obs = allocate_obs((T, B), obs_shape, obs_dtype)
         self.first = torch.zeros((T, B), dtype=torch.bool)
         self.prev_action = torch.zeros((T, B), dtype=torch.long)
         self.prev_reward = torch.zeros((T, B))
@@ -34,8 +41,10 @@ class RolloutStorage:
         self.advantages = torch.zeros((T, B))
         self.returns = torch.zeros((T, B))
         self.next_first = torch.zeros(B, dtype=torch.bool)
-        self.init_state = None if hidden_size is None else (torch.zeros(1, B, hidden_size),
-                                                            torch.zeros(1, B, hidden_size))
+        if initial_state is None and hidden_size is not None:
+            initial_state = (torch.zeros(1, B, hidden_size), torch.zeros(1, B, hidden_size))
+        self.init_state = None if initial_state is None else tuple(x.detach().float().cpu().clone()
+                                                                   for x in initial_state)
         self.extras: dict = {}
 
     def store_extra(self, name: str, t: int, value: torch.Tensor) -> None:
@@ -44,8 +53,8 @@ class RolloutStorage:
         self.extras[name][t] = value
 
     def minibatch(self, env_idx: torch.Tensor) -> dict:
-        """Whole sequences of the envs in `env_idx`, with their stored initial LSTM state."""
-        batch = {k: getattr(self, k)[:, env_idx] for k in self.SEQUENCE_KEYS}
+        """Whole sequences of the envs in `env_idx`, with their stored initial recurrent state."""
+        batch = {k: map_obs(lambda x: x[:, env_idx], getattr(self, k)) for k in self.SEQUENCE_KEYS}
         if self.init_state is not None:
             batch["state"] = tuple(s[:, env_idx] for s in self.init_state)
         return batch

@@ -17,7 +17,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from src.config import ConfigError, load_config, updates_for
 
@@ -130,13 +130,13 @@ def train(cfg: DictConfig, callbacks=()) -> dict:
     import torch
 
     from src.data import RolloutDataModule
-    from src.ppo import PPOModule
+    from src.algorithms import build_module
     from src.reliability import SignalGuard
 
     if cfg.trainer.torch_threads:
         torch.set_num_threads(cfg.trainer.torch_threads)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
-    module = PPOModule(OmegaConf.to_container(cfg, resolve=True))
+    module = build_module(cfg)
     datamodule = RolloutDataModule(cfg)
     with SignalGuard() as guard:  # a signal from here on stops at the first safe point, run KILLED
         try:
@@ -168,13 +168,13 @@ def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -
     import lightning as L
 
     from src.data import RolloutDataModule
-    from src.ppo import PPOModule
+    from src.algorithms import build_module
     from src.reliability import SignalGuard
     from src.tracking import make_logger
 
     cfg = plan.cfg
     L.seed_everything(cfg.seed, workers=True, verbose=False)  # then the checkpoint's RNG states win
-    module = PPOModule(OmegaConf.to_container(cfg, resolve=True))
+    module = build_module(cfg)
     datamodule = RolloutDataModule(cfg)
     with SignalGuard() as guard, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r"Checkpoint directory .* exists and is not empty")

@@ -5,6 +5,7 @@ import torch
 from torch.distributions import Categorical, kl_divergence
 
 from src.diagnostics.base import DiagnosticCallback
+from src.obs import map_obs
 
 
 def kl_old_new(old_logits: torch.Tensor, new_logits: torch.Tensor) -> torch.Tensor:
@@ -32,7 +33,7 @@ class KLCallback(DiagnosticCallback):
         idx = torch.randperm(s.num_envs)[: min(self.num_envs, s.num_envs)]
         batch = s.minibatch(idx)
         device = pl_module.device
-        batch = {k: (tuple(x.to(device) for x in v) if isinstance(v, tuple) else v.to(device))
+        batch = {k: (tuple(x.to(device) for x in v) if isinstance(v, tuple) else map_obs(lambda x: x.to(device), v))
                  for k, v in batch.items()}
         with trainer.precision_plugin.forward_context():
             out = pl_module.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],

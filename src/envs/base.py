@@ -17,8 +17,9 @@ from omegaconf import DictConfig
 @dataclass(frozen=True)
 class EnvSpec:
     num_actions: int
-    obs_shape: tuple
+    obs_shape: tuple                # or a dict name -> shape, for dict observations
     supports_cloning: bool = False  # get_state/set_state, for Monte Carlo true values
+    obs_dtype: object = "uint8"     # numpy dtype string, or a dict name -> dtype string
 
 
 @dataclass

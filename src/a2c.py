@@ -1,0 +1,51 @@
+"""A2C: the synchronous form of A3C (Mnih et al. 2016) as a LightningModule, for visual navigation.
+
+This is NOT asynchronous A3C. SAVN's A3C (the paper's navigation baseline, §6) runs 12 workers
+that each roll out up to `num_steps` = 50 steps and apply their own gradient to shared weights
+whenever they finish, with no locking. Here the `algo.num_workers` workers are the env batch of
+one RolloutDataModule: all of them step in lockstep for `num_steps` steps, then ONE Adam step is
+taken on the gradient of the whole T x B rollout (update_epochs = num_minibatches = 1), so every
+gradient is on-policy and nothing is stale. Rollouts run on across episode boundaries (the
+bootstrap is cut at `first`) instead of stopping at an episode's end as SAVN's workers do.
+
+Loss: src.losses.a2c_loss on GAE advantages (gamma 0.99, lambda = SAVN's tau = 1.0, i.e. the
+bootstrapped Monte Carlo return minus V_hat), entropy 0.01, value coefficient 0.5, gradient-norm
+clip 100 (the Trainer's), Adam lr 1e-4 with AMSGrad, as SAVN. Logging, step axis (env steps),
+SPS, checkpoint and fault hooks are PPOModule's, inherited unchanged; only the optimizer and the
+loss differ.
+"""
+from __future__ import annotations
+
+import torch
+from torch.distributions import Categorical
+
+from src.losses import a2c_loss
+from src.ppo import PPOModule
+
+
+class A2CModule(PPOModule):
+    def configure_optimizers(self):
+        a = self.cfg.algo
+        return torch.optim.Adam(self.agent.parameters(), lr=a.lr, eps=a.adam_eps, amsgrad=a.amsgrad)
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        a = self.cfg.algo
+        out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
+                         batch.get("state"))
+        dist = Categorical(logits=out["logits"].float())
+        terms = a2c_loss(dist.log_prob(batch["action"]), dist.entropy(), out["value"].float(),
+                         batch["advantages"], batch["returns"], a.ent_coef, a.vf_coef)
+        self.log_dict({f"losses/{k}": v.detach() for k, v in terms.items() if k != "loss"},
+                      on_step=False, on_epoch=True, batch_size=batch["action"].numel(), sync_dist=True)
+        if self._inject_nan("loss"):
+            return terms["loss"] * float("nan")
+        return terms["loss"]
+
+    def on_train_epoch_end(self) -> None:
+        super().on_train_epoch_end()
+        episodes = self.datamodule.last_rollout["episodes"]
+        if episodes and "success" in episodes[0]:  # navigation episodes: training success rate
+            rate = sum(bool(e["success"]) for e in episodes) / len(episodes)
+            self.log("charts/episode_success", torch.as_tensor(rate, dtype=torch.float32),
+                     on_step=False, on_epoch=True, sync_dist=True)
+
