@@ -53,6 +53,33 @@ class MultiSceneConfig:
     design_seed: int = 0             # fixes the scenes (not the run seed)
 
 
+NAV_ROOM_TYPES = ("kitchen", "living_room", "bedroom", "bathroom")
+NAV_TARGETS = {  # SAVN's target classes per room type (Wortsman et al. 2019)
+    "kitchen": ["Toaster", "Microwave", "Fridge", "CoffeeMachine", "GarbageCan", "Bowl"],
+    "living_room": ["Pillow", "Laptop", "Television", "GarbageCan", "Bowl"],
+    "bedroom": ["HousePlant", "Lamp", "Book", "AlarmClock"],
+    "bathroom": ["Sink", "ToiletPaper", "SoapBottle", "LightSwitch"],
+}
+
+
+@dataclass
+class NavigationConfig:
+    """AI2-THOR-style visual navigation from offline scenes (src/envs/navigation.py, docs/navigation.md)."""
+    data_dir: str = "data/nav_scenes"  # relative paths resolve against the repository root
+    generate: bool = True            # generate synthetic scenes (src/envs/nav_generator.py) when missing
+    room_types: list = field(default_factory=lambda: list(NAV_ROOM_TYPES))
+    train_scenes: int = 20           # per room type: scenes 1-20 train, 21-25 val, 26-30 test (SAVN)
+    val_scenes: int = 5
+    test_scenes: int = 5
+    train_max_steps: int = 30
+    eval_max_steps: int = 100
+    step_reward: float = -0.01
+    success_reward: float = 5.0      # paid, instead of step_reward, by a successful Done (SAVN)
+    targets: dict = field(default_factory=lambda: {k: list(v) for k, v in NAV_TARGETS.items()})
+    generator_seed: int = 0          # synthetic rooms, colours, extractor and embeddings
+    feature_channels: int = 32       # synthetic feature maps C x 7 x 7 (512: the ResNet-18 shape)
+
+
 @dataclass
 class EnvConfig:
     name: str = "procgen"
@@ -66,6 +93,7 @@ class EnvConfig:
     test_start_level: Optional[int] = None
     test_num_levels: int = 100_000
     multiscene: MultiSceneConfig = field(default_factory=MultiSceneConfig)
+    navigation: NavigationConfig = field(default_factory=NavigationConfig)
 
 
 @dataclass
@@ -166,7 +194,7 @@ class RunConfig:
 
 
 _CHOICES = {
-    "env.name": ("procgen", "multiscene"),
+    "env.name": ("procgen", "multiscene", "navigation"),
     "env.game": ALL_PROCGEN_GAMES,
     "env.distribution_mode": DISTRIBUTION_MODES,
     "model.critic": VARIANTS,
@@ -183,7 +211,9 @@ _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_
              "diagnostics.kl_envs", "diagnostics.sample_episodes", "diagnostics.true_values_states",
              "diagnostics.true_values_final_states", "diagnostics.true_values_rollouts",
              "env.multiscene.num_scenes", "env.multiscene.test_num_scenes", "env.multiscene.num_clusters",
-             "env.multiscene.horizon")
+             "env.multiscene.horizon", "env.navigation.train_scenes", "env.navigation.val_scenes",
+             "env.navigation.test_scenes", "env.navigation.train_max_steps", "env.navigation.eval_max_steps",
+             "env.navigation.feature_channels")
 
 
 def _one_line(exc: Exception) -> str:
@@ -329,6 +359,7 @@ def validate(cfg: DictConfig) -> None:
     if not (m.num_clusters <= 16 and m.num_clusters <= m.num_scenes and m.horizon >= 2 and m.obs_noise >= 0):
         raise ConfigError(f"env.multiscene: need num_clusters <= min(16, num_scenes), horizon >= 2, "
                           f"obs_noise >= 0; got {m.num_clusters}, {m.num_scenes}, {m.horizon}, {m.obs_noise}")
+    _validate_navigation(cfg.env.navigation)
     for key in ("env.start_level", "eval.every_n_updates", "diagnostics.figures_every_n_updates",
                 "diagnostics.true_values_every_n_updates"):
         if OmegaConf.select(cfg, key) < 0:
@@ -350,6 +381,21 @@ def flat_tags(tags) -> dict:
 def rollout_envs(cfg: DictConfig) -> int:
     """The env batch of one rollout: algo.num_workers for a2c (A3C's workers), else env.num_envs."""
     return cfg.algo.num_workers if cfg.algo.name == "a2c" else cfg.env.num_envs
+
+
+def _validate_navigation(nav) -> None:
+    bad = [r for r in nav.room_types if r not in NAV_ROOM_TYPES]
+    if bad or not nav.room_types or len(set(nav.room_types)) != len(nav.room_types):
+        raise ConfigError(f"env.navigation.room_types={list(nav.room_types)}: distinct values from "
+                          f"{', '.join(NAV_ROOM_TYPES)}")
+    if nav.train_scenes + nav.val_scenes + nav.test_scenes > 100:
+        raise ConfigError("env.navigation: train_scenes + val_scenes + test_scenes must be <= 100 per room type")
+    for room, classes in nav.targets.items():
+        if room not in NAV_ROOM_TYPES or not classes:
+            raise ConfigError(f"env.navigation.targets.{room}: keys are room types ({', '.join(NAV_ROOM_TYPES)}), "
+                              "values non-empty lists of object classes")
+    if not str(nav.data_dir).strip():
+        raise ConfigError("env.navigation.data_dir must be a non-empty path")
 
 
 def updates_for(cfg: DictConfig) -> int:

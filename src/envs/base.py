@@ -72,12 +72,21 @@ def env_spec(cfg: DictConfig) -> EnvSpec:
     if cfg.env.name == "multiscene":
         from src.envs.multiscene import MULTISCENE_SPEC
         return MULTISCENE_SPEC
+    if cfg.env.name == "navigation":
+        from src.envs.navigation import navigation_spec
+        return navigation_spec(cfg.env.navigation)
     raise ValueError(f"env.name={cfg.env.name!r} is not a known environment family")
 
 
 def make_env(cfg: DictConfig, split: str = "train", num_envs: int | None = None,
              seed_offset: int = 0) -> VecEnv:
-    """split: 'train' (the training levels) or 'test' (unseen levels outside that range)."""
+    """split: 'train' (the training levels) or 'test' (unseen levels outside that range);
+    navigation also has 'val' (its scenes are split train / val / test by room type)."""
+    if cfg.env.name == "navigation":
+        from src.envs.navigation import NavigationVecEnv
+        if split not in ("train", "val", "test"):
+            raise ValueError(f"split={split!r}: choose train, val or test")
+        return NavigationVecEnv.from_config(cfg, split, num_envs, seed_offset)
     if split not in ("train", "test"):
         raise ValueError(f"split={split!r}: choose train or test")
     if cfg.env.name == "procgen":

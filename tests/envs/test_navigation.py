@@ -1,0 +1,192 @@
+"""NavigationVecEnv on the hand-built scene (tests/nav_tiny.py): moves, success rule, rewards,
+episode ends and dicts, auto-reset, splits and config wiring."""
+import numpy as np
+import pytest
+
+from nav_tiny import FEATURE_SHAPE, POSITIONS, tiny_embeddings, tiny_overrides, write_tiny_data_dir
+from src.config import load_config
+from src.envs import env_spec, make_env
+from src.envs import nav_scenes as ns
+from src.envs.navigation import NavigationVecEnv, SceneSet
+
+MOVE, LEFT, RIGHT, UP, DOWN, DONE = range(6)
+
+
+@pytest.fixture
+def data(tmp_path):
+    write_tiny_data_dir(tmp_path)
+    return tmp_path
+
+
+def tiny_env(data, num_envs=8, max_steps=30, seed=0, targets=("Toaster",)):
+    scenes = SceneSet.build([ns.load_scene(data / "FloorPlan1")], data / ns.EMBEDDINGS_FILE,
+                            {"kitchen": list(targets)})
+    return NavigationVecEnv(scenes, num_envs, max_steps=max_steps, seed=seed)
+
+
+STATES = list(ns.motion_graph(POSITIONS).nodes)  # graph order = the value in each feature map
+
+
+def state_id(env, key):
+    return int(np.flatnonzero(env.set.features[:, 0, 0, 0] == STATES.index(key))[0])
+
+
+def key_of(env, i):
+    return STATES[int(env.set.features[env.state[i], 0, 0, 0])]
+
+
+def put(env, keys):
+    """Place env i at state keys[i], at the start of an episode."""
+    state = env.get_state()
+    state["state"] = np.array([state_id(env, k) for k in keys])
+    state["t"][:] = 0
+    state["episode_return"][:], state["episode_length"][:] = 0, 0
+    env.set_state(state)
+
+
+def test_move_ahead_along_each_of_the_8_rotations(data):
+    env = tiny_env(data)
+    put(env, [ns.state_key(0.25, 0.25, r, 0) for r in ns.ROTATIONS])
+    res = env.step(np.full(8, MOVE))
+    expected = {0: (0.25, 0.5), 45: (0.25, 0.25), 90: (0.5, 0.25), 135: (0.5, 0.0), 180: (0.25, 0.0),
+                225: (0.0, 0.0), 270: (0.0, 0.25), 315: (0.0, 0.5)}  # 45: (0.5, 0.5) is not reachable
+    for i, r in enumerate(ns.ROTATIONS):
+        assert key_of(env, i) == ns.state_key(*expected[r], r, 0), r
+    assert (res.reward == np.float32(-0.01)).all() and not res.first.any() and res.episodes == []
+    # the observation is the new state's feature map
+    assert (res.obs["features"][:, 0, 0, 0] == [STATES.index(key_of(env, i)) for i in range(8)]).all()
+
+
+def test_rotations_wrap_and_horizons_stop_at_0_and_30(data):
+    env = tiny_env(data, num_envs=4)
+    put(env, [ns.state_key(0, 0, 315, 0), ns.state_key(0, 0, 0, 0), ns.state_key(0, 0, 0, 0),
+              ns.state_key(0, 0, 0, 30)])
+    env.step(np.array([RIGHT, LEFT, UP, DOWN]))
+    assert [key_of(env, i) for i in range(4)] == [ns.state_key(0, 0, 0, 0), ns.state_key(0, 0, 315, 0),
+                                                  ns.state_key(0, 0, 0, 0), ns.state_key(0, 0, 0, 30)]
+    env.step(np.array([RIGHT, LEFT, DOWN, UP]))
+    assert [key_of(env, i) for i in range(4)] == [ns.state_key(0, 0, 45, 0), ns.state_key(0, 0, 270, 0),
+                                                  ns.state_key(0, 0, 0, 30), ns.state_key(0, 0, 0, 0)]
+
+
+def test_blocked_moves_keep_the_state_and_count_as_steps(data):
+    env = tiny_env(data, num_envs=3)
+    # into the missing cell, out of the grid, and cutting past the missing corner
+    keys = [ns.state_key(0.25, 0.5, 90, 0), ns.state_key(0, 0, 180, 30), ns.state_key(0.5, 0.25, 315, 0)]
+    put(env, keys)
+    res = env.step(np.full(3, MOVE))
+    assert [key_of(env, i) for i in range(3)] == keys
+    assert (res.reward == np.float32(-0.01)).all() and (env.t == 1).all()
+
+
+def test_done_with_the_target_visible_is_a_success_and_resets(data):
+    env = tiny_env(data, num_envs=3)
+    put(env, [ns.state_key(0.5, 0, 90, 30), ns.state_key(0.5, 0, 0, 0), ns.state_key(0, 0, 90, 0)])
+    env.step(np.array([LEFT, RIGHT, MOVE]))    # env 0 turns away from the toaster; env 2 walks towards it
+    env.step(np.array([RIGHT, RIGHT, MOVE]))   # env 0 back; env 1 now faces it; env 2 arrives
+    res = env.step(np.array([DONE, DONE, DONE]))
+    assert res.first.all()
+    assert res.reward.tolist() == pytest.approx([5.0, 5.0, 5.0])
+    assert sorted(e["env"] for e in res.episodes) == [0, 1, 2]
+    for e in res.episodes:
+        assert e["success"] is True and e["length"] == 3 and e["target"] == "Toaster"
+        assert e["return"] == pytest.approx(5.0 - 0.02) and e["scene"] == "FloorPlan1" and e["level_seed"] == 1
+    # auto-reset: new episodes at starts with L >= 1 (never already seeing the target), t = 0
+    assert (env.t == 0).all() and (env.shortest >= 1).all()
+    assert not env.set.visible[env.state, env.target].any()
+
+
+def test_done_without_the_target_ends_without_success(data):
+    env = tiny_env(data, num_envs=2)
+    put(env, [ns.state_key(0.5, 0, 0, 0), ns.state_key(0.25, 0, 90, 0)])  # next to it, not facing / not there
+    res = env.step(np.array([DONE, DONE]))
+    assert res.first.all() and res.reward.tolist() == pytest.approx([-0.01, -0.01])
+    assert [e["success"] for e in res.episodes] == [False, False]
+    assert [e["length"] for e in res.episodes] == [1, 1]
+
+
+def test_visibility_needs_the_target_class_and_the_horizon(data):
+    env = tiny_env(data, num_envs=2, targets=("Toaster", "Fridge"))
+    put(env, [ns.state_key(0, 0.5, 270, 0), ns.state_key(0, 0.5, 270, 0)])
+    fridge = env.set.classes.index("Fridge")
+    env.target[:] = fridge
+    res = env.step(np.array([DONE, DOWN]))     # the fridge is seen only looking down
+    assert res.episodes[0]["success"] is False and res.episodes[0]["target"] == "Fridge"
+    env.target[1] = fridge
+    res = env.step(np.array([LEFT, DONE]))
+    assert [e["success"] for e in res.episodes] == [True] and res.reward[1] == pytest.approx(5.0)
+
+
+def test_max_steps_ends_the_episode(data):
+    env = tiny_env(data, num_envs=2, max_steps=30)
+    put(env, [ns.state_key(0, 0, 0, 0)] * 2)
+    for t in range(1, 31):
+        res = env.step(np.array([LEFT, UP]))
+        assert res.first.all() == (t == 30) and res.first.any() == (t == 30)
+    assert [e["length"] for e in res.episodes] == [30, 30]
+    assert [e["success"] for e in res.episodes] == [False, False]
+    assert [e["return"] for e in res.episodes] == pytest.approx([-0.30, -0.30], abs=1e-5)
+
+
+def test_shortest_paths_are_bfs_distances_to_seeing_states(data):
+    scene = ns.load_scene(data / "FloorPlan1")
+    dist = scene.distances("Toaster")
+    at = lambda *s: int(dist[scene.states.index(ns.state_key(*s))])  # noqa: E731
+    assert at(0.5, 0, 90, 30) == 0 and at(0, 0, 90, 0) == 2 and at(0.5, 0, 0, 0) == 2
+    assert at(0.25, 0, 270, 30) == 5 and at(0.25, 0.25, 135, 0) == 2
+    env = tiny_env(data, num_envs=16, seed=3)
+    for _ in range(200):  # many resets: each start's L is its BFS distance, always >= 1
+        env.step(np.full(16, DONE))
+        s = [STATES.index(key_of(env, i)) for i in range(16)]
+        assert (dist[s] == env.shortest).all() and (env.shortest >= 1).all()
+
+
+def test_episode_dicts_and_seeded_rng(data):
+    a, b = tiny_env(data, num_envs=4, seed=7), tiny_env(data, num_envs=4, seed=7)
+    rng = np.random.default_rng(0)
+    keys = {"return", "length", "level_seed", "env", "success", "shortest_path", "target", "scene"}
+    eps = []
+    for _ in range(100):
+        act = rng.integers(0, 6, 4)
+        ra, rb = a.step(act), b.step(act)
+        assert (ra.obs["features"] == rb.obs["features"]).all() and ra.episodes == rb.episodes
+        eps += ra.episodes
+    assert eps and all(set(e) == keys for e in eps)
+    assert all(e["shortest_path"] >= 1 and 1 <= e["length"] <= 30 for e in eps)
+    assert ra.obs["target"].dtype == np.float32 and ra.obs["features"].dtype == np.float16
+    assert (ra.obs["target"] == tiny_embeddings()["Toaster"]).all()
+
+
+def test_clone_restore_reproduces_the_future(data):
+    a = tiny_env(data, num_envs=4, seed=1)
+    rng = np.random.default_rng(5)
+    for _ in range(13):
+        a.step(rng.integers(0, 6, 4))
+    b = tiny_env(data, num_envs=4, seed=2)
+    b.set_state(a.get_state())
+    for _ in range(40):
+        act = rng.integers(0, 6, 4)
+        ra, rb = a.step(act), b.step(act)
+        assert (ra.obs["features"] == rb.obs["features"]).all() and ra.episodes == rb.episodes
+        assert (ra.reward == rb.reward).all() and (ra.first == rb.first).all()
+
+
+def test_config_splits_and_spec(data):
+    cfg = load_config(None, tiny_overrides(data))
+    spec = env_spec(cfg)
+    assert spec.num_actions == 6 and not spec.supports_cloning
+    assert spec.obs_shape == {"features": FEATURE_SHAPE, "target": (6,)}
+    assert spec.obs_dtype == {"features": "float16", "target": "float32"}
+    for split, number, steps in (("train", 1, 30), ("val", 2, 100), ("test", 3, 100)):
+        env = make_env(cfg, split, num_envs=3)
+        obs = env.observe()
+        assert (obs.level_seed == number).all() and obs.first.all() and env.max_steps == steps
+        assert obs.obs["features"].shape == (3, *FEATURE_SHAPE) and obs.obs["target"].shape == (3, 6)
+    with pytest.raises(ValueError, match="train, val or test"):
+        make_env(cfg, "bogus")
+    with pytest.raises(ValueError, match="train or test"):
+        make_env(load_config("multiscene_dynamic.yaml"), "val")
+    # seeds: the run seed and seed_offset pick the starts
+    first = [make_env(load_config(None, tiny_overrides(data) + [f"seed={s}"]), "train", 16, o).state.tolist()
+             for s, o in ((0, 0), (0, 0), (1, 0), (0, 1))]
+    assert first[0] == first[1] and first[0] != first[2] and first[0] != first[3]
