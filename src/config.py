@@ -131,7 +131,8 @@ class AlgoConfig:
 class TrainerConfig:
     total_steps: int = 25_000_000
     accelerator: str = "cpu"
-    devices: int = 1
+    devices: int = 1                 # > 1: Lightning DDP, one rank per device (src/distributed.py)
+    num_nodes: int = 1               # multi-node DDP (torchrun / SLURM launch every rank)
     precision: str = "bf16-mixed"   # conv trunk in bf16 autocast (AMX); LSTM and heads stay fp32
     channels_last: bool = True
     checkpoint_every_n_updates: int = 50
@@ -206,7 +207,7 @@ _CHOICES = {
 _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_size",
              "algo.num_steps", "algo.update_epochs", "algo.num_minibatches", "algo.lr",
              "algo.clip_coef", "algo.adam_eps", "env.test_num_levels", "algo.num_workers",
-             "trainer.total_steps", "trainer.devices", "trainer.checkpoint_every_n_updates",
+             "trainer.total_steps", "trainer.devices", "trainer.num_nodes", "trainer.checkpoint_every_n_updates",
              "eval.num_episodes", "eval.num_envs", "eval.max_steps",
              "diagnostics.kl_envs", "diagnostics.sample_episodes", "diagnostics.true_values_states",
              "diagnostics.true_values_final_states", "diagnostics.true_values_rollouts",

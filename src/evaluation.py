@@ -96,10 +96,12 @@ class EvaluationCallback(L.Callback):
         self.cfg = cfg
 
     def _evaluate(self, trainer, pl_module) -> None:
+        if not trainer.is_global_zero:
+            return  # under DDP rank zero evaluates; the others wait at the next gradient all-reduce
         e = self.cfg.eval
         metrics = evaluate_splits(pl_module.agent, self.cfg, e.num_episodes, e.num_envs, e.max_steps,
                                   seed_offset=10_000 + trainer.current_epoch)
-        if trainer.logger is not None and trainer.is_global_zero:
+        if trainer.logger is not None:
             trainer.logger.log_metrics(metrics, step=trainer.datamodule.env_steps)
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:

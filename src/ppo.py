@@ -9,13 +9,13 @@ from __future__ import annotations
 import time
 
 import lightning as L
-import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.distributions import Categorical
 from torchmetrics.functional import explained_variance
 
 from src.checkpoints import rng_state, set_rng_state
+from src.distributed import EpisodeMetrics, reseed_per_rank, world_size
 from src.envs import env_spec
 from src.losses import ppo_loss
 from src.models import ActorCritic
@@ -44,6 +44,7 @@ class PPOModule(L.LightningModule):
         self.agent = build_agent(self.cfg)
         self._fit_start = None
         self._steps_at_start = 0
+        self.episode_metrics = EpisodeMetrics()  # synced across DDP ranks
 
     def configure_optimizers(self):
         a = self.cfg.algo
@@ -56,6 +57,7 @@ class PPOModule(L.LightningModule):
     def on_fit_start(self) -> None:
         self._fit_start = time.perf_counter()
         self._steps_at_start = self.datamodule.env_steps
+        reseed_per_rank(self.trainer)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         a = self.cfg.algo
@@ -65,7 +67,7 @@ class PPOModule(L.LightningModule):
         terms = ppo_loss(dist.log_prob(batch["action"]), dist.entropy(), out["value"].float(), batch,
                          a.clip_coef, a.ent_coef, a.vf_coef, a.clip_vloss, a.norm_adv)
         self.log_dict({f"losses/{k}": v.detach() for k, v in terms.items() if k != "loss"},
-                      on_step=False, on_epoch=True, batch_size=batch["action"].numel())
+                      on_step=False, on_epoch=True, batch_size=batch["action"].numel(), sync_dist=True)
         if self._inject_nan("loss"):
             return terms["loss"] * float("nan")
         return terms["loss"]
@@ -82,15 +84,15 @@ class PPOModule(L.LightningModule):
 
     def on_train_epoch_end(self) -> None:
         dm, s = self.datamodule, self.datamodule.storage
+        workers = world_size(self.trainer)
+        # env steps per worker (the x axis, and trainer.total_steps); SPS counts all workers.
         metrics = {"losses/explained_variance": explained_variance(s.value.flatten(), s.returns.flatten()),
                    "charts/env_steps": float(dm.env_steps),
-                   "charts/SPS": (dm.env_steps - self._steps_at_start) / (time.perf_counter() - self._fit_start),
+                   "charts/SPS": workers * (dm.env_steps - self._steps_at_start) / (time.perf_counter() - self._fit_start),
                    "charts/rollout_seconds": dm.last_rollout["seconds"]}
-        episodes = dm.last_rollout["episodes"]
-        if episodes:
-            metrics["charts/episode_return"] = float(np.mean([e["return"] for e in episodes]))
-            metrics["charts/episode_length"] = float(np.mean([e["length"] for e in episodes]))
-            metrics["charts/episodes"] = float(len(episodes))
+        if workers > 1:
+            metrics["charts/env_steps_all_workers"] = float(workers * dm.env_steps)
+        metrics.update(self.episode_metrics(dm.last_rollout["episodes"], self.device))
         for name, value in metrics.items():
             self.log(name, torch.as_tensor(value, dtype=torch.float32), on_step=False, on_epoch=True,
                      prog_bar=name in ("charts/env_steps", "charts/SPS", "charts/episode_return"))

@@ -89,6 +89,7 @@ class FaultCallback(L.Callback):
         return path if path.is_file() else None
 
     def on_train_start(self, trainer, pl_module) -> None:
+        self.checkpoint_dir = Path(trainer.strategy.broadcast(str(self.checkpoint_dir)))  # rank zero's (DDP)
         self.saved_env_steps = trainer.datamodule.env_steps  # 0, or the resumed checkpoint's
         if not self.resuming:
             trainer.save_checkpoint(self.checkpoint_dir / "last.ckpt")  # env step 0
@@ -118,8 +119,12 @@ class FaultCallback(L.Callback):
         self._batch_idx = batch_idx
 
     def on_before_backward(self, trainer, pl_module, loss: torch.Tensor) -> None:
-        if not torch.isfinite(loss.detach()).all():
-            self._fail(trainer, f"loss ({loss.detach().float().item()})", self._batch_idx)
+        finite = bool(torch.isfinite(loss.detach()).all())
+        # Under DDP every rank must stop together, or the others would wait forever in the
+        # gradient all-reduce: the decision is an all-reduce of the ranks' flags.
+        if not trainer.strategy.reduce_boolean_decision(finite, all=True):
+            what = f"loss ({loss.detach().float().item()})" if not finite else "loss on another DDP rank"
+            self._fail(trainer, what, self._batch_idx)
 
     def on_before_optimizer_step(self, trainer, pl_module, optimizer) -> None:
         scaler = getattr(trainer.precision_plugin, "scaler", None)

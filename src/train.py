@@ -12,6 +12,7 @@ imported only once the config is valid, so a bad command line fails in a fractio
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import warnings
@@ -21,12 +22,16 @@ from omegaconf import DictConfig
 
 from src.config import ConfigError, load_config, updates_for
 
+# Rank zero creates the MLflow run; the ranks that Lightning's DDP launcher starts inherit its id.
+RUN_ID_ENV = "DVE_MLFLOW_RUN_ID"
+
 
 def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks=()):
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
 
     from src.diagnostics import make_diagnostics
+    from src.distributed import ParameterSyncCheck
     from src.evaluation import EvaluationCallback
     from src.progress import RLProgressBar
 
@@ -43,12 +48,19 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
                                          save_on_train_epoch_end=True, enable_version_counter=False))
     callbacks.extend(make_diagnostics(cfg))
     callbacks.extend(extra_callbacks)
+    parallel = t.devices * t.num_nodes > 1
+    if parallel:
+        callbacks.append(ParameterSyncCheck())
+        # Diagnostics are rank zero's measurements by design (src/distributed.py); losses and
+        # episode metrics are synced explicitly, so Lightning's generic sync_dist hint is noise.
+        warnings.filterwarnings("ignore", message=r"It is recommended to use `self.log\(.*sync_dist=True")
     if cfg.eval.every_n_updates:
         callbacks.append(EvaluationCallback(cfg))
     if t.progress_bar:
         callbacks.append(RLProgressBar())
     return L.Trainer(max_epochs=updates_for(cfg), accelerator=t.accelerator, devices=t.devices,
-                     precision=t.precision, logger=logger, callbacks=callbacks,
+                     num_nodes=t.num_nodes, strategy="ddp" if parallel else "auto", precision=t.precision,
+                     logger=logger, callbacks=callbacks,
                      gradient_clip_val=cfg.algo.max_grad_norm, gradient_clip_algorithm="norm",
                      log_every_n_steps=1, num_sanity_val_steps=0, limit_val_batches=0,
                      enable_progress_bar=t.progress_bar, enable_model_summary=False,
@@ -138,24 +150,35 @@ def train(cfg: DictConfig, callbacks=()) -> dict:
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = build_module(cfg)
     datamodule = RolloutDataModule(cfg)
+    from lightning.pytorch.utilities.rank_zero import rank_zero_only
+
+    zero = rank_zero_only.rank == 0  # set by Lightning from the launcher's RANK/LOCAL_RANK/SLURM_PROCID
     with SignalGuard() as guard:  # a signal from here on stops at the first safe point, run KILLED
         try:
-            logger = make_logger(cfg)
-            run_id = logger.run_id  # creates the MLflow run
+            logger = make_logger(cfg, run_id=None if zero else os.environ.get(RUN_ID_ENV))
+            run_id = logger.run_id if zero else (logger.run_id or f"rank{rank_zero_only.rank}")
         except Exception as exc:
             raise TrackingError(f"cannot create an MLflow run in {uri}: {str(exc).splitlines()[0]}") from None
+        # Ranks started by torchrun/SLURM rather than by Lightning do not know rank zero's run id:
+        # ModelCheckpoint and FaultCallback take rank zero's folder by broadcast.
         checkpoint_dir = (Path(cfg.output_dir) / experiment_name(cfg) / run_id / "checkpoints").resolve()
+        if zero:
+            try:
+                log_config(logger, cfg)
+                num_parameters = module.agent.num_parameters()
+                logger.log_hyperparams({"model.num_parameters": num_parameters})
+                logger.log_metrics({"model/num_parameters": num_parameters}, step=0)
+                logger.experiment.set_tag(run_id, "checkpoint_dir", str(checkpoint_dir))
+            except Exception as exc:
+                _set_status(logger, "FAILED", failure=f"{type(exc).__name__}: {exc}")
+                raise TrackingError(f"cannot log the config to MLflow run {run_id} in {uri} (run marked FAILED): "
+                                    f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+            os.environ[RUN_ID_ENV] = run_id
         try:
-            log_config(logger, cfg)
-            num_parameters = module.agent.num_parameters()
-            logger.log_hyperparams({"model.num_parameters": num_parameters})
-            logger.log_metrics({"model/num_parameters": num_parameters}, step=0)
-            logger.experiment.set_tag(run_id, "checkpoint_dir", str(checkpoint_dir))
-        except Exception as exc:
-            _set_status(logger, "FAILED", failure=f"{type(exc).__name__}: {exc}")
-            raise TrackingError(f"cannot log the config to MLflow run {run_id} in {uri} (run marked FAILED): "
-                                f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
-        return _fit(cfg, module, datamodule, logger, checkpoint_dir, guard, callbacks)
+            return _fit(cfg, module, datamodule, logger, checkpoint_dir, guard, callbacks)
+        finally:
+            if zero:
+                os.environ.pop(RUN_ID_ENV, None)
 
 
 def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -> dict:
