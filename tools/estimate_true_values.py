@@ -1,0 +1,461 @@
+"""Scene-specific true values V(s, M) of a trained agent (paper §7.1) as an [N levels x K states] matrix.
+
+    python tools/estimate_true_values.py --checkpoint PATH [--levels 50] [--states 1000]
+        [--method finetune|rollout|both] [--rollouts 4] [--finetune-envs 16] [--finetune-steps 256]
+        [--epochs 30] [--lr 1e-3] [--max-start-step 200] [--seed 0] [--out FILE.npz] [--force]
+        [--threads 1] [--tracking-uri URI] [--no-log]
+
+Levels: N level seeds drawn (without replacement, --seed) from the checkpoint's training levels
+(Procgen [start_level, start_level + num_levels); multiscene scenes [0, num_scenes)).
+States: K states sampled under the common policy pi (the checkpoint's, frozen), state k in its own
+level M0(k) = levels[k % N]: a fresh env of that level runs pi from reset for t* steps (t* uniform
+in [0, horizon) on multiscene, [0, --max-start-step) on Procgen). A state is the env snapshot, the
+LSTM state before o_t* and the RL^2 inputs (a_{t*-1}, r_{t*-1}) (src/diagnostics/true_values.py's
+sample_on_policy); its features h_k are the frozen trunk + LSTM output on it.
+
+--method finetune (the paper's): for each level M, a copy of the critic head (the only trainable
+part; trunk, LSTM and actor frozen) is fitted with the value loss 0.5 (V - R)^2 alone on
+--finetune-envs x --finetune-steps steps of level M under pi; R are lambda-returns (algo.gamma,
+algo.gae_lambda) bootstrapped with the head's own values, recomputed every epoch as in PPO.
+  V_finetune[M, k] = head_M(h_k): level M's critic reading state k (sampled in level M0(k)).
+--method rollout (Monte Carlo ground truth): the snapshot and the cloned recurrent state are
+restored and pi rolled out --rollouts times per first action (monte_carlo_q: V = sum_a pi(a) Q(a)).
+  multiscene: V_rollout[M, k] = return in scene M from state k's position, time, observation and
+  context (the env state's scene set to M): the full matrix, comparable entry by entry;
+  Procgen: a snapshot carries its level, so only V_rollout[M0(k), k] exists (NaN elsewhere).
+Both are compared on the state's own level (the "diagonal" entries M = M0(k)), and on multiscene
+also over the whole matrix: rmse, bias, the MC standard error, and rmse^2 - se^2 (the error with the
+Monte Carlo noise removed). The common critic V_hat(h_k) is scored the same way, for reference.
+Units: the critic is trained on rewards divided by the checkpoint's reward-normalizer scale
+sigma (1 without norm_reward), so fine-tuning uses r / sigma and every value is saved in raw
+reward units (x sigma), like the Monte Carlo returns.
+
+Output: an npz (values = the fine-tuned matrix, or the rollout one with --method rollout; levels,
+state_level, each method's matrix, stderr, v_hat, meta = JSON) written atomically, and an MLflow run
+in experiment 'analysis' (tags kind=true_values, source_run_id = the checkpoint's run) with the
+npz, summary.json and values.png. Bad arguments or files: one 'error:' line, exit 2, nothing written.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+
+from src.config import ConfigError  # noqa: E402
+
+EXPERIMENT = "analysis"
+MAX_MC_ENVS = 4096  # Monte Carlo envs per batch (states x actions x rollouts)
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--checkpoint", required=True, type=Path)
+    p.add_argument("--levels", type=int, default=50, help="N levels (default 50)")
+    p.add_argument("--states", type=int, default=1000, help="K sampled states (default 1000)")
+    p.add_argument("--method", choices=("finetune", "rollout", "both"), default="finetune")
+    p.add_argument("--rollouts", type=int, default=4, help="MC rollouts per (state, first action)")
+    p.add_argument("--finetune-envs", type=int, default=16)
+    p.add_argument("--finetune-steps", type=int, default=256, help="steps per env of each level's data")
+    p.add_argument("--epochs", type=int, default=30, help="passes over each level's data")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--max-start-step", type=int, default=200, help="Procgen: t* < this")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="default outputs/true_values/<run>_<method>.npz")
+    p.add_argument("--force", action="store_true", help="overwrite --out")
+    p.add_argument("--tracking-uri", default=None, help="default: the checkpoint's store")
+    p.add_argument("--no-log", action="store_true")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: tiny batches contend)")
+    args = p.parse_args(argv)
+    for name in ("threads", "levels", "states", "rollouts", "finetune_envs", "finetune_steps", "epochs", "max_start_step"):
+        if getattr(args, name) <= 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    if not args.lr > 0:
+        raise ConfigError(f"--lr must be > 0, got {args.lr}")
+    if args.states < args.levels:
+        raise ConfigError(f"--states={args.states} must be >= --levels={args.levels} (states are drawn per level)")
+    return args
+
+
+# ---- envs of one level ---------------------------------------------------------------------------
+def training_levels(cfg) -> tuple[int, int]:
+    if cfg.env.name == "multiscene":
+        return 0, cfg.env.multiscene.num_scenes
+    return cfg.env.start_level, cfg.env.start_level + cfg.env.num_levels
+
+
+def level_env(cfg, level: int, num_envs: int, seed: int):
+    """`num_envs` envs that play level `level` only."""
+    if cfg.env.name == "multiscene":
+        from src.envs.multiscene import MultiSceneVecEnv
+        m = cfg.env.multiscene
+        return MultiSceneVecEnv(num_envs, (level, level + 1), m.num_clusters, m.horizon, m.obs_noise,
+                                m.cluster_gap, m.cluster_std, m.goal_reward, m.design_seed, seed=seed)
+    from src.envs.procgen import ProcgenVecEnv
+    return ProcgenVecEnv(cfg.env.game, num_envs, 1, level, cfg.env.distribution_mode, seed=seed)
+
+
+def reward_scale(cfg, ckpt) -> float:
+    """sigma: the critic learned V of r / sigma (src/returns.RewardNormalizer, frozen at the checkpoint)."""
+    if not cfg.algo.norm_reward:
+        return 1.0
+    rms = ckpt.get("RolloutDataModule", {}).get("normalizer", {}).get("rms")
+    if rms is None:
+        raise ConfigError("checkpoint has algo.norm_reward=true but no saved reward normalizer")
+    return float((rms["var"] + 1e-8) ** 0.5)
+
+
+class Features:
+    """Captures the critic head's input h_t (the LSTM output) on every agent forward."""
+
+    def __init__(self, agent):
+        self.last = None
+        self._hook = agent.critic.register_forward_pre_hook(self._grab)
+
+    def _grab(self, module, args):
+        self.last = args[0].detach()
+
+    def close(self):
+        self._hook.remove()
+
+
+# ---- sampling states ----------------------------------------------------------------------------
+def sample_states(agent, cfg, levels: np.ndarray, num_states: int, max_start: int, seed: int, feats):
+    """K snapshots, state k in level levels[k % N], concatenated level by level, and their h_k."""
+    import torch
+
+    from src.diagnostics.true_values import _forward, sample_on_policy
+
+    gen = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    horizon = cfg.env.multiscene.horizon if cfg.env.name == "multiscene" else max_start
+    parts, state_level = [], []
+    for i, level in enumerate(levels):
+        n = len(range(i, num_states, len(levels)))
+        env = level_env(cfg, int(level), n, seed=seed * 1000 + 7 + i)
+        stop_at = rng.integers(0, horizon, n)
+        parts.append(sample_on_policy(agent, env, stop_at, gen))
+        state_level += [int(level)] * n
+        env.close()
+    snap = {"env_state": {k: np.concatenate([p["env_state"][k] for p in parts]) for k in parts[0]["env_state"]},
+            "prev_action": torch.cat([p["prev_action"] for p in parts]),
+            "prev_reward": torch.cat([p["prev_reward"] for p in parts]),
+            "state": None if parts[0]["state"] is None else
+            tuple(torch.cat([p["state"][j] for p in parts], dim=1) for j in range(2))}
+    es = snap["env_state"]
+    with torch.no_grad():
+        _, v_hat, _ = _forward(agent, torch.from_numpy(es["obs"]), snap["prev_action"], snap["prev_reward"],
+                               torch.from_numpy(es["first"]), snap["state"])
+    return snap, np.array(state_level), feats.last[0].clone(), v_hat.double().numpy()
+
+
+def index_snapshot(snap: dict, idx, scene=None) -> dict:
+    """States `idx` of a snapshot; multiscene: with their scene replaced by `scene`."""
+    es = {k: v[idx].copy() for k, v in snap["env_state"].items()}
+    if scene is not None:
+        es["scene"] = np.full(len(idx), scene, dtype=np.int64)
+    return {"env_state": es, "prev_action": snap["prev_action"][idx], "prev_reward": snap["prev_reward"][idx],
+            "state": None if snap["state"] is None else tuple(s[:, idx] for s in snap["state"])}
+
+
+# ---- the paper's estimate: one fine-tuned critic head per level --------------------------------------
+def level_data(agent, env, steps: int, gen, feats) -> dict:
+    """h_t, rewards and firsts of `steps` steps of pi on `env`, and h of the bootstrap observation."""
+    import torch
+
+    from src.diagnostics.true_values import _forward, _sample
+
+    B = env.num_envs
+    res = env.observe()
+    obs, first = torch.from_numpy(res.obs), torch.from_numpy(res.first)
+    prev_a, prev_r = torch.zeros(B, dtype=torch.long), torch.zeros(B)
+    state = agent.initial_state(B)
+    h, rewards, firsts = [], [], []
+    with torch.no_grad():
+        for _ in range(steps):
+            logits, _, state = _forward(agent, obs, prev_a, prev_r, first, state)
+            h.append(feats.last[0].clone())
+            firsts.append(first.clone())
+            action = _sample(logits, gen)
+            res = env.step(action.numpy())
+            obs, first = torch.from_numpy(res.obs), torch.from_numpy(res.first)
+            prev_a, prev_r = action, torch.from_numpy(res.reward)
+            rewards.append(prev_r.clone())
+        _forward(agent, obs, prev_a, prev_r, first, state)
+    return {"h": torch.stack(h), "reward": torch.stack(rewards), "first": torch.stack(firsts),
+            "next_h": feats.last[0].clone(), "next_first": first.clone()}
+
+
+def finetune_head(critic, data: dict, scale: float, gamma: float, lam: float, epochs: int, lr: float,
+                  gen, minibatches: int = 8):
+    """A copy of `critic` fitted to lambda-returns of r / scale on `data` (value loss only)."""
+    import torch
+
+    from src.returns import gae
+
+    head = copy.deepcopy(critic).train()
+    opt = torch.optim.Adam(head.parameters(), lr=lr)
+    T, B = data["reward"].shape
+    h, reward = data["h"].reshape(T * B, -1), data["reward"] / scale
+    for _ in range(epochs):
+        with torch.no_grad():
+            values = head(h)["value"].view(T, B)
+            next_value = head(data["next_h"])["value"]
+            _, returns = gae(reward, values, data["first"], next_value, data["next_first"], gamma, lam)
+        returns = returns.reshape(-1)
+        for idx in torch.randperm(T * B, generator=gen).chunk(minibatches):
+            loss = 0.5 * ((head(h[idx])["value"] - returns[idx]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    return head.eval()
+
+
+def finetune_matrix(agent, cfg, levels, h_eval, scale, args, feats, log=print) -> np.ndarray:
+    import torch
+
+    gen = torch.Generator().manual_seed(args.seed + 1)
+    V = np.zeros((len(levels), len(h_eval)))
+    for i, level in enumerate(levels):
+        env = level_env(cfg, int(level), args.finetune_envs, seed=args.seed * 1000 + 300 + i)
+        data = level_data(agent, env, args.finetune_steps, gen, feats)
+        env.close()
+        head = finetune_head(agent.critic, data, scale, cfg.algo.gamma, cfg.algo.gae_lambda, args.epochs,
+                             args.lr, gen)
+        with torch.no_grad():
+            V[i] = head(h_eval)["value"].double().numpy() * scale
+        if (i + 1) % max(1, len(levels) // 5) == 0:
+            log(f"  fine-tuned {i + 1}/{len(levels)} level heads")
+    return V
+
+
+# ---- Monte Carlo ground truth ---------------------------------------------------------------------
+def mc_env(cfg, num_envs: int, seed: int):
+    """An env of `num_envs` whose state is then overwritten by set_state_tiled."""
+    if cfg.env.name == "multiscene":
+        from src.envs import make_env
+        return make_env(cfg, "train", num_envs=num_envs, seed_offset=seed)
+    return level_env(cfg, cfg.env.start_level, num_envs, seed)
+
+
+def rollout_values(agent, cfg, snap, levels, state_level, rollouts: int, seed: int):
+    """(V [N, K], stderr [N, K]) by monte_carlo_q; Procgen fills only the own-level entries."""
+    import torch
+
+    from src.diagnostics.true_values import monte_carlo_q
+
+    gen = torch.Generator().manual_seed(seed + 2)
+    N, K = len(levels), len(state_level)
+    A = agent.num_actions
+    max_envs = MAX_MC_ENVS if cfg.env.name == "multiscene" else MAX_MC_ENVS // 4  # 64x64 frames
+    V, se = np.full((N, K), np.nan), np.full((N, K), np.nan)
+    if cfg.env.name == "multiscene":
+        jobs = [(i, np.arange(K), int(level)) for i, level in enumerate(levels)]
+    else:  # a Procgen snapshot carries its level: the state's own level only
+        jobs = [(i, np.flatnonzero(state_level == level), None) for i, level in enumerate(levels)]
+    chunk = max(1, max_envs // (A * rollouts))
+    for i, idx, scene in jobs:
+        for start in range(0, len(idx), chunk):
+            part = idx[start:start + chunk]
+            env = mc_env(cfg, len(part) * A * rollouts, seed=seed + 11 + start)
+            est = monte_carlo_q(agent, index_snapshot(snap, part, scene), env, rollouts, cfg.algo.gamma, gen)
+            env.close()
+            V[i, part], se[i, part] = est["v"].numpy(), est["v_se"].numpy()
+    return V, se
+
+
+def compare(estimate: np.ndarray, truth: np.ndarray, stderr: np.ndarray) -> dict:
+    """Error of `estimate` against Monte Carlo `truth` over the entries where truth exists."""
+    ok = np.isfinite(truth)
+    d, se = estimate[ok] - truth[ok], stderr[ok]
+    mse, se2 = float(np.mean(d ** 2)), float(np.mean(se ** 2))
+    return {"entries": int(ok.sum()), "rmse": mse ** 0.5, "bias": float(d.mean()), "mae": float(np.abs(d).mean()),
+            "mc_stderr": se2 ** 0.5, "rmse_noise_corrected": max(mse - se2, 0.0) ** 0.5,
+            "truth_std": float(truth[ok].std()),
+            "correlation": float(np.corrcoef(estimate[ok], truth[ok])[0, 1]) if ok.sum() > 2 else float("nan")}
+
+
+# ---- figure and outputs ---------------------------------------------------------------------------
+def figure(result: dict, title: str):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    V = result["values"]
+    has_mc = "rollout_values" in result and "finetune_values" in result
+    fig, axes = plt.subplots(1, 2 if has_mc else 1, figsize=(10 if has_mc else 5.5, 3.8), squeeze=False)
+    order = np.argsort(result["state_level"], kind="stable")
+    im = axes[0, 0].imshow(V[:, order], aspect="auto", cmap="viridis", interpolation="nearest")
+    axes[0, 0].set(xlabel="state k (grouped by its own level)", ylabel="level M", title="V(s_k, M)")
+    fig.colorbar(im, ax=axes[0, 0])
+    if has_mc:
+        own = result["levels"][:, None] == result["state_level"][None, :]
+        ax = axes[0, 1]
+        mc, se = result["rollout_values"][own], result["rollout_stderr"][own]
+        ax.errorbar(mc, result["finetune_values"][own], xerr=1.96 * se, fmt="o", ms=3, alpha=0.6,
+                    label="fine-tuned head of the state's level")
+        ax.scatter(mc, result["v_hat"], s=6, color="gray", alpha=0.5, label="common critic V_hat")
+        lo, hi = np.nanmin(mc), np.nanmax(mc)
+        ax.plot([lo, hi], [lo, hi], "k:", lw=1)
+        ax.set(xlabel="Monte Carlo V (±1.96 se)", ylabel="estimate", title="own-level entries")
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def estimate(args, log=print) -> dict:
+    import torch
+
+    from src.checkpoints import load_checkpoint
+
+    torch.set_num_threads(args.threads)
+    cfg, agent, ckpt = load_checkpoint(args.checkpoint)
+    lo, hi = training_levels(cfg)
+    if args.levels > hi - lo:
+        raise ConfigError(f"--levels={args.levels} but the checkpoint trained on {hi - lo} levels [{lo}, {hi})")
+    for p in agent.parameters():
+        p.requires_grad_(False)  # frozen: only the copies of the critic head are trained
+    levels = np.sort(np.random.default_rng(args.seed).choice(np.arange(lo, hi), args.levels, replace=False))
+    scale = reward_scale(cfg, ckpt)
+    feats = Features(agent)
+    times, result = {}, {"levels": levels}
+    start = time.perf_counter()
+    snap, result["state_level"], h_eval, v_hat = sample_states(agent, cfg, levels, args.states,
+                                                               args.max_start_step, args.seed, feats)
+    result["v_hat"] = v_hat * scale
+    times["sample"] = time.perf_counter() - start
+    if args.method in ("finetune", "both"):
+        start = time.perf_counter()
+        for p in agent.critic.parameters():
+            p.requires_grad_(True)  # the head copies inherit it
+        result["finetune_values"] = finetune_matrix(agent, cfg, levels, h_eval, scale, args, feats, log)
+        for p in agent.critic.parameters():
+            p.requires_grad_(False)
+        times["finetune"] = time.perf_counter() - start
+    if args.method in ("rollout", "both"):
+        start = time.perf_counter()
+        result["rollout_values"], result["rollout_stderr"] = rollout_values(
+            agent, cfg, snap, levels, result["state_level"], args.rollouts, args.seed)
+        times["rollout"] = time.perf_counter() - start
+    feats.close()
+    result["values"] = result["finetune_values" if args.method != "rollout" else "rollout_values"]
+    summary = {}
+    if args.method == "both":
+        own = levels[:, None] == result["state_level"][None, :]
+        mc, se = result["rollout_values"], result["rollout_stderr"]
+        summary["finetune_own_level"] = compare(result["finetune_values"][own], mc[own], se[own])
+        summary["common_critic_own_level"] = compare(np.broadcast_to(result["v_hat"], own.shape)[own], mc[own],
+                                                     se[own])
+        if cfg.env.name == "multiscene":
+            summary["finetune_all_entries"] = compare(result["finetune_values"], mc, se)
+    run = ckpt.get("mlflow") or {}
+    meta = {"checkpoint": str(Path(args.checkpoint).resolve()), "source_run_id": run.get("run_id"),
+            "env_family": cfg.env.name, "game": cfg.env.game, "critic": cfg.model.critic,
+            "env_steps": int(ckpt.get("RolloutDataModule", {}).get("env_steps", 0)),
+            "method": args.method, "num_levels": int(len(levels)), "num_states": int(args.states),
+            "rollouts": args.rollouts, "finetune_envs": args.finetune_envs, "finetune_steps": args.finetune_steps,
+            "epochs": args.epochs, "lr": args.lr, "seed": args.seed, "gamma": cfg.algo.gamma,
+            "gae_lambda": cfg.algo.gae_lambda, "reward_scale": scale, "seconds": times, "summary": summary,
+            "source_tracking_uri": run.get("tracking_uri"),
+            "config_yaml": __import__("omegaconf").OmegaConf.to_yaml(cfg),
+            "values_rows": "levels", "values_columns": "states"}
+    if cfg.env.name == "multiscene":
+        from src.envs.multiscene import scene_table
+        m = cfg.env.multiscene
+        meta["designed_clusters"] = int(m.num_clusters)
+        result["level_cluster"] = scene_table(hi, m.num_clusters, m.cluster_gap, m.cluster_std,
+                                              m.design_seed)[0][levels]
+    result["meta"] = meta
+    return result
+
+
+def write_npz(path: Path, result: dict) -> None:
+    with open(path, "wb") as f:
+        np.savez(f, **{k: v for k, v in result.items() if k != "meta"}, meta=json.dumps(result["meta"]))
+
+
+def log_run(uri: str, out: Path, result: dict) -> str:
+    import mlflow
+
+    from src.tracking import prepare_store
+
+    prepare_store(uri)
+    client = mlflow.MlflowClient(uri)
+    exp = client.get_experiment_by_name(EXPERIMENT)
+    exp_id = exp.experiment_id if exp else client.create_experiment(EXPERIMENT)
+    meta = result["meta"]
+    run = client.create_run(exp_id, run_name=f"true_values_{meta['game']}_{meta['method']}",
+                            tags={"kind": "true_values", "source_run_id": str(meta["source_run_id"]),
+                                  "source_checkpoint": meta["checkpoint"], "method": meta["method"]})
+    rid = run.info.run_id
+    try:
+        for key in ("method", "num_levels", "num_states", "rollouts", "finetune_steps", "epochs", "seed", "game"):
+            client.log_param(rid, key, meta[key])
+        for name, part in meta["summary"].items():
+            for key, value in part.items():
+                client.log_metric(rid, f"{name}/{key}", float(value))
+        for key, value in meta["seconds"].items():
+            client.log_metric(rid, f"seconds/{key}", value)
+        with tempfile.TemporaryDirectory() as tmp:
+            summary = Path(tmp) / "summary.json"
+            summary.write_text(json.dumps({k: v for k, v in meta.items() if k != "config_yaml"}, indent=2))
+            fig = figure(result, f"{meta['game']} {meta['critic']} @ {meta['env_steps']} env steps: "
+                                 f"N={meta['num_levels']} levels, K={meta['num_states']} states")
+            fig.savefig(Path(tmp) / "values.png", dpi=120)
+            for f in (out, summary, Path(tmp) / "values.png"):
+                client.log_artifact(rid, str(f))
+        client.set_terminated(rid, "FINISHED")
+    except BaseException:
+        client.set_terminated(rid, "FAILED")
+        raise
+    return rid
+
+
+def default_out(args, result) -> Path:
+    return args.out or Path("outputs/true_values") / f"{result['meta']['source_run_id'] or 'checkpoint'}_{args.method}.npz"
+
+
+def main(argv=None) -> int:
+    try:
+        args = parse_args(argv)
+        if args.out is not None and args.out.exists() and not args.force:
+            raise ConfigError(f"--out {args.out} exists; pass --force to overwrite")
+        start = time.perf_counter()
+        result = estimate(args, log=lambda m: print(m, file=sys.stderr))
+        meta = result["meta"]
+        out = default_out(args, result)
+        if out.exists() and not args.force:
+            raise ConfigError(f"--out {out} exists; pass --force to overwrite")
+        meta["seconds"]["total"] = time.perf_counter() - start
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=".true_values."))
+        rid = None
+        try:  # written and logged under its final name in a temp folder, then renamed into place
+            write_npz(tmp / out.name, result)
+            if not args.no_log:
+                from src.tracking import tracking_uri
+                rid = log_run(args.tracking_uri or meta["source_tracking_uri"] or tracking_uri(), tmp / out.name,
+                              result)
+            os.replace(tmp / out.name, out)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    except ConfigError as exc:  # also CheckpointError
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({"out": str(out), "analysis_run_id": rid, "shape": list(result["values"].shape),
+                      "seconds": meta["seconds"], "summary": meta["summary"]}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
