@@ -1,6 +1,6 @@
 """A2C: the synchronous form of A3C (Mnih et al. 2016) as a LightningModule, for visual navigation.
 
-This is NOT asynchronous A3C. SAVN's A3C (the paper's navigation baseline, §6) runs 12 workers
+This is NOT asynchronous A3C. SAVN's A3C (the paper's navigation baseline, §5) runs 12 workers
 that each roll out up to `num_steps` = 50 steps and apply their own gradient to shared weights
 whenever they finish, with no locking. Here the `algo.num_workers` workers are the env batch of
 one RolloutDataModule: all of them step in lockstep for `num_steps` steps, then ONE Adam step is
@@ -10,7 +10,7 @@ bootstrap is cut at `first`) instead of stopping at an episode's end as SAVN's w
 
 Loss: src.losses.a2c_loss on GAE advantages (gamma 0.99, lambda = SAVN's tau = 1.0, i.e. the
 bootstrapped Monte Carlo return minus V_hat), entropy 0.01, value coefficient 0.5, gradient-norm
-clip 100 (the Trainer's), Adam lr 1e-4 with AMSGrad, as SAVN. Logging, step axis (env steps),
+clip 100 (the Trainer's), Adam lr 1e-4, eps 1e-3, AMSGrad, as SAVN. Logging, step axis (env steps),
 SPS, checkpoint and fault hooks are PPOModule's, inherited unchanged; only the optimizer and the
 loss differ.
 """

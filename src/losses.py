@@ -48,13 +48,16 @@ def ppo_loss(new_logprob, entropy, new_value, batch: dict, clip_coef: float, ent
 
 
 def a2c_loss(logprob, entropy, value, advantages, returns, ent_coef: float, vf_coef: float) -> dict:
-    """A3C's loss (Mnih et al. 2016; SAVN's form), as means over the rollout's T x B steps.
+    """A3C's loss (Mnih et al. 2016) in SAVN's form, on [T, B] tensors (T steps of B workers).
 
-    policy = -E[log pi(a_t|s_t) psi_t] with psi the GAE advantage (held fixed), value = 0.5 E[(R_t -
-    V_hat(s_t))^2], total = policy + vf_coef value - ent_coef H. SAVN sums over a worker's steps and
-    uses vf_coef = 0.5 on its 0.5 (R - V)^2; a mean only rescales the gradient, which Adam (nearly) undoes.
+    Per worker, summed over its T steps as SAVN does: policy = -sum_t log pi(a_t|s_t) psi_t with
+    psi the GAE advantage (held fixed), value = 0.5 sum_t (R_t - V_hat(s_t))^2, entropy =
+    sum_t H_t; each is then averaged over the B workers, so the gradient is the mean of the B
+    workers' A3C gradients (at the scale Adam's eps = 1e-3 and the clip at 100 were set for).
+    total = policy + vf_coef value - ent_coef entropy (SAVN: 0.5 on its 0.5 (R - V)^2).
     """
-    pg = -(logprob * advantages.detach()).mean()
-    v = 0.5 * ((returns.detach() - value) ** 2).mean()
-    ent = entropy.mean()
+    per_worker = lambda x: x.sum(0).mean()  # noqa: E731
+    pg = per_worker(-logprob * advantages.detach())
+    v = per_worker(0.5 * (returns.detach() - value) ** 2)
+    ent = per_worker(entropy)
     return {"loss": pg + vf_coef * v - ent_coef * ent, "policy": pg, "value": v, "entropy": ent}

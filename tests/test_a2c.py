@@ -15,23 +15,25 @@ def test_a2c_loss_matches_hand_computation():
     advantages = torch.tensor([[1.0, -2.0], [0.5, 4.0]])
     returns = torch.tensor([[1.5, 0.0], [1.0, 2.0]])
     terms = a2c_loss(logprob, entropy, value, advantages, returns, ent_coef=0.01, vf_coef=0.5)
-    # policy: -(1*-1 + -2*-0.5 + 0.5*-2 + 4*-0.25)/4 = -(-1 + 1 - 1 - 1)/4 = 0.5
-    assert terms["policy"].item() == pytest.approx(0.5)
-    # value: 0.5 * (1^2 + 1^2 + 1^2 + 2^2)/4 = 0.875
-    assert terms["value"].item() == pytest.approx(0.875)
-    assert terms["entropy"].item() == pytest.approx(1.0)
-    assert terms["loss"].item() == pytest.approx(0.5 + 0.5 * 0.875 - 0.01 * 1.0)
+    # per worker (column), summed over t, then the mean of the 2 workers:
+    # policy: -[(1*-1 + 0.5*-2), (-2*-0.5 + 4*-0.25)] = -[-2, 0] -> mean 1.0
+    assert terms["policy"].item() == pytest.approx(1.0)
+    # value: 0.5 [(1 + 1), (1 + 4)] = [1, 2.5] -> mean 1.75
+    assert terms["value"].item() == pytest.approx(1.75)
+    assert terms["entropy"].item() == pytest.approx(2.0)  # [2, 2]
+    assert terms["loss"].item() == pytest.approx(1.0 + 0.5 * 1.75 - 0.01 * 2.0)
 
 
 def test_a2c_loss_holds_advantages_and_returns_fixed():
-    value = torch.tensor([1.0, 2.0], requires_grad=True)
-    logprob = torch.tensor([-1.0, -1.0], requires_grad=True)
-    adv = value.detach() * 0 + torch.tensor([1.0, -1.0])
-    adv.requires_grad_(True)
-    a2c_loss(logprob, torch.zeros(2), value, adv, torch.tensor([0.0, 0.0]), 0.0, 1.0)["loss"].backward()
-    assert adv.grad is None
-    torch.testing.assert_close(value.grad, torch.tensor([0.5, 1.0]))       # d/dV 0.5 mean (V - R)^2
-    torch.testing.assert_close(logprob.grad, torch.tensor([-0.5, 0.5]))    # -adv / N
+    """One worker (B = 1) of T = 2 steps: d/dV 0.5 sum_t (V - R)^2 = V - R, d/dlog pi = -psi."""
+    value = torch.tensor([[1.0], [2.0]], requires_grad=True)
+    logprob = torch.tensor([[-1.0], [-1.0]], requires_grad=True)
+    adv = torch.tensor([[1.0], [-1.0]], requires_grad=True)
+    returns = torch.zeros(2, 1, requires_grad=True)
+    a2c_loss(logprob, torch.zeros(2, 1), value, adv, returns, 0.0, 1.0)["loss"].backward()
+    assert adv.grad is None and returns.grad is None
+    torch.testing.assert_close(value.grad, torch.tensor([[1.0], [2.0]]))
+    torch.testing.assert_close(logprob.grad, torch.tensor([[-1.0], [1.0]]))
 
 
 def _fixed_batch(T=4, B=3):

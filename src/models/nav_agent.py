@@ -1,6 +1,6 @@
 """SAVN's non-adaptive A3C navigation model (Wortsman et al. 2019), with the paper's three critics.
 
-Per step (Fig. 3 critics on top, paper §6):
+Per step (Fig. 3 critics on top, paper §5):
     features [C, H, W] (ResNet-18 map) -> 1x1 conv C->64, ReLU            (image embedding)
     target word embedding [D]          -> FC D->64, ReLU, tiled to H x W   (what to find)
     previous action distribution [6]   -> FC 6->10, ReLU, tiled to H x W

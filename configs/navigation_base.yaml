@@ -1,0 +1,47 @@
+# Visual navigation (paper §5) with SAVN's non-adaptive A3C setup (Wortsman et al. 2019), trained
+# by A2C, the synchronous form of A3C (src/a2c.py). Shared by navigation_{a3c,dynamic_a3c,control_a3c}.yaml.
+# Scenes: env.navigation.data_dir (synthetic ones are generated there on first use; real THOR
+# dumps: docs/navigation.md).
+_base_: base.yaml
+env:
+  name: navigation
+  game: navigation          # the task's name in MLflow tags and run names
+  num_envs: 12              # = algo.num_workers (A2C's env batch is algo.num_workers)
+model:
+  critic: dynamic
+  num_basis: 6
+  hidden_size: 512          # SAVN's LSTM cell
+  rl2_inputs: false         # SAVN feeds the previous action distribution instead (src/models/nav_agent.py)
+algo:
+  name: a2c
+  num_workers: 12           # the paper's 12 A3C workers, here stepped synchronously
+  num_steps: 50             # SAVN's rollout length per worker
+  update_epochs: 1          # one gradient step per rollout
+  num_minibatches: 1
+  lr: 1.0e-4
+  adam_eps: 1.0e-3          # SAVN's SharedAdam
+  amsgrad: true
+  gamma: 0.99
+  gae_lambda: 1.0           # SAVN's tau
+  ent_coef: 0.01            # SAVN's beta
+  vf_coef: 0.5
+  max_grad_norm: 100.0
+  norm_adv: false           # A3C uses raw advantages and rewards
+  norm_reward: false
+  clip_vloss: false         # (PPO only)
+trainer:
+  total_steps: 6000000      # per worker; SAVN trains 5M episodes (~10^8 steps) on real THOR
+  precision: 32-true        # the model is one LSTM cell and 1x1 convs: nothing for bf16 to speed up on CPU
+  channels_last: false
+  checkpoint_every_n_updates: 500
+eval:
+  every_n_updates: 500      # every 300k env steps, and at the end
+  num_episodes: 100         # per split (val, test); each episode capped at env.navigation.eval_max_steps
+  num_envs: 20
+  max_steps: 1000           # safety bound on batched env steps per split
+diagnostics:
+  kl_envs: 12
+  figures_every_n_updates: 500
+  true_values: false        # navigation envs cannot clone their state
+logger:
+  experiment: navigation
