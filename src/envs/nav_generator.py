@@ -328,11 +328,15 @@ def extract(images: np.ndarray, channels: int, seed: int) -> np.ndarray:
     return out.numpy().astype(np.float16)
 
 
+def room_for(room_type: str, index: int, seed: int = 0) -> Room:
+    """The room of scene `index` of `room_type`: a function of (seed, FloorPlan number) alone."""
+    return build_room(room_type, np.random.default_rng([seed, ns.scene_number(ns.scene_name(room_type, index))]))
+
+
 def make_scene(out_dir, room_type: str, index: int, seed: int = 0, channels: int = 32) -> Path:
     """Generate scene `index` (1-based) of `room_type` into out_dir/FloorPlan{n}, through write_scene."""
     name = ns.scene_name(room_type, index)
-    rng = np.random.default_rng([seed, ns.scene_number(name)])
-    room = build_room(room_type, rng)
+    room = room_for(room_type, index, seed)
     graph = ns.motion_graph(room.positions)
     states = list(graph.nodes)
     feats = extract(view_images(room, states, class_colours(seed)), channels, seed)
@@ -355,14 +359,25 @@ def make_embeddings(path, seed: int = 0, classes=ALL_CLASSES, dim: int = EMBEDDI
     return ns.write_embeddings(path, vecs)
 
 
+def _make_if_missing(job: tuple) -> None:
+    root, room_type, index, seed, channels = job
+    folder = Path(root) / ns.scene_name(room_type, index)
+    try:
+        make_scene(root, room_type, index, seed, channels)
+    except OSError:  # FileExistsError, or the rename lost a race: fine if the winner's scene is there
+        if not (folder / "metadata.json").is_file():
+            raise
+
+
 def generator_settings(nav) -> dict:
     return {"seed": int(nav.generator_seed), "feature_channels": int(nav.feature_channels)}
 
 
-def ensure_scenes(nav, data_dir=None) -> list:
+def ensure_scenes(nav, data_dir=None, workers: int = 1, progress=None) -> list:
     """Make sure every configured scene (room_types x 1..train+val+test) and the embeddings exist
     under data_dir (default: nav.data_dir), generating the missing ones when nav.generate.
     Safe when processes race: each scene is published by one atomic rename; a loser drops its copy.
+    workers > 1: generate in that many spawned processes. progress(done, total): called per scene.
     Returns the scene folders. NavSceneError when scenes are missing and generation is off, or
     when existing synthetic scenes were made with other generator settings."""
     root = Path(data_dir if data_dir is not None else nav.data_dir)
@@ -385,12 +400,18 @@ def ensure_scenes(nav, data_dir=None) -> list:
         what = missing[0][2] if missing else emb
         raise ns.NavSceneError(f"{what}: missing and env.navigation.generate=false; make scenes with "
                                f"python tools/make_nav_scenes.py --out {root} (or tools/dump_thor_scenes.py)")
-    for rt, i, f in missing:
-        try:
-            make_scene(root, rt, i, want["seed"], want["feature_channels"])
-        except (FileExistsError, OSError):
-            if not (f / "metadata.json").is_file():  # not a lost race
-                raise
+    jobs = [(str(root), rt, i, want["seed"], want["feature_channels"]) for rt, i, _ in missing]
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
+            for n, _ in enumerate(pool.map(_make_if_missing, jobs), 1):
+                progress and progress(n, len(jobs))
+    else:
+        for n, job in enumerate(jobs, 1):
+            _make_if_missing(job)
+            progress and progress(n, len(jobs))
     if not emb.is_file():
         make_embeddings(emb, want["seed"])
     return [f for _, _, f in scenes]

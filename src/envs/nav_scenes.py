@@ -266,7 +266,7 @@ def _check_visible(path: Path, vis, index: dict) -> dict:
     return objects
 
 
-def _read_features(path: Path, states: list, shape: tuple) -> np.ndarray:
+def _read_features(path: Path, states: list, shape: tuple, read: bool = True) -> np.ndarray | None:
     import h5py
 
     if not path.is_file():
@@ -283,16 +283,20 @@ def _read_features(path: Path, states: list, shape: tuple) -> np.ndarray:
                                         f"metadata.json says feature_shape {list(shape)}")
                 if ds.dtype not in (np.float16, np.float32):
                     raise NavSceneError(f"{path}: dataset {s!r} is {ds.dtype}; allowed: float16, float32")
-                out[i] = ds[()]
+                if read:
+                    out[i] = ds[()]
     except OSError as exc:
         raise NavSceneError(f"{path}: not a readable HDF5 file ({str(exc).splitlines()[0]})") from None
+    if not read:
+        return None
     if not np.isfinite(out).all():
         raise NavSceneError(f"{path}: features hold nan or inf (float16 overflow?)")
     return out
 
 
-def load_scene(folder) -> NavScene:
-    """Read and validate one scene folder (see the module docstring); NavSceneError if anything is off."""
+def load_scene(folder, read_features: bool = True) -> NavScene:
+    """Read and validate one scene folder (see the module docstring); NavSceneError if anything is off.
+    read_features=False: check the feature datasets' presence, shapes and dtypes only (features None)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise NavSceneError(f"{folder}: scene folder does not exist")
@@ -305,7 +309,7 @@ def load_scene(folder) -> NavScene:
     index = {s: i for i, s in enumerate(states)}
     objects = _check_visible(folder / "visible_object_map.json",
                              _read_json(folder / "visible_object_map.json"), index)
-    features = _read_features(folder / "features.hdf5", states, shape)
+    features = _read_features(folder / "features.hdf5", states, shape, read_features)
     visible: dict = {}
     for oid, where in objects.items():
         visible.setdefault(object_class(oid), []).append(where)
@@ -374,8 +378,11 @@ def write_scene(folder, *, grid: list, graph, visible: dict, features: dict, met
         (tmp / "visible_object_map.json").write_text(json.dumps({k: sorted(v) for k, v in visible.items()}))
         with h5py.File(tmp / "features.hdf5", "w") as f:
             for state, value in features.items():
-                f.create_dataset(state, data=np.asarray(value))
-        load_scene(tmp)
+                value = np.asarray(value)
+                if value.dtype in (np.float16, np.float32) and not np.isfinite(value).all():
+                    raise NavSceneError(f"{tmp / 'features.hdf5'}: features hold nan or inf ({state})")
+                f.create_dataset(state, data=value)
+        load_scene(tmp, read_features=False)  # the values were checked above
         if folder.exists():  # overwrite: move the old one aside first, so a failure loses nothing
             old = _temp_sibling(folder)
             os.rename(folder, old)
