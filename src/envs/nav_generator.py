@@ -377,7 +377,7 @@ def ensure_scenes(nav, data_dir=None, workers: int = 1, progress=None) -> list:
     """Make sure every configured scene (room_types x 1..train+val+test) and the embeddings exist
     under data_dir (default: nav.data_dir), generating the missing ones when nav.generate.
     Safe when processes race: each scene is published by one atomic rename; a loser drops its copy.
-    workers > 1: generate in that many spawned processes. progress(done, total): called per scene.
+    workers > 1: generate in that many spawned processes. progress(done, total): before and per scene.
     Returns the scene folders. NavSceneError when scenes are missing and generation is off, or
     when existing synthetic scenes were made with other generator settings."""
     root = Path(data_dir if data_dir is not None else nav.data_dir)
@@ -401,7 +401,9 @@ def ensure_scenes(nav, data_dir=None, workers: int = 1, progress=None) -> list:
         raise ns.NavSceneError(f"{what}: missing and env.navigation.generate=false; make scenes with "
                                f"python tools/make_nav_scenes.py --out {root} (or tools/dump_thor_scenes.py)")
     jobs = [(str(root), rt, i, want["seed"], want["feature_channels"]) for rt, i, _ in missing]
-    if workers > 1 and len(jobs) > 1:
+    if jobs and progress:
+        progress(0, len(jobs))
+    if workers > 1 and len(jobs) >= 8:  # spawning workers costs seconds each
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 

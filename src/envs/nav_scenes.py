@@ -45,7 +45,8 @@ SOURCES = ("synthetic", "ai2thor")
 FORMAT_VERSION = 1
 FILES = ("metadata.json", "grid.json", "graph.json", "visible_object_map.json", "features.hdf5")
 EMBEDDINGS_FILE = "embeddings.hdf5"
-OBJECT_ID = re.compile(r"^([A-Za-z][A-Za-z0-9_]*)\|[+-]?\d+(\.\d+)?\|[+-]?\d+(\.\d+)?\|[+-]?\d+(\.\d+)?$")
+_NUM = r"[+-]?\d+(\.\d+)?"
+OBJECT_ID = re.compile(rf"^([A-Za-z][A-Za-z0-9_]*)\|{_NUM}\|{_NUM}\|{_NUM}(\|[^|]+)*$")  # THOR may append |Part
 
 
 class NavSceneError(ConfigError):
@@ -140,6 +141,14 @@ def scene_name(room_type: str, index: int) -> str:
 
 def scene_number(name: str) -> int:
     return int(str(name).removeprefix("FloorPlan").split("_")[0])
+
+
+def room_type_of(number: int) -> str:
+    """THOR's room type of FloorPlan{number}: 1-99 kitchen, 201- living room, 301- bedroom, 401- bathroom."""
+    for room_type, offset in ROOM_OFFSETS.items():
+        if 0 < int(number) - offset < 100:
+            return room_type
+    raise ValueError(f"FloorPlan{number} is not a THOR room (1-99, 201-299, 301-399, 401-499)")
 
 
 # ---- loading ---------------------------------------------------------------------------------

@@ -49,9 +49,16 @@ def split_scenes(nav, split: str) -> list:
 
 def prepare(nav) -> Path:
     """The data dir, generated first if env.navigation.generate and scenes are missing."""
+    import os
+    import sys
+
     from src.envs.nav_generator import ensure_scenes
 
-    ensure_scenes(nav, data_dir(nav))
+    def progress(done, total):
+        if done == 0:
+            print(f"generating {total} synthetic navigation scenes into {data_dir(nav)} (once)", file=sys.stderr)
+
+    ensure_scenes(nav, data_dir(nav), workers=min(4, os.cpu_count() or 1), progress=progress)
     return data_dir(nav)
 
 
