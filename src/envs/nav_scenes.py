@@ -281,19 +281,24 @@ def _read_features(path: Path, states: list, shape: tuple, read: bool = True) ->
     if not path.is_file():
         raise NavSceneError(f"{path}: missing (a scene folder holds {', '.join(FILES)})")
     out = np.empty((len(states), *shape), dtype=np.float16)
+    buf32 = np.empty(shape, dtype=np.float32)
     try:
-        with h5py.File(path, "r") as f:
+        with h5py.File(path, "r") as f:  # h5py's low-level calls: ~10x faster per small dataset
             for i, s in enumerate(states):
-                if s not in f:
-                    raise NavSceneError(f"{path}: no feature dataset for graph node {s!r}")
-                ds = f[s]
-                if not isinstance(ds, h5py.Dataset) or ds.shape != shape:
-                    raise NavSceneError(f"{path}: dataset {s!r} has shape {getattr(ds, 'shape', None)}, "
+                try:
+                    ds = h5py.h5d.open(f.id, s.encode())
+                except KeyError:
+                    raise NavSceneError(f"{path}: no feature dataset for graph node {s!r}") from None
+                if ds.shape != shape:
+                    raise NavSceneError(f"{path}: dataset {s!r} has shape {ds.shape}, "
                                         f"metadata.json says feature_shape {list(shape)}")
                 if ds.dtype not in (np.float16, np.float32):
                     raise NavSceneError(f"{path}: dataset {s!r} is {ds.dtype}; allowed: float16, float32")
-                if read:
-                    out[i] = ds[()]
+                if read and ds.dtype == np.float16:
+                    ds.read(h5py.h5s.ALL, h5py.h5s.ALL, out[i])
+                elif read:
+                    ds.read(h5py.h5s.ALL, h5py.h5s.ALL, buf32)
+                    out[i] = buf32
     except OSError as exc:
         raise NavSceneError(f"{path}: not a readable HDF5 file ({str(exc).splitlines()[0]})") from None
     if not read:
