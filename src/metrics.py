@@ -75,7 +75,8 @@ def navigation_metrics(episodes: list, min_length: int = 5) -> dict:
             continue
         success = torch.tensor([bool(e["success"]) for e in group])
         spl, rate, reward = SPL(), SuccessRate(), TotalReward()
-        spl.update(success, torch.tensor([e["shortest_path"] for e in group]), torch.tensor([e["length"] for e in group]))
+        spl.update(success, torch.tensor([e["shortest_path"] for e in group]),
+                   torch.tensor([e["length"] for e in group]))
         rate.update(success)
         reward.update(torch.tensor([float(e["return"]) for e in group]))
         out[f"spl{suffix}"] = float(spl.compute())

@@ -117,7 +117,8 @@ def start_controller(timeout_s: int):
     try:
         return Controller(platform=CloudRendering, **CONTROLLER)
     except Exception as exc:  # missing Vulkan / GPU, failed download, timeout
-        raise Refusal(f"AI2-THOR did not start ({type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''})") from None
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise Refusal(f"AI2-THOR did not start ({type(exc).__name__}: {first})") from None
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, old)

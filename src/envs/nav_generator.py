@@ -16,8 +16,8 @@ Features: an egocentric polar "image" of the view cone (14 angle bins across the
 14 distance bins up to 2 m): per bin, the class colour of the highest thing the camera sees
 there (within the horizon-dependent vertical view; walls, floor; hidden behind nearer, taller
 things: blank) times the scene's lighting, its height, and whether the bin is inside the room;
-passed through a FIXED random conv
-extractor (seeded, 3x3 conv + ReLU, 3x3 stride-2 conv + ReLU) to C x 7 x 7, stored float16.
+passed through a FIXED random conv extractor (seeded, 3x3 conv + ReLU, 3x3 stride-2 conv + ReLU)
+to C x 7 x 7, stored float16 (C = 32 by default: 3 KiB a state; 512 gives ResNet-18's shape).
 Embeddings: seeded random unit vectors (300-d), one per class, standing in for GloVe.
 """
 from __future__ import annotations
@@ -50,7 +50,8 @@ CATALOGUE = {
         (O, "CoffeeMachine", (2, 2), (2, 2), 4, (1, 1), ("CounterTop",)),
         (O, "Bowl", (1, 1), (1, 1), 1, (1, 2), ("CounterTop", "DiningTable")),
         (O, "Apple", (1, 1), (1, 1), 1, (0, 2), ("DiningTable", "CounterTop")),
-        (W, "Window", (4, 6), (1, 1), (10, 16), (0, 1), None), (W, "LightSwitch", (1, 1), (1, 1), (12, 13), (1, 1), None)],
+        (W, "Window", (4, 6), (1, 1), (10, 16), (0, 1), None),
+        (W, "LightSwitch", (1, 1), (1, 1), (12, 13), (1, 1), None)],
     "living_room": [
         (F, "Sofa", (8, 12), (4, 6), 5, (1, 1), True), (F, "ArmChair", (4, 6), (4, 6), 5, (0, 1), True),
         (F, "CoffeeTable", (4, 6), (2, 4), 4, (1, 1), False), (F, "TVStand", (6, 8), (2, 4), 5, (1, 1), True),
@@ -59,7 +60,8 @@ CATALOGUE = {
         (O, "Laptop", (2, 3), (2, 2), 2, (1, 1), ("CoffeeTable", "Sofa")),
         (O, "Pillow", (2, 3), (1, 2), 3, (1, 2), ("Sofa", "ArmChair")),
         (O, "Bowl", (1, 1), (1, 1), 1, (1, 1), ("CoffeeTable", "TVStand")),
-        (W, "Painting", (4, 6), (1, 1), (11, 16), (0, 1), None), (W, "LightSwitch", (1, 1), (1, 1), (12, 13), (1, 1), None)],
+        (W, "Painting", (4, 6), (1, 1), (11, 16), (0, 1), None),
+        (W, "LightSwitch", (1, 1), (1, 1), (12, 13), (1, 1), None)],
     "bedroom": [
         (F, "Bed", (8, 10), (10, 12), 6, (1, 1), True), (F, "Dresser", (6, 8), (4, 4), 9, (0, 1), True),
         (F, "SideTable", (2, 4), (2, 4), 6, (1, 2), True), (F, "Desk", (6, 8), (4, 4), 7, (0, 1), True),

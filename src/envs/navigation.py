@@ -116,7 +116,8 @@ class SceneSet:
                     starts[(s, k_of[c])] = (offsets[s] + idx, dist[idx])
                     ok.append(k_of[c])
             if not ok:
-                raise ns.NavSceneError(f"{sc.name}: every target is visible from every reachable state (no start with L >= 1)")
+                raise ns.NavSceneError(f"{sc.name}: every target is visible from every reachable state "
+                                       "(no start with L >= 1)")
             scene_targets.append(ok)
         return cls([sc.name for sc in scenes], np.array([sc.number for sc in scenes], dtype=np.int64), offsets,
                    np.concatenate([sc.features for sc in scenes]),
