@@ -88,6 +88,7 @@ class EnvConfig:
     start_level: int = 0
     distribution_mode: str = "hard"
     num_envs: int = 64
+    num_threads: int = 0             # Procgen stepping threads; 0: this rank's share of the cores
     # Unseen evaluation levels: [test_start_level, test_start_level + test_num_levels);
     # test_start_level defaults to start_level + num_levels, outside the training range.
     test_start_level: Optional[int] = None
@@ -138,6 +139,7 @@ class TrainerConfig:
     checkpoint_every_n_updates: int = 50
     progress_bar: bool = True
     torch_threads: int = 0           # 0: leave torch's default
+    compile: bool = False            # torch.compile the conv trunk (Module.compile: checkpoint keys unchanged)
 
 
 @dataclass
@@ -349,7 +351,7 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"algo.gamma={cfg.algo.gamma!r} must lie in (0, 1]")
     if not 0.0 <= cfg.algo.gae_lambda <= 1.0:
         raise ConfigError(f"algo.gae_lambda={cfg.algo.gae_lambda!r} must lie in [0, 1]")
-    for key in ("algo.ent_coef", "algo.vf_coef", "algo.max_grad_norm", "trainer.torch_threads"):
+    for key in ("algo.ent_coef", "algo.vf_coef", "algo.max_grad_norm", "trainer.torch_threads", "env.num_threads"):
         if not OmegaConf.select(cfg, key) >= 0:  # also rejects nan
             raise ConfigError(f"{key}={OmegaConf.select(cfg, key)!r} must be >= 0")
     channels = list(cfg.model.channels)

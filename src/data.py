@@ -97,6 +97,7 @@ class RolloutDataModule(L.LightningDataModule):
         context = self.trainer.precision_plugin.forward_context() if self.trainer is not None \
             else torch.autocast("cpu", enabled=False)
         start = time.perf_counter()
+        env_seconds = 0.0
         episodes = []
         if s.init_state is not None:
             s.init_state = tuple(x.clone() for x in c["state"])
@@ -118,7 +119,9 @@ class RolloutDataModule(L.LightningDataModule):
                 for name in ("alpha", "mu"):
                     if name in out:
                         s.store_extra(name, t, out[name][0].float().cpu())
+                env_start = time.perf_counter()
                 res = self.env.step(s.action[t].numpy())
+                env_seconds += time.perf_counter() - env_start
                 reward, first = torch.from_numpy(res.reward), torch.from_numpy(res.first)
                 s.raw_reward[t] = reward
                 s.reward[t] = self.normalizer(reward, first) if self.normalizer else reward
@@ -136,7 +139,7 @@ class RolloutDataModule(L.LightningDataModule):
         s.returns.copy_(returns)
         self.env_steps += s.num_steps * s.num_envs
         self.last_rollout = {"episodes": episodes, "seconds": time.perf_counter() - start,
-                             "next_value": next_value}
+                             "env_seconds": env_seconds, "next_value": next_value}
         return self.last_rollout
 
     def _check_stop(self) -> None:

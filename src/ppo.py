@@ -33,6 +33,8 @@ def build_agent(cfg: DictConfig):
                         recurrent=m.recurrent, rl2_inputs=m.rl2_inputs, channels=tuple(m.channels),
                         hidden_size=m.hidden_size)
     agent.trunk.use_channels_last(cfg.trainer.channels_last)
+    if OmegaConf.select(cfg, "trainer.compile", default=False):
+        agent.trunk.compile()  # in place: state_dict keys stay those of the eager module
     return agent
 
 

@@ -1,14 +1,22 @@
-"""Speed benchmarks for the training hot paths, on this machine's CPU (or a GPU with --device cuda).
+"""Speed benchmarks on this machine's CPU (or a GPU with --device cuda): the full training loop,
+and the hot paths on their own.
 
-    python tools/benchmark.py [--quick] [--device cpu] [--out bench.json]
+    python tools/benchmark.py --config coinrun_baseline.yaml [key=value ...]
+        [--variants baseline,dynamic,control] [--updates 2] [--out bench.json]
+    python tools/benchmark.py --micro [--quick] [--device cpu] [--modes fp32,channels_last,bf16]
 
-Measures, for the paper's IMPALA-CNN + LSTM agent with each critic:
-  * update: one PPO minibatch (8 env sequences x 256 steps = 2048 frames) forward+backward+Adam,
-    in fp32 NCHW, fp32 channels_last and bf16-autocast channels_last;
-  * rollout: real Procgen steps per second with policy inference (64 envs);
-  * iteration: the projected time of one full PPO iteration (rollout + 3 epochs x 8 minibatches)
-    and of the paper's budget (4 workers x 50M env steps).
-Targets are stated here, not in tests: see TARGETS.
+--config (the training loop): for each critic variant, in a fresh subprocess (so that peak
+memory is its own), the real `src.train.train` on the config with the overrides, evaluation off
+and a throw-away MLflow store, for --updates PPO iterations. The first is a warm-up; the others
+are timed and split into env stepping, policy inference (the rest of the rollout), the update
+(forward, backward, Adam over every minibatch) and everything else (GAE, diagnostics, logging,
+checkpoints, Lightning). Reported: env steps/s, the split, peak memory (max RSS; CUDA peak on a
+GPU), the dynamic and control overhead over the baseline, and the targets below. Prints a table,
+writes JSON.
+
+--micro: one PPO minibatch (8 env sequences x 256 steps) forward+backward+Adam in fp32 NCHW,
+fp32 channels_last and bf16 channels_last, and real Procgen rollout steps/s with inference.
+Targets are stated here, not in tests: see TARGETS and LOOP_TARGETS.
 """
 from __future__ import annotations
 
@@ -95,11 +103,20 @@ def bench_rollout(cfg, mode: str, device: str, steps: int) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", help="benchmark the training loop of this config (e.g. coinrun_baseline.yaml)")
+    parser.add_argument("--variants", default="baseline,dynamic,control", help="critics to run, comma-separated")
+    parser.add_argument("--updates", type=int, default=2, help="PPO iterations per variant; the first is a warm-up")
+    parser.add_argument("--micro", action="store_true", help="the hot-path micro benchmarks (the default without --config)")
     parser.add_argument("--quick", action="store_true", help="fewer repeats, for a smoke check")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--modes", default="fp32,channels_last,bf16")
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    parser.add_argument("overrides", nargs="*", help="key=value config overrides (with --config)")
     args = parser.parse_args(argv)
+    if args.config is not None and not args.micro:
+        return loop_main(args)
+    if args.overrides:
+        parser.error("key=value overrides need --config")
     repeats, steps = (2, 16) if args.quick else (5, 64)
     cfg = load_config("coinrun_dynamic.yaml")
     T, B = cfg.algo.num_steps, cfg.env.num_envs // cfg.algo.num_minibatches
@@ -122,6 +139,28 @@ def main(argv=None) -> int:
     results["meets_targets"] = (results["update_frames_per_s"][best] >= TARGETS["update_frames_per_s_min"]
                                 and results["rollout"][best]["sps"] >= TARGETS["rollout_sps_min"])
     print(json.dumps(results, indent=2))
+    if args.out:
+        args.out.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+def loop_main(args) -> int:
+    from src.config import VARIANTS, ConfigError
+    from tools.loop_benchmark import run, table
+
+    variants = [v for v in args.variants.split(",") if v]
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad or not variants or args.updates < 1:
+        print(f"error: --variants takes a comma-separated subset of {', '.join(VARIANTS)} (got {args.variants!r}) "
+              f"and --updates must be >= 1 (got {args.updates})", file=sys.stderr)
+        return 2
+    try:
+        load_config(args.config, args.overrides)  # a bad config fails here, before any subprocess
+        results = run(args.config, args.overrides, variants, args.updates)
+    except (ConfigError, RuntimeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(table(results))
     if args.out:
         args.out.write_text(json.dumps(results, indent=2))
     return 0

@@ -8,12 +8,21 @@ tools/estimate_true_values.py calls these methods directly.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
 
 PROCGEN_SPEC = EnvSpec(num_actions=15, obs_shape=(64, 64, 3))
+
+
+def default_env_threads(local_ranks: int = 1) -> int:
+    """Procgen's C++ stepping threads: the cores this process may use, shared among the DDP ranks
+    of this machine (Procgen's own default is 4, whatever the machine)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // max(1, local_ranks))
 
 
 class ProcgenVecEnv(VecEnv):
@@ -22,14 +31,14 @@ class ProcgenVecEnv(VecEnv):
     spec = PROCGEN_SPEC
 
     def __init__(self, game: str, num_envs: int, num_levels: int, start_level: int,
-                 distribution_mode: str, seed: int):
+                 distribution_mode: str, seed: int, num_threads: int = 0):
         from procgen import ProcgenGym3Env
 
         self.num_envs = num_envs
         self.levels = (start_level, start_level + num_levels)
         self._env = ProcgenGym3Env(num=num_envs, env_name=game, num_levels=num_levels,
                                    start_level=start_level, distribution_mode=distribution_mode,
-                                   rand_seed=int(seed))
+                                   rand_seed=int(seed), num_threads=num_threads or default_env_threads())
         self._tracker = EpisodeTracker(num_envs)
         self._level = self._levels()
 
@@ -43,7 +52,9 @@ class ProcgenVecEnv(VecEnv):
                 else env.start_level + env.num_levels
             count = env.test_num_levels
         return cls(env.game, num_envs or env.num_envs, count, start, env.distribution_mode,
-                   seed=cfg.seed * 1000 + seed_offset + (0 if split == "train" else 500))
+                   seed=cfg.seed * 1000 + seed_offset + (0 if split == "train" else 500),
+                   num_threads=OmegaConf.select(cfg, "env.num_threads", default=0)
+                   or default_env_threads(OmegaConf.select(cfg, "trainer.devices", default=1)))
 
     def _levels(self) -> np.ndarray:
         return np.fromiter((i["level_seed"] for i in self._env.get_info()), np.int64, self.num_envs)

@@ -1,0 +1,74 @@
+"""tools/benchmark.py --config: the training-loop benchmark, on a tiny real run and on records."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tools.loop_benchmark import LOOP_TARGETS, check_targets, summarize
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ["env.num_envs=4", "algo.num_steps=16", "algo.num_minibatches=2", "algo.update_epochs=1",
+        "trainer.torch_threads=1", "diagnostics.kl=false"]
+
+
+def _bench(*args):
+    return subprocess.run([sys.executable, "tools/benchmark.py", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_loop_benchmark_on_a_tiny_real_run(tmp_path):
+    out = tmp_path / "bench.json"
+    proc = _bench("--config", "bossfight_baseline.yaml", *TINY, "--updates", "2", "--variants", "baseline",
+                  "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    results = json.loads(out.read_text())
+    base = results["variants"]["baseline"]
+    record, summary = base["record"], base["summary"]
+    assert len(record["updates"]) == 2 and summary["timed_updates"] == 1  # the warm-up is not timed
+    update = record["updates"][1]
+    assert update["env_steps"] == 4 * 16
+    assert all(update[k] >= 0 for k in ("env", "inference", "update", "other"))
+    assert update["env"] + update["inference"] + update["update"] + update["other"] == pytest.approx(update["wall"])
+    assert sum(summary["fraction"].values()) == pytest.approx(1.0)
+    assert summary["sps"] == pytest.approx(64 / update["wall"])
+    assert record["peak_rss_mib"] > 100 and record["precision"] == "bf16-mixed" and record["recurrent"]
+    # the SPS targets are for the 64 x 256 reference shape; the fraction target applies to any run
+    assert set(results["targets"]) == {"non_network_fraction_max/baseline"}
+    assert "| baseline |" in proc.stdout
+
+
+def test_bad_arguments_exit_2_in_one_line():
+    for args in (["--config", "bossfight_baseline.yaml", "--variants", "baseline,fancy"],
+                 ["--config", "no_such_config.yaml"],
+                 ["--config", "bossfight_baseline.yaml", "env.num_envs=-1"]):
+        proc = _bench(*args)
+        assert proc.returncode == 2, args
+        assert len(proc.stderr.strip().splitlines()) == 1 and proc.stderr.startswith("error:")
+
+
+def _record(recurrent, precision, seconds, steps=64 * 256, **shape):
+    updates = [{"wall": sum(seconds), "env": seconds[0], "inference": seconds[1], "update": seconds[2],
+                "other": seconds[3], "env_steps": steps}] * 2
+    record = {"updates": updates, "recurrent": recurrent, "precision": precision, "channels_last": True,
+              "device": "cpu", "num_envs": 64, "num_steps": 256, "update_epochs": 3, "num_minibatches": 8}
+    record.update(shape)
+    return {"record": record, "summary": summarize(record)}
+
+
+def test_targets_follow_the_settings():
+    results = {"variants": {"baseline": _record(False, "bf16-mixed", [4.0, 6.0, 60.0, 2.0]),
+                            "dynamic": _record(False, "bf16-mixed", [4.0, 6.0, 61.0, 2.0])}}
+    results["overhead"] = {"dynamic": 73.0 / 72.0 - 1}
+    checks = check_targets(results)
+    ff = checks["feedforward_bf16_sps_min"]
+    assert ff["measured"] == pytest.approx(64 * 256 / 72.0) and ff["met"] is (64 * 256 / 72.0 >= 200)
+    assert checks["dynamic_overhead_max"]["met"] is (1 / 72 <= LOOP_TARGETS["dynamic_overhead_max"])
+    assert checks["non_network_fraction_max/baseline"]["measured"] == pytest.approx(6.0 / 72.0)
+    lstm_fp32 = check_targets({"variants": {"baseline": _record(True, "32-true", [1.0, 1.0, 1.0, 1.0])}})
+    assert "lstm_fp32_sps_min" not in lstm_fp32  # no target stated for it
+    small = check_targets({"variants": {"baseline": _record(False, "32-true", [1, 1, 1, 1], num_envs=8)}})
+    assert not any(k.endswith("sps_min") for k in small)
