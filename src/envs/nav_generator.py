@@ -358,7 +358,7 @@ def make_embeddings(path, seed: int = 0, classes=ALL_CLASSES, dim: int = EMBEDDI
     for c in classes:
         v = np.random.default_rng([seed, 7, zlib.crc32(c.encode())]).standard_normal(dim)
         vecs[c] = v / np.linalg.norm(v)
-    return ns.write_embeddings(path, vecs)
+    return ns.write_embeddings(path, vecs, attrs={"source": "random", "generator": GENERATOR_NAME, "seed": int(seed)})
 
 
 def _make_if_missing(job: tuple) -> None:
@@ -398,6 +398,11 @@ def ensure_scenes(nav, data_dir=None, workers: int = 1, progress=None) -> list:
             raise ns.NavSceneError(f"{f}: made with generator settings {have}, the config asks for {want}; "
                                    f"use another env.navigation.data_dir or delete {root}")
     emb = root / ns.EMBEDDINGS_FILE
+    if emb.is_file():
+        attrs = ns.embeddings_attrs(emb)
+        if attrs.get("generator") == GENERATOR_NAME and int(attrs.get("seed", -1)) != want["seed"]:
+            raise ns.NavSceneError(f"{emb}: random embeddings of generator seed {attrs.get('seed')}, the config "
+                                   f"asks for {want['seed']}; use another env.navigation.data_dir or delete {root}")
     if (missing or not emb.is_file()) and not nav.generate:
         what = missing[0][2] if missing else emb
         raise ns.NavSceneError(f"{what}: missing and env.navigation.generate=false; make scenes with "

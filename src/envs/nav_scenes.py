@@ -340,6 +340,13 @@ def read_metadata(folder) -> dict:
     return meta
 
 
+def embeddings_attrs(path) -> dict:
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return dict(f.attrs)
+
+
 def load_embeddings(path, classes=None) -> dict:
     """class name -> float32 [D] from an embeddings HDF5 file; every class in `classes` must be there."""
     import h5py
@@ -410,8 +417,9 @@ def write_scene(folder, *, grid: list, graph, visible: dict, features: dict, met
     return folder
 
 
-def write_embeddings(path, embeddings: dict) -> Path:
-    """class name -> 1-D vector, written to a temp file and renamed over `path`."""
+def write_embeddings(path, embeddings: dict, attrs: dict | None = None) -> Path:
+    """class name -> 1-D vector, written to a temp file and renamed over `path`; `attrs`: file
+    attributes recording where the vectors come from."""
     import h5py
 
     path = Path(path)
@@ -421,6 +429,7 @@ def write_embeddings(path, embeddings: dict) -> Path:
         with h5py.File(tmp, "w") as f:
             for cls, vec in sorted(embeddings.items()):
                 f.create_dataset(cls, data=np.asarray(vec, dtype=np.float32))
+            f.attrs.update(attrs or {})
         os.replace(tmp, path)
     finally:
         if tmp.exists():

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig
 
+from src.config import rollout_envs
 from src.envs import nav_scenes as ns
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
 
@@ -64,14 +65,21 @@ def prepare(nav) -> Path:
 
 def navigation_spec(nav) -> EnvSpec:
     """Shapes from the data (generating it first if needed), without loading any features."""
-    root = prepare(nav)
-    meta = ns.read_metadata(split_scenes(nav, "train")[0])
     import h5py
+
+    root = prepare(nav)
+    folders = [f for split in SPLITS for f in split_scenes(nav, split)]
+    shapes = {f.name: ns.read_metadata(f)["feature_shape"] for f in folders}
+    shape = shapes[folders[0].name]
+    odd = [name for name, s in shapes.items() if s != shape]
+    if odd:
+        raise ns.NavSceneError(f"{root / odd[0]}: feature_shape {shapes[odd[0]]}, but {folders[0].name} has "
+                               f"{shape}; every scene of a data dir needs the same shape")
 
     with h5py.File(root / ns.EMBEDDINGS_FILE, "r") as f:
         dim = next(iter(f.values())).shape[0]
     return EnvSpec(num_actions=len(ns.ACTIONS),
-                   obs_shape={"features": tuple(meta["feature_shape"]), "target": (int(dim),)},
+                   obs_shape={"features": tuple(shape), "target": (int(dim),)},
                    obs_dtype={"features": "float16", "target": "float32"}, supports_cloning=False)
 
 
@@ -93,6 +101,9 @@ class SceneSet:
     def build(cls, scenes: list, embeddings_path, targets: dict) -> "SceneSet":
         per_scene, classes = [], set()
         for sc in scenes:
+            if sc.features.shape[1:] != scenes[0].features.shape[1:]:
+                raise ns.NavSceneError(f"{sc.name}: features {sc.features.shape[1:]}, but {scenes[0].name} has "
+                                       f"{scenes[0].features.shape[1:]}; all scenes need the same shape")
             usable = [c for c in targets.get(sc.room_type, []) if c in sc.visible]
             if not usable:
                 raise ns.NavSceneError(f"{sc.name}: none of the target classes {list(targets.get(sc.room_type, []))} "
@@ -167,7 +178,7 @@ class NavigationVecEnv(VecEnv):
         scenes = scene_set(split_scenes(nav, split), root / ns.EMBEDDINGS_FILE,
                            {k: list(v) for k, v in nav.targets.items()})
         if num_envs is None:
-            num_envs = cfg.algo.get("num_workers", cfg.env.num_envs) if split == "train" else cfg.eval.num_envs
+            num_envs = rollout_envs(cfg) if split == "train" else cfg.eval.num_envs
         return cls(scenes, num_envs, nav.train_max_steps if split == "train" else nav.eval_max_steps,
                    nav.step_reward, nav.success_reward,
                    seed=cfg.seed * 1000 + seed_offset + {"train": 0, "val": 300, "test": 500}[split])

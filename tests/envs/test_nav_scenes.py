@@ -93,6 +93,12 @@ def test_missing_folder_and_embedding_errors(tmp_path):
     with pytest.raises(ns.NavSceneError, match="1-D of one size"):
         SceneSet.build([scene], emb, {"kitchen": ["Toaster", "Fridge"]})
     ns.write_embeddings(emb, tiny_embeddings())
+    other = tiny_scene_data("FloorPlan2")
+    other["features"] = {k: v[:4] for k, v in other["features"].items()}
+    other["metadata"]["feature_shape"] = [4, 2, 2]
+    with pytest.raises(ns.NavSceneError, match=r"FloorPlan2: features \(4, 2, 2\), but FloorPlan1 has \(8, 2, 2\)"):
+        SceneSet.build([scene, ns.load_scene(ns.write_scene(tmp_path / "FloorPlan2", **other))], emb,
+                       {"kitchen": ["Toaster"]})
     with pytest.raises(ns.NavSceneError, match=r"FloorPlan1: none of the target classes \['Bowl'\]"):
         SceneSet.build([scene], emb, {"kitchen": ["Bowl"]})
     assert SceneSet.build([scene], emb, {"kitchen": ["Toaster", "Bowl"]}).classes == ["Toaster"]

@@ -158,6 +158,12 @@ def test_auto_generation_through_the_config(tmp_path):
     # other generator settings on the same folder: a clear error, nothing regenerated
     with pytest.raises(ns.NavSceneError, match="made with generator settings"):
         env_spec(load_config(None, over[:-1] + ["env.navigation.feature_channels=16"]))
+    assert ns.embeddings_attrs(root / ns.EMBEDDINGS_FILE)["seed"] == 0
+    other = tmp_path / "other"
+    gen.make_embeddings(other / ns.EMBEDDINGS_FILE, seed=1)
+    with pytest.raises(ns.NavSceneError, match="random embeddings of generator seed 1, the config asks for 0"):
+        env_spec(load_config(None, over + [f"env.navigation.data_dir={other}"]))
+    assert sorted(p.name for p in other.iterdir()) == ["embeddings.hdf5"]  # refused before generating
     # generation off and a scene missing: a clear error naming it
     with pytest.raises(ns.NavSceneError, match=r"FloorPlan404: missing and env.navigation.generate=false"):
         env_spec(load_config(None, over + ["env.navigation.generate=false", "env.navigation.test_scenes=2"]))
