@@ -1,0 +1,33 @@
+"""build_agent's fast-path options: trainer.compile (torch.compile of the conv trunk)."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from src.config import load_config
+from src.ppo import build_agent
+
+SMALL = ["model.channels=[4,8,8]", "model.hidden_size=32"]
+
+
+def test_compile_keeps_checkpoint_keys_and_marks_only_the_trunk():
+    eager = build_agent(load_config("coinrun_dynamic.yaml", SMALL))
+    compiled = build_agent(load_config("coinrun_dynamic.yaml", [*SMALL, "trainer.compile=true"]))
+    assert list(compiled.state_dict()) == list(eager.state_dict())  # checkpoints interchange
+    assert compiled.trunk._compiled_call_impl is not None and eager.trunk._compiled_call_impl is None
+    assert compiled.lstm._compiled_call_impl is None
+
+
+@pytest.mark.slow  # inductor compiles C++ kernels: about a minute on 2 cores
+def test_compiled_trunk_matches_eager():
+    torch.manual_seed(0)
+    eager = build_agent(load_config("coinrun_dynamic.yaml", [*SMALL, "trainer.channels_last=false"]))
+    compiled = build_agent(load_config("coinrun_dynamic.yaml", [*SMALL, "trainer.channels_last=false",
+                                                                "trainer.compile=true"]))
+    compiled.load_state_dict(eager.state_dict())
+    obs = torch.randint(0, 256, (2, 3, 64, 64, 3), dtype=torch.uint8)
+    args = (obs, torch.zeros(2, 3, dtype=torch.long), torch.zeros(2, 3), torch.zeros(2, 3, dtype=torch.bool),
+            eager.initial_state(3))
+    a, b = eager(*args), compiled(*args)
+    torch.testing.assert_close(b["value"], a["value"], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(b["logits"], a["logits"], rtol=1e-4, atol=1e-5)
