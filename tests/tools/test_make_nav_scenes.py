@@ -208,3 +208,30 @@ def test_cli_writes_scenes_and_rejects_bad_arguments(tmp_path, capsys):
                                  "--feature-channels", "16", "--workers", "1"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and "generator settings" in err and err.count("\n") == 1
+
+
+def test_a_shortest_path_policy_solves_every_generated_episode(scenes, tmp_path):
+    """Greedy on the BFS distances, then Done: success 1, P = L + 1, SPL = mean L / (L + 1)."""
+    from src.envs.navigation import NavigationVecEnv, SceneSet
+    from src.metrics import navigation_metrics
+
+    gen.make_embeddings(tmp_path / ns.EMBEDDINGS_FILE)
+    loaded = [ns.load_scene(f) for f in scenes.values()]
+    env = NavigationVecEnv(SceneSet.build(loaded, tmp_path / ns.EMBEDDINGS_FILE, NAV_TARGETS), 8, max_steps=30)
+    dist = {(s, k): loaded[s].distances(c) for s in range(len(loaded)) for k, c in enumerate(env.set.classes)
+            if c in loaded[s].visible}
+    episodes = []
+    for _ in range(200):
+        actions = np.full(8, ns.DONE)
+        for i in range(8):
+            s, k, g = int(env.scene[i]), int(env.target[i]), int(env.state[i])
+            d, off = dist[(s, k)], env.set.offsets[s]
+            if d[g - off] > 0:
+                actions[i] = next(a for a in range(ns.DONE) if d[env.set.transitions[g, a] - off] == d[g - off] - 1)
+        episodes += env.step(actions).episodes
+    assert len(episodes) > 80 and all(e["success"] and e["length"] == e["shortest_path"] + 1 for e in episodes)
+    assert all(e["return"] == pytest.approx(5.0 - 0.01 * e["shortest_path"], abs=1e-4) for e in episodes)
+    m = navigation_metrics(episodes)
+    assert m["success"] == 1.0
+    assert m["spl"] == pytest.approx(np.mean([e["shortest_path"] / (e["shortest_path"] + 1) for e in episodes]))
+    assert len({e["target"] for e in episodes}) >= 8 and len({e["scene"] for e in episodes}) == 4
