@@ -31,7 +31,7 @@ algo:
   clip_vloss: false         # (PPO only)
 trainer:
   total_steps: 6000000      # per worker; SAVN trains 5M episodes (~10^8 steps) on real THOR
-  precision: 32-true        # the model is one LSTM cell and 1x1 convs: nothing for bf16 to speed up on CPU
+  precision: 32-true        # NavigationAgent computes in fp32 whatever this says (its forward disables autocast)
   channels_last: false
   checkpoint_every_n_updates: 500
 eval:

@@ -2,8 +2,9 @@
 
     python -m src.evaluate --checkpoint PATH [--episodes 100] [--num-envs 32]
 
-Logs eval/train_levels/* and eval/test_levels/* to the checkpoint's own MLflow run, at the
-checkpoint's env-step count.
+Logs eval/train_levels/* and eval/test_levels/* (navigation checkpoints: eval/val/* and
+eval/test/*, SPL, success and total reward with their _L5 variants, on the val and test scenes)
+to the checkpoint's own MLflow run, at the checkpoint's env-step count.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Train a PPO agent: `python -m src.train --config coinrun_dynamic.yaml [key=value ...]`.
+"""Train an agent (PPO; A2C for navigation): `python -m src.train --config coinrun_dynamic.yaml [key=value ...]`.
 
 Resume an interrupted run in the same MLflow run, at the same env step:
 `python -m src.train --resume PATH` (a checkpoint) or `--resume last --config NAME` (the newest

@@ -10,7 +10,7 @@ from src.config import load_config
 from src.envs.nav_generator import ensure_scenes
 from src.evaluate import evaluate_checkpoint
 from src.ppo import build_agent
-from src.train import train
+from src.train import resume, train
 
 # One kitchen scene per split (FloorPlan1 train, FloorPlan2 val, FloorPlan3 test), 8 feature channels.
 SCENES = ["env.navigation.room_types=[kitchen]", "env.navigation.train_scenes=1", "env.navigation.val_scenes=1",
@@ -88,6 +88,11 @@ def test_dynamic_a2c_navigation_run_is_tracked(scene_dir, tmp_path, mlflow_uri):
     out = evaluate_checkpoint(result["checkpoint_dir"] / "last.ckpt", episodes=4, num_envs=2, max_steps=400, log=False)
     assert out["env_steps"] == 80 and out["metrics"]["eval/val/episodes"] == 4
     assert {"eval/test/spl", "eval/test/success", "eval/test/total_reward"} <= set(out["metrics"])
+
+    # --resume builds the A2C module again (algo.name from the checkpoint) and goes on in the same run
+    resumed = resume(str(result["checkpoint_dir"] / "last.ckpt"), overrides=["trainer.total_steps=120"])
+    assert resumed["run_id"] == result["run_id"] and resumed["env_steps"] == 120
+    assert [m.step for m in client.get_metric_history(run.info.run_id, "losses/policy")] == [40, 80, 120]
 
 
 def test_three_navigation_configs_build_the_three_critics(scene_dir):
