@@ -372,7 +372,9 @@ def _make_if_missing(job: tuple) -> None:
 
 
 def generator_settings(nav) -> dict:
-    return {"seed": int(nav.generator_seed), "feature_channels": int(nav.feature_channels)}
+    """What a synthetic scene must have been made with to be reused (bump GENERATOR_VERSION when
+    the output of the same settings changes)."""
+    return {"version": GENERATOR_VERSION, "seed": int(nav.generator_seed), "feature_channels": int(nav.feature_channels)}
 
 
 def ensure_scenes(nav, data_dir=None, workers: int = 1, progress=None) -> list:
