@@ -65,8 +65,6 @@ def prepare(nav) -> Path:
 
 def navigation_spec(nav) -> EnvSpec:
     """Shapes from the data (generating it first if needed), without loading any features."""
-    import h5py
-
     root = prepare(nav)
     folders = [f for split in SPLITS for f in split_scenes(nav, split)]
     shapes = {f.name: ns.read_metadata(f)["feature_shape"] for f in folders}
@@ -75,9 +73,10 @@ def navigation_spec(nav) -> EnvSpec:
     if odd:
         raise ns.NavSceneError(f"{root / odd[0]}: feature_shape {shapes[odd[0]]}, but {folders[0].name} has "
                                f"{shape}; every scene of a data dir needs the same shape")
-
-    with h5py.File(root / ns.EMBEDDINGS_FILE, "r") as f:
-        dim = next(iter(f.values())).shape[0]
+    emb = ns.load_embeddings(root / ns.EMBEDDINGS_FILE)
+    if not emb:
+        raise ns.NavSceneError(f"{root / ns.EMBEDDINGS_FILE}: holds no embeddings")
+    dim = next(iter(emb.values())).shape[0]
     return EnvSpec(num_actions=len(ns.ACTIONS),
                    obs_shape={"features": tuple(shape), "target": (int(dim),)},
                    obs_dtype={"features": "float16", "target": "float32"}, supports_cloning=False)

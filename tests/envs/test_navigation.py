@@ -3,7 +3,7 @@ episode ends and dicts, auto-reset, splits and config wiring."""
 import numpy as np
 import pytest
 
-from nav_tiny import FEATURE_SHAPE, POSITIONS, tiny_embeddings, tiny_overrides, write_tiny_data_dir
+from nav_tiny import FEATURE_SHAPE, POSITIONS, tiny_embeddings, tiny_overrides, tiny_scene_data, write_tiny_data_dir
 from src.config import load_config
 from src.envs import env_spec, make_env
 from src.envs import nav_scenes as ns
@@ -190,3 +190,10 @@ def test_config_splits_and_spec(data):
     first = [make_env(load_config(None, tiny_overrides(data) + [f"seed={s}"]), "train", 16, o).state.tolist()
              for s, o in ((0, 0), (0, 0), (1, 0), (0, 1))]
     assert first[0] == first[1] and first[0] != first[2] and first[0] != first[3]
+    # a data dir whose scenes disagree on the feature shape is refused before any model is sized
+    odd = tiny_scene_data("FloorPlan3")
+    odd["features"] = {k: v[:4] for k, v in odd["features"].items()}
+    odd["metadata"]["feature_shape"] = [4, 2, 2]
+    ns.write_scene(data / "FloorPlan3", **odd, overwrite=True)
+    with pytest.raises(ns.NavSceneError, match=r"FloorPlan3: feature_shape \[4, 2, 2\], but FloorPlan1 has"):
+        env_spec(cfg)
