@@ -10,6 +10,9 @@ zero's rollout (an unbiased sample of the same quantities).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Optional
+
 import numpy as np
 import torch
 from lightning.pytorch import Callback
@@ -34,6 +37,15 @@ def reseed_per_rank(trainer) -> None:
     rank = int(trainer.global_rank)
     torch.manual_seed(base + rank)
     np.random.seed((base + rank) % 2**32)
+
+
+@dataclass(frozen=True)
+class OtherRankRun:
+    """What a non-zero DDP rank holds in place of an MLflow logger: rank zero's run id where the
+    launcher passed it down (Lightning's own launcher does; torchrun and SLURM do not), and no
+    connection to the tracking store, which rank zero alone opens (a fresh sqlite store would race)."""
+    run_id: Optional[str]
+    experiment_id: Optional[str] = None
 
 
 class EpisodeMetrics(nn.Module):

@@ -60,7 +60,7 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
         callbacks.append(RLProgressBar())
     return L.Trainer(max_epochs=updates_for(cfg), accelerator=t.accelerator, devices=t.devices,
                      num_nodes=t.num_nodes, strategy="ddp" if parallel else "auto", precision=t.precision,
-                     logger=logger, callbacks=callbacks,
+                     logger=logger if hasattr(logger, "experiment") else False, callbacks=callbacks,
                      gradient_clip_val=cfg.algo.max_grad_norm, gradient_clip_algorithm="norm",
                      log_every_n_steps=1, num_sanity_val_steps=0, limit_val_batches=0,
                      enable_progress_bar=t.progress_bar, enable_model_summary=False,
@@ -73,15 +73,20 @@ def preflight(cfg: DictConfig, uri: str) -> None:
 
     from src.tracking import check_tracking_uri
 
+    from lightning.pytorch.utilities.rank_zero import rank_zero_only
+
     t = cfg.trainer
     if t.accelerator in ("gpu", "cuda") and torch.cuda.device_count() < t.devices:
         raise ConfigError(f"trainer.accelerator={t.accelerator!r} with trainer.devices={t.devices}, but this "
                           f"machine has {torch.cuda.device_count()} CUDA devices; allowed here: cpu, auto")
-    check_tracking_uri(uri)
+    if rank_zero_only.rank == 0:  # the other DDP ranks never touch the store (a fresh sqlite db would race)
+        check_tracking_uri(uri)
 
 
 def _set_status(logger, status: str, strict: bool = False, **tags) -> None:
     """Tags, then the run's status; on a failure path a tracking error must not hide the cause."""
+    if not hasattr(logger, "experiment"):
+        return  # a non-zero DDP rank (OtherRankRun): rank zero owns the run
     try:
         client = logger.experiment
         for key, value in tags.items():
@@ -127,7 +132,8 @@ def _fit(cfg, module, datamodule, logger, checkpoint_dir: Path, guard, callbacks
         _set_status(logger, "KILLED", interrupted=stop, resume_checkpoint=stop.checkpoint or "")
         raise stop from None
     return {"run_id": logger.run_id, "experiment_id": logger.experiment_id,
-            "checkpoint_dir": checkpoint_dir, "env_steps": datamodule.env_steps,
+            "checkpoint_dir": faults.checkpoint_dir,  # rank zero's folder (DDP broadcast)
+            "env_steps": datamodule.env_steps,
             "metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
 
 
@@ -140,9 +146,11 @@ def train(cfg: DictConfig, callbacks=()) -> dict:
 
     import lightning as L
     import torch
+    from lightning.pytorch.utilities.rank_zero import rank_zero_only
 
-    from src.data import RolloutDataModule
     from src.algorithms import build_module
+    from src.data import RolloutDataModule
+    from src.distributed import OtherRankRun
     from src.reliability import SignalGuard
 
     if cfg.trainer.torch_threads:
@@ -150,13 +158,11 @@ def train(cfg: DictConfig, callbacks=()) -> dict:
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = build_module(cfg)
     datamodule = RolloutDataModule(cfg)
-    from lightning.pytorch.utilities.rank_zero import rank_zero_only
-
     zero = rank_zero_only.rank == 0  # set by Lightning from the launcher's RANK/LOCAL_RANK/SLURM_PROCID
     with SignalGuard() as guard:  # a signal from here on stops at the first safe point, run KILLED
         try:
-            logger = make_logger(cfg, run_id=None if zero else os.environ.get(RUN_ID_ENV))
-            run_id = logger.run_id if zero else (logger.run_id or f"rank{rank_zero_only.rank}")
+            logger = make_logger(cfg) if zero else OtherRankRun(os.environ.get(RUN_ID_ENV))
+            run_id = logger.run_id or f"rank{rank_zero_only.rank}"
         except Exception as exc:
             raise TrackingError(f"cannot create an MLflow run in {uri}: {str(exc).splitlines()[0]}") from None
         # Ranks started by torchrun/SLURM rather than by Lightning do not know rank zero's run id:
@@ -192,6 +198,9 @@ def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -
 
     from src.data import RolloutDataModule
     from src.algorithms import build_module
+    from lightning.pytorch.utilities.rank_zero import rank_zero_only
+
+    from src.distributed import OtherRankRun
     from src.reliability import SignalGuard
     from src.tracking import make_logger
 
@@ -201,7 +210,8 @@ def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -
     datamodule = RolloutDataModule(cfg)
     with SignalGuard() as guard, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r"Checkpoint directory .* exists and is not empty")
-        logger = make_logger(cfg, run_id=plan.run_id, uri=plan.tracking_uri)
+        logger = make_logger(cfg, run_id=plan.run_id, uri=plan.tracking_uri) if rank_zero_only.rank == 0 \
+            else OtherRankRun(plan.run_id)
         _set_status(logger, "RUNNING", strict=True, resumed_from=plan.checkpoint, resumed_at_env_steps=plan.env_steps,
                     resumes=plan.resumes + 1, **{"resume.total_steps": cfg.trainer.total_steps})
         return _fit(cfg, module, datamodule, logger, plan.checkpoint.parent, guard, callbacks,
@@ -244,6 +254,10 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:  # a second Ctrl+C outside trainer.fit
         print("stopped: interrupted by a second SIGINT", file=sys.stderr)
         return 130
+    from lightning.pytorch.utilities.rank_zero import rank_zero_only
+
+    if rank_zero_only.rank != 0:
+        return 0  # rank zero reports for the run
     print(f"run {result['run_id']} finished after {result['env_steps']} env steps; "
           f"checkpoints in {result['checkpoint_dir']}")
     return 0

@@ -1,6 +1,6 @@
 """Data-parallel training: a real 2-process CPU (gloo) run through `python -m src.train`.
 
-Lightning's DDP launcher re-runs the command for rank 1; the checks are on what the run left
+The checks are on what the run left
 behind: one MLflow run, identical parameters on both ranks after every update, episode counts
 that add both ranks up (also when one rank finished no episode), and one set of checkpoints.
 """
@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import mlflow
+import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -22,8 +23,13 @@ def _history(client, run_id: str, key: str) -> dict:
     return {m.step: m.value for m in client.get_metric_history(run_id, key)}
 
 
-def test_two_rank_cpu_run(tmp_path, mlflow_uri):
-    cmd = [sys.executable, "-m", "src.train", "--config", "bossfight_dynamic.yaml", "trainer.devices=2",
+@pytest.mark.parametrize("launcher", ["lightning", "torchrun"])
+def test_two_rank_cpu_run(tmp_path, mlflow_uri, launcher):
+    # Lightning's launcher re-runs the command for rank 1; torchrun starts both ranks itself (as
+    # SLURM does), so rank 1 does not know rank zero's run id and must not touch the store.
+    start = [sys.executable, "-m", "src.train"] if launcher == "lightning" else \
+        [str(Path(sys.executable).parent / "torchrun"), "--standalone", "--nproc-per-node", "2", "-m", "src.train"]
+    cmd = [*start, "--config", "bossfight_dynamic.yaml", "trainer.devices=2",
            f"env.num_envs={ENVS}", f"algo.num_steps={STEPS}", "algo.num_minibatches=2", "algo.update_epochs=1",
            f"trainer.total_steps={UPDATES * ENVS * STEPS}", "eval.every_n_updates=0", "trainer.progress_bar=false",
            "trainer.checkpoint_every_n_updates=1", "trainer.torch_threads=1", "seed=2",
@@ -32,6 +38,7 @@ def test_two_rank_cpu_run(tmp_path, mlflow_uri):
     env.pop("DVE_MLFLOW_RUN_ID", None)
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)  # a hang fails
     assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.count("finished after") == 1  # rank zero reports
 
     client = mlflow.MlflowClient(mlflow_uri)
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
