@@ -71,6 +71,11 @@ def summarize(final: dict) -> dict:
     for prec, values in final.items():
         rows[prec] = {k: dict(zip(("mean", "ci_low", "ci_high"), stats.mean_ci(np.array(v))), n=len(v))
                       for k, v in values.items() if len(v) >= 2}
+    for key in METRICS:  # same seed, two precisions: the paired difference removes the seed's luck
+        x, y = np.array(final["bf16-mixed"][key]), np.array(final["32-true"][key])
+        if len(x) >= 2 and len(x) == len(y):
+            rows.setdefault("paired_difference", {})[key] = dict(zip(("mean", "ci_low", "ci_high"),
+                                                                     stats.mean_ci(x - y)), n=len(x))
     x, y = np.array(final["bf16-mixed"]["return_test"]), np.array(final["32-true"]["return_test"])
     if len(x) >= 2 and len(x) == len(y):
         point, lo, hi = stats.probability_of_improvement_ci(x, y)
@@ -86,6 +91,10 @@ def markdown(rows: dict, args, check_id: str) -> str:
         cells = [f"{rows[prec][k]['mean']:.4g} [{rows[prec][k]['ci_low']:.4g}, {rows[prec][k]['ci_high']:.4g}]"
                  for k in keys]
         lines.append(f"| {prec} | " + " | ".join(cells) + " |")
+    if "paired_difference" in rows:
+        d = rows["paired_difference"]
+        cells = [f"{d[k]['mean']:+.4g} [{d[k]['ci_low']:+.4g}, {d[k]['ci_high']:+.4g}]" if k in d else "" for k in keys]
+        lines.append("| bf16 − fp32 (paired by seed) | " + " | ".join(cells) + " |")
     if "p_bf16_gt_fp32_test_return" in rows:
         r = rows["p_bf16_gt_fp32_test_return"]
         lines += ["", f"P(bf16 > fp32) on the test return: {r['p']:.2f} [{r['ci_low']:.2f}, {r['ci_high']:.2f}]"]
