@@ -7,6 +7,8 @@ one RolloutDataModule: all of them step in lockstep for `num_steps` steps, then 
 taken on the gradient of the whole T x B rollout (update_epochs = num_minibatches = 1), so every
 gradient is on-policy and nothing is stale. Rollouts run on across episode boundaries (the
 bootstrap is cut at `first`) instead of stopping at an episode's end as SAVN's workers do.
+So A2C makes one optimizer step per num_workers x num_steps env steps, A3C one per worker
+rollout (<= 50 steps): at the same lr, far fewer steps per env step.
 
 Loss: src.losses.a2c_loss on GAE advantages (gamma 0.99, lambda = SAVN's tau = 1.0, i.e. the
 bootstrapped Monte Carlo return minus V_hat), entropy 0.01, value coefficient 0.5, gradient-norm
