@@ -73,6 +73,8 @@ class RolloutDataModule(L.LightningDataModule):
             self._restore(self._pending_state)
 
     def _initial_state(self, B: int):
+        """The agent's own initial recurrent state for B envs, on the CPU (None: feed-forward);
+        without a trainer (no module to ask) an LSTM's zero (h, c) from the model config."""
         module = self.trainer.lightning_module if self.trainer is not None else None
         if module is not None and hasattr(module, "agent"):
             state = module.agent.initial_state(B)
