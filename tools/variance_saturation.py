@@ -1,0 +1,276 @@
+"""Advantage variance against the number of training levels (paper App. B, Fig. 8): a resumable sweep.
+
+    python tools/variance_saturation.py --config coinrun_baseline.yaml --levels 10,50,100,500,1000
+        --steps 5000000 --seeds 3 [--jobs 2] [--levels-key env.num_levels] [--name NAME]
+        [--tracking-uri URI] [--out DIR] [overrides key=value ...]
+    ... --init          create the sweep's parent run only (then run cells anywhere)
+    ... --cell INDEX    run one cell (a SLURM array task), skipped if already finished
+    ... --collect       no training: table, plot and JSON from the finished cells
+
+A cell is (levels L, seed S), index = position in [(L, S) for L in levels for S in 0..seeds-1].
+Each cell is an ordinary training run, a subprocess
+    python -m src.train --config C <levels-key>=L seed=S trainer.total_steps=X
+        logger.tags.mlflow.parentRunId=<parent> logger.tags.sweep_cell=<index> ... [overrides]
+so it is tracked, checkpointed and resumable like any run, and a cluster scheduler can run it.
+In MLflow the sweep is one parent run (tag kind=variance_saturation, sweep_key = a hash of the
+config, levels, steps, seeds and overrides) in the children's experiment, each cell a nested child.
+Resumable: a cell is finished if a FINISHED child run exists for (parent, levels, seed); such cells
+are skipped, every other cell (never run, killed, failed) is (re)run. A failed child does not stop
+the sweep: its exit code and log (<out>/cell<index>.log) are reported. Cells are run by --jobs
+threads (concurrent.futures), each waiting on its subprocess; <out>/cell<index>.pid holds a
+running child's process id.
+At the end (and with --collect): the mean of diagnostics/advantage_variance over each finished run's
+updates (E[psi^2] of the raw GAE advantages, in normalized-reward units; the paper averages over
+the first 5M steps of baseline PPO), per cell and per level count (mean and 95% bootstrap CI over
+seeds, src/stats.py); printed as a table, written to <out>/variance_saturation.{json,md,png} (variance
+against level count, log x) and logged as artifacts of the parent. Exit 0 when every cell is
+finished, 1 when some failed or are missing (after the plot of the finished ones), 2 on bad arguments.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+
+from src.config import ConfigError  # noqa: E402
+
+METRIC = "diagnostics/advantage_variance"
+KIND = "variance_saturation"
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--config", required=True)
+    p.add_argument("--levels", required=True, help="comma-separated level counts, e.g. 10,50,100")
+    p.add_argument("--steps", type=int, required=True, help="trainer.total_steps of every cell")
+    p.add_argument("--seeds", type=int, default=1, help="seeds 0..S-1 per level count")
+    p.add_argument("--jobs", type=int, default=1, help="cells run in parallel")
+    p.add_argument("--levels-key", default="env.num_levels", help="multiscene: env.multiscene.num_scenes")
+    p.add_argument("--name", default=None, help="parent run name (default variance_saturation_<config>)")
+    p.add_argument("--tracking-uri", default=None)
+    p.add_argument("--out", type=Path, default=None, help="default outputs/variance_saturation/<sweep_key>")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--init", action="store_true", help="create the parent run and exit")
+    mode.add_argument("--cell", type=int, default=None, help="run only this cell index")
+    mode.add_argument("--collect", action="store_true", help="only collect, plot and log")
+    p.add_argument("overrides", nargs="*", help="key=value overrides for every cell")
+    args = p.parse_args(argv)
+    try:
+        args.level_counts = [int(x) for x in args.levels.split(",")]
+    except ValueError:
+        raise ConfigError(f"--levels {args.levels!r}: expected comma-separated integers, e.g. 10,50,100") from None
+    if not args.level_counts or min(args.level_counts) <= 0 or len(set(args.level_counts)) != len(args.level_counts):
+        raise ConfigError(f"--levels {args.levels!r}: level counts must be distinct and > 0")
+    for name in ("steps", "seeds", "jobs"):
+        if getattr(args, name) <= 0:
+            raise ConfigError(f"--{name} must be > 0, got {getattr(args, name)}")
+    args.cells = [(L, s) for L in args.level_counts for s in range(args.seeds)]
+    if args.cell is not None and not 0 <= args.cell < len(args.cells):
+        raise ConfigError(f"--cell {args.cell}: this sweep has cells 0..{len(args.cells) - 1}")
+    return args
+
+
+def cell_overrides(args, parent: str, index: int, uri: str) -> list:
+    L, seed = args.cells[index]
+    return [f"{args.levels_key}={L}", f"seed={seed}", f"trainer.total_steps={args.steps}",
+            f"logger.tracking_uri={uri}", "trainer.progress_bar=false", "diagnostics.advantage_variance=true",
+            *args.overrides, f"logger.tags.mlflow.parentRunId={parent}", f"logger.tags.sweep_cell={index}",
+            f"logger.tags.sweep_levels={L}", f"logger.tags.sweep_seed={seed}"]
+
+
+def setup(args):
+    """(client, experiment id, sweep key, uri): the config and every cell's overrides are checked first."""
+    import mlflow
+
+    from src.config import load_config
+    from src.tracking import experiment_name, prepare_store, tracking_uri
+
+    cfg = load_config(args.config, args.overrides)
+    uri = args.tracking_uri or tracking_uri(cfg)
+    for i in range(len(args.cells)):  # a bad override or level count fails here, before any run
+        load_config(args.config, cell_overrides(args, "0" * 32, i, uri))
+    key = hashlib.sha1(json.dumps([args.config, args.level_counts, args.steps, args.seeds, args.levels_key,
+                                   sorted(args.overrides)]).encode()).hexdigest()[:16]
+    prepare_store(uri)
+    client = mlflow.MlflowClient(uri)
+    name = experiment_name(cfg)
+    exp = client.get_experiment_by_name(name)
+    exp_id = exp.experiment_id if exp else client.create_experiment(name)
+    return client, exp_id, key, uri
+
+
+def find_parent(client, exp_id: str, key: str):
+    runs = client.search_runs([exp_id], f"tags.kind = '{KIND}' and tags.sweep_key = '{key}'",
+                              order_by=["attributes.start_time ASC"])
+    return runs[0].info.run_id if runs else None
+
+
+def create_parent(client, exp_id: str, key: str, args) -> str:
+    run = client.create_run(exp_id, run_name=args.name or f"variance_saturation_{Path(args.config).stem}",
+                            tags={"kind": KIND, "sweep_key": key})
+    rid = run.info.run_id
+    for k, v in (("config", args.config), ("levels", args.levels), ("steps", args.steps), ("seeds", args.seeds),
+                 ("levels_key", args.levels_key), ("overrides", " ".join(args.overrides)[:6000]),
+                 ("cells", len(args.cells))):
+        client.log_param(rid, k, v)
+    return rid
+
+
+def children(client, exp_id: str, parent: str, status: str | None = None) -> dict:
+    """cell index -> the child runs (newest first), optionally only those with `status`."""
+    query = f"tags.`mlflow.parentRunId` = '{parent}'" + (f" and attributes.status = '{status}'" if status else "")
+    out: dict = {}
+    for run in client.search_runs([exp_id], query, order_by=["attributes.start_time DESC"], max_results=50000):
+        if "sweep_cell" in run.data.tags:
+            out.setdefault(int(run.data.tags["sweep_cell"]), []).append(run)
+    return out
+
+
+def run_cell(args, client, exp_id: str, parent: str, index: int, uri: str, out: Path) -> dict:
+    """One child process; on a non-zero exit its still-RUNNING run (killed, crashed) is marked FAILED."""
+    L, seed = args.cells[index]
+    cmd = [sys.executable, "-m", "src.train", "--config", args.config, *cell_overrides(args, parent, index, uri)]
+    log, pid = out / f"cell{index}.log", out / f"cell{index}.pid"
+    with open(log, "w") as f:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=Path(__file__).resolve().parent.parent)
+        pid.write_text(str(proc.pid))
+        rc = proc.wait()
+    pid.unlink(missing_ok=True)
+    if rc != 0:
+        for run in children(client, exp_id, parent, "RUNNING").get(index, []):
+            client.set_tag(run.info.run_id, "sweep_failure", f"exit code {rc}")
+            client.set_terminated(run.info.run_id, "FAILED")
+    print(f"[cell {index}: levels={L} seed={seed}] exit {rc}" + ("" if rc == 0 else f", log {log}"), file=sys.stderr)
+    return {"cell": index, "levels": L, "seed": seed, "exit_code": rc, "log": str(log)}
+
+
+def collect(args, client, exp_id: str, parent: str) -> dict:
+    from src import stats
+
+    done = children(client, exp_id, parent, "FINISHED")
+    cells = []
+    for i, (L, seed) in enumerate(args.cells):
+        if i not in done:
+            cells.append({"cell": i, "levels": L, "seed": seed, "run_id": None, "mean_advantage_variance": None})
+            continue
+        run = done[i][0]
+        hist = client.get_metric_history(run.info.run_id, METRIC)
+        mean = float(np.mean([m.value for m in hist])) if hist else None
+        cells.append({"cell": i, "levels": L, "seed": seed, "run_id": run.info.run_id, "updates": len(hist),
+                      "mean_advantage_variance": mean})
+    per_level = []
+    for L in args.level_counts:
+        x = np.array([c["mean_advantage_variance"] for c in cells
+                      if c["levels"] == L and c["mean_advantage_variance"] is not None], dtype=float)
+        row = {"levels": L, "seeds": int(x.size)}
+        if x.size:
+            row["mean"], row["ci_low"], row["ci_high"] = stats.mean_ci(x, reps=2000)
+        per_level.append(row)
+    return {"parent_run_id": parent, "config": args.config, "steps": args.steps, "cells": cells,
+            "per_level": per_level}
+
+
+def plot(result: dict, path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    pts = [(c["levels"], c["mean_advantage_variance"]) for c in result["cells"] if c["mean_advantage_variance"]]
+    if pts:
+        ax.scatter(*zip(*pts), s=14, color="gray", alpha=0.7, label="one seed")
+    rows = [r for r in result["per_level"] if r["seeds"]]
+    if rows:
+        L = np.array([r["levels"] for r in rows])
+        m = np.array([r["mean"] for r in rows])
+        ax.errorbar(L, m, yerr=[m - [r["ci_low"] for r in rows], [r["ci_high"] for r in rows] - m], marker="o",
+                    capsize=3, label="mean over seeds (95% CI)")
+    ax.set(xscale="log", xlabel="training levels", ylabel="mean E[psi^2] over the run", title=title)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def markdown(result: dict, failures: list) -> str:
+    lines = ["| levels | seed | mean advantage variance | updates | run |", "|---|---|---|---|---|"]
+    for c in result["cells"]:
+        v = c["mean_advantage_variance"]
+        lines.append(f"| {c['levels']} | {c['seed']} | {'missing' if v is None else f'{v:.4g}'} | "
+                     f"{c.get('updates', '')} | {c['run_id'] or ''} |")
+    lines += ["", "| levels | seeds | mean | 95% CI |", "|---|---|---|---|"]
+    for r in result["per_level"]:
+        lines.append(f"| {r['levels']} | {r['seeds']} | " + (f"{r['mean']:.4g} | [{r['ci_low']:.4g}, {r['ci_high']:.4g}] |"
+                                                            if r["seeds"] else "n/a | |"))
+    for f in failures:
+        lines.append(f"\nfailed: cell {f['cell']} (levels={f['levels']} seed={f['seed']}) exit {f['exit_code']}, "
+                     f"log {f['log']}")
+    return "\n".join(lines) + "\n"
+
+
+def finish(args, client, exp_id: str, parent: str, out: Path, failures: list) -> int:
+    result = collect(args, client, exp_id, parent)
+    result["failures"] = failures
+    missing = [c["cell"] for c in result["cells"] if c["run_id"] is None]
+    files = [out / "variance_saturation.json", out / "variance_saturation.md", out / "variance_saturation.png"]
+    files[0].write_text(json.dumps(result, indent=2))
+    md = markdown(result, failures)
+    files[1].write_text(md)
+    plot(result, files[2], f"{Path(args.config).stem}: {args.steps} steps per run")
+    for f in files:
+        client.log_artifact(parent, str(f))
+    client.set_tag(parent, "missing_cells", ",".join(map(str, missing)))
+    client.set_terminated(parent, "FAILED" if missing else "FINISHED")
+    print(md, end="")
+    print(f"parent run {parent}: {len(args.cells) - len(missing)}/{len(args.cells)} cells finished"
+          + (f"; missing {missing}" if missing else ""), file=sys.stderr)
+    return 1 if missing else 0
+
+
+def main(argv=None) -> int:
+    try:
+        args = parse_args(argv)
+        client, exp_id, key, uri = setup(args)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or Path("outputs/variance_saturation") / key
+    out.mkdir(parents=True, exist_ok=True)
+    parent = find_parent(client, exp_id, key)
+    if parent is None:
+        if args.cell is not None or args.collect:
+            print(f"error: no sweep parent run with sweep_key={key} in {uri}; run with --init first", file=sys.stderr)
+            return 2
+        parent = create_parent(client, exp_id, key, args)
+    print(f"sweep {key}: parent run {parent}, {len(args.cells)} cells", file=sys.stderr)
+    if args.init:
+        print(parent)
+        return 0
+    if args.collect:
+        return finish(args, client, exp_id, parent, out, [])
+    if args.cell is None:
+        client.update_run(parent, "RUNNING")
+    done = children(client, exp_id, parent, "FINISHED")
+    todo = [i for i in ([args.cell] if args.cell is not None else range(len(args.cells))) if i not in done]
+    skipped = sorted(set(done) & set([args.cell] if args.cell is not None else range(len(args.cells))))
+    if skipped:
+        print(f"skipping finished cells {skipped}", file=sys.stderr)
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        results = list(pool.map(lambda i: run_cell(args, client, exp_id, parent, i, uri, out), todo))
+    failures = [r for r in results if r["exit_code"] != 0]
+    if args.cell is not None:
+        return 1 if failures else 0
+    return finish(args, client, exp_id, parent, out, failures)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
