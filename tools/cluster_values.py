@@ -1,10 +1,11 @@
 """GMM clustering of scene-specific values V(s, M) and an AIC choice of N_b (paper §3.1 Fig. 2, §7.2 Fig. 7).
 
     python tools/cluster_values.py --values FILE.npz [FILE.npz ...] [--max-components 10]
-        [--pca-variance 0.9] [--pca-max 10] [--covariance tied] [--n-init 5] [--seed 0] [--plot-states 4] [--per-state 50] [--out DIR]
+        [--key values] [--pca-variance 0.9] [--pca-max 10] [--covariance tied] [--n-init 5] [--seed 0] [--plot-states 4] [--per-state 50] [--out DIR]
         [--write-config NAME [--base CONFIG] [--force]] [--tracking-uri URI] [--no-log]
 
-FILE is the npz of tools/estimate_true_values.py: `values` [N levels x K states] (rows: levels).
+FILE is the npz of tools/estimate_true_values.py: `values` [N levels x K states] (rows: levels;
+--key rollout_values clusters the Monte Carlo matrix of a multiscene `--method both` file instead).
   * Per state (Fig. 2): a 1-D GaussianMixture over the N values {V(s_k, M_i)}, with 1..min(5, N-1)
     components chosen by AIC (one k-means init each); states_gmm.png shows the --plot-states states
     whose values spread most across levels: histogram, fitted mixture density and its components;
@@ -49,6 +50,7 @@ COVARIANCES = ("diag", "full", "spherical", "tied")
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--values", nargs="+", required=True, type=Path, help="npz file(s) from estimate_true_values")
+    p.add_argument("--key", default="values", help="the npz array to cluster (e.g. rollout_values)")
     p.add_argument("--max-components", type=int, default=10)
     p.add_argument("--pca-variance", type=float, default=0.9, help="share of the variance the PCs keep")
     p.add_argument("--pca-max", type=int, default=10, help="at most this many PCs (and N-1)")
@@ -74,16 +76,16 @@ def parse_args(argv):
     return args
 
 
-def load_values(path: Path) -> tuple[np.ndarray, dict]:
+def load_values(path: Path, key: str = "values") -> tuple[np.ndarray, dict]:
     """(values [N, K], meta) of an estimate_true_values npz, checked."""
     if not path.is_file():
         raise ConfigError(f"--values {path} does not exist")
     try:
         with np.load(path, allow_pickle=False) as data:
-            values = np.asarray(data["values"], dtype=float)
+            values = np.asarray(data[key], dtype=float)
             meta = json.loads(str(data["meta"])) if "meta" in data.files else {}
     except KeyError:
-        raise ConfigError(f"--values {path} has no 'values' array (not written by estimate_true_values?)") from None
+        raise ConfigError(f"--values {path} has no '{key}' array (not written by estimate_true_values?)") from None
     except Exception as exc:
         raise ConfigError(f"--values {path} cannot be read as an npz file: {type(exc).__name__}") from None
     if values.ndim != 2 or min(values.shape) < 2:
@@ -206,7 +208,7 @@ def analyse(args) -> list:
 
     results = []
     for path in args.values:
-        values, meta = load_values(path)
+        values, meta = load_values(path, args.key)
         N, K = values.shape
         plotted = spread_states(values, args.plot_states)
         rng = np.random.default_rng(args.seed)
@@ -214,7 +216,7 @@ def analyse(args) -> list:
         with threadpool_limits(1):  # tiny fits: extra BLAS threads only contend for the cores
             fits = per_state_fits(values, sorted(set(plotted) | set(summary_states)), args.seed)
             multi = multivariate_aic(values, args)
-        label = f"{meta.get('game', path.stem)}, N={N} levels, K={K} states"
+        label = f"{meta.get('game', path.stem)}{'' if args.key == 'values' else ' ' + args.key}, N={N} levels, K={K} states"
         results.append({"file": str(path), "label": label, "meta": meta, "values": values, "fits": fits,
                         "plotted": plotted, "multivariate": multi,
                         "per_state_components": {k: fits[k].n_components for k in summary_states}})

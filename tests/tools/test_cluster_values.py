@@ -83,7 +83,7 @@ def test_refusals(tmp_path, capsys):
     good = _write(tmp_path / "good.npz", np.random.default_rng(0).normal(size=(20, 6)))
     for argv in (["--values", str(tmp_path / "missing.npz")], ["--values", str(bad)], ["--values", str(nan)],
                  ["--values", str(flat)], ["--values", str(tmp_path / "other.npz")],
-                 ["--values", str(good), "--pca-variance", "1.5"],
+                 ["--values", str(good), "--pca-variance", "1.5"], ["--values", str(good), "--key", "nope"],
                  ["--values", str(good), str(good), "--write-config", str(tmp_path / "x.yaml")]):
         assert cluster_values.main(argv + ["--no-log", "--out", str(tmp_path / "out")]) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
