@@ -193,7 +193,10 @@ def plot(result: dict, path: Path, title: str) -> None:
         m = np.array([r["mean"] for r in rows])
         ax.errorbar(L, m, yerr=[m - [r["ci_low"] for r in rows], [r["ci_high"] for r in rows] - m], marker="o",
                     capsize=3, label="mean over seeds (95% CI)")
-    ax.set(xscale="log", xlabel="training levels", ylabel="mean E[psi^2] over the run", title=title)
+    ys = [v for _, v in pts]
+    log_y = bool(ys) and min(ys) > 0 and max(ys) / min(ys) > 100  # values orders of magnitude apart
+    ax.set(xscale="log", yscale="log" if log_y else "linear", xlabel="training levels",
+           ylabel="mean E[psi^2] over the run", title=title)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -225,7 +228,7 @@ def finish(args, client, exp_id: str, parent: str, out: Path, failures: list) ->
     files[0].write_text(json.dumps(result, indent=2))
     md = markdown(result, failures)
     files[1].write_text(md)
-    plot(result, files[2], f"{Path(args.config).stem}: {args.steps} steps per run")
+    plot(result, files[2], f"{Path(args.config).stem}: {args.steps} env steps per run, {args.seeds} seed(s)")
     for f in files:
         client.log_artifact(parent, str(f))
     client.set_tag(parent, "missing_cells", ",".join(map(str, missing)))
