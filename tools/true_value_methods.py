@@ -128,6 +128,7 @@ def finetune_head(critic, data: dict, scale: float, gamma: float, lam: float, ep
     from src.returns import gae
 
     head = copy.deepcopy(critic).train()
+    head._forward_pre_hooks.clear()  # the copy would inherit the Features hook
     opt = torch.optim.Adam(head.parameters(), lr=lr)
     T, B = data["reward"].shape
     h, reward = data["h"].reshape(T * B, -1), data["reward"] / scale

@@ -50,11 +50,14 @@ def test_multiscene_matrix_against_monte_carlo_truth(multiscene_ckpt, tmp_path, 
     # The paper's estimate on the state's own level against the Monte Carlo truth (the benchmark's
     # known values, exact in expectation). Rewards differ by scene through the background b_M, so
     # the truth spreads over ~1.7 units: the fine-tuned heads must explain most of that spread.
-    # Measured on a converged run (40k steps, N=12, K=48): rmse 0.09, MC stderr 0.04, truth std 1.74.
-    own = meta["summary"]["finetune_own_level"]
+    # Measured: converged run (40k steps, N=64, K=256) noise-corrected rmse 0.086, MC stderr 0.062,
+    # truth std 1.70 (ratio 0.05); this toy run 0.108, 0.103, 0.545 (ratio 0.20), correlation 0.96;
+    # the common critic's noise-corrected rmse 0.32 and 0.21: per-level heads are the better estimate.
+    own, common = meta["summary"]["finetune_own_level"], meta["summary"]["common_critic_own_level"]
     assert own["entries"] == 30 and own["mc_stderr"] > 0
     assert own["rmse_noise_corrected"] < 0.25 * own["truth_std"]
     assert own["correlation"] > 0.9
+    assert own["rmse"] < common["rmse"]
     assert meta["summary"]["finetune_all_entries"]["entries"] == 180
 
     printed = json.loads(capsys.readouterr().out)
