@@ -201,3 +201,13 @@ def test_boundary_values_are_accepted():
     assert cfg.algo.gamma == 1.0 and cfg.model.num_basis == 1
     assert load_config("dodgeball_dynamic.yaml", ["env.distribution_mode=memory"]).env.distribution_mode == "memory"
     assert load_config("coinrun_dynamic.yaml", ["debug.inject_nan_at_update=3"]).debug.inject_nan_at_update == 3
+
+
+def test_dotted_tag_overrides_become_mlflow_tag_names():
+    from src.tracking import run_tags
+
+    cfg = load_config("coinrun_baseline.yaml", ["logger.tags.mlflow.parentRunId=abc123", "logger.tags.sweep_cell=2"])
+    tags = run_tags(cfg)
+    assert tags["mlflow.parentRunId"] == "abc123" and tags["sweep_cell"] == "2" and "mlflow" not in tags
+    with pytest.raises(ConfigError, match="logger.tags.a.b c!"):
+        load_config("coinrun_baseline.yaml", ["logger.tags.a.b c!=1"])
