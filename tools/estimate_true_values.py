@@ -24,7 +24,8 @@ restored and pi rolled out --rollouts times per first action (monte_carlo_q: V =
   context (the env state's scene set to M): the full matrix, comparable entry by entry;
   Procgen: a snapshot carries its level, so only V_rollout[M0(k), k] exists (NaN elsewhere).
 Both are compared on the state's own level (the "diagonal" entries M = M0(k)), and on multiscene
-also over the whole matrix: rmse, bias, the MC standard error, and rmse^2 - se^2 (the error with the
+also over the whole matrix and split into other levels of the state's designed cluster and levels
+of other clusters: rmse, bias, the MC standard error, and rmse^2 - se^2 (the error with the
 Monte Carlo noise removed). The common critic V_hat(h_k) is scored the same way, for reference.
 Units: the critic is trained on rewards divided by the checkpoint's reward-normalizer scale
 sigma (1 without norm_reward), so fine-tuning uses r / sigma and every value is saved in raw
@@ -161,6 +162,11 @@ def estimate(args, log=print) -> dict:
                                                      se[own])
         if cfg.env.name == "multiscene":
             summary["finetune_all_entries"] = compare(result["finetune_values"], mc, se)
+            cluster = scene_cluster(cfg, hi)
+            same = cluster[levels][:, None] == cluster[result["state_level"]][None, :]
+            for name, mask in (("same_cluster_other_level", same & ~own), ("other_cluster", ~same)):
+                if mask.any():
+                    summary[f"finetune_{name}"] = compare(result["finetune_values"][mask], mc[mask], se[mask])
     run = ckpt.get("mlflow") or {}
     meta = {"checkpoint": str(Path(args.checkpoint).resolve()), "source_run_id": run.get("run_id"),
             "env_family": cfg.env.name, "game": cfg.env.game, "critic": cfg.model.critic,
@@ -173,13 +179,17 @@ def estimate(args, log=print) -> dict:
             "config_yaml": __import__("omegaconf").OmegaConf.to_yaml(cfg),
             "values_rows": "levels", "values_columns": "states"}
     if cfg.env.name == "multiscene":
-        from src.envs.multiscene import scene_table
-        m = cfg.env.multiscene
-        meta["designed_clusters"] = int(m.num_clusters)
-        result["level_cluster"] = scene_table(hi, m.num_clusters, m.cluster_gap, m.cluster_std,
-                                              m.design_seed)[0][levels]
+        meta["designed_clusters"] = int(cfg.env.multiscene.num_clusters)
+        result["level_cluster"] = scene_cluster(cfg, hi)[levels]
     result["meta"] = meta
     return result
+
+
+def scene_cluster(cfg, num_scenes: int) -> np.ndarray:
+    """The designed cluster of multiscene scenes 0..num_scenes-1."""
+    from src.envs.multiscene import scene_table
+    m = cfg.env.multiscene
+    return scene_table(num_scenes, m.num_clusters, m.cluster_gap, m.cluster_std, m.design_seed)[0]
 
 
 def write_npz(path: Path, result: dict) -> None:

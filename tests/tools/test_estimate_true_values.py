@@ -58,7 +58,9 @@ def test_multiscene_matrix_against_monte_carlo_truth(multiscene_ckpt, tmp_path, 
     assert own["rmse_noise_corrected"] < 0.25 * own["truth_std"]
     assert own["correlation"] > 0.9
     assert own["rmse"] < common["rmse"]
-    assert meta["summary"]["finetune_all_entries"]["entries"] == 180
+    parts = meta["summary"]
+    assert parts["finetune_all_entries"]["entries"] == 180
+    assert parts["finetune_same_cluster_other_level"]["entries"] + parts["finetune_other_cluster"]["entries"] == 150
 
     printed = json.loads(capsys.readouterr().out)
     client = mlflow.MlflowClient(uri)
