@@ -338,13 +338,14 @@ def validate(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not value > 0:
             raise ConfigError(f"{key}={value!r} must be > 0")
-    if cfg.algo.name == "a2c" and (cfg.algo.update_epochs, cfg.algo.num_minibatches) != (1, 1):
-        raise ConfigError(f"algo.name=a2c takes one gradient step per rollout: algo.update_epochs and "
-                          f"algo.num_minibatches must be 1, got {cfg.algo.update_epochs} and "
-                          f"{cfg.algo.num_minibatches}")
-    if cfg.env.num_envs % cfg.algo.num_minibatches:
-        divisors = [d for d in range(1, cfg.env.num_envs + 1) if cfg.env.num_envs % d == 0][:12]
-        raise ConfigError(f"env.num_envs={cfg.env.num_envs} must be divisible by "
+    if cfg.algo.name == "a2c" and cfg.algo.update_epochs != 1:
+        raise ConfigError(f"algo.name=a2c uses each rollout once: algo.update_epochs must be 1, got "
+                          f"{cfg.algo.update_epochs} (algo.num_minibatches splits it into per-worker steps)")
+    envs = rollout_envs(cfg)
+    if envs % cfg.algo.num_minibatches:
+        divisors = [d for d in range(1, envs + 1) if envs % d == 0][:12]
+        batch = "algo.num_workers" if cfg.algo.name == "a2c" else "env.num_envs"
+        raise ConfigError(f"{batch}={envs} must be divisible by "
                           f"algo.num_minibatches={cfg.algo.num_minibatches} (minibatches are whole env sequences); "
                           f"allowed algo.num_minibatches: {', '.join(map(str, divisors))}")
     if not 0.0 < cfg.algo.gamma <= 1.0:
@@ -369,6 +370,11 @@ def validate(cfg: DictConfig) -> None:
             raise ConfigError(f"{key}={OmegaConf.select(cfg, key)} must be >= 0")
 
 
+def rollout_envs(cfg: DictConfig) -> int:
+    """The env batch of one rollout: algo.num_workers for a2c (A3C's workers), else env.num_envs."""
+    return cfg.algo.num_workers if cfg.algo.name == "a2c" else cfg.env.num_envs
+
+
 def flat_tags(tags) -> dict:
     """logger.tags as MLflow tag names: a dotted override (logger.tags.mlflow.parentRunId=ID)
     nests in OmegaConf, and is flattened back to 'mlflow.parentRunId' here."""
@@ -379,11 +385,6 @@ def flat_tags(tags) -> dict:
         else:
             out[str(key)] = value
     return out
-
-
-def rollout_envs(cfg: DictConfig) -> int:
-    """The env batch of one rollout: algo.num_workers for a2c (A3C's workers), else env.num_envs."""
-    return cfg.algo.num_workers if cfg.algo.name == "a2c" else cfg.env.num_envs
 
 
 def _validate_navigation(nav) -> None:

@@ -98,8 +98,14 @@ def test_a2c_config_checks():
                                                 "algo.num_workers=4", "algo.num_steps=50"])
     from src.config import rollout_envs, updates_for
     assert rollout_envs(cfg) == 4 and updates_for(cfg) == -(-cfg.trainer.total_steps // 200)
-    with pytest.raises(ConfigError, match="algo.name=a2c takes one gradient step"):
-        load_config("coinrun_baseline.yaml", ["algo.name=a2c"])
+    with pytest.raises(ConfigError, match="algo.name=a2c uses each rollout once"):
+        load_config("coinrun_baseline.yaml", ["algo.name=a2c"])  # update_epochs=3
+    per_worker = load_config("coinrun_baseline.yaml", ["algo.name=a2c", "algo.update_epochs=1",
+                                                       "algo.num_workers=12", "algo.num_minibatches=12"])
+    assert per_worker.algo.num_minibatches == 12  # one Adam step per worker sequence, as A3C's count
+    with pytest.raises(ConfigError, match="algo.num_workers=12 must be divisible by algo.num_minibatches=5"):
+        load_config("coinrun_baseline.yaml", ["algo.name=a2c", "algo.update_epochs=1", "algo.num_workers=12",
+                                              "algo.num_minibatches=5"])
     with pytest.raises(ConfigError, match="algo.num_workers=0"):
         load_config("coinrun_baseline.yaml", ["algo.name=a2c", "algo.update_epochs=1", "algo.num_minibatches=1",
                                               "algo.num_workers=0"])
