@@ -143,3 +143,23 @@ def log_config(logger: "MLFlowLogger", cfg: DictConfig) -> None:
     """Params are the whole resolved config; the YAML itself is kept as an artifact."""
     logger.log_hyperparams(flat_params(cfg))
     logger.experiment.log_text(logger.run_id, OmegaConf.to_yaml(cfg, resolve=True), "config.yaml")
+
+
+@contextmanager
+def tool_run(uri: str, experiment: str, run_name: str, tags: dict):
+    """A new MLflow run for an analysis tool's outputs: yields (client, run_id); the run ends
+    FINISHED when the block completes and FAILED on any error (which is re-raised)."""
+    import mlflow
+
+    prepare_store(uri)
+    client = mlflow.MlflowClient(uri)
+    found = client.get_experiment_by_name(experiment)
+    experiment_id = found.experiment_id if found else client.create_experiment(experiment)
+    run_id = client.create_run(experiment_id, run_name=run_name, tags=tags).info.run_id
+    try:
+        yield client, run_id
+    except BaseException:
+        client.set_terminated(run_id, "FAILED")
+        raise
+    client.set_terminated(run_id, "FINISHED")
+

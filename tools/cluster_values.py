@@ -224,30 +224,18 @@ def analyse(args) -> list:
 
 
 def log_run(uri: str, files: list, results: list) -> str:
-    import mlflow
+    from src.tracking import tool_run
 
-    from src.tracking import prepare_store
-
-    prepare_store(uri)
-    client = mlflow.MlflowClient(uri)
-    exp = client.get_experiment_by_name(EXPERIMENT)
-    exp_id = exp.experiment_id if exp else client.create_experiment(EXPERIMENT)
     meta = results[0]["meta"]
-    run = client.create_run(exp_id, run_name="cluster_values",
-                            tags={"kind": "clusters", "source_run_id": str(meta.get("source_run_id")),
-                                  "values_files": ",".join(r["file"] for r in results)[:5000]})
-    rid = run.info.run_id
-    try:
+    tags = {"kind": "clusters", "source_run_id": str(meta.get("source_run_id")),
+            "values_files": ",".join(r["file"] for r in results)[:5000]}
+    with tool_run(uri, EXPERIMENT, "cluster_values", tags) as (client, rid):
         a = results[0]["multivariate"]
         client.log_metric(rid, "best_num_components", a["best"])
         for c, value in zip(a["components"], a["aic_per_level"]):
             client.log_metric(rid, "aic_per_level", value, step=c)
         for f in files:
             client.log_artifact(rid, str(f))
-        client.set_terminated(rid, "FINISHED")
-    except BaseException:
-        client.set_terminated(rid, "FAILED")
-        raise
     return rid
 
 

@@ -198,20 +198,12 @@ def write_npz(path: Path, result: dict) -> None:
 
 
 def log_run(uri: str, out: Path, result: dict) -> str:
-    import mlflow
+    from src.tracking import tool_run
 
-    from src.tracking import prepare_store
-
-    prepare_store(uri)
-    client = mlflow.MlflowClient(uri)
-    exp = client.get_experiment_by_name(EXPERIMENT)
-    exp_id = exp.experiment_id if exp else client.create_experiment(EXPERIMENT)
     meta = result["meta"]
-    run = client.create_run(exp_id, run_name=f"true_values_{meta['game']}_{meta['method']}",
-                            tags={"kind": "true_values", "source_run_id": str(meta["source_run_id"]),
-                                  "source_checkpoint": meta["checkpoint"], "method": meta["method"]})
-    rid = run.info.run_id
-    try:
+    tags = {"kind": "true_values", "source_run_id": str(meta["source_run_id"]),
+            "source_checkpoint": meta["checkpoint"], "method": meta["method"]}
+    with tool_run(uri, EXPERIMENT, f"true_values_{meta['game']}_{meta['method']}", tags) as (client, rid):
         for key in ("method", "num_levels", "num_states", "rollouts", "finetune_steps", "epochs", "seed", "game"):
             client.log_param(rid, key, meta[key])
         for name, part in meta["summary"].items():
@@ -227,10 +219,6 @@ def log_run(uri: str, out: Path, result: dict) -> str:
             fig.savefig(Path(tmp) / "values.png", dpi=120)
             for f in (out, summary, Path(tmp) / "values.png"):
                 client.log_artifact(rid, str(f))
-        client.set_terminated(rid, "FINISHED")
-    except BaseException:
-        client.set_terminated(rid, "FAILED")
-        raise
     return rid
 
 
