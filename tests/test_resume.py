@@ -18,6 +18,11 @@ from src.resume import find_last_checkpoint
 from src.train import main, resume, train
 from tiny import CONFIG, STEPS_PER_UPDATE, count_runs, metric_steps, tiny_cfg, tiny_overrides
 
+# The handlers this process started with (SIGINT is SIG_IGN under a non-interactive `cmd &`),
+# which SignalGuard must restore.
+SIGINT_AT_START = signal.getsignal(signal.SIGINT)
+SIGTERM_AT_START = signal.getsignal(signal.SIGTERM)
+
 
 class SendSignal(L.Callback):
     """Deliver `signum` to this process when update `at` starts (during its rollout)."""
@@ -77,7 +82,7 @@ def interrupted(tmp_path_factory, _mlflow_template):
 def test_sigint_saves_checkpoint_and_marks_run_killed(interrupted):
     tmp, uri, stop = interrupted
     assert stop.exit_code == 130 and stop.env_steps == 2 * STEPS_PER_UPDATE
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # our handlers are gone again
+    assert signal.getsignal(signal.SIGINT) is SIGINT_AT_START  # our handlers are gone again
     client = mlflow.MlflowClient(uri)
     run = client.get_run(stop.run_id)
     assert run.info.status == "KILLED"
@@ -98,7 +103,7 @@ def test_sigterm_in_any_phase_leaves_checkpoint_and_history_in_step(tmp_path, ml
     assert metric_steps(mlflow_uri) == [STEPS_PER_UPDATE * (i + 1) for i in range(done)]
     assert torch.load(stop.checkpoint, weights_only=True)["RolloutDataModule"]["env_steps"] == stop.env_steps
     assert mlflow.MlflowClient(mlflow_uri).get_run(stop.run_id).info.status == "KILLED"
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    assert signal.getsignal(signal.SIGTERM) is SIGTERM_AT_START
 
 
 def test_resume_continues_the_same_run_without_gap_or_duplicate(interrupted):
@@ -161,4 +166,4 @@ def test_second_sigint_interrupts_at_once():
         assert guard.requested == signal.SIGINT
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is SIGINT_AT_START
