@@ -15,7 +15,9 @@ GPU), the dynamic and control overhead over the baseline, and the targets below.
 writes JSON.
 
 --micro: one PPO minibatch (8 env sequences x 256 steps) forward+backward+Adam in fp32 NCHW,
-fp32 channels_last and bf16 channels_last, and real Procgen rollout steps/s with inference.
+fp32 channels_last and bf16 channels_last, and real Procgen rollout steps/s with inference;
+with --critic-rounds R (and --modes none to skip the rest), the minibatch update of the three
+critics interleaved round by round, feed-forward and LSTM, for their relative overhead.
 Targets are stated here, not in tests: see TARGETS and LOOP_TARGETS.
 """
 from __future__ import annotations
@@ -48,9 +50,8 @@ def _batch(T: int, B: int, device):
             "returns": torch.randn(T, B, device=device)}
 
 
-def bench_update(cfg, mode: str, device: str, T: int, B: int, repeats: int) -> float:
-    """Frames per second through one minibatch's forward, backward and Adam step."""
-    agent = build_agent(cfg).to(device)
+def _update_step(agent, mode: str, device: str, T: int, B: int):
+    """One minibatch's forward, backward and Adam step, as a closure over a fixed random batch."""
     agent.trunk.use_channels_last(mode != "fp32")
     opt = torch.optim.Adam(agent.parameters(), lr=5e-4, eps=1e-5)
     batch = _batch(T, B, device)
@@ -67,11 +68,41 @@ def bench_update(cfg, mode: str, device: str, T: int, B: int, repeats: int) -> f
         torch.nn.utils.clip_grad_norm_(agent.parameters(), 0.5)
         opt.step()
 
+    return step
+
+
+def bench_update(cfg, mode: str, device: str, T: int, B: int, repeats: int) -> float:
+    """Frames per second through one minibatch's forward, backward and Adam step."""
+    step = _update_step(build_agent(cfg).to(device), mode, device, T, B)
     step()  # warm-up
     start = time.perf_counter()
     for _ in range(repeats):
         step()
     return T * B * repeats / (time.perf_counter() - start)
+
+
+def bench_critic_overhead(cfg, device: str, T: int, B: int, rounds: int) -> dict:
+    """Seconds per minibatch update of each critic, the variants interleaved round by round, so
+    that a drift in machine speed (a shared host, turbo, thermals) hits all of them alike; the
+    overhead is the ratio of medians. bf16 + channels_last, the default."""
+    from src.config import VARIANTS
+
+    steps = {}
+    for variant in VARIANTS:
+        torch.manual_seed(0)
+        steps[variant] = _update_step(build_agent(load_config(None, [f"model.critic={variant}",
+                                                                     f"model.recurrent={cfg.model.recurrent}"])
+                                                  ).to(device), "bf16", device, T, B)
+        steps[variant]()  # warm-up
+    times = {v: [] for v in VARIANTS}
+    for _ in range(rounds):
+        for variant, step in steps.items():
+            start = time.perf_counter()
+            step()
+            times[variant].append(time.perf_counter() - start)
+    median = {v: float(torch.tensor(t).median()) for v, t in times.items()}
+    return {"seconds": times, "median_seconds": median,
+            "overhead": {v: median[v] / median["baseline"] - 1.0 for v in VARIANTS if v != "baseline"}}
 
 
 @torch.no_grad()
@@ -110,6 +141,8 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="fewer repeats, for a smoke check")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--modes", default="fp32,channels_last,bf16")
+    parser.add_argument("--critic-rounds", type=int, default=0,
+                        help="with --micro: interleaved rounds of the critic-overhead update benchmark")
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     parser.add_argument("overrides", nargs="*", help="key=value config overrides (with --config)")
     args = parser.parse_args(argv)
@@ -122,6 +155,18 @@ def main(argv=None) -> int:
     T, B = cfg.algo.num_steps, cfg.env.num_envs // cfg.algo.num_minibatches
     results = {"device": args.device, "torch_threads": torch.get_num_threads(), "minibatch": [T, B],
                "update_frames_per_s": {}, "rollout": {}}
+    if args.critic_rounds:
+        for recurrent in (False, True):
+            c = load_config("coinrun_dynamic.yaml", [f"model.recurrent={recurrent}"])
+            res = bench_critic_overhead(c, args.device, T, B, args.critic_rounds)
+            results.setdefault("critic_overhead", {})["lstm" if recurrent else "feedforward"] = res
+            print("critic overhead", "lstm" if recurrent else "feedforward",
+                  {k: f"{v:+.2%}" for k, v in res["overhead"].items()}, res["median_seconds"], flush=True)
+        if args.modes == "none":
+            print(json.dumps(results, indent=2))
+            if args.out:
+                args.out.write_text(json.dumps(results, indent=2))
+            return 0
     for mode in args.modes.split(","):
         results["update_frames_per_s"][mode] = round(bench_update(cfg, mode, args.device, T, B, repeats), 1)
         results["rollout"][mode] = {k: round(v, 1) for k, v in bench_rollout(cfg, mode, args.device, steps).items()}
