@@ -150,6 +150,9 @@ def main(argv=None) -> int:
         return loop_main(args)
     if args.overrides:
         parser.error("key=value overrides need --config")
+    modes = args.modes.split(",")
+    if args.modes != "none" and not set(modes) <= {"fp32", "channels_last", "bf16"}:
+        parser.error(f"--modes takes 'none' or a comma-separated subset of fp32, channels_last, bf16; got {args.modes!r}")
     repeats, steps = (2, 16) if args.quick else (5, 64)
     cfg = load_config("coinrun_dynamic.yaml")
     T, B = cfg.algo.num_steps, cfg.env.num_envs // cfg.algo.num_minibatches
@@ -162,11 +165,11 @@ def main(argv=None) -> int:
             results.setdefault("critic_overhead", {})["lstm" if recurrent else "feedforward"] = res
             print("critic overhead", "lstm" if recurrent else "feedforward",
                   {k: f"{v:+.2%}" for k, v in res["overhead"].items()}, res["median_seconds"], flush=True)
-        if args.modes == "none":
-            print(json.dumps(results, indent=2))
-            if args.out:
-                args.out.write_text(json.dumps(results, indent=2))
-            return 0
+    if args.modes == "none":
+        print(json.dumps(results, indent=2))
+        if args.out:
+            args.out.write_text(json.dumps(results, indent=2))
+        return 0
     for mode in args.modes.split(","):
         results["update_frames_per_s"][mode] = round(bench_update(cfg, mode, args.device, T, B, repeats), 1)
         results["rollout"][mode] = {k: round(v, 1) for k, v in bench_rollout(cfg, mode, args.device, steps).items()}
