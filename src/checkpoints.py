@@ -14,7 +14,8 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from src.config import ConfigError, RunConfig, validate
+from src.config import ConfigError, RunConfig
+from src.validation import validate
 
 # What a resume needs beyond the weights: Lightning's optimizer and loop states, the DataModule's
 # env-step count and reward normalizer, the MLflow run to reopen and the RNG states.

@@ -1,12 +1,12 @@
 """Typed run configuration: a structured OmegaConf schema, YAML files with `_base_`, CLI overrides.
 
 Unknown keys and wrong types are rejected by OmegaConf's structured merge before any run
-directory, MLflow run or checkpoint is created; `ConfigError` carries a one-line message.
+directory, MLflow run or checkpoint is created; `ConfigError` carries a one-line message. The
+value checks that types cannot express live in src/validation.py.
 """
 from __future__ import annotations
 
 import dataclasses
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -196,29 +196,6 @@ class RunConfig:
     debug: DebugConfig = field(default_factory=DebugConfig)
 
 
-_CHOICES = {
-    "env.name": ("procgen", "multiscene", "navigation"),
-    "env.game": ALL_PROCGEN_GAMES,
-    "env.distribution_mode": DISTRIBUTION_MODES,
-    "model.critic": VARIANTS,
-    "algo.name": ("ppo", "a2c"),
-    "trainer.accelerator": ("cpu", "gpu", "cuda", "auto"),
-    "trainer.precision": ("32-true", "bf16-mixed", "16-mixed"),
-    "debug.inject_nan_into": ("loss", "grad"),
-}
-_POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_size",
-             "algo.num_steps", "algo.update_epochs", "algo.num_minibatches", "algo.lr",
-             "algo.clip_coef", "algo.adam_eps", "env.test_num_levels", "algo.num_workers",
-             "trainer.total_steps", "trainer.devices", "trainer.num_nodes", "trainer.checkpoint_every_n_updates",
-             "eval.num_episodes", "eval.num_envs", "eval.max_steps",
-             "diagnostics.kl_envs", "diagnostics.sample_episodes", "diagnostics.true_values_states",
-             "diagnostics.true_values_final_states", "diagnostics.true_values_rollouts",
-             "env.multiscene.num_scenes", "env.multiscene.test_num_scenes", "env.multiscene.num_clusters",
-             "env.multiscene.horizon", "env.navigation.train_scenes", "env.navigation.val_scenes",
-             "env.navigation.test_scenes", "env.navigation.train_max_steps", "env.navigation.eval_max_steps",
-             "env.navigation.feature_channels")
-
-
 def _one_line(exc: Exception) -> str:
     text = str(exc).strip().splitlines()
     return text[0] if text else type(exc).__name__
@@ -260,6 +237,8 @@ def load_config(name: Optional[str] = None, overrides: Optional[list] = None) ->
         except OmegaConfBaseException as exc:
             raise ConfigError(_merge_message(exc, None)) from None
     cfg = merge_overrides(cfg, overrides)
+    from src.validation import validate  # value checks; imports this module's schema and errors
+
     validate(cfg)
     OmegaConf.set_readonly(cfg, True)
     return cfg
@@ -326,50 +305,6 @@ def _allowed_keys(full_key: Optional[str]) -> str:
     return ", ".join(f.name for f in dataclasses.fields(node)) if dataclasses.is_dataclass(node) else ""
 
 
-def validate(cfg: DictConfig) -> None:
-    """Value checks that the types alone cannot express."""
-    for key, choices in _CHOICES.items():
-        if key == "env.game" and cfg.env.name != "procgen":
-            continue  # other env families name their own task
-        value = OmegaConf.select(cfg, key)
-        if value not in choices:
-            raise ConfigError(f"{key}={value!r} is not allowed; choose one of: {', '.join(choices)}")
-    for key in _POSITIVE:
-        value = OmegaConf.select(cfg, key)
-        if not value > 0:
-            raise ConfigError(f"{key}={value!r} must be > 0")
-    if cfg.algo.name == "a2c" and cfg.algo.update_epochs != 1:
-        raise ConfigError(f"algo.name=a2c uses each rollout once: algo.update_epochs must be 1, got "
-                          f"{cfg.algo.update_epochs} (algo.num_minibatches splits it into per-worker steps)")
-    envs = rollout_envs(cfg)
-    if envs % cfg.algo.num_minibatches:
-        divisors = [d for d in range(1, envs + 1) if envs % d == 0][:12]
-        batch = "algo.num_workers" if cfg.algo.name == "a2c" else "env.num_envs"
-        raise ConfigError(f"{batch}={envs} must be divisible by "
-                          f"algo.num_minibatches={cfg.algo.num_minibatches} (minibatches are whole env sequences); "
-                          f"allowed algo.num_minibatches: {', '.join(map(str, divisors))}")
-    if not 0.0 < cfg.algo.gamma <= 1.0:
-        raise ConfigError(f"algo.gamma={cfg.algo.gamma!r} must lie in (0, 1]")
-    if not 0.0 <= cfg.algo.gae_lambda <= 1.0:
-        raise ConfigError(f"algo.gae_lambda={cfg.algo.gae_lambda!r} must lie in [0, 1]")
-    for key in ("algo.ent_coef", "algo.vf_coef", "algo.max_grad_norm", "trainer.torch_threads", "env.num_threads"):
-        if not OmegaConf.select(cfg, key) >= 0:  # also rejects nan
-            raise ConfigError(f"{key}={OmegaConf.select(cfg, key)!r} must be >= 0")
-    channels = list(cfg.model.channels)
-    if len(channels) != 3 or not all(type(c) is int and c > 0 for c in channels):
-        raise ConfigError(f"model.channels={channels} must be three positive ints, e.g. [16, 32, 32]")
-    _validate_run_limits(cfg)
-    m = cfg.env.multiscene
-    if not (m.num_clusters <= 16 and m.num_clusters <= m.num_scenes and m.horizon >= 2 and m.obs_noise >= 0):
-        raise ConfigError(f"env.multiscene: need num_clusters <= min(16, num_scenes), horizon >= 2, "
-                          f"obs_noise >= 0; got {m.num_clusters}, {m.num_scenes}, {m.horizon}, {m.obs_noise}")
-    _validate_navigation(cfg.env.navigation)
-    for key in ("env.start_level", "eval.every_n_updates", "diagnostics.figures_every_n_updates",
-                "diagnostics.true_values_every_n_updates"):
-        if OmegaConf.select(cfg, key) < 0:
-            raise ConfigError(f"{key}={OmegaConf.select(cfg, key)} must be >= 0")
-
-
 def rollout_envs(cfg: DictConfig) -> int:
     """The env batch of one rollout: algo.num_workers for a2c (A3C's workers), else env.num_envs."""
     return cfg.algo.num_workers if cfg.algo.name == "a2c" else cfg.env.num_envs
@@ -387,55 +322,7 @@ def flat_tags(tags) -> dict:
     return out
 
 
-def _validate_navigation(nav) -> None:
-    bad = [r for r in nav.room_types if r not in NAV_ROOM_TYPES]
-    if bad or not nav.room_types or len(set(nav.room_types)) != len(nav.room_types):
-        raise ConfigError(f"env.navigation.room_types={list(nav.room_types)}: distinct values from "
-                          f"{', '.join(NAV_ROOM_TYPES)}")
-    if nav.train_scenes + nav.val_scenes + nav.test_scenes > 100:
-        raise ConfigError("env.navigation: train_scenes + val_scenes + test_scenes must be <= 100 per room type")
-    for room, classes in nav.targets.items():
-        if room not in NAV_ROOM_TYPES or not classes:
-            raise ConfigError(f"env.navigation.targets.{room}: keys are room types ({', '.join(NAV_ROOM_TYPES)}), "
-                              "values non-empty lists of object classes")
-    if not str(nav.data_dir).strip():
-        raise ConfigError("env.navigation.data_dir must be a non-empty path")
-
-
 def updates_for(cfg: DictConfig) -> int:
     """Number of rollout+update epochs that covers `trainer.total_steps` env steps (per worker)."""
     per_update = rollout_envs(cfg) * cfg.algo.num_steps
     return max(1, -(-cfg.trainer.total_steps // per_update))
-
-
-def _validate_run_limits(cfg: DictConfig) -> None:
-    """Seeds, Procgen's level ranges and modes, paths and test hooks."""
-    if not 0 <= cfg.seed <= MAX_SEED:
-        raise ConfigError(f"seed={cfg.seed} must lie in [0, {MAX_SEED}]")
-    if cfg.env.name == "procgen":
-        e = cfg.env
-        games = PROCGEN_MODE_GAMES[e.distribution_mode]
-        if e.game not in games:
-            raise ConfigError(f"env.distribution_mode={e.distribution_mode!r} is not available for env.game={e.game!r}"
-                              f"; games with it: {', '.join(games) or 'none (not supported here)'}")
-        test_start = e.start_level + e.num_levels if e.test_start_level is None else e.test_start_level
-        if test_start < 0:
-            raise ConfigError(f"env.test_start_level={e.test_start_level} must be >= 0")
-        if e.start_level + e.num_levels > INT32_MAX or test_start + e.test_num_levels > INT32_MAX:
-            raise ConfigError(f"env level ranges must end below 2**31 (Procgen's int32 level seeds); got "
-                              f"env.start_level+env.num_levels={e.start_level + e.num_levels}, "
-                              f"test range end={test_start + e.test_num_levels}")
-    if not str(cfg.output_dir).strip():
-        raise ConfigError("output_dir must be a non-empty path")
-    uri = cfg.logger.tracking_uri
-    if uri and "://" in uri and uri.split("://", 1)[0].split("+", 1)[0] not in TRACKING_SCHEMES:
-        raise ConfigError(f"logger.tracking_uri={uri!r} has an unsupported scheme; "
-                          f"choose one of: {', '.join(s + '://' for s in TRACKING_SCHEMES)}")
-    for key, value in flat_tags(cfg.logger.tags).items():  # MLflow's rules for tag names, before a run exists
-        if not re.fullmatch(r"[\w\-. :/]{1,250}", key) or key.startswith("/") or ".." in key.split("/") \
-                or len(str(value)) > 8000:
-            raise ConfigError(f"logger.tags.{key}: tag names are 1-250 letters, digits, '_', '-', '.', ' ', ':' "
-                              "or '/' (not starting with '/'), values at most 8000 characters")
-    at = cfg.debug.inject_nan_at_update
-    if at is not None and at < 0:
-        raise ConfigError(f"debug.inject_nan_at_update={at} must be >= 0 or null")

@@ -16,7 +16,8 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from src.checkpoints import CheckpointError, check_weights, checkpoint_config, config_differences, read_checkpoint
-from src.config import ConfigError, load_config, merge_overrides, validate
+from src.config import ConfigError, load_config, merge_overrides
+from src.validation import validate
 
 RESUME_OVERRIDES = ("trainer.total_steps",)  # the budget; anything else would change the run
 HISTORY_METRIC = "losses/policy"             # logged once per update at the env-step count

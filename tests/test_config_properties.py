@@ -15,7 +15,8 @@ from pathlib import Path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from src.config import ConfigError, load_config, validate
+from src.config import ConfigError, load_config
+from src.validation import validate
 from src.tracking import flat_params
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -1,0 +1,128 @@
+"""Value checks on a merged run config, for what the schema's types alone cannot express:
+allowed choices, positive sizes, ranges, Procgen's level limits, tag names, the navigation scenes.
+
+`validate(cfg)` raises src.config.ConfigError with a one-line message; src.config.load_config
+calls it after every merge, and checkpoints and resume call it on the configs they rebuild.
+"""
+from __future__ import annotations
+
+import re
+
+from omegaconf import DictConfig, OmegaConf
+
+from src.config import (ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES,
+                        PROCGEN_MODE_GAMES, TRACKING_SCHEMES, VARIANTS, ConfigError, flat_tags, rollout_envs)
+
+_CHOICES = {
+    "env.name": ("procgen", "multiscene", "navigation"),
+    "env.game": ALL_PROCGEN_GAMES,
+    "env.distribution_mode": DISTRIBUTION_MODES,
+    "model.critic": VARIANTS,
+    "algo.name": ("ppo", "a2c"),
+    "trainer.accelerator": ("cpu", "gpu", "cuda", "auto"),
+    "trainer.precision": ("32-true", "bf16-mixed", "16-mixed"),
+    "debug.inject_nan_into": ("loss", "grad"),
+}
+_POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_size",
+             "algo.num_steps", "algo.update_epochs", "algo.num_minibatches", "algo.lr",
+             "algo.clip_coef", "algo.adam_eps", "env.test_num_levels", "algo.num_workers",
+             "trainer.total_steps", "trainer.devices", "trainer.num_nodes", "trainer.checkpoint_every_n_updates",
+             "eval.num_episodes", "eval.num_envs", "eval.max_steps",
+             "diagnostics.kl_envs", "diagnostics.sample_episodes", "diagnostics.true_values_states",
+             "diagnostics.true_values_final_states", "diagnostics.true_values_rollouts",
+             "env.multiscene.num_scenes", "env.multiscene.test_num_scenes", "env.multiscene.num_clusters",
+             "env.multiscene.horizon", "env.navigation.train_scenes", "env.navigation.val_scenes",
+             "env.navigation.test_scenes", "env.navigation.train_max_steps", "env.navigation.eval_max_steps",
+             "env.navigation.feature_channels")
+
+
+def validate(cfg: DictConfig) -> None:
+    """Value checks that the types alone cannot express."""
+    for key, choices in _CHOICES.items():
+        if key == "env.game" and cfg.env.name != "procgen":
+            continue  # other env families name their own task
+        value = OmegaConf.select(cfg, key)
+        if value not in choices:
+            raise ConfigError(f"{key}={value!r} is not allowed; choose one of: {', '.join(choices)}")
+    for key in _POSITIVE:
+        value = OmegaConf.select(cfg, key)
+        if not value > 0:
+            raise ConfigError(f"{key}={value!r} must be > 0")
+    if cfg.algo.name == "a2c" and cfg.algo.update_epochs != 1:
+        raise ConfigError(f"algo.name=a2c uses each rollout once: algo.update_epochs must be 1, got "
+                          f"{cfg.algo.update_epochs} (algo.num_minibatches splits it into per-worker steps)")
+    envs = rollout_envs(cfg)
+    if envs % cfg.algo.num_minibatches:
+        divisors = [d for d in range(1, envs + 1) if envs % d == 0][:12]
+        batch = "algo.num_workers" if cfg.algo.name == "a2c" else "env.num_envs"
+        raise ConfigError(f"{batch}={envs} must be divisible by "
+                          f"algo.num_minibatches={cfg.algo.num_minibatches} (minibatches are whole env sequences); "
+                          f"allowed algo.num_minibatches: {', '.join(map(str, divisors))}")
+    if not 0.0 < cfg.algo.gamma <= 1.0:
+        raise ConfigError(f"algo.gamma={cfg.algo.gamma!r} must lie in (0, 1]")
+    if not 0.0 <= cfg.algo.gae_lambda <= 1.0:
+        raise ConfigError(f"algo.gae_lambda={cfg.algo.gae_lambda!r} must lie in [0, 1]")
+    for key in ("algo.ent_coef", "algo.vf_coef", "algo.max_grad_norm", "trainer.torch_threads", "env.num_threads"):
+        if not OmegaConf.select(cfg, key) >= 0:  # also rejects nan
+            raise ConfigError(f"{key}={OmegaConf.select(cfg, key)!r} must be >= 0")
+    channels = list(cfg.model.channels)
+    if len(channels) != 3 or not all(type(c) is int and c > 0 for c in channels):
+        raise ConfigError(f"model.channels={channels} must be three positive ints, e.g. [16, 32, 32]")
+    _validate_run_limits(cfg)
+    m = cfg.env.multiscene
+    if not (m.num_clusters <= 16 and m.num_clusters <= m.num_scenes and m.horizon >= 2 and m.obs_noise >= 0):
+        raise ConfigError(f"env.multiscene: need num_clusters <= min(16, num_scenes), horizon >= 2, "
+                          f"obs_noise >= 0; got {m.num_clusters}, {m.num_scenes}, {m.horizon}, {m.obs_noise}")
+    _validate_navigation(cfg.env.navigation)
+    for key in ("env.start_level", "eval.every_n_updates", "diagnostics.figures_every_n_updates",
+                "diagnostics.true_values_every_n_updates"):
+        if OmegaConf.select(cfg, key) < 0:
+            raise ConfigError(f"{key}={OmegaConf.select(cfg, key)} must be >= 0")
+
+
+def _validate_navigation(nav) -> None:
+    bad = [r for r in nav.room_types if r not in NAV_ROOM_TYPES]
+    if bad or not nav.room_types or len(set(nav.room_types)) != len(nav.room_types):
+        raise ConfigError(f"env.navigation.room_types={list(nav.room_types)}: distinct values from "
+                          f"{', '.join(NAV_ROOM_TYPES)}")
+    if nav.train_scenes + nav.val_scenes + nav.test_scenes > 100:
+        raise ConfigError("env.navigation: train_scenes + val_scenes + test_scenes must be <= 100 per room type")
+    for room, classes in nav.targets.items():
+        if room not in NAV_ROOM_TYPES or not classes:
+            raise ConfigError(f"env.navigation.targets.{room}: keys are room types ({', '.join(NAV_ROOM_TYPES)}), "
+                              "values non-empty lists of object classes")
+    if not str(nav.data_dir).strip():
+        raise ConfigError("env.navigation.data_dir must be a non-empty path")
+
+
+def _validate_run_limits(cfg: DictConfig) -> None:
+    """Seeds, Procgen's level ranges and modes, paths and test hooks."""
+    if not 0 <= cfg.seed <= MAX_SEED:
+        raise ConfigError(f"seed={cfg.seed} must lie in [0, {MAX_SEED}]")
+    if cfg.env.name == "procgen":
+        e = cfg.env
+        games = PROCGEN_MODE_GAMES[e.distribution_mode]
+        if e.game not in games:
+            raise ConfigError(f"env.distribution_mode={e.distribution_mode!r} is not available for env.game={e.game!r}"
+                              f"; games with it: {', '.join(games) or 'none (not supported here)'}")
+        test_start = e.start_level + e.num_levels if e.test_start_level is None else e.test_start_level
+        if test_start < 0:
+            raise ConfigError(f"env.test_start_level={e.test_start_level} must be >= 0")
+        if e.start_level + e.num_levels > INT32_MAX or test_start + e.test_num_levels > INT32_MAX:
+            raise ConfigError(f"env level ranges must end below 2**31 (Procgen's int32 level seeds); got "
+                              f"env.start_level+env.num_levels={e.start_level + e.num_levels}, "
+                              f"test range end={test_start + e.test_num_levels}")
+    if not str(cfg.output_dir).strip():
+        raise ConfigError("output_dir must be a non-empty path")
+    uri = cfg.logger.tracking_uri
+    if uri and "://" in uri and uri.split("://", 1)[0].split("+", 1)[0] not in TRACKING_SCHEMES:
+        raise ConfigError(f"logger.tracking_uri={uri!r} has an unsupported scheme; "
+                          f"choose one of: {', '.join(s + '://' for s in TRACKING_SCHEMES)}")
+    for key, value in flat_tags(cfg.logger.tags).items():  # MLflow's rules for tag names, before a run exists
+        if not re.fullmatch(r"[\w\-. :/]{1,250}", key) or key.startswith("/") or ".." in key.split("/") \
+                or len(str(value)) > 8000:
+            raise ConfigError(f"logger.tags.{key}: tag names are 1-250 letters, digits, '_', '-', '.', ' ', ':' "
+                              "or '/' (not starting with '/'), values at most 8000 characters")
+    at = cfg.debug.inject_nan_at_update
+    if at is not None and at < 0:
+        raise ConfigError(f"debug.inject_nan_at_update={at} must be >= 0 or null")
