@@ -28,6 +28,8 @@ from src.ppo import PPOModule
 
 
 class A2CModule(PPOModule):
+    LOSS_TERMS = ("policy", "value", "entropy")
+
     def configure_optimizers(self):
         a = self.cfg.algo
         return torch.optim.Adam(self.agent.parameters(), lr=a.lr, eps=a.adam_eps, amsgrad=a.amsgrad)
@@ -39,17 +41,8 @@ class A2CModule(PPOModule):
         dist = Categorical(logits=out["logits"].float())
         terms = a2c_loss(dist.log_prob(batch["action"]), dist.entropy(), out["value"].float(),
                          batch["advantages"], batch["returns"], a.ent_coef, a.vf_coef)
-        self.log_dict({f"losses/{k}": v.detach() for k, v in terms.items() if k != "loss"},
-                      on_step=False, on_epoch=True, batch_size=batch["action"].numel(), sync_dist=True)
+        self.track_losses(terms, batch["action"].numel())
         if self._inject_nan("loss"):
             return terms["loss"] * float("nan")
         return terms["loss"]
-
-    def on_train_epoch_end(self) -> None:
-        super().on_train_epoch_end()
-        episodes = self.datamodule.last_rollout["episodes"]
-        if episodes and "success" in episodes[0]:  # navigation episodes: training success rate
-            rate = sum(bool(e["success"]) for e in episodes) / len(episodes)
-            self.log("charts/episode_success", torch.as_tensor(rate, dtype=torch.float32),
-                     on_step=False, on_epoch=True, sync_dist=True)
 

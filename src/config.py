@@ -133,6 +133,7 @@ class TrainerConfig:
     total_steps: int = 25_000_000
     accelerator: str = "cpu"
     devices: int = 1                 # > 1: Lightning DDP, one rank per device (src/distributed.py)
+    collective_timeout_s: int = 300  # DDP: a collective that waits longer fails the run (gloo/nccl timeout)
     num_nodes: int = 1               # multi-node DDP (torchrun / SLURM launch every rank)
     precision: str = "bf16-mixed"   # conv trunk in bf16 autocast (AMX); LSTM and heads stay fp32
     channels_last: bool = True

@@ -34,7 +34,8 @@ class _RolloutIterable(IterableDataset):
 
     def __iter__(self):
         dm = self.dm
-        dm.collect(dm.trainer.lightning_module.agent)
+        with dm.trainer.profiler.profile("rollout"):  # the phase a failed DDP collective names
+            dm.collect(dm.trainer.lightning_module.agent)
         for _ in range(dm.cfg.algo.update_epochs):
             perm = torch.randperm(dm.storage.num_envs)
             for env_idx in perm.chunk(dm.cfg.algo.num_minibatches):

@@ -58,10 +58,8 @@ def split_episodes(agent, cfg: DictConfig, split: str, num_episodes: int, num_en
         env.close()
 
 
-def evaluate_agent(agent, cfg: DictConfig, split: str, num_episodes: int, num_envs: int,
-                   max_steps: int, seed_offset: int = 10_000) -> dict:
-    """Mean undiscounted return and length of `num_episodes` episodes on the split's levels."""
-    episodes = split_episodes(agent, cfg, split, num_episodes, num_envs, max_steps, seed_offset)
+def episode_summary(episodes: list) -> dict:
+    """Mean undiscounted return and length of finished episodes (and their count)."""
     if not episodes:
         return {"episodes": 0}
     returns = np.array([e["return"] for e in episodes])
@@ -71,21 +69,34 @@ def evaluate_agent(agent, cfg: DictConfig, split: str, num_episodes: int, num_en
             "episodes": len(episodes)}
 
 
+def evaluate_agent(agent, cfg: DictConfig, split: str, num_episodes: int, num_envs: int,
+                   max_steps: int, seed_offset: int = 10_000) -> dict:
+    """Mean undiscounted return and length of `num_episodes` episodes on the split's levels."""
+    return episode_summary(split_episodes(agent, cfg, split, num_episodes, num_envs, max_steps, seed_offset))
+
+
+def eval_splits(cfg: DictConfig) -> tuple:
+    """The splits evaluated: val and test scenes for navigation, else training and unseen test levels."""
+    return ("val", "test") if cfg.env.name == "navigation" else ("train", "test")
+
+
+def split_metrics(cfg: DictConfig, split: str, episodes: list) -> dict:
+    """eval/{train,test}_levels/* (navigation: eval/{val,test}/*) from a split's finished episodes."""
+    if cfg.env.name == "navigation":
+        from src.metrics import navigation_metrics
+
+        return {f"eval/{split}/{k}": float(v) for k, v in navigation_metrics(episodes).items()}
+    return {f"eval/{split}_levels/{k}": v for k, v in episode_summary(episodes).items()}
+
+
 def evaluate_splits(agent, cfg: DictConfig, num_episodes: int, num_envs: int, max_steps: int,
                     seed_offset: int) -> dict:
     """eval/{train,test}_levels/* metrics: training levels, then unseen test levels;
     navigation: eval/{val,test}/* from the val and test scenes."""
     metrics = {}
-    if cfg.env.name == "navigation":
-        from src.metrics import navigation_metrics
-
-        for split in ("val", "test"):
-            episodes = split_episodes(agent, cfg, split, num_episodes, num_envs, max_steps, seed_offset)
-            metrics.update({f"eval/{split}/{k}": float(v) for k, v in navigation_metrics(episodes).items()})
-        return metrics
-    for split in ("train", "test"):
-        res = evaluate_agent(agent, cfg, split, num_episodes, num_envs, max_steps, seed_offset=seed_offset)
-        metrics.update({f"eval/{split}_levels/{k}": v for k, v in res.items()})
+    for split in eval_splits(cfg):
+        episodes = split_episodes(agent, cfg, split, num_episodes, num_envs, max_steps, seed_offset)
+        metrics.update(split_metrics(cfg, split, episodes))
     return metrics
 
 
@@ -96,12 +107,23 @@ class EvaluationCallback(L.Callback):
         self.cfg = cfg
 
     def _evaluate(self, trainer, pl_module) -> None:
-        if not trainer.is_global_zero:
-            return  # under DDP rank zero evaluates; the others wait at the next gradient all-reduce
-        e = self.cfg.eval
-        metrics = evaluate_splits(pl_module.agent, self.cfg, e.num_episodes, e.num_envs, e.max_steps,
-                                  seed_offset=10_000 + trainer.current_epoch)
-        if trainer.logger is not None:
+        """Under DDP every rank runs its share of the episodes (its own envs and seeds) and rank
+        zero logs the pooled episodes: no rank idles in a collective while another evaluates."""
+        e, world, rank = self.cfg.eval, trainer.world_size, trainer.global_rank
+        episodes = {}
+        with trainer.profiler.profile("evaluation"):
+            for split in eval_splits(self.cfg):
+                episodes[split] = split_episodes(pl_module.agent, self.cfg, split, math.ceil(e.num_episodes / world),
+                                                 math.ceil(e.num_envs / world), e.max_steps,
+                                                 seed_offset=10_000 + trainer.current_epoch * world + rank)
+        if world > 1:
+            gathered = [None] * world
+            torch.distributed.all_gather_object(gathered, episodes)
+            episodes = {split: [ep for part in gathered for ep in part[split]] for split in episodes}
+        metrics = {}
+        for split, finished in episodes.items():
+            metrics.update(split_metrics(self.cfg, split, finished))
+        if trainer.is_global_zero and trainer.logger is not None:
             trainer.logger.log_metrics(metrics, step=trainer.datamodule.env_steps)
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:

@@ -2,7 +2,8 @@
 
 One Lightning epoch is one rollout plus `update_epochs` x `num_minibatches` Adam steps over
 whole env sequences (each starting from its stored LSTM state). Metrics use cleanrl's names and
-are logged once per epoch with the env-step count as the MLflow step.
+are logged once per epoch with the env-step count as the MLflow step. Under DDP the module syncs
+its metrics itself, in its own epoch-end hook on every rank (see src/distributed.py).
 """
 from __future__ import annotations
 
@@ -11,7 +12,9 @@ import time
 import lightning as L
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torch import nn
 from torch.distributions import Categorical
+from torchmetrics import MeanMetric
 from torchmetrics.functional import explained_variance
 
 from src.checkpoints import rng_state, set_rng_state
@@ -39,6 +42,8 @@ def build_agent(cfg: DictConfig):
 
 
 class PPOModule(L.LightningModule):
+    LOSS_TERMS = ("policy", "value", "entropy", "approx_kl", "clipfrac")  # logged as losses/<term>
+
     def __init__(self, cfg: dict):
         super().__init__()
         self.save_hyperparameters({"cfg": cfg}, logger=False)
@@ -46,7 +51,9 @@ class PPOModule(L.LightningModule):
         self.agent = build_agent(self.cfg)
         self._fit_start = None
         self._steps_at_start = 0
-        self.episode_metrics = EpisodeMetrics()  # synced across DDP ranks
+        self.episode_metrics = EpisodeMetrics(success=self.cfg.env.name == "navigation")  # synced across ranks
+        # minibatch means of the loss terms over one update, synced across ranks at its end
+        self.loss_means = nn.ModuleDict({k: MeanMetric() for k in self.LOSS_TERMS})
 
     def configure_optimizers(self):
         a = self.cfg.algo
@@ -68,11 +75,15 @@ class PPOModule(L.LightningModule):
         dist = Categorical(logits=out["logits"].float())
         terms = ppo_loss(dist.log_prob(batch["action"]), dist.entropy(), out["value"].float(), batch,
                          a.clip_coef, a.ent_coef, a.vf_coef, a.clip_vloss, a.norm_adv)
-        self.log_dict({f"losses/{k}": v.detach() for k, v in terms.items() if k != "loss"},
-                      on_step=False, on_epoch=True, batch_size=batch["action"].numel(), sync_dist=True)
+        self.track_losses(terms, batch["action"].numel())
         if self._inject_nan("loss"):
             return terms["loss"] * float("nan")
         return terms["loss"]
+
+    def track_losses(self, terms: dict, batch_size: int) -> None:
+        """Accumulate this minibatch's loss terms (weighted by its size) for the update's means."""
+        for name, metric in self.loss_means.items():
+            metric.update(terms[name].detach().float(), weight=float(batch_size))
 
     def _inject_nan(self, into: str) -> bool:
         """The `debug.inject_nan_at_update` test hook (see src/config.py's DebugConfig)."""
@@ -94,6 +105,10 @@ class PPOModule(L.LightningModule):
                    "charts/rollout_seconds": dm.last_rollout["seconds"]}
         if workers > 1:
             metrics["charts/env_steps_all_workers"] = float(workers * dm.env_steps)
+        # The collectives, in the same order on every rank: the loss means, then the episodes.
+        for name, metric in self.loss_means.items():
+            metrics[f"losses/{name}"] = metric.compute()
+            metric.reset()
         metrics.update(self.episode_metrics(dm.last_rollout["episodes"], self.device))
         for name, value in metrics.items():
             self.log(name, torch.as_tensor(value, dtype=torch.float32), on_step=False, on_epoch=True,

@@ -5,7 +5,8 @@ Resume an interrupted run in the same MLflow run, at the same env step:
 run of that config with a checkpoint); only `trainer.total_steps=N` may be overridden.
 
 Exit codes: 0 done; 2 bad config, checkpoint or tracking store (nothing created or overwritten);
-3 non-finite loss or gradient (run FAILED); 130/143 SIGINT/SIGTERM (checkpoint kept, run KILLED).
+3 non-finite loss or gradient (run FAILED); 4 a DDP collective timed out or lost a rank (run
+FAILED); 130/143 SIGINT/SIGTERM (checkpoint kept, run KILLED).
 `train(cfg)` and `resume(...)` are the library entry points; torch, Lightning and MLflow are
 imported only once the config is valid, so a bad command line fails in a fraction of a second.
 """
@@ -31,7 +32,7 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
     from lightning.pytorch.callbacks import ModelCheckpoint
 
     from src.diagnostics import make_diagnostics
-    from src.distributed import ParameterSyncCheck
+    from src.distributed import ParameterSyncCheck, PhaseProfiler, RankZeroReportsFailures, ddp_strategy
     from src.evaluation import EvaluationCallback
     from src.progress import RLProgressBar
 
@@ -50,7 +51,7 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
     callbacks.extend(extra_callbacks)
     parallel = t.devices * t.num_nodes > 1
     if parallel:
-        callbacks.append(ParameterSyncCheck())
+        callbacks.extend([ParameterSyncCheck(), RankZeroReportsFailures(t.collective_timeout_s)])
         # Diagnostics are rank zero's measurements by design (src/distributed.py); losses and
         # episode metrics are synced explicitly, so Lightning's generic sync_dist hint is noise.
         warnings.filterwarnings("ignore", message=r"It is recommended to use `self.log\(.*sync_dist=True")
@@ -59,7 +60,8 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
     if t.progress_bar:
         callbacks.append(RLProgressBar())
     return L.Trainer(max_epochs=updates_for(cfg), accelerator=t.accelerator, devices=t.devices,
-                     num_nodes=t.num_nodes, strategy="ddp" if parallel else "auto", precision=t.precision,
+                     num_nodes=t.num_nodes, strategy=ddp_strategy(t.collective_timeout_s) if parallel else "auto",
+                     precision=t.precision, profiler=PhaseProfiler(),
                      logger=logger if hasattr(logger, "experiment") else False, callbacks=callbacks,
                      gradient_clip_val=cfg.algo.max_grad_norm, gradient_clip_algorithm="norm",
                      log_every_n_steps=1, num_sanity_val_steps=0, limit_val_batches=0,
@@ -104,37 +106,58 @@ def _set_status(logger, status: str, strict: bool = False, **tags) -> None:
 
 def _fit(cfg, module, datamodule, logger, checkpoint_dir: Path, guard, callbacks=(), ckpt_path=None) -> dict:
     """trainer.fit with the NaN guard, under `guard` (a SignalGuard); maps failures to MLflow statuses."""
-    from lightning.fabric.utilities.exceptions import MisconfigurationException
-
-    from src.reliability import FaultCallback, NonFiniteError, TrainingInterrupted
+    from src.distributed import collective_failure, stop_launched_ranks
+    from src.reliability import FaultCallback
 
     faults = FaultCallback(guard, checkpoint_dir, resuming=ckpt_path is not None)
+    trainer = None
     try:
         trainer = build_trainer(cfg, logger, checkpoint_dir, [faults, *callbacks])
         guard.trainer = trainer
         trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
-    except NonFiniteError as exc:
-        _set_status(logger, "FAILED", failure=exc)
-        raise
-    except MisconfigurationException as exc:
-        _set_status(logger, "FAILED", failure=exc)
-        raise ConfigError(f"Lightning rejects this config: {str(exc).splitlines()[0]}") from None
     except BaseException as exc:
-        # A stop is Lightning's SIGTERMException (a SystemExit), or the sys.exit(1) it makes of a
-        # KeyboardInterrupt; any other exception is a failure even if a signal arrived meanwhile.
-        signum = guard.requested if isinstance(exc, (SystemExit, KeyboardInterrupt)) else None
-        if signum is None and isinstance(faults.exception or exc, KeyboardInterrupt):
-            signum = signal.SIGINT  # a SIGINT that reached Lightning as KeyboardInterrupt
-        if signum is None:
-            _set_status(logger, "FAILED", failure=f"{type(exc).__name__}: {exc}")
-            raise
-        stop = TrainingInterrupted(signum, logger.run_id, faults.saved_env_steps, faults.last_checkpoint)
-        _set_status(logger, "KILLED", interrupted=stop, resume_checkpoint=stop.checkpoint or "")
-        raise stop from None
+        failed = True
+        failure = collective_failure(faults.exception or exc, trainer, cfg.trainer.collective_timeout_s)
+        if failure is not None:
+            _set_status(logger, "FAILED", failure=failure)
+            if hasattr(logger, "experiment"):
+                failure = type(failure)(f"{failure}; MLflow run {logger.run_id} marked FAILED")
+            raise failure from None
+        _raise_stop_or_failure(exc, logger, guard, faults)
+    else:
+        failed = False
+    finally:
+        if trainer is not None and trainer.is_global_zero:  # no rank outlives rank zero
+            stop_launched_ranks(trainer, grace_s=0 if failed else 60)
     return {"run_id": logger.run_id, "experiment_id": logger.experiment_id,
             "checkpoint_dir": faults.checkpoint_dir,  # rank zero's folder (DDP broadcast)
             "env_steps": datamodule.env_steps,
             "metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
+
+
+def _raise_stop_or_failure(exc: BaseException, logger, guard, faults) -> None:
+    """Mark the run for what ended trainer.fit, and raise it as this project's exception."""
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+
+    from src.reliability import NonFiniteError, TrainingInterrupted
+
+    if isinstance(exc, NonFiniteError):
+        _set_status(logger, "FAILED", failure=exc)
+        raise exc
+    if isinstance(exc, MisconfigurationException):
+        _set_status(logger, "FAILED", failure=exc)
+        raise ConfigError(f"Lightning rejects this config: {str(exc).splitlines()[0]}") from None
+    # A stop is Lightning's SIGTERMException (a SystemExit), or the sys.exit(1) it makes of a
+    # KeyboardInterrupt; any other exception is a failure even if a signal arrived meanwhile.
+    signum = guard.requested if isinstance(exc, (SystemExit, KeyboardInterrupt)) else None
+    if signum is None and isinstance(faults.exception or exc, KeyboardInterrupt):
+        signum = signal.SIGINT  # a SIGINT that reached Lightning as KeyboardInterrupt
+    if signum is None:
+        _set_status(logger, "FAILED", failure=f"{type(exc).__name__}: {exc}")
+        raise exc
+    stop = TrainingInterrupted(signum, logger.run_id, faults.saved_env_steps, faults.last_checkpoint)
+    _set_status(logger, "KILLED", interrupted=stop, resume_checkpoint=stop.checkpoint or "")
+    raise stop from None
 
 
 def train(cfg: DictConfig, callbacks=()) -> dict:
@@ -230,18 +253,33 @@ def parse_args(argv=None):
     return args
 
 
-def main(argv=None) -> int:
+def main(argv=None, callbacks=()) -> int:
+    """The CLI; a DDP rank other than zero that fails waits for rank zero to mark the run."""
+    from src.distributed import wait_for_rank_zero
+
+    try:
+        code = _main(argv, callbacks)
+    except BaseException:
+        wait_for_rank_zero()
+        raise
+    if code != 0:
+        wait_for_rank_zero()
+    return code
+
+
+def _main(argv=None, callbacks=()) -> int:
     args = parse_args(argv)
     try:
         if args.resume is None:
             cfg = load_config(args.config, args.overrides)
-            result = train(cfg)
+            result = train(cfg, callbacks)
         else:
-            result = resume(args.resume, args.config, args.overrides)
+            result = resume(args.resume, args.config, args.overrides, callbacks)
     except ConfigError as exc:  # also CheckpointError and TrackingError
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:
+        from src.distributed import CollectiveFailure
         from src.reliability import NonFiniteError, TrainingInterrupted
 
         if isinstance(exc, TrainingInterrupted):
@@ -250,6 +288,9 @@ def main(argv=None) -> int:
         if isinstance(exc, NonFiniteError):
             print(f"error: {exc}", file=sys.stderr)
             return 3
+        if isinstance(exc, CollectiveFailure):
+            print(f"error: {exc}", file=sys.stderr)
+            return exc.exit_code
         raise
     except KeyboardInterrupt:  # a second Ctrl+C outside trainer.fit
         print("stopped: interrupted by a second SIGINT", file=sys.stderr)

@@ -26,7 +26,7 @@ _CHOICES = {
 _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_size",
              "algo.num_steps", "algo.update_epochs", "algo.num_minibatches", "algo.lr",
              "algo.clip_coef", "algo.adam_eps", "env.test_num_levels", "algo.num_workers",
-             "trainer.total_steps", "trainer.devices", "trainer.num_nodes", "trainer.checkpoint_every_n_updates",
+             "trainer.total_steps", "trainer.devices", "trainer.num_nodes", "trainer.collective_timeout_s", "trainer.checkpoint_every_n_updates",
              "eval.num_episodes", "eval.num_envs", "eval.max_steps",
              "diagnostics.kl_envs", "diagnostics.sample_episodes", "diagnostics.true_values_states",
              "diagnostics.true_values_final_states", "diagnostics.true_values_rollouts",

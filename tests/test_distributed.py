@@ -1,14 +1,17 @@
-"""Data-parallel training: a real 2-process CPU (gloo) run through `python -m src.train`.
+"""Data-parallel training: real 2-process CPU (gloo) runs through `python -m src.train`, with the
+default settings (progress bar on, periodic evaluation and every diagnostic on).
 
-The checks are on what the run left
-behind: one MLflow run, identical parameters on both ranks after every update, episode counts
-that add both ranks up (also when one rank finished no episode), and one set of checkpoints.
+The checks are on what the runs left behind: one MLflow run, identical parameters on both ranks
+after every update, episode counts that add both ranks up (also when one rank finished no
+episode), pooled evaluations, one set of checkpoints; and, for a deliberate collective mismatch,
+a fast one-line failure, a FAILED run and no process left.
 """
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import mlflow
@@ -23,27 +26,50 @@ def _history(client, run_id: str, key: str) -> dict:
     return {m.step: m.value for m in client.get_metric_history(run_id, key)}
 
 
+def _env() -> dict:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("DVE_MLFLOW_RUN_ID", None)
+    return env
+
+
+def _only_run(uri: str):
+    client = mlflow.MlflowClient(uri)
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
+    assert len(runs) == 1, "rank 1 must not create an MLflow run"
+    return client, runs[0]
+
+
+def _processes_mentioning(marker: str) -> list:
+    """PIDs of live processes whose command line contains `marker` (a test's tmp path)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and int(entry.name) != os.getpid():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if marker in cmdline:
+                found.append(int(entry.name))
+    return found
+
+
 @pytest.mark.parametrize("launcher", ["lightning", "torchrun"])
-def test_two_rank_cpu_run(tmp_path, mlflow_uri, launcher):
+def test_two_rank_cpu_run_with_default_settings(tmp_path, mlflow_uri, launcher):
     # Lightning's launcher re-runs the command for rank 1; torchrun starts both ranks itself (as
     # SLURM does), so rank 1 does not know rank zero's run id and must not touch the store.
     start = [sys.executable, "-m", "src.train"] if launcher == "lightning" else \
         [str(Path(sys.executable).parent / "torchrun"), "--standalone", "--nproc-per-node", "2", "-m", "src.train"]
     cmd = [*start, "--config", "bossfight_dynamic.yaml", "trainer.devices=2",
            f"env.num_envs={ENVS}", f"algo.num_steps={STEPS}", "algo.num_minibatches=2", "algo.update_epochs=1",
-           f"trainer.total_steps={UPDATES * ENVS * STEPS}", "eval.every_n_updates=0", "trainer.progress_bar=false",
-           "trainer.checkpoint_every_n_updates=1", "trainer.torch_threads=1", "seed=2",
+           f"trainer.total_steps={UPDATES * ENVS * STEPS}", "eval.every_n_updates=2", "eval.num_episodes=4",
+           "eval.num_envs=2", "trainer.checkpoint_every_n_updates=1", "seed=0",
            f"logger.tracking_uri={mlflow_uri}", f"output_dir={tmp_path}/out"]
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    env.pop("DVE_MLFLOW_RUN_ID", None)
-    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)  # a hang fails
+    proc = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)  # a hang fails
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.count("finished after") == 1  # rank zero reports
+    assert "Epoch 4: 100%" in proc.stdout  # the progress bar was drawn (by rank zero)
 
-    client = mlflow.MlflowClient(mlflow_uri)
-    runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
-    assert len(runs) == 1, "rank 1 must not create an MLflow run"
-    run = runs[0]
+    client, run = _only_run(mlflow_uri)
     assert run.info.status == "FINISHED" and run.data.params["trainer.devices"] == "2"
     run_id = run.info.run_id
     steps = [ENVS * STEPS * (u + 1) for u in range(UPDATES)]  # env steps per worker
@@ -51,6 +77,8 @@ def test_two_rank_cpu_run(tmp_path, mlflow_uri, launcher):
     diff = _history(client, run_id, "ddp/param_max_abs_diff")
     assert sorted(diff) == steps and all(v == 0.0 for v in diff.values())
     assert _history(client, run_id, "charts/env_steps_all_workers") == {s: 2.0 * s for s in steps}
+    assert sorted(_history(client, run_id, "losses/policy")) == steps
+    assert sorted(_history(client, run_id, "diagnostics/kl_old_new")) == steps
 
     total = _history(client, run_id, "charts/episodes")
     low = _history(client, run_id, "charts/episodes_rank_min")
@@ -62,7 +90,12 @@ def test_two_rank_cpu_run(tmp_path, mlflow_uri, launcher):
     # and one where one rank finished none while the other did (the metric sync must not hang)
     assert any(low[s] >= 1 for s in total)
     assert any(low[s] == 0 < high[s] for s in total)
-    assert "charts/episode_return" in run.data.metrics and "losses/policy" in run.data.metrics
+    assert "charts/episode_return" in run.data.metrics
+
+    # evaluation after updates 2 and 4 (every 2) and at the end: each rank ran 2 of the 4 episodes
+    # per split on its own envs, and rank zero logged all 4
+    for split in ("train_levels", "test_levels"):
+        assert _history(client, run_id, f"eval/{split}/episodes") == {steps[1]: 4.0, steps[3]: 4.0, steps[4]: 4.0}
 
     folder = Path(run.data.tags["checkpoint_dir"])
     assert sorted(p.name for p in folder.glob("*.ckpt")) == \
@@ -71,3 +104,48 @@ def test_two_rank_cpu_run(tmp_path, mlflow_uri, launcher):
     ckpt = torch.load(folder / "last.ckpt", weights_only=False)
     assert ckpt["mlflow"]["run_id"] == run_id
     assert ckpt["RolloutDataModule"]["env_steps"] == UPDATES * ENVS * STEPS
+    assert not _processes_mentioning(str(tmp_path))
+
+
+def test_the_readme_ddp_command_finishes(tmp_path, mlflow_uri):
+    """The README's multi-worker command on a CPU (accelerator cpu, 2 ranks), shortened by overrides."""
+    cmd = [sys.executable, "-m", "src.train", "--config", "coinrun_dynamic.yaml",
+           "trainer.accelerator=cpu", "trainer.devices=2",
+           "trainer.total_steps=512", "env.num_envs=8", "algo.num_steps=32", "eval.num_episodes=4", "eval.num_envs=2",
+           f"logger.tracking_uri={mlflow_uri}", f"output_dir={tmp_path}/out"]
+    proc = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    client, run = _only_run(mlflow_uri)
+    assert run.info.status == "FINISHED"
+    assert _history(client, run.info.run_id, "ddp/param_max_abs_diff") == {256: 0.0, 512: 0.0}
+    assert _history(client, run.info.run_id, "eval/test_levels/episodes") == {512: 4.0}
+    assert not _processes_mentioning(str(tmp_path))
+
+
+def test_a_collective_mismatch_fails_within_the_timeout(tmp_path, mlflow_uri):
+    """Rank zero alone enters an extra collective after update 1 (tests/helpers/ddp_mismatch.py):
+    the run ends within trainer.collective_timeout_s with a one-line error naming the rank and the
+    phase, exit 4, the MLflow run FAILED, and no rank process left running."""
+    timeout_s, marker = 15, tmp_path / "mismatch_at"
+    cmd = [sys.executable, str(ROOT / "tests" / "helpers" / "ddp_mismatch.py"), str(marker),
+           "--config", "bossfight_dynamic.yaml", "trainer.devices=2", f"trainer.collective_timeout_s={timeout_s}",
+           f"env.num_envs={ENVS}", f"algo.num_steps={STEPS}", "algo.num_minibatches=2", "algo.update_epochs=1",
+           f"trainer.total_steps={UPDATES * ENVS * STEPS}", "eval.every_n_updates=0", "seed=2",
+           f"logger.tracking_uri={mlflow_uri}", f"output_dir={tmp_path}/out"]
+    proc = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+    ended = time.time()
+    assert proc.returncode == 4, proc.stderr[-3000:]
+    assert marker.exists(), "the mismatch was never reached"
+    assert ended - float(marker.read_text()) < timeout_s + 30  # not gloo's 30-minute default
+
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    (zero,) = [line for line in errors if "DDP rank 0 of 2" in line]
+    # rank zero's own collective timed out, or gloo closed the pair when rank 1's timed out first
+    assert f"timed out after {timeout_s} s" in zero or "lost its connection to another rank" in zero, zero
+    assert "in [Callback]RankZeroOnlyCollective.on_train_epoch_end" in zero
+    assert "(update 1)" in zero and "marked FAILED" in zero
+    assert all(line.count("DDP rank ") == 1 for line in errors)  # each rank: one line naming itself
+
+    client, run = _only_run(mlflow_uri)
+    assert run.info.status == "FAILED" and "timed out" in run.data.tags["failure"]
+    assert not _processes_mentioning(str(tmp_path))
