@@ -112,6 +112,14 @@ class EpisodeMetrics(nn.Module):
         return metrics if total > 0 else {}
 
 
+def param_max_abs_diff(parameters) -> torch.Tensor:
+    """A collective: the largest |difference| between any rank's parameters and rank zero's."""
+    flat = torch.cat([p.detach().float().flatten() for p in parameters])
+    gathered = [torch.empty_like(flat) for _ in range(torch.distributed.get_world_size())]
+    torch.distributed.all_gather(gathered, flat)
+    return torch.stack([(g - gathered[0]).abs().max() for g in gathered]).max()
+
+
 class ParameterSyncCheck(Callback):
     """ddp/param_max_abs_diff after every update: the largest difference between any rank's
     parameters and rank zero's (0.0 when DDP keeps the replicas identical, as it must)."""
@@ -119,10 +127,8 @@ class ParameterSyncCheck(Callback):
     def on_train_epoch_end(self, trainer, pl_module) -> None:
         if world_size(trainer) <= 1:
             return
-        flat = torch.cat([p.detach().float().flatten() for p in pl_module.parameters()])
-        gathered = pl_module.all_gather(flat)  # [world, P]
-        diff = (gathered - gathered[0:1]).abs().max()
-        pl_module.log("ddp/param_max_abs_diff", diff, on_step=False, on_epoch=True)
+        pl_module.log("ddp/param_max_abs_diff", param_max_abs_diff(pl_module.parameters()),
+                      on_step=False, on_epoch=True)
 
 
 # ---- failing loudly instead of hanging -------------------------------------------------------

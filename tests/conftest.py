@@ -1,6 +1,7 @@
 """Shared test setup.
 
-* Make the repository root importable (``import src``) however pytest is launched.
+* Make the repository root importable (``import src``) however pytest is launched, and the
+  shared test helpers in tests/ (tiny.py, nav_tiny.py, coded_envs.py) from any test folder.
 * One intra-op thread: the tests use tiny tensors, and with a busy machine torch's thread pool
   makes a 5 ms forward take 0.5 s (spin-waiting threads competing for the cores).
 """
@@ -10,8 +11,9 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for path in (ROOT, ROOT / "tests"):
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
 
 torch.set_num_threads(1)
 

@@ -14,6 +14,7 @@ import torch
 
 from src import evaluate
 from src.checkpoints import CheckpointError, load_checkpoint, read_checkpoint, rng_state, set_rng_state
+from src.ppo import build_agent
 from src.train import main, train
 from tiny import count_runs, snapshot, tiny_cfg
 
@@ -105,6 +106,13 @@ def test_good_checkpoint_loads_safely_with_rng_and_run(run):
     assert set(ckpt["rng"]) >= {"torch", "numpy", "python"}
     cfg, agent, _ = load_checkpoint(run[2])
     assert cfg.model.num_basis == 6 and not agent.training
+    saved = {k[len("agent."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("agent.")}
+    loaded = agent.state_dict()
+    assert set(loaded) == set(saved)
+    for key, value in saved.items():  # the evaluated agent holds exactly the checkpoint's weights
+        assert torch.equal(loaded[key], value), key
+    fresh = build_agent(cfg).state_dict()  # and they are trained weights, not a new initialisation
+    assert any(not torch.equal(fresh[k], saved[k]) for k in saved)
     with pytest.raises(CheckpointError, match="does not exist"):
         read_checkpoint(run[0] / "nope.ckpt")
 

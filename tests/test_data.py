@@ -6,8 +6,10 @@ A tiny dict-observation VecEnv stands in for an env family here: each observatio
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 from lightning.pytorch.plugins.precision import Precision
+from lightning.pytorch.profilers import PassThroughProfiler
 from torch.distributions import Categorical
 
 import src.data
@@ -15,6 +17,7 @@ from src.config import load_config
 from src.data import RolloutDataModule
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
 from src.models.nav_agent import NavigationAgent
+from coded_envs import make_rl2_datamodule
 
 C, H, W, D, A = 2, 2, 2, 3, 6
 SPEC = EnvSpec(num_actions=A, obs_shape={"features": (C, H, W), "target": (D,)},
@@ -115,3 +118,80 @@ def test_minibatch_slices_every_observation_key(monkeypatch):
     assert torch.equal(mb["obs"]["features"], dm.storage.obs["features"][:, [2, 0]])
     assert [x.shape[1] for x in mb["state"]] == [2, 2, 2]
     torch.testing.assert_close(mb["state"][2], dm.storage.init_state[2][:, [2, 0]])
+
+
+# ---- the RL^2 rollout on the default path: ActorCritic, reward normalization, bf16 ------------
+def test_rl2_rollout_carries_previous_action_and_raw_reward_and_normalizes_the_reward(monkeypatch):
+    dm, agent, env, cfg = make_rl2_datamodule(monkeypatch)
+    s, T, B = dm.storage, dm.storage.num_steps, dm.storage.num_envs
+    ret, history = np.zeros(B), []  # an independent running discounted return, reset after an episode
+    last_action = None
+    for rollout in range(2):
+        dm.collect(agent)
+        paid = np.stack(env.paid[rollout * T:(rollout + 1) * T])          # [T, B] raw rewards
+        assert torch.equal(s.raw_reward, torch.from_numpy(paid))
+        # RL^2 inputs: (a_{t-1}, r_{t-1}) with the RAW reward, carried across the rollout boundary
+        assert torch.equal(s.prev_action[1:], s.action[:-1])
+        assert torch.equal(s.prev_reward[1:], s.raw_reward[:-1])
+        if last_action is None:
+            assert (s.prev_action[0] == 0).all() and (s.prev_reward[0] == 0).all()
+        else:
+            assert torch.equal(s.prev_action[0], last_action[0]) and torch.equal(s.prev_reward[0], last_action[1])
+        last_action = (s.action[-1].clone(), s.raw_reward[-1].clone())
+        # the critic's reward is the raw one over the running std of the discounted return
+        for t in range(T):
+            ret = ret * cfg.algo.gamma + paid[t]
+            history.append(ret.copy())
+            std = np.sqrt(np.concatenate(history).var() + 1e-8)
+            np.testing.assert_allclose(s.reward[t].numpy(), np.clip(paid[t] / std, -10, 10), rtol=2e-3)
+            ret[s.first[t + 1].numpy() if t + 1 < T else s.next_first.numpy()] = 0.0
+    assert not torch.allclose(s.reward, s.raw_reward)
+    # episode returns stay raw: env b's episode of 3 + b steps pays (b + 1)(1 + ... + (3 + b)) / 4
+    episodes = dm.last_rollout["episodes"]
+    assert episodes
+    for e in episodes:
+        b = e["env"]
+        assert e["length"] == 3 + b
+        assert e["return"] == pytest.approx((b + 1) * (3 + b) * (4 + b) / 8)
+
+
+def test_rl2_rollout_replays_exactly_under_bf16(monkeypatch):
+    """The update's forward (stored initial LSTM state + stored RL^2 inputs, in the trainer's bf16
+    context) reproduces the rollout's log-probabilities, values and alpha."""
+    dm, agent, env, cfg = make_rl2_datamodule(monkeypatch)
+    for _ in range(2):
+        dm.collect(agent)
+    s = dm.storage
+    batch = s.minibatch(torch.arange(s.num_envs))
+    with torch.no_grad(), dm.trainer.precision_plugin.forward_context():
+        out = agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], batch["state"])
+    torch.testing.assert_close(Categorical(logits=out["logits"].float()).log_prob(batch["action"]), s.logprob)
+    torch.testing.assert_close(out["value"].float(), s.value)
+    torch.testing.assert_close(out["alpha"].float(), s.extras["alpha"])
+    assert s.first.any() and s.first[1:].any()  # resets inside the rollout were replayed
+
+
+# ---- the real minibatch iterable: one rollout per update, every env once per epoch -----------
+def test_the_iterable_collects_once_and_yields_every_env_once_per_epoch(monkeypatch):
+    dm, agent, env, cfg = make_rl2_datamodule(monkeypatch, B=6, T=4)
+    dm.cfg = load_config("coinrun_dynamic.yaml", ["env.num_envs=6", "algo.num_steps=4", "algo.num_minibatches=3",
+                                                  "algo.update_epochs=4", "model.hidden_size=16"])
+    collects = []
+    original = dm.collect
+    monkeypatch.setattr(dm, "collect", lambda a: collects.append(1) or original(a))
+    torch.manual_seed(3)
+    orders = []
+    for update in range(2):
+        batches = list(dm.train_dataloader())
+        assert len(collects) == update + 1  # the rollout is collected once, at the start of the pass
+        assert len(batches) == len(dm.train_dataloader()) == 4 * 3
+        envs = [(mb["value"][0] == dm.storage.value[0].unsqueeze(1)).float().argmax(0).tolist() for mb in batches]
+        for epoch in range(4):
+            chunk = envs[epoch * 3:(epoch + 1) * 3]
+            assert all(len(c) == 2 for c in chunk)
+            assert sorted(e for c in chunk for e in c) == list(range(6))  # every env once per epoch
+            orders.append([e for c in chunk for e in c])
+        for mb, idx in zip(batches, envs):  # whole sequences, with their own initial state
+            assert torch.equal(mb["action"], dm.storage.action[:, idx])
+            assert torch.equal(mb["state"][0], dm.storage.init_state[0][:, idx])
+    assert len({tuple(o) for o in orders}) > 1  # reshuffled between epochs

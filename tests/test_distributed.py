@@ -149,3 +149,61 @@ def test_a_collective_mismatch_fails_within_the_timeout(tmp_path, mlflow_uri):
     client, run = _only_run(mlflow_uri)
     assert run.info.status == "FAILED" and "timed out" in run.data.tags["failure"]
     assert not _processes_mentioning(str(tmp_path))
+
+
+def _helpers_on_one_rank(rank: int, port: int, out: str) -> None:
+    """One rank of a real 2-process gloo group running the helpers of src/distributed.py."""
+    from types import SimpleNamespace
+
+    import torch.distributed as dist
+
+    from src.distributed import EpisodeMetrics, param_max_abs_diff, reseed_per_rank
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=2)
+    results = {}
+    # rank 0 finished two episodes, rank 1 none: rank 1 adds zero weight, not a zero return
+    episodes = [{"return": 1.0, "length": 2, "success": True}, {"return": 3.0, "length": 4, "success": False}]
+    results["episodes"] = EpisodeMetrics(success=True)(episodes if rank == 0 else [], torch.device("cpu"))
+    results["nobody"] = EpisodeMetrics()([], torch.device("cpu"))
+    # a planted difference in one parameter of rank 1 is reported, on both ranks
+    params = [torch.arange(6.0).view(2, 3), torch.ones(4)]
+    results["same"] = param_max_abs_diff(params).item()
+    if rank == 1:
+        params[1][2] += 0.25
+    results["planted"] = param_max_abs_diff(params).item()
+    # per-rank sampling streams: distinct across ranks, reproducible from the shared state
+    trainer = SimpleNamespace(world_size=2, global_rank=rank)
+    draws = []
+    for _ in range(2):
+        torch.manual_seed(5)
+        reseed_per_rank(trainer)
+        draws.append(torch.rand(3))
+    results["draws"] = draws
+    torch.manual_seed(5)
+    before = torch.get_rng_state()
+    reseed_per_rank(SimpleNamespace(world_size=1, global_rank=0))
+    results["single_unchanged"] = torch.equal(before, torch.get_rng_state())
+    torch.save(results, f"{out}/rank{rank}.pt")
+    dist.destroy_process_group()
+
+
+def test_distributed_helpers_on_two_real_ranks(tmp_path):
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mp.spawn(_helpers_on_one_rank, args=(port, str(tmp_path)), nprocs=2, join=True)
+    r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=False) for r in (0, 1))
+    for r in (r0, r1):  # the same pooled numbers on both ranks
+        assert r["episodes"] == {"charts/episodes": 2.0, "charts/episode_return": 2.0, "charts/episode_length": 3.0,
+                                 "charts/episode_success": 0.5, "charts/episodes_rank_min": 0.0,
+                                 "charts/episodes_rank_max": 2.0}
+        assert r["nobody"] == {}
+        assert r["same"] == 0.0 and r["planted"] == 0.25
+        assert r["single_unchanged"]
+        assert torch.equal(r["draws"][0], r["draws"][1])  # reproducible
+    assert not torch.equal(r0["draws"][0], r1["draws"][0])  # distinct per rank

@@ -127,3 +127,26 @@ def test_same_seed_same_losses_on_cpu(tmp_path, mlflow_uri):
                           for key in ("losses/policy", "losses/value", "losses/entropy", "losses/approx_kl")})
     assert len(histories[0]["losses/policy"]) == 2
     assert histories[0] == histories[1]
+
+
+def test_a_signal_before_fit_starts_stops_at_its_start_with_a_killed_run(tmp_path, mlflow_uri, monkeypatch):
+    """SIGTERM while the run is being set up (here: while its config is logged), before trainer.fit:
+    training stops as it starts, with the step-0 checkpoint as the resume point and the run KILLED."""
+    import src.tracking
+    from src.reliability import TrainingInterrupted
+
+    log_config = src.tracking.log_config
+
+    def log_then_signal(logger, cfg):
+        log_config(logger, cfg)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(src.tracking, "log_config", log_then_signal)
+    with pytest.raises(TrainingInterrupted) as info:
+        train(tiny_cfg(tmp_path, mlflow_uri, 3))
+    stop = info.value
+    assert stop.exit_code == 143 and stop.env_steps == 0
+    assert metric_steps(mlflow_uri) == []  # no update ran
+    assert torch.load(stop.checkpoint, weights_only=True)["RolloutDataModule"]["env_steps"] == 0
+    run = mlflow.MlflowClient(mlflow_uri).get_run(stop.run_id)
+    assert run.info.status == "KILLED" and run.data.tags["resume_checkpoint"] == str(stop.checkpoint)

@@ -64,6 +64,8 @@ class Probe(L.Callback):
         self.epoch = trainer.current_epoch
         self.adam_steps = [int(s["step"]) for s in trainer.optimizers[0].state_dict()["state"].values()]
         self.normalizer = trainer.datamodule.normalizer.state_dict()
+        self.weights = {k: v.detach().clone() for k, v in pl_module.agent.state_dict().items()}
+        self.adam_state = [{k: v.clone() for k, v in s.items()} for s in trainer.optimizers[0].state.values()]
 
 
 @pytest.fixture(scope="module")
@@ -117,6 +119,12 @@ def test_resume_continues_the_same_run_without_gap_or_duplicate(interrupted):
     # reopened as RUNNING, at the checkpoint's env step, with its optimizer, normalizer and RNG
     assert probe.status == "RUNNING" and probe.env_steps == 256 and probe.epoch == 2
     assert probe.adam_steps == [int(s["step"]) for s in ckpt["optimizer_states"][0]["state"].values()]
+    saved = {k[len("agent."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("agent.")}
+    assert set(probe.weights) == set(saved)
+    for key, value in saved.items():  # the weights training resumes from are the checkpoint's
+        assert torch.equal(probe.weights[key], value), key
+    for got, want in zip(probe.adam_state, ckpt["optimizer_states"][0]["state"].values()):
+        assert torch.equal(got["exp_avg"], want["exp_avg"]) and torch.equal(got["exp_avg_sq"], want["exp_avg_sq"])
     assert probe.normalizer["rms"] == ckpt["RolloutDataModule"]["normalizer"]["rms"]
     assert not probe.normalizer["ret"].any()  # the envs restart from fresh episodes
     assert torch.equal(probe.rng[0], ckpt["rng"]["torch"])

@@ -1,6 +1,9 @@
 """End-to-end: tiny real-Procgen runs through the real Lightning Trainer, checked in MLflow."""
 from __future__ import annotations
 
+from pathlib import Path
+
+import lightning as L
 import mlflow
 import pytest
 import torch
@@ -79,3 +82,47 @@ def test_feedforward_variant_trains(tmp_path):
     assert run.data.tags["memory"] == "feedforward"
     assert "losses/policy" in run.data.metrics
     assert not any(k.startswith("eval/") for k in run.data.metrics)
+
+
+def test_default_settings_run_bar_periodic_checkpoints_and_tracking_uri_from_the_environment(
+        tmp_path, monkeypatch, capsys):
+    """The defaults no other test keeps: the progress bar on, periodic updateNNNNN.ckpt files, the
+    tracking URI from $MLFLOW_TRACKING_URI; and Adam steps = updates x epochs x minibatches."""
+    uri = f"sqlite:///{tmp_path}/from_env.db"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    cfg = load_config("bossfight_dynamic.yaml", [
+        "trainer.total_steps=512", "env.num_envs=4", "algo.num_steps=32", "algo.num_minibatches=2",
+        "algo.update_epochs=2", "eval.every_n_updates=0", "trainer.checkpoint_every_n_updates=2",
+        f"output_dir={tmp_path}/out"])
+    assert cfg.trainer.progress_bar and cfg.logger.tracking_uri is None
+
+    class CountSteps(L.Callback):
+        def on_train_end(self, trainer, pl_module):
+            opt = trainer.optimizers[0]
+            self.adam_steps = {int(opt.state[p]["step"]) for p in pl_module.agent.parameters()}
+            self.global_step = trainer.global_step
+
+    counter = CountSteps()
+    result = train(cfg, callbacks=[counter])
+    assert counter.adam_steps == {4 * 2 * 2} and counter.global_step == 16  # 4 updates x 2 epochs x 2 minibatches
+    out = capsys.readouterr().out
+    assert "Epoch 3: 100%" in out and "env_steps=" in out and "SPS=" in out  # the bar, with our numbers
+    run = mlflow.MlflowClient(uri).get_run(result["run_id"])  # the run is in the store the env named
+    assert run.info.status == "FINISHED"
+    assert sorted(p.name for p in result["checkpoint_dir"].glob("*.ckpt")) == \
+        ["last.ckpt", "update00001.ckpt", "update00003.ckpt"]
+    for name, steps in (("update00001.ckpt", 256), ("update00003.ckpt", 512), ("last.ckpt", 512)):
+        ckpt = torch.load(result["checkpoint_dir"] / name, weights_only=True)
+        assert ckpt["RolloutDataModule"]["env_steps"] == steps, name
+
+
+def test_tracking_uri_precedence_config_then_environment_then_the_sqlite_default(monkeypatch):
+    from src.tracking import DEFAULT_TRACKING_URI, artifact_location, tracking_uri
+
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    cfg = load_config("coinrun_dynamic.yaml")
+    assert tracking_uri(cfg) == DEFAULT_TRACKING_URI == "sqlite:///mlruns/mlflow.db"
+    assert artifact_location(cfg, DEFAULT_TRACKING_URI) == (Path.cwd() / "mlruns" / "artifacts").resolve().as_uri()
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://tracking.example:5000")
+    assert tracking_uri(cfg) == "http://tracking.example:5000"
+    assert tracking_uri(load_config("coinrun_dynamic.yaml", ["logger.tracking_uri=sqlite:///x.db"])) == "sqlite:///x.db"

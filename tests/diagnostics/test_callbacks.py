@@ -39,7 +39,7 @@ def test_dynamic_run_records_every_diagnostic_and_figure(tmp_path):
     assert COMMON | DYNAMIC <= set(metrics)
     assert 1 / 3 - 1e-6 <= metrics["diagnostics/confusion"] <= 1 + 1e-6
     assert sum(metrics[f"diagnostics/alpha/{i}"] for i in range(3)) == pytest.approx(1.0, abs=1e-4)
-    assert metrics["diagnostics/kl_old_new"] >= 0
+    assert metrics["diagnostics/kl_old_new"] > 0  # measured after the update: the policy moved
     assert metrics["diagnostics/advantage_variance"] != metrics["diagnostics/value_error"]
     assert 0 < metrics["diagnostics/overhead_fraction"] < 1
     assert 0 < metrics["diagnostics/overhead_fraction_run"] < 1

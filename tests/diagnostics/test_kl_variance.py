@@ -24,3 +24,64 @@ def test_level_accumulator_groups_by_level_seed():
                           [5, 2, pytest.approx(15.0), pytest.approx(2.0)]]
     acc.reset()
     assert acc.rows() == []
+
+
+def _stubs(dm, agent):
+    """The trainer and module attributes the callbacks read, and the metrics they log."""
+    from types import SimpleNamespace
+
+    logged = {}
+    pl_module = SimpleNamespace(agent=agent, device=torch.device("cpu"), cfg=dm.cfg,
+                                log=lambda name, value, **kw: logged.__setitem__(name, float(value)))
+    trainer = SimpleNamespace(datamodule=dm, precision_plugin=dm.trainer.precision_plugin, current_epoch=0,
+                              max_epochs=10, logger=None, is_global_zero=True)
+    return trainer, pl_module, logged
+
+
+def test_kl_is_zero_before_any_update_and_exact_after_a_known_policy_change(monkeypatch):
+    from coded_envs import make_rl2_datamodule
+    from src.diagnostics.kl import KLCallback
+
+    dm, agent, env, cfg = make_rl2_datamodule(monkeypatch, B=6, T=5)
+    dm.collect(agent)
+    trainer, pl_module, logged = _stubs(dm, agent)
+    callback = KLCallback(num_envs=4)
+    callback.measure(trainer, pl_module)  # the policy that collected the rollout: no change yet
+    assert logged["diagnostics/kl_old_new"] == pytest.approx(0.0, abs=1e-6)
+    delta = torch.tensor([0.5, -1.0, 0.0, 2.0, 0.25])
+    with torch.no_grad():
+        agent.actor.bias += delta  # shifts every logit of every state by delta, exactly
+    torch.manual_seed(7)
+    callback.measure(trainer, pl_module)
+    torch.manual_seed(7)
+    idx = torch.randperm(6)[:4]
+    old = torch.log_softmax(dm.storage.extras["logits"][:, idx], -1)
+    new = torch.log_softmax(dm.storage.extras["logits"][:, idx] + delta, -1)
+    expected = (old.exp() * (old - new)).sum(-1).mean().item()
+    assert expected > 0.05
+    assert logged["diagnostics/kl_old_new"] == pytest.approx(expected, rel=1e-4)
+
+
+def test_advantage_variance_and_value_error_recomputed_from_the_storage(monkeypatch):
+    from coded_envs import make_rl2_datamodule
+    from src.diagnostics.variance import AdvantageVarianceCallback
+
+    dm, agent, env, cfg = make_rl2_datamodule(monkeypatch, B=4, T=9)
+    dm.collect(agent)
+    dm.collect(agent)
+    s = dm.storage
+    trainer, pl_module, logged = _stubs(dm, agent)
+    AdvantageVarianceCallback(every_n_updates=0).measure(trainer, pl_module)
+    assert logged["diagnostics/advantage_variance"] == pytest.approx((s.advantages.double() ** 2).mean().item(),
+                                                                      rel=1e-6)
+    # the empirical discounted return (lambda = 1), cut at episode starts, bootstrapped at the end
+    gamma, T = cfg.algo.gamma, s.num_steps
+    returns = torch.zeros(T, s.num_envs, dtype=torch.float64)
+    following = dm.last_rollout["next_value"].double()
+    for t in reversed(range(T)):
+        cut = s.next_first if t == T - 1 else s.first[t + 1]
+        following = s.reward[t].double() + gamma * (~cut).double() * following
+        returns[t] = following
+    expected = ((returns - s.value.double()) ** 2).mean().item()
+    assert logged["diagnostics/value_error"] == pytest.approx(expected, rel=1e-5)
+    assert logged["diagnostics/value_error"] != pytest.approx(logged["diagnostics/advantage_variance"], rel=1e-3)

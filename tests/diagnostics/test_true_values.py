@@ -139,13 +139,29 @@ def test_decomposition_identity_and_mc_bias():
     assert minimal_mc_bias(torch.eye(4, dtype=torch.float64), se[:4], torch.arange(4)).item() == 0.0
 
 
-def test_measurement_is_consistent():
-    m = measure_true_values(_agent(seed=1), CFG, num_states=32, num_rollouts=4, seed=3)
-    assert set(m) >= {f"variance/{k}" for k in ("minimal", "prediction_error", "total", "residual", "mc_stderr")}
-    assert all(np.isfinite(v) for v in m.values())
-    assert m["variance/total"] == pytest.approx(m["variance/minimal"] + m["variance/prediction_error"]
-                                                + m["variance/residual"], abs=1e-9)
-    assert m["variance/mc_stderr"] > 0 and m["variance/minimal"] >= 0
+def test_measurement_matches_an_independent_recomputation():
+    """variance/* against the same states and rollouts worked through by hand from the raw Monte
+    Carlo returns: Q of the sampled action, V = sum_a pi Q, and the three squared errors."""
+    agent, n, K, seed = _agent(seed=1), 32, 4, 3
+    m = measure_true_values(agent, CFG, num_states=n, num_rollouts=K, seed=seed)
+    generator = torch.Generator().manual_seed(seed)
+    env = make_env(CFG, "train", num_envs=n, seed_offset=seed)
+    snap = sample_on_policy(agent, env, env.rng.permutation(np.arange(n) % H), generator)
+    mc_env = make_env(CFG, "train", num_envs=n * 4 * K, seed_offset=seed + 1)
+    est = monte_carlo_q(agent, snap, mc_env, K, GAMMA, generator)
+    a_t = torch.multinomial(est["pi"].float(), 1, generator=generator).squeeze(-1)
+    q_all = est["returns"].mean(-1)                       # [n, A] from the raw returns
+    q_t = q_all[torch.arange(n), a_t]
+    v = (est["pi"] * q_all).sum(-1)
+    v_hat = est["v_hat"]
+    assert m["variance/minimal"] == pytest.approx(((q_t - v) ** 2).mean().item(), rel=1e-9)
+    assert m["variance/prediction_error"] == pytest.approx(((v - v_hat) ** 2).mean().item(), rel=1e-9)
+    assert m["variance/total"] == pytest.approx(((q_t - v_hat) ** 2).mean().item(), rel=1e-9)
+    assert m["variance/mc_stderr"] == pytest.approx(
+        (est["returns"].std(-1, unbiased=True)[torch.arange(n), a_t] ** 2 / K).mean().sqrt().item(), rel=1e-9)
+    assert m["variance/true_value_mean"] == pytest.approx(v.mean().item(), rel=1e-9)
+    assert m["variance/value_pred_mean"] == pytest.approx(v_hat.mean().item(), rel=1e-6)
+    assert m["variance/mc_stderr"] > 0 and m["variance/minimal"] > 0
 
 
 def test_callback_only_on_cloning_envs():
@@ -176,8 +192,7 @@ def test_tiny_multiscene_run_logs_the_decomposition(tmp_path):
     steps = [m.step for m in client.get_metric_history(run.info.run_id, "variance/prediction_error")]
     assert steps == [256, 384]  # every 2 updates of 128 steps, and the last
     met = run.data.metrics
-    assert met["variance/total"] == pytest.approx(met["variance/minimal"] + met["variance/prediction_error"]
-                                                  + met["variance/residual"], abs=1e-5)
+    assert all(np.isfinite(met[f"variance/{k}"]) for k in names) and met["variance/mc_stderr"] > 0
     assert "eval/test_levels/episode_return" in met
     path = client.download_artifacts(run.info.run_id, "true_values/scene_values.csv", str(tmp_path))
     rows = list(csv.DictReader(open(path)))

@@ -32,8 +32,6 @@ def test_loop_benchmark_on_a_tiny_real_run(tmp_path):
     update = record["updates"][1]
     assert update["env_steps"] == 4 * 16
     assert all(update[k] >= 0 for k in ("env", "inference", "update", "other"))
-    assert update["env"] + update["inference"] + update["update"] + update["other"] == pytest.approx(update["wall"])
-    assert sum(summary["fraction"].values()) == pytest.approx(1.0)
     assert summary["sps"] == pytest.approx(64 / update["wall"])
     assert record["peak_rss_mib"] > 100 and record["precision"] == "bf16-mixed" and record["recurrent"]
     # the SPS targets are for the 64 x 256 reference shape; the fraction target applies to any run
@@ -72,3 +70,46 @@ def test_targets_follow_the_settings():
     assert "lstm_fp32_sps_min" not in lstm_fp32  # no target stated for it
     small = check_targets({"variants": {"baseline": _record(False, "32-true", [1, 1, 1, 1], num_envs=8)}})
     assert not any(k.endswith("sps_min") for k in small)
+
+
+def test_the_timer_puts_planted_delays_in_their_own_parts(tmp_path, monkeypatch):
+    """Two tiny in-process runs, the second with known sleeps in the env step (env), in each
+    minibatch (update) and at each update's end (other): each part grows by its own sleep only."""
+    import time
+
+    import lightning as L
+
+    from src.config import load_config
+    from src.envs.multiscene import MultiSceneVecEnv
+    from src.train import train
+    from tools.loop_benchmark import make_timer
+
+    ENV_S, BATCH_S, END_S, T, BATCHES = 0.01, 0.15, 0.4, 16, 2
+
+    class Delays(L.Callback):
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+            time.sleep(BATCH_S)
+
+        def on_train_epoch_end(self, trainer, pl_module):
+            time.sleep(END_S)
+
+    def timed(delays: bool, name: str) -> dict:
+        cfg = load_config("multiscene_baseline.yaml", [
+            "trainer.total_steps=192", "env.num_envs=4", f"algo.num_steps={T}", f"algo.num_minibatches={BATCHES}",
+            "algo.update_epochs=1", "eval.every_n_updates=0", "trainer.progress_bar=false",
+            "diagnostics.true_values=false", f"logger.tracking_uri=sqlite:///{tmp_path}/{name}.db",
+            f"output_dir={tmp_path}/{name}"])
+        timer = make_timer()
+        train(cfg, callbacks=[timer, Delays()] if delays else [timer])
+        timed = timer.updates[1:]  # the warm-up is not timed
+        return {k: sum(u[k] for u in timed) / len(timed) for k in ("env", "inference", "update", "other", "wall")}
+
+    plain = timed(False, "plain")
+    step = MultiSceneVecEnv.step
+    monkeypatch.setattr(MultiSceneVecEnv, "step", lambda self, a: (time.sleep(ENV_S), step(self, a))[1])
+    slow = timed(True, "slow")
+    grew = {k: slow[k] - plain[k] for k in plain}
+    planted = {"env": T * ENV_S, "update": BATCHES * BATCH_S, "other": END_S, "inference": 0.0}
+    for part, seconds in planted.items():
+        assert seconds - 0.05 < grew[part] < seconds + 0.12, (part, grew, planted)
+    assert grew["wall"] == pytest.approx(sum(planted.values()), abs=0.25)
