@@ -1,0 +1,112 @@
+"""Planted bugs: apply each one to the source, run the test meant to catch it, and revert.
+
+`python -m tools.planted_bugs [INDEX ...]` prints one line per bug, "caught" when its test fails,
+and exits 1 if any bug was not caught (docs/testing.md lists them). It edits files in place and
+restores each one afterwards (also on Ctrl+C): run it on a clean checkout.
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# (what the bug is, file, exact text, replacement, the test that must fail)
+BUGS = [
+ ("1 swapped ppo_loss arguments (log-prob <-> entropy)", "src/ppo.py",
+  'terms = ppo_loss(dist.log_prob(batch["action"]), dist.entropy(),', 'terms = ppo_loss(dist.entropy(), dist.log_prob(batch["action"]),',
+  "tests/test_ppo_module.py::test_ppo_training_step_equals_the_reference_loss_and_gradient"),
+ ("1 wrong Adam eps", "src/ppo.py", "lr=a.lr, eps=a.adam_eps)", "lr=a.lr, eps=1e-8)",
+  "tests/test_ppo_module.py::test_optimizer_settings_are_read_back_from_the_built_objects"),
+ ("1 dropped AMSGrad (A2C)", "src/a2c.py", "eps=a.adam_eps, amsgrad=a.amsgrad)", "eps=a.adam_eps)",
+  "tests/test_ppo_module.py::test_optimizer_settings_are_read_back_from_the_built_objects"),
+ ("1 dropped gradient clip", "src/train.py", "gradient_clip_val=cfg.algo.max_grad_norm,", "gradient_clip_val=None,",
+  "tests/test_ppo_module.py::test_optimizer_settings_are_read_back_from_the_built_objects"),
+ ("1 A2C value term with a mean over steps instead of SAVN's sum", "src/losses.py",
+  "    per_worker = lambda x: x.sum(0).mean()  # noqa: E731", "    per_worker = lambda x: x.mean()  # noqa: E731",
+  "tests/test_ppo_module.py::test_a2c_training_step_equals_savns_loss_written_out"),
+ ("2 normalized reward fed as prev_reward", "src/data.py", "prev_reward=reward, level_seed=", "prev_reward=s.reward[t].clone(), level_seed=",
+  "tests/test_data.py::test_rl2_rollout_carries_previous_action_and_raw_reward_and_normalizes_the_reward"),
+ ("2 reward normalization skipped inside the rollout", "src/data.py",
+  "s.reward[t] = self.normalizer(reward, first) if self.normalizer else reward", "s.reward[t] = reward",
+  "tests/test_data.py::test_rl2_rollout_carries_previous_action_and_raw_reward_and_normalizes_the_reward"),
+ ("3 no reshuffle between epochs", "src/data.py", "perm = torch.randperm(dm.storage.num_envs)", "perm = torch.arange(dm.storage.num_envs)",
+  "tests/test_data.py::test_the_iterable_collects_once_and_yields_every_env_once_per_epoch"),
+ ("3 a rollout collected before every epoch", "src/data.py",
+  "        for _ in range(dm.cfg.algo.update_epochs):\n            perm", "        for _ in range(dm.cfg.algo.update_epochs):\n            dm.collect(dm.trainer.lightning_module.agent)\n            perm",
+  "tests/test_data.py::test_the_iterable_collects_once_and_yields_every_env_once_per_epoch"),
+ ("4 the first N episodes instead of N per env", "src/evaluation.py",
+  "            if done_count[ep[\"env\"]] < episodes_per_env:\n                episodes.append(ep)",
+  "            if len(episodes) < episodes_per_env * B:\n                episodes.append(ep)",
+  "tests/test_evaluation.py::test_every_env_contributes_the_same_number_of_episodes"),
+ ("4 test split drawn from the training levels", "src/envs/procgen.py",
+  "start = env.test_start_level if env.test_start_level is not None \\\n                else env.start_level + env.num_levels",
+  "start = env.start_level",
+  "tests/test_evaluation.py::test_procgen_test_levels_lie_outside_the_training_range"),
+ ("5 KL measured against the new policy's own logits", "src/diagnostics/kl.py",
+  'kl = kl_old_new(s.extras["logits"][:, idx].to(device), out["logits"])', 'kl = kl_old_new(out["logits"], out["logits"])',
+  "tests/diagnostics/test_kl_variance.py::test_kl_is_zero_before_any_update_and_exact_after_a_known_policy_change"),
+ ("5 value error on the lambda-return", "src/diagnostics/variance.py", "s.next_first, pl_module.cfg.algo.gamma, 1.0)", "s.next_first, pl_module.cfg.algo.gamma, 0.95)",
+  "tests/diagnostics/test_kl_variance.py::test_advantage_variance_and_value_error_recomputed_from_the_storage"),
+ ("5 prediction error against Q instead of V", "src/diagnostics/true_values.py",
+  'variance_decomposition(q_t, est["v"], est["v_hat"])', 'variance_decomposition(q_t, q_t, est["v_hat"])',
+  "tests/diagnostics/test_true_values.py::test_measurement_matches_an_independent_recomputation"),
+ ("5 benchmark counts the env step as inference", "tools/loop_benchmark.py",
+  'self.updates.append({"wall": wall, "env": rollout["env_seconds"],', 'self.updates.append({"wall": wall, "env": 0.0,',
+  "tests/tools/test_benchmark.py::test_the_timer_puts_planted_delays_in_their_own_parts"),
+ ("6 weights not loaded (strict=False into a fresh agent, keys renamed)", "src/checkpoints.py",
+  "        agent.load_state_dict(weights)", "        agent.load_state_dict({}, strict=False)",
+  "tests/test_checkpoints.py::test_good_checkpoint_loads_safely_with_rng_and_run"),
+ ("6 a resume that starts from other weights than the checkpoint's", "src/ppo.py",
+  "    def on_load_checkpoint(self, checkpoint: dict) -> None:\n",
+  "    def on_load_checkpoint(self, checkpoint: dict) -> None:\n        checkpoint['state_dict'] = {k: v * 0.5 for k, v in checkpoint['state_dict'].items()}\n",
+  "tests/test_resume.py::test_resume_continues_the_same_run_without_gap_or_duplicate"),
+ ("7 parameter check against the rank's own copy", "src/distributed.py",
+  "    return torch.stack([(g - gathered[0]).abs().max() for g in gathered]).max()", "    return (flat - flat).abs().max()",
+  "tests/test_distributed.py::test_distributed_helpers_on_two_real_ranks"),
+ ("7 an empty rank counted with weight 1", "src/distributed.py",
+  "                metric.update(torch.zeros(1, device=device), weight=0.0)", "                metric.update(torch.zeros(1, device=device), weight=1.0)",
+  "tests/test_distributed.py::test_distributed_helpers_on_two_real_ranks"),
+ ("7 no per-rank offset in reseed_per_rank", "src/distributed.py", "    torch.manual_seed(base + rank)", "    torch.manual_seed(base)",
+  "tests/test_distributed.py::test_distributed_helpers_on_two_real_ranks"),
+ ("8 progress bar off by default", "src/config.py", "    progress_bar: bool = True", "    progress_bar: bool = False",
+  "tests/test_train.py::test_default_settings_run_bar_periodic_checkpoints_and_tracking_uri_from_the_environment"),
+ ("8 MLFLOW_TRACKING_URI ignored", "src/tracking.py", '    return os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI', "    return DEFAULT_TRACKING_URI",
+  "tests/test_train.py::test_default_settings_run_bar_periodic_checkpoints_and_tracking_uri_from_the_environment"),
+ ("8 periodic checkpoints never written", "src/train.py", 'filename="update{epoch:05d}", every_n_epochs=every,', 'filename="update{epoch:05d}", every_n_epochs=10**6,',
+  "tests/test_train.py::test_default_settings_run_bar_periodic_checkpoints_and_tracking_uri_from_the_environment"),
+ ("8 tool_run leaves a failed run RUNNING", "src/tracking.py", '        client.set_terminated(run_id, "FAILED")\n', "",
+  "tests/test_tracking.py::test_tool_run_finishes_or_fails_with_its_block"),
+ ("8 a signal before fit is ignored", "src/reliability.py", "        self.guard.request_stop()\n        if trainer.received_sigterm:", "        if False:",
+  "tests/test_reliability.py::test_a_signal_before_fit_starts_stops_at_its_start_with_a_killed_run"),
+]
+
+
+def main(argv=None) -> int:
+    only = set(argv if argv is not None else sys.argv[1:])
+    missed = 0
+    for i, (name, path, old, new, test) in enumerate(BUGS):
+        if only and str(i) not in only:
+            continue
+        f = ROOT / path
+        text = f.read_text()
+        if text.count(old) != 1:
+            print(f"{i:2d} {name}: the planted text is not in {path} (once)")
+            missed += 1
+            continue
+        f.write_text(text.replace(old, new))
+        try:
+            proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", test],
+                                  cwd=ROOT, capture_output=True, text=True, timeout=900)
+        finally:
+            f.write_text(text)
+        caught = proc.returncode == 1  # a failing test; 0 passed, other codes are errors
+        missed += not caught
+        print(f"{i:2d} {name}: {'caught' if caught else f'NOT CAUGHT (pytest exit {proc.returncode})'} by {test}",
+              flush=True)
+    return 1 if missed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
