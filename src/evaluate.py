@@ -15,12 +15,12 @@ from pathlib import Path
 
 import mlflow
 
-from src.checkpoints import load_checkpoint
+from src.runtime.checkpoints import load_checkpoint
 from src.config import ConfigError
-from src.evaluation import evaluate_splits
-from src.tracking import tracking_uri
+from src.rollout.evaluation import evaluate_splits
+from src.runtime.tracking import tracking_uri
 
-__all__ = ["load_checkpoint", "evaluate_checkpoint", "main"]  # load_checkpoint lives in src.checkpoints
+__all__ = ["load_checkpoint", "evaluate_checkpoint", "main"]  # load_checkpoint lives in src.runtime.checkpoints
 
 
 def evaluate_checkpoint(path: Path, episodes: int, num_envs: int, max_steps: int,

@@ -21,68 +21,10 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from src.config import ConfigError, load_config, updates_for
+from src.config import ConfigError, load_config
 
 # Rank zero creates the MLflow run; the ranks that Lightning's DDP launcher starts inherit its id.
 RUN_ID_ENV = "DVE_MLFLOW_RUN_ID"
-
-
-def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks=()):
-    import lightning as L
-    from lightning.pytorch.callbacks import ModelCheckpoint
-
-    from src.diagnostics import make_diagnostics
-    from src.distributed import ParameterSyncCheck, PhaseProfiler, RankZeroReportsFailures, ddp_strategy
-    from src.evaluation import EvaluationCallback
-    from src.progress import RLProgressBar
-
-    t = cfg.trainer
-    every = t.checkpoint_every_n_updates
-    # Periodic checkpoints update{N}.ckpt every `every` updates, and last.ckpt after every update.
-    # No "-v1" versions: last.ckpt (first written before update 0) is rewritten in place, and a
-    # resume goes on writing into the same folder.
-    callbacks = [ModelCheckpoint(dirpath=checkpoint_dir, filename="update{epoch:05d}", every_n_epochs=every,
-                                 save_top_k=-1, save_last=every == 1, save_on_train_epoch_end=True,
-                                 auto_insert_metric_name=False, enable_version_counter=False)]
-    if every > 1:  # Lightning >= 2.5 writes save_last only with a top-k save, so last.ckpt is a top-1 file
-        callbacks.append(ModelCheckpoint(dirpath=checkpoint_dir, filename="last", every_n_epochs=1, save_top_k=1,
-                                         save_on_train_epoch_end=True, enable_version_counter=False))
-    callbacks.extend(make_diagnostics(cfg))
-    callbacks.extend(extra_callbacks)
-    parallel = t.devices * t.num_nodes > 1
-    if parallel:
-        callbacks.extend([ParameterSyncCheck(), RankZeroReportsFailures(t.collective_timeout_s)])
-        # Diagnostics are rank zero's measurements by design (src/distributed.py); losses and
-        # episode metrics are synced explicitly, so Lightning's generic sync_dist hint is noise.
-        warnings.filterwarnings("ignore", message=r"It is recommended to use `self.log\(.*sync_dist=True")
-    if cfg.eval.every_n_updates:
-        callbacks.append(EvaluationCallback(cfg))
-    if t.progress_bar:
-        callbacks.append(RLProgressBar())
-    return L.Trainer(max_epochs=updates_for(cfg), accelerator=t.accelerator, devices=t.devices,
-                     num_nodes=t.num_nodes, strategy=ddp_strategy(t.collective_timeout_s) if parallel else "auto",
-                     precision=t.precision, profiler=PhaseProfiler(),
-                     logger=logger if hasattr(logger, "experiment") else False, callbacks=callbacks,
-                     gradient_clip_val=cfg.algo.max_grad_norm, gradient_clip_algorithm="norm",
-                     log_every_n_steps=1, num_sanity_val_steps=0, limit_val_batches=0,
-                     enable_progress_bar=t.progress_bar, enable_model_summary=False,
-                     default_root_dir=cfg.output_dir)
-
-
-def preflight(cfg: DictConfig, uri: str) -> None:
-    """Checks that need the machine rather than the config alone; nothing is created."""
-    import torch
-
-    from src.tracking import check_tracking_uri
-
-    from lightning.pytorch.utilities.rank_zero import rank_zero_only
-
-    t = cfg.trainer
-    if t.accelerator in ("gpu", "cuda") and torch.cuda.device_count() < t.devices:
-        raise ConfigError(f"trainer.accelerator={t.accelerator!r} with trainer.devices={t.devices}, but this "
-                          f"machine has {torch.cuda.device_count()} CUDA devices; allowed here: cpu, auto")
-    if rank_zero_only.rank == 0:  # the other DDP ranks never touch the store (a fresh sqlite db would race)
-        check_tracking_uri(uri)
 
 
 def _set_status(logger, status: str, strict: bool = False, **tags) -> None:
@@ -106,8 +48,10 @@ def _set_status(logger, status: str, strict: bool = False, **tags) -> None:
 
 def _fit(cfg, module, datamodule, logger, checkpoint_dir: Path, guard, callbacks=(), ckpt_path=None) -> dict:
     """trainer.fit with the NaN guard, under `guard` (a SignalGuard); maps failures to MLflow statuses."""
-    from src.distributed import collective_failure, stop_launched_ranks
-    from src.reliability import FaultCallback
+    from src.runtime.distributed import collective_failure, stop_launched_ranks
+    from src.runtime.faults import FaultCallback
+
+    from src.runtime.trainer import build_trainer
 
     faults = FaultCallback(guard, checkpoint_dir, resuming=ckpt_path is not None)
     trainer = None
@@ -139,7 +83,7 @@ def _raise_stop_or_failure(exc: BaseException, logger, guard, faults) -> None:
     """Mark the run for what ended trainer.fit, and raise it as this project's exception."""
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
-    from src.reliability import NonFiniteError, TrainingInterrupted
+    from src.runtime.faults import NonFiniteError, TrainingInterrupted
 
     if isinstance(exc, NonFiniteError):
         _set_status(logger, "FAILED", failure=exc)
@@ -162,25 +106,19 @@ def _raise_stop_or_failure(exc: BaseException, logger, guard, faults) -> None:
 
 def train(cfg: DictConfig, callbacks=()) -> dict:
     """Train one run; returns its MLflow run id, checkpoint folder and last logged metrics."""
-    from src.tracking import TrackingError, experiment_name, log_config, make_logger, tracking_uri
+    from src.runtime.tracking import TrackingError, experiment_name, log_config, make_logger, tracking_uri
+
+    from src.runtime.trainer import prepare_run
 
     uri = tracking_uri(cfg)
-    preflight(cfg, uri)  # before the heavy imports: a bad store fails in seconds
+    module, datamodule, from_config = prepare_run(cfg, uri)  # checks first: a bad store fails in seconds
 
-    import lightning as L
-    import torch
     from lightning.pytorch.utilities.rank_zero import rank_zero_only
 
-    from src.algorithms import build_module
-    from src.data import RolloutDataModule
-    from src.distributed import OtherRankRun
-    from src.reliability import SignalGuard
+    from src.runtime.distributed import OtherRankRun
+    from src.runtime.faults import SignalGuard
 
-    if cfg.trainer.torch_threads:
-        torch.set_num_threads(cfg.trainer.torch_threads)
-    L.seed_everything(cfg.seed, workers=True, verbose=False)
-    module = build_module(cfg)
-    datamodule = RolloutDataModule(cfg)
+    callbacks = [*from_config, *callbacks]
     zero = rank_zero_only.rank == 0  # set by Lightning from the launcher's RANK/LOCAL_RANK/SLURM_PROCID
     with SignalGuard() as guard:  # a signal from here on stops at the first safe point, run KILLED
         try:
@@ -213,24 +151,20 @@ def train(cfg: DictConfig, callbacks=()) -> dict:
 def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -> dict:
     """Continue the run of checkpoint `target` (or 'last': the newest of `config`'s runs) in the
     same MLflow run at the same env step; model, optimizer, reward normalizer and RNG restored."""
-    from src.resume import plan_resume
+    from src.runtime.resume import plan_resume
 
     plan = plan_resume(target, config, overrides)  # every check; nothing created yet
 
-    import lightning as L
-
-    from src.data import RolloutDataModule
-    from src.algorithms import build_module
     from lightning.pytorch.utilities.rank_zero import rank_zero_only
 
-    from src.distributed import OtherRankRun
-    from src.reliability import SignalGuard
-    from src.tracking import make_logger
+    from src.runtime.distributed import OtherRankRun
+    from src.runtime.faults import SignalGuard
+    from src.runtime.tracking import make_logger
+    from src.runtime.trainer import prepare_run
 
     cfg = plan.cfg
-    L.seed_everything(cfg.seed, workers=True, verbose=False)  # then the checkpoint's RNG states win
-    module = build_module(cfg)
-    datamodule = RolloutDataModule(cfg)
+    module, datamodule, from_config = prepare_run(cfg, plan.tracking_uri)  # as a fresh run's
+    callbacks = [*from_config, *callbacks]
     with SignalGuard() as guard, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r"Checkpoint directory .* exists and is not empty")
         logger = make_logger(cfg, run_id=plan.run_id, uri=plan.tracking_uri) if rank_zero_only.rank == 0 \
@@ -255,7 +189,7 @@ def parse_args(argv=None):
 
 def main(argv=None, callbacks=()) -> int:
     """The CLI; a DDP rank other than zero that fails waits for rank zero to mark the run."""
-    from src.distributed import wait_for_rank_zero
+    from src.runtime.distributed import wait_for_rank_zero
 
     try:
         code = _main(argv, callbacks)
@@ -279,8 +213,8 @@ def _main(argv=None, callbacks=()) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:
-        from src.distributed import CollectiveFailure
-        from src.reliability import NonFiniteError, TrainingInterrupted
+        from src.runtime.distributed import CollectiveFailure
+        from src.runtime.faults import NonFiniteError, TrainingInterrupted
 
         if isinstance(exc, TrainingInterrupted):
             print(f"stopped: {exc}", file=sys.stderr)

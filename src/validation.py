@@ -10,8 +10,9 @@ import re
 
 from omegaconf import DictConfig, OmegaConf
 
-from src.config import (ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES,
-                        PROCGEN_MODE_GAMES, TRACKING_SCHEMES, VARIANTS, ConfigError, flat_tags, rollout_envs)
+from src.errors import ConfigError
+from src.schema import (ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES,
+                        PROCGEN_MODE_GAMES, TRACKING_SCHEMES, VARIANTS, flat_tags, rollout_envs)
 
 _CHOICES = {
     "env.name": ("procgen", "multiscene", "navigation"),
@@ -21,7 +22,6 @@ _CHOICES = {
     "algo.name": ("ppo", "a2c"),
     "trainer.accelerator": ("cpu", "gpu", "cuda", "auto"),
     "trainer.precision": ("32-true", "bf16-mixed", "16-mixed"),
-    "debug.inject_nan_into": ("loss", "grad"),
 }
 _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_size",
              "algo.num_steps", "algo.update_epochs", "algo.num_minibatches", "algo.lr",
@@ -29,7 +29,7 @@ _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_
              "trainer.total_steps", "trainer.devices", "trainer.num_nodes", "trainer.collective_timeout_s", "trainer.checkpoint_every_n_updates",
              "eval.num_episodes", "eval.num_envs", "eval.max_steps",
              "diagnostics.kl_envs", "diagnostics.sample_episodes", "diagnostics.true_values_states",
-             "diagnostics.true_values_final_states", "diagnostics.true_values_rollouts",
+             "diagnostics.true_values_final_states", "diagnostics.true_values_rollouts", "diagnostics.true_values_max_start",
              "env.multiscene.num_scenes", "env.multiscene.test_num_scenes", "env.multiscene.num_clusters",
              "env.multiscene.horizon", "env.navigation.train_scenes", "env.navigation.val_scenes",
              "env.navigation.test_scenes", "env.navigation.train_max_steps", "env.navigation.eval_max_steps",
@@ -60,6 +60,8 @@ def validate(cfg: DictConfig) -> None:
                           f"allowed algo.num_minibatches: {', '.join(map(str, divisors))}")
     if not 0.0 < cfg.algo.gamma <= 1.0:
         raise ConfigError(f"algo.gamma={cfg.algo.gamma!r} must lie in (0, 1]")
+    if not 0.0 < cfg.algo.reward_norm_gamma <= 1.0:
+        raise ConfigError(f"algo.reward_norm_gamma={cfg.algo.reward_norm_gamma!r} must lie in (0, 1]")
     if not 0.0 <= cfg.algo.gae_lambda <= 1.0:
         raise ConfigError(f"algo.gae_lambda={cfg.algo.gae_lambda!r} must lie in [0, 1]")
     for key in ("algo.ent_coef", "algo.vf_coef", "algo.max_grad_norm", "trainer.torch_threads", "env.num_threads"):
@@ -69,6 +71,11 @@ def validate(cfg: DictConfig) -> None:
     if len(channels) != 3 or not all(type(c) is int and c > 0 for c in channels):
         raise ConfigError(f"model.channels={channels} must be three positive ints, e.g. [16, 32, 32]")
     _validate_run_limits(cfg)
+    for i, item in enumerate(cfg.trainer.callbacks):
+        target = item.get("_target_") if OmegaConf.is_dict(item) else None
+        if not isinstance(target, str) or "." not in target:
+            raise ConfigError(f"trainer.callbacks[{i}]={item!r} must be a mapping with _target_: package.module.Class "
+                              "and the class's keyword arguments")
     m = cfg.env.multiscene
     if not (m.num_clusters <= 16 and m.num_clusters <= m.num_scenes and m.horizon >= 2 and m.obs_noise >= 0):
         raise ConfigError(f"env.multiscene: need num_clusters <= min(16, num_scenes), horizon >= 2, "
@@ -123,6 +130,4 @@ def _validate_run_limits(cfg: DictConfig) -> None:
                 or len(str(value)) > 8000:
             raise ConfigError(f"logger.tags.{key}: tag names are 1-250 letters, digits, '_', '-', '.', ' ', ':' "
                               "or '/' (not starting with '/'), values at most 8000 characters")
-    at = cfg.debug.inject_nan_at_update
-    if at is not None and at < 0:
-        raise ConfigError(f"debug.inject_nan_at_update={at} must be >= 0 or null")
+

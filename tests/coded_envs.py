@@ -7,10 +7,25 @@ import numpy as np
 import torch
 from lightning.pytorch.profilers import PassThroughProfiler
 
-import src.data
+import src.rollout.datamodule
 from src.config import load_config
-from src.data import RolloutDataModule
+from src.rollout.datamodule import RolloutDataModule
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
+
+class StubLearner:
+    """What RolloutDataModule asks of its learner, around a bare agent, with PPO's own schedule."""
+
+    from src.algos.ppo import PPOModule as _PPO
+    minibatch_schedule = _PPO.minibatch_schedule
+    minibatches_per_update = _PPO.minibatches_per_update
+    del _PPO
+
+    def __init__(self, agent, cfg):
+        self.agent, self.cfg, self.rollout = agent, cfg, None
+
+    def receive(self, rollout) -> None:
+        self.rollout = rollout
+
 
 FRAME, NA = (8, 8, 3), 5
 FRAME_SPEC = EnvSpec(num_actions=NA, obs_shape=FRAME)
@@ -55,16 +70,16 @@ def make_rl2_datamodule(monkeypatch, B=3, T=7, precision=None):
     from src.models import ActorCritic
 
     env = CodedFrameEnv(B)
-    monkeypatch.setattr(src.data, "env_spec", lambda cfg: FRAME_SPEC)
-    monkeypatch.setattr(src.data, "make_env", lambda cfg, split, num_envs=None, seed_offset=0: env)
+    monkeypatch.setattr(src.rollout.datamodule, "env_spec", lambda cfg: FRAME_SPEC)
+    monkeypatch.setattr(src.rollout.datamodule, "make_env", lambda cfg, split, num_envs=None, seed_offset=0: env)
     cfg = load_config("coinrun_dynamic.yaml", [f"env.num_envs={B}", f"algo.num_steps={T}", "algo.num_minibatches=1",
                                                "model.hidden_size=16", "model.num_basis=3"])
     assert cfg.algo.norm_reward and cfg.model.rl2_inputs and cfg.trainer.precision == "bf16-mixed"  # defaults
     torch.manual_seed(0)
     agent = ActorCritic(NA, FRAME, critic="dynamic", num_basis=3, channels=(4, 8, 8), hidden_size=16)
     plugin = precision or MixedPrecision("bf16-mixed", "cpu")
-    dm = RolloutDataModule(cfg)
-    dm.trainer = SimpleNamespace(global_rank=0, lightning_module=SimpleNamespace(agent=agent),
+    dm = RolloutDataModule(cfg, StubLearner(agent, cfg))
+    dm.trainer = SimpleNamespace(global_rank=0,
                                  precision_plugin=plugin, received_sigterm=False, profiler=PassThroughProfiler())
     dm.setup("fit")
     return dm, agent, env, cfg

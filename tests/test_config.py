@@ -183,8 +183,8 @@ def test_cli_bad_key_exits_2_with_one_line_and_creates_nothing(tmp_path, where):
     ("env.game={", ["env.game={"]),
     ("output_dir=' '", ["output_dir", "non-empty"]),
     ("logger.tracking_uri=ftp://host/x", ["logger.tracking_uri", "sqlite://", "http://"]),
-    ("debug.inject_nan_at_update=-1", ["debug.inject_nan_at_update=-1", ">= 0"]),
-    ("debug.inject_nan_into=weights", ["debug.inject_nan_into", "loss, grad"]),
+    ("trainer.callbacks=[3]", ["trainer.callbacks[0]", "_target_: package.module.Class"]),
+    ("trainer.callbacks=[{at: 1}]", ["trainer.callbacks[0]", "_target_"]),
 ])
 def test_out_of_range_values_are_one_line_errors_naming_key_and_allowed(override, fragments):
     with pytest.raises(ConfigError) as info:
@@ -200,11 +200,12 @@ def test_boundary_values_are_accepted():
                                                "env.num_envs=6", "algo.num_minibatches=3", "seed=2000000"])
     assert cfg.algo.gamma == 1.0 and cfg.model.num_basis == 1
     assert load_config("dodgeball_dynamic.yaml", ["env.distribution_mode=memory"]).env.distribution_mode == "memory"
-    assert load_config("coinrun_dynamic.yaml", ["debug.inject_nan_at_update=3"]).debug.inject_nan_at_update == 3
+    cfg = load_config("coinrun_dynamic.yaml", ["trainer.callbacks=[{_target_: tests.helpers.faults.InjectNaN, at_update: 3}]"])
+    assert cfg.trainer.callbacks[0].at_update == 3
 
 
 def test_dotted_tag_overrides_become_mlflow_tag_names():
-    from src.tracking import run_tags
+    from src.runtime.tracking import run_tags
 
     cfg = load_config("coinrun_baseline.yaml", ["logger.tags.mlflow.parentRunId=abc123", "logger.tags.sweep_cell=2"])
     tags = run_tags(cfg)

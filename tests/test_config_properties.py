@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from src.config import ConfigError, load_config
 from src.validation import validate
-from src.tracking import flat_params
+from src.runtime.tracking import flat_params
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = sorted(flat_params(load_config("bossfight_dynamic.yaml")))

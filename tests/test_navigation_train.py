@@ -9,7 +9,7 @@ import pytest
 from src.config import load_config
 from src.envs.nav_generator import ensure_scenes
 from src.evaluate import evaluate_checkpoint
-from src.ppo import build_agent
+from src.models.build import build_agent
 from src.train import resume, train
 
 # One kitchen scene per split (FloorPlan1 train, FloorPlan2 val, FloorPlan3 test), 8 feature channels.

@@ -67,7 +67,7 @@ def test_tiny_run_is_tracked_in_mlflow(tmp_path, variant):
 def test_parameter_budgets_match_the_paper_design(tmp_path):
     counts = {}
     for variant in ("baseline", "dynamic", "control"):
-        from src.ppo import build_agent
+        from src.models.build import build_agent
         counts[variant] = build_agent(load_config(f"coinrun_{variant}.yaml")).num_parameters()
     added = counts["dynamic"] - counts["baseline"]
     assert added == 2 * (256 * 6 + 6) - 257
@@ -117,7 +117,7 @@ def test_default_settings_run_bar_periodic_checkpoints_and_tracking_uri_from_the
 
 
 def test_tracking_uri_precedence_config_then_environment_then_the_sqlite_default(monkeypatch):
-    from src.tracking import DEFAULT_TRACKING_URI, artifact_location, tracking_uri
+    from src.runtime.tracking import DEFAULT_TRACKING_URI, artifact_location, tracking_uri
 
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     cfg = load_config("coinrun_dynamic.yaml")

@@ -22,20 +22,19 @@ Targets are stated here, not in tests: see TARGETS and LOOP_TARGETS.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import torch
+from torch.distributions import Categorical
 
-import torch  # noqa: E402
-from torch.distributions import Categorical  # noqa: E402
-
-from src.config import load_config  # noqa: E402
-from src.envs import make_env  # noqa: E402
-from src.ppo import build_agent  # noqa: E402
+from src.config import load_config
+from src.envs import make_env
+from src.rollout.runner import RecurrentRunner
+from src.models.build import build_agent
+from tools.cli import ArgumentParser, one_line_errors
 
 # A CPU-only 2-core machine is the floor this project must stay usable on.
 TARGETS = {"update_frames_per_s_min": 600.0, "rollout_sps_min": 300.0}
@@ -112,28 +111,20 @@ def bench_rollout(cfg, mode: str, device: str, steps: int) -> dict:
     agent.trunk.use_channels_last(mode != "fp32")
     env = make_env(cfg, "train")
     B = env.num_envs
-    res = env.observe()
-    state = agent.initial_state(B, device)
-    prev_a, prev_r = torch.zeros(B, dtype=torch.long), torch.zeros(B)
-    env_time = 0.0
+    runner = RecurrentRunner(env, agent)
     start = time.perf_counter()
     for _ in range(steps):
         with torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=mode == "bf16"):
-            out = agent(torch.from_numpy(res.obs)[None].to(device), prev_a[None].to(device),
-                        prev_r[None].to(device), torch.from_numpy(res.first)[None].to(device), state)
-        state = out["state"]
-        action = Categorical(logits=out["logits"][0].float()).sample().cpu()
-        t0 = time.perf_counter()
-        res = env.step(action.numpy())
-        env_time += time.perf_counter() - t0
-        prev_a, prev_r = action, torch.from_numpy(res.reward)
+            out = runner.act()
+        runner.step(out)
+    env_time = runner.env_seconds
     total = time.perf_counter() - start
     env.close()
     return {"sps": steps * B / total, "env_only_sps": steps * B / env_time}
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", help="benchmark the training loop of this config (e.g. coinrun_baseline.yaml)")
     parser.add_argument("--variants", default="baseline,dynamic,control", help="critics to run, comma-separated")
     parser.add_argument("--updates", type=int, default=2, help="PPO iterations per variant; the first is a warm-up")

@@ -29,7 +29,6 @@ refuses to overwrite without --force. Bad arguments or files: one 'error:' line,
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -37,18 +36,17 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from src.config import CONFIG_DIR, ConfigError  # noqa: E402
+from src.config import CONFIG_DIR, ConfigError
+from tools.cli import ArgumentParser, one_line_errors
 
 EXPERIMENT = "analysis"
 COVARIANCES = ("diag", "full", "spherical", "tied")
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--values", nargs="+", required=True, type=Path, help="npz file(s) from estimate_true_values")
     p.add_argument("--key", default="values", help="the npz array to cluster (e.g. rollout_values)")
     p.add_argument("--max-components", type=int, default=10)
@@ -224,7 +222,7 @@ def analyse(args) -> list:
 
 
 def log_run(uri: str, files: list, results: list) -> str:
-    from src.tracking import tool_run
+    from src.runtime.tracking import tool_run
 
     meta = results[0]["meta"]
     tags = {"kind": "clusters", "source_run_id": str(meta.get("source_run_id")),
@@ -239,42 +237,39 @@ def log_run(uri: str, files: list, results: list) -> str:
     return rid
 
 
+@one_line_errors
 def main(argv=None) -> int:
+    args = parse_args(argv)
+    target = config_path(args.write_config) if args.write_config else None
+    if target is not None and target.exists() and not args.force:
+        raise ConfigError(f"--write-config {target} exists; pass --force to overwrite")
+    results = analyse(args)
+    first = results[0]
+    out = args.out or Path("outputs/clusters") / Path(first["file"]).stem
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".tmp."))
     try:
-        args = parse_args(argv)
-        target = config_path(args.write_config) if args.write_config else None
-        if target is not None and target.exists() and not args.force:
-            raise ConfigError(f"--write-config {target} exists; pass --force to overwrite")
-        results = analyse(args)
-        first = results[0]
-        out = args.out or Path("outputs/clusters") / Path(first["file"]).stem
-        out.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=out, prefix=".tmp."))
-        try:
-            plot_aic(results, tmp / "aic.png")
-            plot_states(first["values"], first["fits"], first["plotted"], first["label"], tmp / "states_gmm.png")
-            summary = [{"file": r["file"], "label": r["label"], "source_run_id": r["meta"].get("source_run_id"),
-                        "covariance": args.covariance, "n_init": args.n_init, **r["multivariate"],
-                        "per_state_components": r["per_state_components"],
-                        "designed_clusters": r["meta"].get("designed_clusters")} for r in results]
-            summary[0]["plotted_states"] = first["plotted"]
-            (tmp / "clusters.json").write_text(json.dumps(summary, indent=2))
-            files = [tmp / n for n in ("aic.png", "states_gmm.png", "clusters.json")]
-            rid = None
-            if not args.no_log:
-                from src.tracking import tracking_uri
-                rid = log_run(args.tracking_uri or first["meta"].get("source_tracking_uri") or tracking_uri(),
-                              files, results)
-            if target is not None:
-                base = args.base or f"{first['meta'].get('game', 'coinrun')}_dynamic.yaml"
-                write_config(target, base, first["multivariate"]["best"], first["file"], args.force)
-            for f in files:
-                os.replace(f, out / f.name)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        plot_aic(results, tmp / "aic.png")
+        plot_states(first["values"], first["fits"], first["plotted"], first["label"], tmp / "states_gmm.png")
+        summary = [{"file": r["file"], "label": r["label"], "source_run_id": r["meta"].get("source_run_id"),
+                    "covariance": args.covariance, "n_init": args.n_init, **r["multivariate"],
+                    "per_state_components": r["per_state_components"],
+                    "designed_clusters": r["meta"].get("designed_clusters")} for r in results]
+        summary[0]["plotted_states"] = first["plotted"]
+        (tmp / "clusters.json").write_text(json.dumps(summary, indent=2))
+        files = [tmp / n for n in ("aic.png", "states_gmm.png", "clusters.json")]
+        rid = None
+        if not args.no_log:
+            from src.runtime.tracking import tracking_uri
+            rid = log_run(args.tracking_uri or first["meta"].get("source_tracking_uri") or tracking_uri(),
+                          files, results)
+        if target is not None:
+            base = args.base or f"{first['meta'].get('game', 'coinrun')}_dynamic.yaml"
+            write_config(target, base, first["multivariate"]["best"], first["file"], args.force)
+        for f in files:
+            os.replace(f, out / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     for r in results:
         a = r["multivariate"]
         counts = np.bincount(list(r["per_state_components"].values()), minlength=6)[1:]

@@ -17,16 +17,16 @@ unless --no-log, and prints the Markdown. Refusals print one "error:" line and e
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from src import stats  # noqa: E402
+from src import stats
+from src.errors import ConfigError
+from src.runtime.tracking import tool_run
+from tools.cli import ArgumentParser, one_line_errors
 
 CURVE = "charts/episode_return"
 FINAL = {"train": "eval/train_levels/episode_return", "test": "eval/test_levels/episode_return"}
@@ -35,12 +35,12 @@ PAIRS = (("dynamic", "baseline"), ("dynamic", "control"))
 STAT_COLS = ("n_seeds", "mean", "mean_ci_low", "mean_ci_high", "iqm", "iqm_ci_low", "iqm_ci_high")
 
 
-class Refusal(Exception):
+class Refusal(ConfigError):
     """A reason to stop before writing anything: printed as one 'error:' line, exit 2."""
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--experiment", action="append", required=True, help="experiment (game); repeatable")
     p.add_argument("--tag", action="append", default=[], help="only runs with tag key=value; repeatable")
     p.add_argument("--tracking-uri", default=None, help="default: $MLFLOW_TRACKING_URI or sqlite:///mlruns/mlflow.db")
@@ -74,7 +74,7 @@ def filter_string(tags: dict) -> str:
 def open_client(uri: str | None):
     import mlflow
     if uri is None:
-        from src.tracking import tracking_uri
+        from src.runtime.tracking import tracking_uri
         uri = tracking_uri()
     if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).exists():
         raise Refusal(f"no MLflow store at {uri}")
@@ -223,18 +223,18 @@ def plot(path, runs, experiments, reps) -> None:
     plt.close(fig)
 
 
+@one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
     experiments = list(dict.fromkeys(args.experiment))
+    tags = parse_tags(args.tag)
+    client = open_client(args.tracking_uri)
+    runs, exp_ids, untagged = collect(client, experiments, tags)
     try:
-        tags = parse_tags(args.tag)
-        client = open_client(args.tracking_uri)
-        runs, exp_ids, untagged = collect(client, experiments, tags)
         stats.require_seeds({v: {t: len(runs[v].get(t, [])) for t in experiments} for v in ordered(runs)},
                             args.min_seeds)
-    except (Refusal, stats.TooFewSeeds) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except stats.TooFewSeeds as exc:
+        raise Refusal(str(exc)) from None
     rows, poi = summarize(runs, experiments, args.min_seeds, args.reps)
     md = markdown(runs, rows, poi, experiments, tags, args)
     out = Path(args.out or Path("outputs/compare") / "+".join(experiments))
@@ -247,14 +247,12 @@ def main(argv=None) -> int:
     if not args.no_log:
         run_tags = {"kind": "comparison", "experiments": ",".join(experiments),
                     "filter": ",".join(f"{k}={v}" for k, v in tags.items())}
-        run = client.create_run(exp_ids[experiments[0]], run_name="compare", tags=run_tags)
-        rid = run.info.run_id
-        for key, value in (("min_seeds", args.min_seeds), ("reps", args.reps),
-                           ("runs", sum(len(rs) for per in runs.values() for rs in per.values()))):
-            client.log_param(rid, key, value)
-        for f in files:
-            client.log_artifact(rid, str(f))
-        client.set_terminated(rid, "FINISHED")
+        with tool_run(client.tracking_uri, experiments[0], "compare", run_tags) as (client, rid):
+            for key, value in (("min_seeds", args.min_seeds), ("reps", args.reps),
+                               ("runs", sum(len(rs) for per in runs.values() for rs in per.values()))):
+                client.log_param(rid, key, value)
+            for f in files:
+                client.log_artifact(rid, str(f))
         print(f"logged comparison run {rid} in experiment {experiments[0]}", file=sys.stderr)
     if sum(untagged.values()):
         print(f"note: ignored {sum(untagged.values())} run(s) without a variant tag", file=sys.stderr)

@@ -18,31 +18,23 @@ exits 2 before writing anything.
 """
 from __future__ import annotations
 
-import argparse
 import signal
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from src.config import NAV_ROOM_TYPES, ConfigError  # noqa: E402
-from src.envs import nav_scenes as ns  # noqa: E402
+from src.config import NAV_ROOM_TYPES, ConfigError
+from src.envs import nav_scenes as ns
+from tools.cli import ArgumentParser, one_line_errors
 
 FRAME = 300
 CONTROLLER = dict(gridSize=ns.GRID_SIZE, rotateStepDegrees=45, visibilityDistance=1.5, fieldOfView=90,
                   width=FRAME, height=FRAME, snapToGrid=True)
 
 
-class Refusal(Exception):
+class Refusal(ConfigError):
     """A reason to stop: one 'error:' line, exit 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        print(f"error: {message}", file=sys.stderr)
-        raise SystemExit(2)
 
 
 # ---- the pure part: BFS records -> the offline format ------------------------------------------
@@ -162,7 +154,7 @@ class _Snapshot:
 
 
 def parse_args(argv):
-    p = _Parser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", required=True, help="data dir (env.navigation.data_dir)")
     p.add_argument("--scenes", nargs="+", default=None, help="FloorPlan names (default: all of --room-types)")
     p.add_argument("--room-types", nargs="+", default=list(NAV_ROOM_TYPES), choices=NAV_ROOM_TYPES)
@@ -199,33 +191,30 @@ def require_modules() -> None:
                       "ResNet-18 whose 512 x 7 x 7 maps are the features")
 
 
+@one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
     out = Path(args.out)
-    try:
-        require_modules()
-        emb = ns.load_embeddings(args.embeddings) if args.embeddings is not None else None
-        controller = start_controller(args.start_timeout)
-        extract = resnet18_extractor(args.device)
-        classes = set()
-        for name in args.scenes:
-            if not (out / name / "metadata.json").is_file():
-                dump_scene(controller, extract, name, out, args.batch)
-            scene = ns.load_scene(out / name, read_features=False)
-            classes |= set(scene.visible)
-            print(f"{name}: {len(scene.states)} states, {len(scene.objects)} objects seen", file=sys.stderr)
-        controller.stop()
-        if emb is not None:
-            ns.write_embeddings(out / ns.EMBEDDINGS_FILE, emb)
-        elif not (out / ns.EMBEDDINGS_FILE).is_file():
-            from src.envs.nav_generator import ALL_CLASSES, make_embeddings
+    require_modules()
+    emb = ns.load_embeddings(args.embeddings) if args.embeddings is not None else None
+    controller = start_controller(args.start_timeout)
+    extract = resnet18_extractor(args.device)
+    classes = set()
+    for name in args.scenes:
+        if not (out / name / "metadata.json").is_file():
+            dump_scene(controller, extract, name, out, args.batch)
+        scene = ns.load_scene(out / name, read_features=False)
+        classes |= set(scene.visible)
+        print(f"{name}: {len(scene.states)} states, {len(scene.objects)} objects seen", file=sys.stderr)
+    controller.stop()
+    if emb is not None:
+        ns.write_embeddings(out / ns.EMBEDDINGS_FILE, emb)
+    elif not (out / ns.EMBEDDINGS_FILE).is_file():
+        from src.envs.nav_generator import ALL_CLASSES, make_embeddings
 
-            make_embeddings(out / ns.EMBEDDINGS_FILE, classes=sorted(classes | set(ALL_CLASSES)))
-            print(f"note: no --embeddings given: wrote seeded random unit vectors (not GloVe) to "
-                  f"{out / ns.EMBEDDINGS_FILE}", file=sys.stderr)
-    except (Refusal, ConfigError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        make_embeddings(out / ns.EMBEDDINGS_FILE, classes=sorted(classes | set(ALL_CLASSES)))
+        print(f"note: no --embeddings given: wrote seeded random unit vectors (not GloVe) to "
+              f"{out / ns.EMBEDDINGS_FILE}", file=sys.stderr)
     return 0
 
 

@@ -39,7 +39,6 @@ The estimators themselves are in tools/true_value_methods.py.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -48,19 +47,18 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from src.config import ConfigError  # noqa: E402
-from tools.true_value_methods import (Features, compare, finetune_matrix, reward_scale,  # noqa: E402
+from src.config import ConfigError
+from tools.cli import ArgumentParser, one_line_errors
+from tools.true_value_methods import (Features, compare, finetune_matrix, reward_scale,
                                       rollout_values, sample_states, training_levels)
 
 EXPERIMENT = "analysis"
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--checkpoint", required=True, type=Path)
     p.add_argument("--levels", type=int, default=50, help="N levels (default 50)")
     p.add_argument("--states", type=int, default=1000, help="K sampled states (default 1000)")
@@ -120,7 +118,7 @@ def figure(result: dict, title: str):
 def estimate(args, log=print) -> dict:
     import torch
 
-    from src.checkpoints import load_checkpoint
+    from src.runtime.checkpoints import load_checkpoint
 
     torch.set_num_threads(args.threads)
     cfg, agent, ckpt = load_checkpoint(args.checkpoint)
@@ -198,7 +196,7 @@ def write_npz(path: Path, result: dict) -> None:
 
 
 def log_run(uri: str, out: Path, result: dict) -> str:
-    from src.tracking import tool_run
+    from src.runtime.tracking import tool_run
 
     meta = result["meta"]
     tags = {"kind": "true_values", "source_run_id": str(meta["source_run_id"]),
@@ -226,33 +224,30 @@ def default_out(args, result) -> Path:
     return args.out or Path("outputs/true_values") / f"{result['meta']['source_run_id'] or 'checkpoint'}_{args.method}.npz"
 
 
+@one_line_errors
 def main(argv=None) -> int:
-    try:
-        args = parse_args(argv)
-        if args.out is not None and args.out.exists() and not args.force:
-            raise ConfigError(f"--out {args.out} exists; pass --force to overwrite")
-        start = time.perf_counter()
-        result = estimate(args, log=lambda m: print(m, file=sys.stderr))
-        meta = result["meta"]
-        out = default_out(args, result)
-        if out.exists() and not args.force:
-            raise ConfigError(f"--out {out} exists; pass --force to overwrite")
-        meta["seconds"]["total"] = time.perf_counter() - start
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=".true_values."))
-        rid = None
-        try:  # written and logged under its final name in a temp folder, then renamed into place
-            write_npz(tmp / out.name, result)
-            if not args.no_log:
-                from src.tracking import tracking_uri
-                rid = log_run(args.tracking_uri or meta["source_tracking_uri"] or tracking_uri(), tmp / out.name,
-                              result)
-            os.replace(tmp / out.name, out)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
-    except ConfigError as exc:  # also CheckpointError
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    args = parse_args(argv)
+    if args.out is not None and args.out.exists() and not args.force:
+        raise ConfigError(f"--out {args.out} exists; pass --force to overwrite")
+    start = time.perf_counter()
+    result = estimate(args, log=lambda m: print(m, file=sys.stderr))
+    meta = result["meta"]
+    out = default_out(args, result)
+    if out.exists() and not args.force:
+        raise ConfigError(f"--out {out} exists; pass --force to overwrite")
+    meta["seconds"]["total"] = time.perf_counter() - start
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=".true_values."))
+    rid = None
+    try:  # written and logged under its final name in a temp folder, then renamed into place
+        write_npz(tmp / out.name, result)
+        if not args.no_log:
+            from src.runtime.tracking import tracking_uri
+            rid = log_run(args.tracking_uri or meta["source_tracking_uri"] or tracking_uri(), tmp / out.name,
+                          result)
+        os.replace(tmp / out.name, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     print(json.dumps({"out": str(out), "analysis_run_id": rid, "shape": list(result["values"].shape),
                       "seconds": meta["seconds"], "summary": meta["summary"]}, indent=2))
     return 0

@@ -5,7 +5,6 @@ writes one JSON record; the parent collects them, computes the overheads and the
 """
 from __future__ import annotations
 
-import argparse
 import json
 import resource
 import subprocess
@@ -13,9 +12,9 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from tools.cli import ArgumentParser, one_line_errors
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
 # The issue's targets for the full loop (64 envs x 256 steps, 3 epochs, 8 minibatches).
 LOOP_TARGETS = {
@@ -63,13 +62,12 @@ def make_timer():
             self._close(trainer, time.perf_counter())
 
         def _close(self, trainer, now: float) -> None:
-            dm = trainer.datamodule
-            rollout = dm.last_rollout
+            rollout = trainer.lightning_module.rollout
             wall = now - self._start
-            self.updates.append({"wall": wall, "env": rollout["env_seconds"],
-                                 "inference": rollout["seconds"] - rollout["env_seconds"],
-                                 "update": self._update, "other": wall - rollout["seconds"] - self._update,
-                                 "env_steps": dm.storage.num_steps * dm.storage.num_envs})
+            self.updates.append({"wall": wall, "env": rollout.env_seconds,
+                                 "inference": rollout.seconds - rollout.env_seconds,
+                                 "update": self._update, "other": wall - rollout.seconds - self._update,
+                                 "env_steps": rollout.num_steps})
 
     return LoopTimer()
 
@@ -149,7 +147,7 @@ def run(config: str, overrides: list, variants: list, updates: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="dve-bench-") as tmp:
         for variant in variants:
             out = Path(tmp) / f"{variant}.json"
-            cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--config", config, "--variant", variant,
+            cmd = [sys.executable, "-m", "tools.loop_benchmark", "--worker", "--config", config, "--variant", variant,
                    "--updates", str(updates), "--record", str(out), *overrides]
             proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
             if proc.returncode != 0 or not out.is_file():
@@ -185,7 +183,7 @@ def table(results: dict) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description="one variant of the training-loop benchmark (internal)")
+    p = ArgumentParser(description="one variant of the training-loop benchmark (internal)")
     p.add_argument("--worker", action="store_true")
     p.add_argument("--config", required=True)
     p.add_argument("--variant", required=True)

@@ -12,25 +12,18 @@ Bad arguments: one 'error:' line, exit 2.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from src.config import NAV_ROOM_TYPES, ConfigError  # noqa: E402
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2
-        print(f"error: {message}", file=sys.stderr)
-        raise SystemExit(2)
+from src.config import NAV_ROOM_TYPES, ConfigError
+from tools.cli import ArgumentParser, one_line_errors
 
 
 def parse_args(argv):
-    p = _Parser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", required=True, help="data dir to write (env.navigation.data_dir)")
     p.add_argument("--scenes-per-split", type=int, nargs=3, default=[20, 5, 5], metavar=("TRAIN", "VAL", "TEST"),
                    help="scenes per room type in each split (SAVN: 20 5 5)")
@@ -48,6 +41,7 @@ def parse_args(argv):
     return args
 
 
+@one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
     from src.envs.nav_generator import ensure_scenes
@@ -60,11 +54,8 @@ def main(argv=None) -> int:
     def progress(done, total):
         print(f"\r{done}/{total} scenes", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
-    try:
-        folders = ensure_scenes(nav, Path(args.out), workers=args.workers, progress=progress)
-    except ConfigError as exc:  # NavSceneError: e.g. the folder holds scenes of other settings
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    # a NavSceneError (e.g. the folder holds scenes of other settings) is one line, exit 2
+    folders = ensure_scenes(nav, Path(args.out), workers=args.workers, progress=progress)
     size = sum(f.stat().st_size for f in Path(args.out).rglob("*") if f.is_file())
     print(f"{len(folders)} scenes in {args.out}: {size / 2**20:.1f} MiB, {time.perf_counter() - start:.1f} s",
           file=sys.stderr)

@@ -19,18 +19,16 @@ The files go to --out and, as artifacts, to a run 'multiscene_table' tagged kind
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 import time
 import uuid
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from src import stats  # noqa: E402
+from src import stats
+from tools.cli import ArgumentParser, one_line_errors
 
 VARIANTS = ("baseline", "dynamic", "control")
 EXPERIMENT = "multiscene"
@@ -51,7 +49,7 @@ MAX_COMPONENTS = 10
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1 per variant")
     p.add_argument("--total-steps", type=int, default=None, help="env steps per run (default: the config's)")
     p.add_argument("--tracking-uri", default=None, help="default: $MLFLOW_TRACKING_URI or sqlite:///mlruns/mlflow.db")
@@ -223,12 +221,13 @@ def plot(out: Path, runs: list, reps: int) -> list:
     return [out / "prediction_error.png", out / "gmm_aic.png"]
 
 
+@one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
     import mlflow
     import tempfile
 
-    from src.tracking import prepare_store, tracking_uri
+    from src.runtime.tracking import prepare_store, tool_run, tracking_uri
 
     uri = args.tracking_uri or tracking_uri()
     prepare_store(uri)
@@ -252,17 +251,14 @@ def main(argv=None) -> int:
     wall = time.perf_counter() - start
     md = markdown(table, runs, args, wall)
     files[2].write_text(md)
-    exp = client.get_experiment_by_name(EXPERIMENT)
-    run = client.create_run(exp.experiment_id, run_name="multiscene_table",
-                            tags={"kind": "multiscene_table", "table_id": table_id})
-    rid = run.info.run_id
-    for key, value in (("seeds", args.seeds), ("total_steps", args.total_steps), ("quick", args.quick),
-                       ("runs", ",".join(r["run_id"] for r in runs))):
-        client.log_param(rid, key, value)
-    client.log_metric(rid, "wall_seconds", wall)
-    for f in files:
-        client.log_artifact(rid, str(f))
-    client.set_terminated(rid, "FINISHED")
+    with tool_run(uri, EXPERIMENT, "multiscene_table", {"kind": "multiscene_table", "table_id": table_id}) \
+            as (client, rid):
+        for key, value in (("seeds", args.seeds), ("total_steps", args.total_steps), ("quick", args.quick),
+                           ("runs", ",".join(r["run_id"] for r in runs))):
+            client.log_param(rid, key, value)
+        client.log_metric(rid, "wall_seconds", wall)
+        for f in files:
+            client.log_artifact(rid, str(f))
     print(md, end="")
     print(f"logged table run {rid} in experiment {EXPERIMENT}; wrote {', '.join(str(f) for f in files)}",
           file=sys.stderr)

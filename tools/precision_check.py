@@ -12,17 +12,15 @@ plus P(bf16 > fp32) on the test return. Writes precision_check.md / .json to --o
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import uuid
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from src import stats  # noqa: E402
+from src import stats
+from tools.cli import ArgumentParser, one_line_errors
 
 PRECISIONS = ("32-true", "bf16-mixed")
 METRICS = {"return_train": "eval/train_levels/episode_return", "return_test": "eval/test_levels/episode_return",
@@ -30,7 +28,7 @@ METRICS = {"return_train": "eval/train_levels/episode_return", "return_test": "e
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--config", default="multiscene_dynamic.yaml")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--tracking-uri", default=None)
@@ -46,7 +44,7 @@ def run_all(args, check_id: str) -> dict:
     import mlflow
 
     from src.config import load_config
-    from src.tracking import tracking_uri
+    from src.runtime.tracking import tracking_uri
     from src.train import train
 
     final = {prec: {k: [] for k in METRICS} for prec in PRECISIONS}
@@ -102,16 +100,11 @@ def markdown(rows: dict, args, check_id: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+@one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from src.config import ConfigError
-
     check_id = uuid.uuid4().hex[:8]
-    try:
-        final = run_all(args, check_id)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    final = run_all(args, check_id)
     rows = summarize(final)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -58,7 +58,8 @@ def sample_states(agent, cfg, levels: np.ndarray, num_states: int, max_start: in
     """K snapshots, state k in level levels[k % N], concatenated level by level, and their h_k."""
     import torch
 
-    from src.diagnostics.true_values import _forward, sample_on_policy
+    from src.diagnostics.true_values import sample_on_policy, snapshot_carry
+    from src.rollout.runner import policy_step
 
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -76,10 +77,8 @@ def sample_states(agent, cfg, levels: np.ndarray, num_states: int, max_start: in
             "prev_reward": torch.cat([p["prev_reward"] for p in parts]),
             "state": None if parts[0]["state"] is None else
             tuple(torch.cat([p["state"][j] for p in parts], dim=1) for j in range(2))}
-    es = snap["env_state"]
     with torch.no_grad():
-        _, v_hat, _ = _forward(agent, torch.from_numpy(es["obs"]), snap["prev_action"], snap["prev_reward"],
-                               torch.from_numpy(es["first"]), snap["state"])
+        v_hat = policy_step(agent, snapshot_carry(snap), action=torch.zeros(len(state_level), dtype=torch.long)).value
     return snap, np.array(state_level), feats.last[0].clone(), v_hat.double().numpy()
 
 
@@ -97,27 +96,20 @@ def level_data(agent, env, steps: int, gen, feats) -> dict:
     """h_t, rewards and firsts of `steps` steps of pi on `env`, and h of the bootstrap observation."""
     import torch
 
-    from src.diagnostics.true_values import _forward, _sample
+    from src.rollout.runner import RecurrentRunner
 
-    B = env.num_envs
-    res = env.observe()
-    obs, first = torch.from_numpy(res.obs), torch.from_numpy(res.first)
-    prev_a, prev_r = torch.zeros(B, dtype=torch.long), torch.zeros(B)
-    state = agent.initial_state(B)
+    runner = RecurrentRunner(env, agent, generator=gen)
     h, rewards, firsts = [], [], []
     with torch.no_grad():
         for _ in range(steps):
-            logits, _, state = _forward(agent, obs, prev_a, prev_r, first, state)
+            firsts.append(runner.carry.first.clone())
+            out = runner.act()
             h.append(feats.last[0].clone())
-            firsts.append(first.clone())
-            action = _sample(logits, gen)
-            res = env.step(action.numpy())
-            obs, first = torch.from_numpy(res.obs), torch.from_numpy(res.first)
-            prev_a, prev_r = action, torch.from_numpy(res.reward)
-            rewards.append(prev_r.clone())
-        _forward(agent, obs, prev_a, prev_r, first, state)
+            runner.step(out)
+            rewards.append(runner.carry.prev_reward.clone())
+        runner.bootstrap()  # h of the bootstrap observation
     return {"h": torch.stack(h), "reward": torch.stack(rewards), "first": torch.stack(firsts),
-            "next_h": feats.last[0].clone(), "next_first": first.clone()}
+            "next_h": feats.last[0].clone(), "next_first": runner.carry.first.clone()}
 
 
 def finetune_head(critic, data: dict, scale: float, gamma: float, lam: float, epochs: int, lr: float,
@@ -125,7 +117,7 @@ def finetune_head(critic, data: dict, scale: float, gamma: float, lam: float, ep
     """A copy of `critic` fitted to lambda-returns of r / scale on `data` (value loss only)."""
     import torch
 
-    from src.returns import gae
+    from src.algos.returns import gae
 
     head = copy.deepcopy(critic).train()
     head._forward_pre_hooks.clear()  # the copy would inherit the Features hook

@@ -28,7 +28,6 @@ finished, 1 when some failed or are missing (after the plot of the finished ones
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import subprocess
@@ -36,18 +35,17 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from src.config import ConfigError  # noqa: E402
+from src.config import ConfigError
+from tools.cli import ArgumentParser, one_line_errors
 
 METRIC = "diagnostics/advantage_variance"
 KIND = "variance_saturation"
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--config", required=True)
     p.add_argument("--levels", required=True, help="comma-separated level counts, e.g. 10,50,100")
     p.add_argument("--steps", type=int, required=True, help="trainer.total_steps of every cell")
@@ -91,7 +89,7 @@ def setup(args):
     import mlflow
 
     from src.config import load_config
-    from src.tracking import experiment_name, prepare_store, tracking_uri
+    from src.runtime.tracking import experiment_name, prepare_store, tracking_uri
 
     cfg = load_config(args.config, args.overrides)
     uri = args.tracking_uri or tracking_uri(cfg)
@@ -239,13 +237,10 @@ def finish(args, client, exp_id: str, parent: str, out: Path, failures: list) ->
     return 1 if missing else 0
 
 
+@one_line_errors
 def main(argv=None) -> int:
-    try:
-        args = parse_args(argv)
-        client, exp_id, key, uri = setup(args)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    args = parse_args(argv)
+    client, exp_id, key, uri = setup(args)
     out = args.out or Path("outputs/variance_saturation") / key
     out.mkdir(parents=True, exist_ok=True)
     parent = find_parent(client, exp_id, key)

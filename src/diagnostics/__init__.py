@@ -10,6 +10,7 @@ from src.diagnostics.kl import KLCallback
 from src.diagnostics.true_values import TrueValueCallback
 from src.diagnostics.variance import AdvantageVarianceCallback
 from src.envs import env_spec
+from src.errors import ConfigError
 
 
 def make_diagnostics(cfg: DictConfig) -> list:
@@ -22,7 +23,10 @@ def make_diagnostics(cfg: DictConfig) -> list:
         callbacks.append(AdvantageVarianceCallback(d.figures_every_n_updates))
     if d.clusters and cfg.model.critic == "dynamic":
         callbacks.append(ClusterCallback(cfg.model.num_basis, d.figures_every_n_updates, d.sample_episodes))
-    if d.true_values and env_spec(cfg).supports_cloning:
+    if d.true_values:
+        if not env_spec(cfg).supports_cloning:
+            raise ConfigError(f"diagnostics.true_values=true needs an env family that can clone its state; "
+                              f"env.name={cfg.env.name} cannot")
         callbacks.append(TrueValueCallback(cfg, d.true_values_every_n_updates, d.true_values_states,
                                            d.true_values_rollouts, d.true_values_final_states))
     if callbacks:

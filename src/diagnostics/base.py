@@ -16,7 +16,7 @@ class DiagnosticCallback(L.Callback):
         self.seconds = 0.0
 
     def measure(self, trainer, pl_module) -> None:  # pragma: no cover - interface
-        """Read the finished rollout and update from trainer.datamodule.storage and log."""
+        """Read the finished rollout (pl_module.rollout, src/rollout/rollout.py) and update, and log."""
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
         start = time.perf_counter()
@@ -91,7 +91,7 @@ class DiagnosticsOverhead(L.Callback):
         if trainer.logger is not None and self._run_start is not None:
             total = time.perf_counter() - self._run_start
             trainer.logger.log_metrics({"diagnostics/overhead_fraction_run": self._spent() / max(total, 1e-9)},
-                                       step=trainer.datamodule.env_steps)
+                                       step=pl_module.rollout.env_steps)
 
     def _spent(self) -> float:
         return sum(c.seconds for c in self.callbacks)

@@ -10,7 +10,7 @@ from collections import deque
 import numpy as np
 import torch
 
-from src.diagnostics import figures
+import src.diagnostics.figures as figures
 from src.diagnostics.base import DiagnosticCallback
 from src.diagnostics.variance import LevelAccumulator
 
@@ -88,7 +88,7 @@ class ClusterCallback(DiagnosticCallback):
         self.deltas = []
 
     def measure(self, trainer, pl_module) -> None:
-        s = trainer.datamodule.storage
+        s = pl_module.rollout.storage
         alpha, mu = s.extras["alpha"], s.extras["mu"]
         delta = confusion(alpha)
         metrics = {f"diagnostics/alpha/{i}": alpha[..., i].mean() for i in range(self.num_basis)}
@@ -108,14 +108,14 @@ class ClusterCallback(DiagnosticCallback):
         self.log_metrics(pl_module, metrics)
         self.deltas.append(delta.flatten().numpy())
         if self.due(trainer):
-            self.dump(trainer)
+            self.dump(trainer, pl_module)
 
-    def dump(self, trainer) -> None:
+    def dump(self, trainer, pl_module) -> None:
         tag = self.tag(trainer)
         rows = self.rho_levels.rows()
         self.log_csv(trainer, rows, ["level_seed", "episodes"] + [f"rho_{i}" for i in range(self.num_basis)],
                      f"diagnostics/per_level/contribution_{tag}.csv")
-        episodes = self.tracker.samples(trainer.datamodule.storage.level_seed[-1]) if self.tracker else []
+        episodes = self.tracker.samples(pl_module.rollout.storage.level_seed[-1]) if self.tracker else []
         if episodes:
             self.log_figure(trainer, figures.alpha_over_time(episodes), f"figures/alpha_over_time_{tag}.png")
             self.log_figure(trainer, figures.confusion_over_time(episodes, confusion),
@@ -130,4 +130,4 @@ class ClusterCallback(DiagnosticCallback):
 
     def finish(self, trainer, pl_module) -> None:
         if self.deltas or self.rho_levels.sums:
-            self.dump(trainer)
+            self.dump(trainer, pl_module)

@@ -5,7 +5,7 @@ import torch
 from torch.distributions import Categorical, kl_divergence
 
 from src.diagnostics.base import DiagnosticCallback
-from src.obs import map_obs
+from src.rollout.obs import map_obs
 
 
 def kl_old_new(old_logits: torch.Tensor, new_logits: torch.Tensor) -> torch.Tensor:
@@ -29,7 +29,7 @@ class KLCallback(DiagnosticCallback):
 
     @torch.no_grad()
     def measure(self, trainer, pl_module) -> None:
-        s = trainer.datamodule.storage
+        s = pl_module.rollout.storage
         idx = torch.randperm(s.num_envs)[: min(self.num_envs, s.num_envs)]
         batch = s.minibatch(idx)
         device = pl_module.device

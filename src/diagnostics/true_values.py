@@ -2,7 +2,8 @@
 
 The paper (§7.1) approximates V(s, M) by fine-tuning a critic per scene under a frozen policy; an
 env that can clone its state allows a direct Monte Carlo estimate under exactly the current policy.
-For env families that can clone their state (EnvSpec.supports_cloning, e.g. multiscene):
+For env families that can clone their state (EnvSpec.supports_cloning: multiscene, Procgen,
+navigation), when a run asks for it (diagnostics.true_values; on in the multiscene configs):
   * states are sampled on-policy: a fresh env batch (train scenes, drawn as in training) is run
     by the current agent from t=0 to a step t* < horizon per env, t* stratified uniformly (the
     step distribution of fixed-length episodes); the snapshot is
@@ -29,23 +30,17 @@ import torch
 
 from src.diagnostics.base import DiagnosticCallback
 from src.envs import make_env
-from src.envs.multiscene import CENTER, index_state
+from src.envs.base import state_assign, state_rows
+from src.envs.multiscene import CENTER
+from src.rollout.obs import obs_from_numpy
+from src.rollout.runner import Carry, RecurrentRunner, StepOutput, policy_step
 
 
-def _forward(agent, obs, prev_action, prev_reward, first, state):
-    device = next(agent.parameters()).device
-    to = lambda x: torch.as_tensor(x).unsqueeze(0).to(device)  # noqa: E731
-    state = None if state is None else tuple(s.to(device) for s in state)
-    out = agent(to(obs), to(prev_action), to(prev_reward).float(), to(first), state)
-    return out["logits"][0].float().cpu(), out["value"][0].float().cpu(), out["state"]
-
-
-def _sample(logits: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-    return torch.multinomial(torch.softmax(logits, -1), 1, generator=generator).squeeze(-1)
-
-
-def _take(state, idx):
-    return None if state is None else tuple(s[:, idx] for s in state)
+def snapshot_carry(snapshot: dict) -> Carry:
+    """The RL^2 carry a snapshot resumes from: its observation and `first`, its RL^2 inputs and state."""
+    es = snapshot["env_state"]
+    return Carry(obs_from_numpy(es["obs"]), torch.from_numpy(es["first"]), snapshot["prev_action"],
+                 snapshot["prev_reward"], snapshot["state"])
 
 
 @torch.no_grad()
@@ -53,32 +48,25 @@ def sample_on_policy(agent, env, stop_at: np.ndarray, generator: torch.Generator
     """Run `agent` on a fresh `env` (every env at t=0); env i is snapshotted at step stop_at[i]."""
     if (getattr(env, "t", np.zeros(1)) != 0).any():  # Procgen: a fresh env has no t
         raise ValueError("sample_on_policy needs a freshly reset env (all t == 0)")
-    N = env.num_envs
-    res = env.observe()
-    obs, first = torch.from_numpy(res.obs), torch.from_numpy(res.first)
-    prev_a, prev_r = torch.zeros(N, dtype=torch.long), torch.zeros(N)
-    state = agent.initial_state(N, next(agent.parameters()).device)
-    snap = {"env_state": None, "prev_action": prev_a.clone(), "prev_reward": prev_r.clone(),
-            "state": None if state is None else tuple(s.clone().cpu() for s in state)}
+    runner = RecurrentRunner(env, agent, generator=generator)
+    c = runner.carry
+    snap = {"env_state": None, "prev_action": c.prev_action.clone(), "prev_reward": c.prev_reward.clone(),
+            "state": None if c.state is None else tuple(s.clone().cpu() for s in c.state)}
     for step in range(int(stop_at.max()) + 1):
         take = np.flatnonzero(stop_at == step)
+        c = runner.carry
         if len(take):
             current = env.get_state()
             if snap["env_state"] is None:
-                snap["env_state"] = {k: v.copy() for k, v in current.items() if k != "rng"}
-            for k in snap["env_state"]:
-                snap["env_state"][k][take] = current[k][take]
-            snap["prev_action"][take], snap["prev_reward"][take] = prev_a[take], prev_r[take]
-            if state is not None:
-                for dst, src in zip(snap["state"], state):
+                snap["env_state"] = state_rows(current, slice(None))
+            state_assign(snap["env_state"], take, current)
+            snap["prev_action"][take], snap["prev_reward"][take] = c.prev_action[take], c.prev_reward[take]
+            if c.state is not None:
+                for dst, src in zip(snap["state"], c.state):
                     dst[:, take] = src[:, take].cpu()
         if step == stop_at.max():
             break
-        logits, _, state = _forward(agent, obs, prev_a, prev_r, first, state)
-        action = _sample(logits, generator)
-        res = env.step(action.numpy())
-        obs, first = torch.from_numpy(res.obs), torch.from_numpy(res.first)
-        prev_a, prev_r = action, torch.from_numpy(res.reward)
+        runner.step(runner.act())
     return snap
 
 
@@ -105,18 +93,18 @@ def monte_carlo_q(agent, snapshot: dict, env, num_rollouts: int, gamma: float,
     """
     es = snapshot["env_state"]
     N, K = len(es["first"]), num_rollouts
-    logits, v_hat, state = _forward(agent, torch.from_numpy(es["obs"]), snapshot["prev_action"],
-                                    snapshot["prev_reward"], torch.from_numpy(es["first"]), snapshot["state"])
-    A = logits.shape[-1]
+    start = policy_step(agent, snapshot_carry(snapshot), action=torch.zeros(N, dtype=torch.long))
+    A = start.logits.shape[-1]
     if env.num_envs != N * A * K:
         raise ValueError(f"Monte Carlo env has {env.num_envs} envs, need {N} x {A} x {K}")
-    env.set_state_tiled(es, A * K)  # any env with get_state/set_state_tiled (multiscene, Procgen)
-    state = None if state is None else tuple(s.repeat_interleave(A * K, dim=1) for s in state)
-    action = torch.arange(A).repeat_interleave(K).repeat(N)
+    env.set_state_tiled(es, A * K)  # any env with get_state/set_state_tiled (multiscene, Procgen, navigation)
+    state = None if start.state is None else tuple(s.repeat_interleave(A * K, dim=1) for s in start.state)
+    runner = RecurrentRunner(env, agent, carry=Carry.start(env.observe(), None), generator=generator)
+    first_actions = StepOutput(torch.arange(A).repeat_interleave(K).repeat(N), None, None, None, state)
     returns, discount = torch.zeros(N * A * K, dtype=torch.float64), 1.0
     alive = torch.ones(N * A * K, dtype=torch.bool)
+    res = runner.step(first_actions)
     while True:
-        res = env.step(action.numpy())
         reward = torch.from_numpy(res.reward)
         returns += discount * alive * reward.double()
         alive &= ~torch.from_numpy(res.first)
@@ -124,21 +112,14 @@ def monte_carlo_q(agent, snapshot: dict, env, num_rollouts: int, gamma: float,
         idx = torch.nonzero(alive).flatten()
         if len(idx) == 0:
             break
-        obs = torch.from_numpy(res.obs)
-        lg, _, new = _forward(agent, obs[idx], action[idx], reward[idx], torch.from_numpy(res.first)[idx],
-                              _take(state, idx))
-        action = torch.zeros_like(action)
-        action[idx] = _sample(lg, generator)
-        if state is not None:
-            for dst, src in zip(state, new):
-                dst[:, idx] = src
+        res = runner.step(runner.act(active=idx), active=idx)  # the ended episodes step with action 0
     returns = returns.view(N, A, K)
-    pi = torch.softmax(logits, -1).double()
+    pi = torch.softmax(start.logits, -1).double()
     q = returns.mean(-1)
     q_se = returns.std(-1, unbiased=True) / K ** 0.5 if K > 1 else torch.zeros_like(q)
     v = (pi * q).sum(-1)
     v_se = ((pi ** 2) * q_se ** 2).sum(-1).sqrt()
-    return {"pi": pi, "v_hat": v_hat.double(), "q": q, "q_se": q_se, "v": v, "v_se": v_se,
+    return {"pi": pi, "v_hat": start.value.double(), "q": q, "q_se": q_se, "v": v, "v_se": v_se,
             "returns": returns}
 
 
@@ -158,11 +139,22 @@ def minimal_mc_bias(pi: torch.Tensor, q_se: torch.Tensor, a_t: torch.Tensor) -> 
     return ((w ** 2) * q_se ** 2).sum(-1).mean()
 
 
+def start_horizon(cfg) -> int:
+    """States are drawn at steps [0, this): the episode horizon (multiscene's fixed length,
+    navigation's training step limit), or diagnostics.true_values_max_start (Procgen)."""
+    if cfg.env.name == "multiscene":
+        return cfg.env.multiscene.horizon
+    if cfg.env.name == "navigation":
+        return cfg.env.navigation.train_max_steps
+    return cfg.diagnostics.true_values_max_start
+
+
 def measure_true_values(agent, cfg, num_states: int, num_rollouts: int, seed: int) -> dict:
     """One measurement of variance/* at on-policy states of the train scenes."""
     generator = torch.Generator().manual_seed(seed)
     env = make_env(cfg, "train", num_envs=num_states, seed_offset=seed)
-    stop_at = env.rng.permutation(np.arange(num_states) % cfg.env.multiscene.horizon)
+    rng = getattr(env, "rng", None) or np.random.default_rng(seed)  # Procgen envs keep no numpy RNG
+    stop_at = rng.permutation(np.arange(num_states) % start_horizon(cfg))
     snap = sample_on_policy(agent, env, stop_at, generator)
     A = env.spec.num_actions
     mc_env = make_env(cfg, "train", num_envs=num_states * A * num_rollouts, seed_offset=seed + 1)
@@ -233,7 +225,7 @@ class TrueValueCallback(DiagnosticCallback):
         with trainer.precision_plugin.forward_context():
             metrics = measure_true_values(pl_module.agent, self.cfg, self.final_states if last else self.num_states,
                                           self.num_rollouts, seed)
-            if last:
+            if last and self.cfg.env.name == "multiscene":  # scenes with one designed start state
                 self.rows = scene_values(pl_module.agent, self.cfg, self.num_rollouts, seed + 7)
         self.log_metrics(pl_module, metrics)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from src.diagnostics.base import DiagnosticCallback
-from src.returns import gae
+from src.algos.returns import gae
 
 
 class LevelAccumulator:
@@ -45,9 +45,10 @@ class AdvantageVarianceCallback(DiagnosticCallback):
         self.levels = LevelAccumulator(("advantage_variance", "value_error"))
 
     def measure(self, trainer, pl_module) -> None:
-        s = trainer.datamodule.storage
+        rollout = pl_module.rollout
+        s = rollout.storage
         psi2 = s.advantages ** 2
-        _, mc_returns = gae(s.reward, s.value, s.first, trainer.datamodule.last_rollout["next_value"],
+        _, mc_returns = gae(s.reward, s.value, s.first, rollout.next_value,
                             s.next_first, pl_module.cfg.algo.gamma, 1.0)
         verr = (mc_returns - s.value) ** 2
         self.log_metrics(pl_module, {"diagnostics/advantage_variance": psi2.mean(),

@@ -11,15 +11,15 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 import numpy as np
-from omegaconf import DictConfig
 
 
 @dataclass(frozen=True)
 class EnvSpec:
     num_actions: int
     obs_shape: tuple                # or a dict name -> shape, for dict observations
-    supports_cloning: bool = False  # get_state/set_state, for Monte Carlo true values
+    supports_cloning: bool = False  # get_state / set_state / set_state_tiled (Monte Carlo true values)
     obs_dtype: object = "uint8"     # numpy dtype string, or a dict name -> dtype string
+    episode_fields: tuple = ()      # numeric keys the family adds to its episode records (logged as means)
 
 
 @dataclass
@@ -65,34 +65,25 @@ class EpisodeTracker:
         return episodes
 
 
-def env_spec(cfg: DictConfig) -> EnvSpec:
-    if cfg.env.name == "procgen":
-        from src.envs.procgen import PROCGEN_SPEC
-        return PROCGEN_SPEC
-    if cfg.env.name == "multiscene":
-        from src.envs.multiscene import MULTISCENE_SPEC
-        return MULTISCENE_SPEC
-    if cfg.env.name == "navigation":
-        from src.envs.navigation import navigation_spec
-        return navigation_spec(cfg.env.navigation)
-    raise ValueError(f"env.name={cfg.env.name!r} is not a known environment family")
+# ---- env-state snapshots (get_state / set_state), whose values are arrays or dicts of arrays ---
+def state_rows(state: dict, idx) -> dict:
+    """The snapshot of envs `idx` (copies); `rng` (a generator state, not per env) is dropped."""
+    take = lambda v: {k: x[idx].copy() for k, x in v.items()} if isinstance(v, dict) else v[idx].copy()  # noqa: E731
+    return {k: take(v) for k, v in state.items() if k != "rng"}
 
 
-def make_env(cfg: DictConfig, split: str = "train", num_envs: int | None = None,
-             seed_offset: int = 0) -> VecEnv:
-    """split: 'train' (the training levels) or 'test' (unseen levels outside that range);
-    navigation also has 'val' (its scenes are split train / val / test by room type)."""
-    if cfg.env.name == "navigation":
-        from src.envs.navigation import NavigationVecEnv
-        if split not in ("train", "val", "test"):
-            raise ValueError(f"split={split!r}: choose train, val or test")
-        return NavigationVecEnv.from_config(cfg, split, num_envs, seed_offset)
-    if split not in ("train", "test"):
-        raise ValueError(f"split={split!r}: choose train or test")
-    if cfg.env.name == "procgen":
-        from src.envs.procgen import ProcgenVecEnv
-        return ProcgenVecEnv.from_config(cfg, split, num_envs, seed_offset)
-    if cfg.env.name == "multiscene":
-        from src.envs.multiscene import MultiSceneVecEnv
-        return MultiSceneVecEnv.from_config(cfg, split, num_envs, seed_offset)
-    raise ValueError(f"env.name={cfg.env.name!r} is not a known environment family")
+def state_repeat(state: dict, repeats: int) -> dict:
+    """Each env's snapshot repeated `repeats` times (env-major), without the RNG."""
+    rep = lambda v: np.repeat(v, repeats, axis=0)  # noqa: E731
+    return {k: ({n: rep(x) for n, x in v.items()} if isinstance(v, dict) else rep(v))
+            for k, v in state.items() if k != "rng"}
+
+
+def state_assign(dst: dict, idx, src: dict) -> None:
+    """dst[k][idx] = src[k][idx] for every key (dict values key by key), in place."""
+    for k, v in dst.items():
+        if isinstance(v, dict):
+            for n in v:
+                v[n][idx] = src[k][n][idx]
+        else:
+            v[idx] = src[k][idx]

@@ -30,6 +30,10 @@ OFFSET = (IMG - GRID * CELL) // 2          # the grid occupies pixels [3, 13)
 MOVES = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]])   # up, down, left, right
 GOAL_CELLS = CENTER + np.array([[-2, 0], [2, 0], [0, -2], [0, 2], [-1, -1], [1, 1], [-1, 1], [1, -1]])
 MULTISCENE_SPEC = EnvSpec(num_actions=len(MOVES), obs_shape=(IMG, IMG, 3), supports_cloning=True)
+
+
+def spec(cfg) -> EnvSpec:
+    return MULTISCENE_SPEC
 STATE_KEYS = ("pos", "scene", "t", "obs")
 
 
@@ -79,13 +83,12 @@ class MultiSceneVecEnv(VecEnv):
         self.obs = self.render(self.pos, self.t, self.scene)
 
     @classmethod
-    def from_config(cls, cfg: DictConfig, split: str, num_envs: int | None, seed_offset: int):
+    def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int):
         m = cfg.env.multiscene
         lo = 0 if split == "train" else m.num_scenes
         hi = m.num_scenes if split == "train" else m.num_scenes + m.test_num_scenes
-        return cls(num_envs or cfg.env.num_envs, (lo, hi), m.num_clusters, m.horizon, m.obs_noise,
-                   m.cluster_gap, m.cluster_std, m.goal_reward, m.design_seed,
-                   seed=cfg.seed * 1000 + seed_offset + (0 if split == "train" else 500))
+        return cls(num_envs, (lo, hi), m.num_clusters, m.horizon, m.obs_noise,
+                   m.cluster_gap, m.cluster_std, m.goal_reward, m.design_seed, seed=seed)
 
     # ---- dynamics --------------------------------------------------------------------------
     def _draw_scenes(self, n: int) -> np.ndarray:

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from src.config import ConfigError
+from src.errors import ConfigError
 from src.envs.nav_moves import (ACTIONS, DONE, GRID_SIZE, HORIZONS, MOVES, ROOM_OFFSETS, ROTATIONS,  # noqa: F401
                                 ahead, apply_action, coord, motion_graph, object_class, object_id,
                                 parse_state, room_type_of, scene_name, scene_number, state_key)

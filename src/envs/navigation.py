@@ -24,9 +24,8 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig
 
-from src.config import rollout_envs
 from src.envs import nav_scenes as ns
-from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
+from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv, state_repeat
 
 ROOT = Path(__file__).resolve().parent.parent.parent
 SPLITS = ("train", "val", "test")
@@ -63,6 +62,10 @@ def prepare(nav) -> Path:
     return data_dir(nav)
 
 
+def spec(cfg) -> EnvSpec:
+    return navigation_spec(cfg.env.navigation)
+
+
 def navigation_spec(nav) -> EnvSpec:
     """Shapes from the data (generating it first if needed), without loading any features."""
     root = prepare(nav)
@@ -79,7 +82,8 @@ def navigation_spec(nav) -> EnvSpec:
     dim = next(iter(emb.values())).shape[0]
     return EnvSpec(num_actions=len(ns.ACTIONS),
                    obs_shape={"features": tuple(shape), "target": (int(dim),)},
-                   obs_dtype={"features": "float16", "target": "float32"}, supports_cloning=False)
+                   obs_dtype={"features": "float16", "target": "float32"}, supports_cloning=True,
+                   episode_fields=("success",))
 
 
 @dataclass
@@ -157,7 +161,8 @@ class NavigationVecEnv(VecEnv):
         self.step_reward, self.success_reward = float(step_reward), float(success_reward)
         self.spec = EnvSpec(num_actions=len(ns.ACTIONS),
                             obs_shape={"features": scenes.features.shape[1:], "target": scenes.embeddings.shape[1:]},
-                            obs_dtype={"features": "float16", "target": "float32"})
+                            obs_dtype={"features": "float16", "target": "float32"}, supports_cloning=True,
+                            episode_fields=("success",))
         self.rng = np.random.default_rng(seed)
         self._tracker = EpisodeTracker(self.num_envs)
         B = self.num_envs
@@ -171,16 +176,13 @@ class NavigationVecEnv(VecEnv):
             self._reset(i)
 
     @classmethod
-    def from_config(cls, cfg: DictConfig, split: str, num_envs: int | None = None, seed_offset: int = 0):
+    def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int):
         nav = cfg.env.navigation
         root = prepare(nav)
         scenes = scene_set(split_scenes(nav, split), root / ns.EMBEDDINGS_FILE,
                            {k: list(v) for k, v in nav.targets.items()})
-        if num_envs is None:
-            num_envs = rollout_envs(cfg) if split == "train" else cfg.eval.num_envs
         return cls(scenes, num_envs, nav.train_max_steps if split == "train" else nav.eval_max_steps,
-                   nav.step_reward, nav.success_reward,
-                   seed=cfg.seed * 1000 + seed_offset + {"train": 0, "val": 300, "test": 500}[split])
+                   nav.step_reward, nav.success_reward, seed=seed)
 
     # ---- episodes --------------------------------------------------------------------------
     def _reset(self, i: int) -> None:
@@ -217,18 +219,25 @@ class NavigationVecEnv(VecEnv):
         self.first = done
         return StepResult(self._obs(), reward, done.copy(), self.set.numbers[self.scene], episodes)
 
-    # ---- state cloning (cheap; EnvSpec.supports_cloning stays False: src/diagnostics' Monte
-    # Carlo true values assume the multiscene env's state layout) -------------------------------
+    # ---- state cloning: snapshots for Monte Carlo true values (src/diagnostics/true_values.py) --
     def get_state(self) -> dict:
+        """Every env's position, episode and counters, its observation, and the RNG."""
         return {"state": self.state.copy(), "scene": self.scene.copy(), "target": self.target.copy(),
                 "shortest": self.shortest.copy(), "t": self.t.copy(), "first": self.first.copy(),
                 "episode_return": self._tracker.returns.copy(), "episode_length": self._tracker.lengths.copy(),
-                "rng": self.rng.bit_generator.state}
+                "obs": {k: v.copy() for k, v in self._obs().items()}, "rng": self.rng.bit_generator.state}
 
     def set_state(self, state: dict) -> None:
+        """Load a snapshot batch of this env's size (the observation follows from the state; the
+        RNG is restored when the snapshot has one)."""
         if len(state["state"]) != self.num_envs:
             raise ValueError(f"state has {len(state['state'])} envs, this env {self.num_envs}")
         for k in ("state", "scene", "target", "shortest", "t", "first"):
             setattr(self, k, np.array(state[k], copy=True))
         self._tracker.returns[:], self._tracker.lengths[:] = state["episode_return"], state["episode_length"]
-        self.rng.bit_generator.state = state["rng"]
+        if "rng" in state:
+            self.rng.bit_generator.state = state["rng"]
+
+    def set_state_tiled(self, state: dict, repeats: int) -> None:
+        """Each snapshot repeated `repeats` times (env-major), for Monte Carlo rollouts."""
+        self.set_state(state_repeat(state, repeats))

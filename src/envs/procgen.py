@@ -2,9 +2,8 @@
 
 State cloning (`get_state` / `set_state`, gym3's callmethod): a snapshot carries each env's
 level, RNG and game state, so a restored env replays bit-identically under the same actions.
-PROCGEN_SPEC keeps supports_cloning=False on purpose: that flag switches on the Monte Carlo
-TrueValueCallback in every training run (src/diagnostics/__init__.py), far too costly on Procgen;
-tools/estimate_true_values.py calls these methods directly.
+It serves tools/estimate_true_values.py, and the Monte Carlo TrueValueCallback when a run asks
+for it (`diagnostics.true_values=true`: costly on Procgen, so off in the Procgen configs).
 """
 from __future__ import annotations
 
@@ -15,7 +14,11 @@ from omegaconf import DictConfig, OmegaConf
 
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
 
-PROCGEN_SPEC = EnvSpec(num_actions=15, obs_shape=(64, 64, 3))
+PROCGEN_SPEC = EnvSpec(num_actions=15, obs_shape=(64, 64, 3), supports_cloning=True)
+
+
+def spec(cfg) -> EnvSpec:
+    return PROCGEN_SPEC
 
 
 def default_env_threads(local_ranks: int = 1) -> int:
@@ -43,7 +46,7 @@ class ProcgenVecEnv(VecEnv):
         self._level = self._levels()
 
     @classmethod
-    def from_config(cls, cfg: DictConfig, split: str, num_envs: int | None, seed_offset: int):
+    def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int):
         env = cfg.env
         if split == "train":
             start, count = env.start_level, env.num_levels
@@ -51,8 +54,7 @@ class ProcgenVecEnv(VecEnv):
             start = env.test_start_level if env.test_start_level is not None \
                 else env.start_level + env.num_levels
             count = env.test_num_levels
-        return cls(env.game, num_envs or env.num_envs, count, start, env.distribution_mode,
-                   seed=cfg.seed * 1000 + seed_offset + (0 if split == "train" else 500),
+        return cls(env.game, num_envs, count, start, env.distribution_mode, seed=seed,
                    num_threads=OmegaConf.select(cfg, "env.num_threads", default=0)
                    or default_env_threads(OmegaConf.select(cfg, "trainer.devices", default=1)))
 

@@ -31,7 +31,7 @@ def _stubs(dm, agent):
     from types import SimpleNamespace
 
     logged = {}
-    pl_module = SimpleNamespace(agent=agent, device=torch.device("cpu"), cfg=dm.cfg,
+    pl_module = SimpleNamespace(agent=agent, device=torch.device("cpu"), cfg=dm.cfg, rollout=dm.rollout,
                                 log=lambda name, value, **kw: logged.__setitem__(name, float(value)))
     trainer = SimpleNamespace(datamodule=dm, precision_plugin=dm.trainer.precision_plugin, current_epoch=0,
                               max_epochs=10, logger=None, is_global_zero=True)
@@ -77,7 +77,7 @@ def test_advantage_variance_and_value_error_recomputed_from_the_storage(monkeypa
     # the empirical discounted return (lambda = 1), cut at episode starts, bootstrapped at the end
     gamma, T = cfg.algo.gamma, s.num_steps
     returns = torch.zeros(T, s.num_envs, dtype=torch.float64)
-    following = dm.last_rollout["next_value"].double()
+    following = dm.rollout.next_value.double()
     for t in reversed(range(T)):
         cut = s.next_first if t == T - 1 else s.first[t + 1]
         following = s.reward[t].double() + gamma * (~cut).double() * following

@@ -199,3 +199,31 @@ def test_tiny_multiscene_run_logs_the_decomposition(tmp_path):
     assert [int(r["scene"]) for r in rows] == list(range(CFG.env.multiscene.num_scenes))
     assert {int(r["cluster"]) for r in rows} == {0, 1, 2}
     assert "figures/true_values_final.png" in {a.path for a in client.list_artifacts(run.info.run_id, "figures")}
+
+
+def test_navigation_clones_give_exact_q_for_the_done_action(tmp_path):
+    """On navigation snapshots, Done ends the episode at once: Q(s, Done) is the success reward
+    where the target is visible and the step penalty elsewhere, exactly, whatever the policy."""
+    from nav_tiny import tiny_overrides, write_tiny_data_dir
+    from src.envs import nav_scenes as ns
+    from src.models.build import build_agent
+
+    write_tiny_data_dir(tmp_path)
+    cfg = load_config("navigation_dynamic_a3c.yaml", [*tiny_overrides(tmp_path), "model.hidden_size=16"])
+    torch.manual_seed(0)
+    agent = build_agent(cfg)
+    n, K = 12, 2
+    env = make_env(cfg, "train", num_envs=n, seed_offset=5)
+    snap = sample_on_policy(agent, env, np.arange(n) % 4, torch.Generator().manual_seed(0))
+    es = snap["env_state"]
+    for i in range(0, n, 2):  # half the snapshots moved to a state that sees their target
+        es["state"][i] = np.flatnonzero(env.set.visible[:, es["target"][i]])[0]
+        es["obs"]["features"][i] = env.set.features[es["state"][i]]
+    mc_env = make_env(cfg, "train", num_envs=n * 6 * K, seed_offset=6)
+    est = monte_carlo_q(agent, snap, mc_env, K, cfg.algo.gamma, torch.Generator().manual_seed(1))
+    visible = env.set.visible[es["state"], es["target"]]
+    expected = np.where(visible, cfg.env.navigation.success_reward, cfg.env.navigation.step_reward)
+    np.testing.assert_allclose(est["q"][:, ns.DONE].numpy(), expected, rtol=1e-6)
+    assert est["q_se"][:, ns.DONE].abs().max() == 0
+    assert visible.any() and not visible.all()  # both kinds of state were sampled
+    assert torch.isfinite(est["v"]).all() and (est["pi"].sum(-1) - 1).abs().max() < 1e-6

@@ -174,7 +174,7 @@ def test_clone_restore_reproduces_the_future(data):
 def test_config_splits_and_spec(data):
     cfg = load_config(None, tiny_overrides(data))
     spec = env_spec(cfg)
-    assert spec.num_actions == 6 and not spec.supports_cloning
+    assert spec.num_actions == 6 and spec.supports_cloning and spec.episode_fields == ("success",)
     assert spec.obs_shape == {"features": FEATURE_SHAPE, "target": (6,)}
     assert spec.obs_dtype == {"features": "float16", "target": "float32"}
     for split, number, steps in (("train", 1, 30), ("val", 2, 100), ("test", 3, 100)):

@@ -41,6 +41,13 @@ def test_restore_replays_bit_identically_in_another_env():
         other.set_state(snap)
 
 
-def test_procgen_training_keeps_the_monte_carlo_callback_off():
-    # supports_cloning switches on TrueValueCallback in every run (src/diagnostics/__init__.py)
-    assert PROCGEN_SPEC.supports_cloning is False
+def test_procgen_can_clone_and_its_runs_ask_for_monte_carlo_values_only_explicitly():
+    from src.config import load_config
+    from src.diagnostics import make_diagnostics
+    from src.diagnostics.true_values import TrueValueCallback
+
+    assert PROCGEN_SPEC.supports_cloning is True  # an honest capability, as multiscene's and navigation's
+    cfg = load_config("coinrun_dynamic.yaml")
+    assert not cfg.diagnostics.true_values and not any(isinstance(c, TrueValueCallback) for c in make_diagnostics(cfg))
+    on = load_config("coinrun_dynamic.yaml", ["diagnostics.true_values=true"])
+    assert any(isinstance(c, TrueValueCallback) for c in make_diagnostics(on))

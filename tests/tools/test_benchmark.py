@@ -16,7 +16,7 @@ TINY = ["env.num_envs=4", "algo.num_steps=16", "algo.num_minibatches=2", "algo.u
 
 
 def _bench(*args):
-    return subprocess.run([sys.executable, "tools/benchmark.py", *args], cwd=ROOT, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "tools.benchmark", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=300)
 
 

@@ -213,7 +213,7 @@ def test_cli_writes_scenes_and_rejects_bad_arguments(tmp_path, capsys):
 def test_a_shortest_path_policy_solves_every_generated_episode(scenes, tmp_path):
     """Greedy on the BFS distances, then Done: success 1, P = L + 1, SPL = mean L / (L + 1)."""
     from src.envs.navigation import NavigationVecEnv, SceneSet
-    from src.metrics import navigation_metrics
+    from src.envs.nav_metrics import navigation_metrics
 
     gen.make_embeddings(tmp_path / ns.EMBEDDINGS_FILE)
     loaded = [ns.load_scene(f) for f in scenes.values()]

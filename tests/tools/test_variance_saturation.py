@@ -41,7 +41,7 @@ def _run_exists(uri, cell):
 def test_sweep_resumes_after_a_child_is_killed(tmp_path, mlflow_uri):
     argv = _argv(tmp_path, mlflow_uri, "4,16", 8192, "--jobs", "2",
                  "--levels-key", "env.multiscene.num_scenes", "trainer.torch_threads=1")
-    sweep = subprocess.Popen([sys.executable, "tools/variance_saturation.py", *argv], cwd=ROOT,
+    sweep = subprocess.Popen([sys.executable, "-m", "tools.variance_saturation", *argv], cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pid_file = tmp_path / "sweep" / "cell1.pid"
     deadline = time.time() + 120
@@ -82,9 +82,10 @@ def test_sweep_resumes_after_a_child_is_killed(tmp_path, mlflow_uri):
 
 
 def test_a_failed_child_is_reported_and_the_others_finish(tmp_path, mlflow_uri, capsys):
-    # the level-count key is the NaN test hook here: the cell "1" fails at update 1 (exit 3, run
-    # FAILED), the cell "50" never reaches it and finishes
-    argv = _argv(tmp_path, mlflow_uri, "1,50", 512, "--jobs", "2", "--levels-key", "debug.inject_nan_at_update")
+    # a planted NaN (tests/helpers/faults.py) in the cell with 3 scenes: it fails at update 1 (exit 3,
+    # run FAILED), the cell with 50 scenes finishes
+    nan = "trainer.callbacks=[{_target_: tests.helpers.faults.InjectNaN, at_update: 1, when: env.multiscene.num_scenes=3}]"
+    argv = _argv(tmp_path, mlflow_uri, "3,50", 512, "--jobs", "2", "--levels-key", "env.multiscene.num_scenes", nan)
     assert vs.main(argv) == 1
     captured = capsys.readouterr()
     assert "exit 3" in captured.err and "failed: cell 0" in captured.out

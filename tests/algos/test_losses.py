@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from src.losses import normalize, policy_loss, ppo_loss, value_loss
+from src.algos.losses import normalize, policy_loss, ppo_loss, value_loss
 
 CLIP = 0.2
 # ratios r = [1.0, 1.5, 0.5, 1.1]; |r-1| > 0.2 for samples 1 and 2 -> clipfrac = 0.5.

@@ -18,7 +18,7 @@ import mlflow
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 UPDATES, ENVS, STEPS = 5, 4, 16
 
 
@@ -157,14 +157,14 @@ def _helpers_on_one_rank(rank: int, port: int, out: str) -> None:
 
     import torch.distributed as dist
 
-    from src.distributed import EpisodeMetrics, param_max_abs_diff, reseed_per_rank
+    from src.runtime.distributed import EpisodeMetrics, param_max_abs_diff, reseed_per_rank
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     dist.init_process_group("gloo", rank=rank, world_size=2)
     results = {}
     # rank 0 finished two episodes, rank 1 none: rank 1 adds zero weight, not a zero return
     episodes = [{"return": 1.0, "length": 2, "success": True}, {"return": 3.0, "length": 4, "success": False}]
-    results["episodes"] = EpisodeMetrics(success=True)(episodes if rank == 0 else [], torch.device("cpu"))
+    results["episodes"] = EpisodeMetrics(fields=("success",))(episodes if rank == 0 else [], torch.device("cpu"))
     results["nobody"] = EpisodeMetrics()([], torch.device("cpu"))
     # a planted difference in one parameter of rank 1 is reported, on both ranks
     params = [torch.arange(6.0).view(2, 3), torch.ones(4)]

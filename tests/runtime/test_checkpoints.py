@@ -13,12 +13,12 @@ import pytest
 import torch
 
 from src import evaluate
-from src.checkpoints import CheckpointError, load_checkpoint, read_checkpoint, rng_state, set_rng_state
-from src.ppo import build_agent
+from src.runtime.checkpoints import CheckpointError, load_checkpoint, read_checkpoint, rng_state, set_rng_state
+from src.models.build import build_agent
 from src.train import main, train
 from tiny import count_runs, snapshot, tiny_cfg
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from src.metrics import SPL, SuccessRate, TotalReward, navigation_metrics
+from src.envs.nav_metrics import SPL, SuccessRate, TotalReward, navigation_metrics
 
 
 def ep(success, L, P, ret):

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from src.checkpoints import CheckpointError
+from src.runtime.checkpoints import CheckpointError
 from src.config import ConfigError
-from src.reliability import SignalGuard, TrainingInterrupted
-from src.resume import find_last_checkpoint
+from src.runtime.faults import SignalGuard, TrainingInterrupted
+from src.runtime.resume import find_last_checkpoint
 from src.train import main, resume, train
 from tiny import CONFIG, STEPS_PER_UPDATE, count_runs, metric_steps, tiny_cfg, tiny_overrides
 

@@ -1,7 +1,7 @@
 """RolloutStorage.minibatch: whole env sequences plus the matching initial LSTM state."""
 import torch
 
-from src.storage import RolloutStorage
+from src.rollout.storage import RolloutStorage
 
 T, B, HID = 5, 8, 4
 OBS = (2, 2, 3)

@@ -13,12 +13,14 @@ import mlflow
 import pytest
 import torch
 
-from src.reliability import NonFiniteError
-from src.tracking import TrackingError, check_tracking_uri
+from src.runtime.faults import NonFiniteError
+from src.runtime.tracking import TrackingError, check_tracking_uri
 from src.train import main, train
+from tests.helpers.faults import InjectNaN
 from tiny import CONFIG, STEPS_PER_UPDATE, count_runs, metric_steps, tiny_cfg, tiny_overrides
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
+NAN_AT_UPDATE_1 = "trainer.callbacks=[{_target_: tests.helpers.faults.InjectNaN, at_update: 1}]"
 
 
 def _cli(*args: str, **kwargs):
@@ -60,7 +62,8 @@ def test_sigterm_mid_run_then_resume_continues_the_mlflow_run(tmp_path, mlflow_u
 
 
 def test_nan_loss_stops_with_the_update_named_and_keeps_the_last_good_checkpoint(tmp_path, mlflow_uri, capsys):
-    code = main(["--config", CONFIG, *tiny_overrides(tmp_path, mlflow_uri, 4, "debug.inject_nan_at_update=1")])
+    # the planted NaN comes from a callback the config names (tests/helpers/faults.py)
+    code = main(["--config", CONFIG, *tiny_overrides(tmp_path, mlflow_uri, 4, NAN_AT_UPDATE_1)])
     assert code == 3
     errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
     assert len(errors) == 1, errors
@@ -79,9 +82,9 @@ def test_nan_loss_stops_with_the_update_named_and_keeps_the_last_good_checkpoint
 
 
 def test_nan_gradient_in_the_first_update_keeps_the_initial_checkpoint(tmp_path, mlflow_uri):
-    cfg = tiny_cfg(tmp_path, mlflow_uri, 2, "debug.inject_nan_at_update=0", "debug.inject_nan_into=grad")
+    cfg = tiny_cfg(tmp_path, mlflow_uri, 2)
     with pytest.raises(NonFiniteError, match=r"non-finite gradient \(norm nan\) in update 0 .*minibatch 0") as info:
-        train(cfg)
+        train(cfg, callbacks=[InjectNaN(at_update=0, into="grad")])
     assert "last good checkpoint" in str(info.value) and "(env step 0)" in str(info.value)
     client = mlflow.MlflowClient(mlflow_uri)
     (run,) = client.search_runs([client.get_experiment_by_name("bossfight").experiment_id])
@@ -132,16 +135,16 @@ def test_same_seed_same_losses_on_cpu(tmp_path, mlflow_uri):
 def test_a_signal_before_fit_starts_stops_at_its_start_with_a_killed_run(tmp_path, mlflow_uri, monkeypatch):
     """SIGTERM while the run is being set up (here: while its config is logged), before trainer.fit:
     training stops as it starts, with the step-0 checkpoint as the resume point and the run KILLED."""
-    import src.tracking
-    from src.reliability import TrainingInterrupted
+    import src.runtime.tracking
+    from src.runtime.faults import TrainingInterrupted
 
-    log_config = src.tracking.log_config
+    log_config = src.runtime.tracking.log_config
 
     def log_then_signal(logger, cfg):
         log_config(logger, cfg)
         os.kill(os.getpid(), signal.SIGTERM)
 
-    monkeypatch.setattr(src.tracking, "log_config", log_then_signal)
+    monkeypatch.setattr(src.runtime.tracking, "log_config", log_then_signal)
     with pytest.raises(TrainingInterrupted) as info:
         train(tiny_cfg(tmp_path, mlflow_uri, 3))
     stop = info.value

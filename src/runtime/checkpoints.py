@@ -72,8 +72,13 @@ def read_checkpoint(path: Path, for_resume: bool = False) -> dict:
 
 def checkpoint_config(ckpt: dict, path: Path) -> DictConfig:
     """The checkpoint's run config, merged into today's schema and validated."""
+    saved = dict(ckpt["hyper_parameters"]["cfg"])
+    debug = saved.pop("debug", None)  # the test hooks of older versions, now trainer.callbacks
+    if isinstance(debug, dict) and debug.get("inject_nan_at_update") is not None:
+        raise CheckpointError(f"checkpoint '{path}' was written with a planted NaN (debug.inject_nan_at_update); "
+                              "it is a test artifact, not a run to continue")
     try:
-        cfg = OmegaConf.merge(OmegaConf.structured(RunConfig), ckpt["hyper_parameters"]["cfg"])
+        cfg = OmegaConf.merge(OmegaConf.structured(RunConfig), saved)
         validate(cfg)
     except ConfigError as exc:
         raise CheckpointError(f"checkpoint '{path}' holds a config this version rejects: {exc}") from None
@@ -84,7 +89,7 @@ def checkpoint_config(ckpt: dict, path: Path) -> DictConfig:
 
 def check_weights(ckpt: dict, cfg: DictConfig, path: Path):
     """An agent built from `cfg` with the checkpoint's weights (strict); the weights must be finite."""
-    from src.ppo import build_agent
+    from src.models.build import build_agent  # here: models import the env registry, which is heavy
 
     prefix = "agent."
     weights = {k[len(prefix):]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}

@@ -12,37 +12,34 @@ rollout (<= 50 steps): at the same lr, far fewer steps per env step. `algo.num_m
 num_workers` takes one Adam step per worker's rollout instead, in turn: A3C's number of steps,
 each later worker's gradient computed on weights its rollout did not see (as A3C's are stale).
 
-Loss: src.losses.a2c_loss on GAE advantages (gamma 0.99, lambda = SAVN's tau = 1.0, i.e. the
-bootstrapped Monte Carlo return minus V_hat), entropy 0.01, value coefficient 0.5, gradient-norm
-clip 100 (the Trainer's), Adam lr 1e-4, eps 1e-3, AMSGrad, as SAVN. Logging, step axis (env steps),
-SPS, checkpoint and fault hooks are PPOModule's, inherited unchanged; only the optimizer and the
-loss differ.
+Loss: src.algos.losses.a2c_loss on GAE advantages (gamma 0.99, lambda = SAVN's tau = 1.0, i.e.
+the bootstrapped Monte Carlo return minus V_hat), entropy 0.01, value coefficient 0.5,
+gradient-norm clip 100 (the Trainer's), Adam lr 1e-4, eps 1e-3, AMSGrad, as SAVN. The schedule
+is one pass over the rollout in `num_minibatches` minibatches (algo.update_epochs is PPO's).
+Logging, step axis (env steps), SPS, checkpoint and fault hooks are the ActorCriticModule's.
 """
 from __future__ import annotations
 
 import torch
-from torch.distributions import Categorical
 
-from src.losses import a2c_loss
-from src.ppo import PPOModule
+from src.algos.base import ActorCriticModule
+from src.algos.losses import a2c_loss
 
 
-class A2CModule(PPOModule):
+class A2CModule(ActorCriticModule):
     LOSS_TERMS = ("policy", "value", "entropy")
 
     def configure_optimizers(self):
         a = self.cfg.algo
         return torch.optim.Adam(self.agent.parameters(), lr=a.lr, eps=a.adam_eps, amsgrad=a.amsgrad)
 
-    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+    def loss(self, batch, out, dist) -> dict:
         a = self.cfg.algo
-        out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
-                         batch.get("state"))
-        dist = Categorical(logits=out["logits"].float())
-        terms = a2c_loss(dist.log_prob(batch["action"]), dist.entropy(), out["value"].float(),
-                         batch["advantages"], batch["returns"], a.ent_coef, a.vf_coef)
-        self.track_losses(terms, batch["action"].numel())
-        if self._inject_nan("loss"):
-            return terms["loss"] * float("nan")
-        return terms["loss"]
+        return a2c_loss(dist.log_prob(batch["action"]), dist.entropy(), out["value"].float(),
+                        batch["advantages"], batch["returns"], a.ent_coef, a.vf_coef)
 
+    def minibatch_schedule(self, num_envs: int):
+        return iter(torch.randperm(num_envs).chunk(self.cfg.algo.num_minibatches))
+
+    def minibatches_per_update(self) -> int:
+        return self.cfg.algo.num_minibatches

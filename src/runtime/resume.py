@@ -15,7 +15,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from src.checkpoints import CheckpointError, check_weights, checkpoint_config, config_differences, read_checkpoint
+from src.runtime.checkpoints import CheckpointError, check_weights, checkpoint_config, config_differences, read_checkpoint
 from src.config import ConfigError, load_config, merge_overrides
 from src.validation import validate
 
@@ -50,7 +50,7 @@ def find_last_checkpoint(cfg: DictConfig) -> Path:
     """last.ckpt of the newest run of cfg's experiment, variant and seed that has one."""
     from mlflow.tracking import MlflowClient
 
-    from src.tracking import check_tracking_uri, experiment_name, tracking_uri
+    from src.runtime.tracking import check_tracking_uri, experiment_name, tracking_uri
 
     uri, name = tracking_uri(cfg), experiment_name(cfg)
     check_tracking_uri(uri)
@@ -71,7 +71,7 @@ def find_last_checkpoint(cfg: DictConfig) -> Path:
 def plan_resume(target: str, config: str | None = None, overrides=()) -> ResumePlan:
     from mlflow.tracking import MlflowClient
 
-    from src.tracking import TrackingError, check_tracking_uri
+    from src.runtime.tracking import TrackingError, check_tracking_uri
 
     located = load_config(config, overrides) if config else None
     if target == "last":

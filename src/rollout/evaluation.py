@@ -3,7 +3,7 @@
 Every eval env runs the same number of episodes (ceil(N / num_envs)); taking the first N
 episodes to finish instead would over-sample short episodes and bias the mean.
 Procgen and multiscene log eval/{train,test}_levels/{episode_return,...}; navigation logs
-eval/{val,test}/{spl,success,total_reward} and their _L5 variants (src.metrics.navigation_metrics),
+eval/{val,test}/{spl,success,total_reward} and their _L5 variants (src.envs.nav_metrics.navigation_metrics),
 each episode capped at env.navigation.eval_max_steps by the env itself.
 """
 from __future__ import annotations
@@ -14,36 +14,25 @@ import lightning as L
 import numpy as np
 import torch
 from omegaconf import DictConfig
-from torch.distributions import Categorical
 
-from src.envs import make_env
-from src.obs import map_obs, obs_from_numpy
+from src.envs import eval_splits, make_env
+from src.rollout.runner import RecurrentRunner
 
 
 @torch.no_grad()
 def run_episodes(agent, env, episodes_per_env: int, max_steps: int) -> list:
-    device = next(agent.parameters()).device
-    B = env.num_envs
-    obs = env.observe()
-    o, first = obs_from_numpy(obs.obs), torch.from_numpy(obs.first)
-    prev_a, prev_r = torch.zeros(B, dtype=torch.long), torch.zeros(B)
-    state = agent.initial_state(B, device)
-    done_count = np.zeros(B, dtype=np.int64)
+    """The first `episodes_per_env` episodes each env of `env` finishes (the others are dropped)."""
+    runner = RecurrentRunner(env, agent)
+    done_count = np.zeros(env.num_envs, dtype=np.int64)
     episodes = []
     for _ in range(max_steps):
-        out = agent(map_obs(lambda x: x.unsqueeze(0).to(device), o), prev_a.unsqueeze(0).to(device),
-                    prev_r.unsqueeze(0).to(device), first.unsqueeze(0).to(device), state)
-        state = out["state"]
-        action = Categorical(logits=out["logits"][0].float()).sample().cpu()
-        res = env.step(action.numpy())
+        res = runner.step(runner.act())
         for ep in res.episodes:
             if done_count[ep["env"]] < episodes_per_env:
                 episodes.append(ep)
             done_count[ep["env"]] += 1
         if (done_count >= episodes_per_env).all():
             break
-        o, first = obs_from_numpy(res.obs), torch.from_numpy(res.first)
-        prev_a, prev_r = action, torch.from_numpy(res.reward)
     return episodes
 
 
@@ -75,15 +64,10 @@ def evaluate_agent(agent, cfg: DictConfig, split: str, num_episodes: int, num_en
     return episode_summary(split_episodes(agent, cfg, split, num_episodes, num_envs, max_steps, seed_offset))
 
 
-def eval_splits(cfg: DictConfig) -> tuple:
-    """The splits evaluated: val and test scenes for navigation, else training and unseen test levels."""
-    return ("val", "test") if cfg.env.name == "navigation" else ("train", "test")
-
-
 def split_metrics(cfg: DictConfig, split: str, episodes: list) -> dict:
     """eval/{train,test}_levels/* (navigation: eval/{val,test}/*) from a split's finished episodes."""
     if cfg.env.name == "navigation":
-        from src.metrics import navigation_metrics
+        from src.envs.nav_metrics import navigation_metrics
 
         return {f"eval/{split}/{k}": float(v) for k, v in navigation_metrics(episodes).items()}
     return {f"eval/{split}_levels/{k}": v for k, v in episode_summary(episodes).items()}
@@ -124,7 +108,7 @@ class EvaluationCallback(L.Callback):
         for split, finished in episodes.items():
             metrics.update(split_metrics(self.cfg, split, finished))
         if trainer.is_global_zero and trainer.logger is not None:
-            trainer.logger.log_metrics(metrics, step=trainer.datamodule.env_steps)
+            trainer.logger.log_metrics(metrics, step=pl_module.rollout.env_steps)
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
         every = self.cfg.eval.every_n_updates

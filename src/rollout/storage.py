@@ -6,7 +6,7 @@ from typing import Optional
 
 import torch
 
-from src.obs import allocate_obs, map_obs
+from src.rollout.obs import allocate_obs, map_obs
 
 
 class RolloutStorage:

@@ -1,8 +1,8 @@
-"""src.tracking: tool_run's FINISHED and FAILED branches."""
+"""src.runtime.tracking: tool_run's FINISHED and FAILED branches."""
 import mlflow
 import pytest
 
-from src.tracking import tool_run
+from src.runtime.tracking import tool_run
 
 
 def test_tool_run_finishes_or_fails_with_its_block(mlflow_uri):

@@ -1,4 +1,4 @@
-"""src.evaluation: the same number of episodes from every eval env (no short-episode bias), and
+"""src.rollout.evaluation: the same number of episodes from every eval env (no short-episode bias), and
 test levels that lie outside the training range."""
 from __future__ import annotations
 
@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-import src.evaluation
+import src.rollout.evaluation
 from src.config import load_config
 from src.envs import make_env
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
-from src.evaluation import episode_summary, run_episodes, split_episodes
+from src.rollout.evaluation import episode_summary, run_episodes, split_episodes
 from src.models import ActorCritic
 
 FRAME = (8, 8, 3)
@@ -57,7 +57,7 @@ def test_every_env_contributes_the_same_number_of_episodes():
 
 
 def test_split_episodes_rounds_up_to_a_whole_number_per_env(monkeypatch):
-    monkeypatch.setattr(src.evaluation, "make_env", lambda cfg, split, num_envs, seed_offset: ShortAndLongEpisodes(num_envs))
+    monkeypatch.setattr(src.rollout.evaluation, "make_env", lambda cfg, split, num_envs, seed_offset: ShortAndLongEpisodes(num_envs))
     cfg = load_config("coinrun_baseline.yaml")
     episodes = split_episodes(_agent(), cfg, "test", num_episodes=5, num_envs=2, max_steps=1000)
     assert np.bincount([e["env"] for e in episodes]).tolist() == [3, 3]  # ceil(5 / 2) from each env

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from src.config import load_config
-from src.ppo import build_agent
+from src.models.build import build_agent
 
 SMALL = ["model.channels=[4,8,8]", "model.hidden_size=32"]
 

@@ -12,12 +12,12 @@ from lightning.pytorch.plugins.precision import Precision
 from lightning.pytorch.profilers import PassThroughProfiler
 from torch.distributions import Categorical
 
-import src.data
+import src.rollout.datamodule
 from src.config import load_config
-from src.data import RolloutDataModule
+from src.rollout.datamodule import RolloutDataModule
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
 from src.models.nav_agent import NavigationAgent
-from coded_envs import make_rl2_datamodule
+from coded_envs import StubLearner, make_rl2_datamodule
 
 C, H, W, D, A = 2, 2, 2, 3, 6
 SPEC = EnvSpec(num_actions=A, obs_shape={"features": (C, H, W), "target": (D,)},
@@ -56,14 +56,14 @@ class CodedDictEnv(VecEnv):
 
 
 def make_datamodule(monkeypatch, B=3, T=5):
-    monkeypatch.setattr(src.data, "env_spec", lambda cfg: SPEC)
-    monkeypatch.setattr(src.data, "make_env", lambda cfg, split, num_envs=None, seed_offset=0: CodedDictEnv(num_envs))
+    monkeypatch.setattr(src.rollout.datamodule, "env_spec", lambda cfg: SPEC)
+    monkeypatch.setattr(src.rollout.datamodule, "make_env", lambda cfg, split, num_envs=None, seed_offset=0: CodedDictEnv(num_envs))
     cfg = load_config("coinrun_baseline.yaml", ["algo.name=a2c", "algo.update_epochs=1", "algo.num_minibatches=1",
                                                 f"algo.num_workers={B}", f"algo.num_steps={T}", "algo.norm_reward=false"])
     torch.manual_seed(0)
     agent = NavigationAgent(A, (C, H, W), D, critic="dynamic", num_basis=3, hidden_size=8)
-    dm = RolloutDataModule(cfg)
-    dm.trainer = SimpleNamespace(global_rank=0, lightning_module=SimpleNamespace(agent=agent),
+    dm = RolloutDataModule(cfg, StubLearner(agent, cfg))
+    dm.trainer = SimpleNamespace(global_rank=0, profiler=PassThroughProfiler(),
                                  precision_plugin=Precision(), received_sigterm=False)
     dm.setup("fit")
     return dm, agent
@@ -84,7 +84,7 @@ def test_collect_stores_dict_observations_entry_by_entry(monkeypatch):
     assert s.first[:, 0].tolist() == [True, False, True, False, True]
     assert s.first[:, 1].tolist() == [True, False, False, True, False]
     assert torch.equal(s.level_seed, (10 + torch.arange(3)).expand(5, 3))
-    assert dm.env_steps == 15 and len(dm.last_rollout["episodes"]) == 2 + 1 + 1
+    assert dm.env_steps == 15 and len(dm.rollout.episodes) == 2 + 1 + 1
 
 
 def test_replaying_the_stored_rollout_reproduces_the_behaviour_policy(monkeypatch):
@@ -93,7 +93,7 @@ def test_replaying_the_stored_rollout_reproduces_the_behaviour_policy(monkeypatc
     of (h, c, prev_probs) and the resets at `first` agree between collection and training."""
     dm, agent = make_datamodule(monkeypatch)
     for rollout in range(2):
-        carried = tuple(x.clone() for x in dm.carry["state"])
+        carried = tuple(x.clone() for x in dm.runner.carry.state)
         dm.collect(agent)
         s = dm.storage
         for a, b in zip(s.init_state, carried):
@@ -106,7 +106,7 @@ def test_replaying_the_stored_rollout_reproduces_the_behaviour_policy(monkeypatc
         torch.testing.assert_close(Categorical(logits=out["logits"]).log_prob(batch["action"]), s.logprob)
         torch.testing.assert_close(out["value"], s.value)
         torch.testing.assert_close(out["logits"], s.extras["logits"])
-        for a, b in zip(out["state"], dm.carry["state"]):
+        for a, b in zip(out["state"], dm.runner.carry.state):
             torch.testing.assert_close(a, b)
 
 
@@ -124,6 +124,8 @@ def test_minibatch_slices_every_observation_key(monkeypatch):
 def test_rl2_rollout_carries_previous_action_and_raw_reward_and_normalizes_the_reward(monkeypatch):
     dm, agent, env, cfg = make_rl2_datamodule(monkeypatch)
     s, T, B = dm.storage, dm.storage.num_steps, dm.storage.num_envs
+    # the normalizer's discount is VecNormalize's 0.99 (Cobbe et al.), not PPO's gamma of 0.999
+    assert dm.normalizer.gamma == cfg.algo.reward_norm_gamma == 0.99 and cfg.algo.gamma == 0.999
     ret, history = np.zeros(B), []  # an independent running discounted return, reset after an episode
     last_action = None
     for rollout in range(2):
@@ -140,14 +142,14 @@ def test_rl2_rollout_carries_previous_action_and_raw_reward_and_normalizes_the_r
         last_action = (s.action[-1].clone(), s.raw_reward[-1].clone())
         # the critic's reward is the raw one over the running std of the discounted return
         for t in range(T):
-            ret = ret * cfg.algo.gamma + paid[t]
+            ret = ret * cfg.algo.reward_norm_gamma + paid[t]
             history.append(ret.copy())
             std = np.sqrt(np.concatenate(history).var() + 1e-8)
             np.testing.assert_allclose(s.reward[t].numpy(), np.clip(paid[t] / std, -10, 10), rtol=2e-3)
             ret[s.first[t + 1].numpy() if t + 1 < T else s.next_first.numpy()] = 0.0
     assert not torch.allclose(s.reward, s.raw_reward)
     # episode returns stay raw: env b's episode of 3 + b steps pays (b + 1)(1 + ... + (3 + b)) / 4
-    episodes = dm.last_rollout["episodes"]
+    episodes = dm.rollout.episodes
     assert episodes
     for e in episodes:
         b = e["env"]
@@ -174,7 +176,7 @@ def test_rl2_rollout_replays_exactly_under_bf16(monkeypatch):
 # ---- the real minibatch iterable: one rollout per update, every env once per epoch -----------
 def test_the_iterable_collects_once_and_yields_every_env_once_per_epoch(monkeypatch):
     dm, agent, env, cfg = make_rl2_datamodule(monkeypatch, B=6, T=4)
-    dm.cfg = load_config("coinrun_dynamic.yaml", ["env.num_envs=6", "algo.num_steps=4", "algo.num_minibatches=3",
+    dm.cfg = dm.learner.cfg = load_config("coinrun_dynamic.yaml", ["env.num_envs=6", "algo.num_steps=4", "algo.num_minibatches=3",
                                                   "algo.update_epochs=4", "model.hidden_size=16"])
     collects = []
     original = dm.collect

@@ -8,9 +8,9 @@ import torch
 from torch.distributions import Categorical
 
 from nav_tiny import tiny_overrides, write_tiny_data_dir
-from src.algorithms import build_module
+from src.algos import build_module
 from src.config import load_config
-from src.train import build_trainer
+from src.runtime.trainer import build_trainer
 
 T, B = 6, 4
 SMALL = ["model.channels=[4,8,8]", "model.hidden_size=32", "model.num_basis=3", "trainer.channels_last=false"]
@@ -44,7 +44,7 @@ def _ppo_batch(module, perturb_old: float = 0.0, seed: int = 1) -> dict:
 
 
 def _reference_ppo_loss(module, batch: dict) -> dict:
-    """The clipped PPO objective written out here, independently of src.losses."""
+    """The clipped PPO objective written out here, independently of src.algos.losses."""
     a = module.cfg.algo
     out = module.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], batch["state"])
     logp_all = torch.log_softmax(out["logits"].float(), -1)

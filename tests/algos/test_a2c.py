@@ -4,7 +4,7 @@ import torch
 from torch.distributions import Categorical
 
 from src.config import ConfigError, load_config
-from src.losses import a2c_loss
+from src.algos.losses import a2c_loss
 from src.models.nav_agent import NavigationAgent
 
 

@@ -62,36 +62,28 @@ class OtherRankRun:
 
 
 class EpisodeMetrics(nn.Module):
-    """Episode return, length and count of one update, aggregated over all ranks (torchmetrics sync);
-    with `success=True` (navigation episodes carry a `success` flag) also the success rate.
+    """Episode return, length and count of one update, aggregated over all ranks (torchmetrics sync),
+    and the mean of each of `fields`: per-episode numbers an env family adds to its episode records
+    (navigation: success), logged as charts/episode_<field>.
 
     compute() is a collective: every rank calls it every update, also a rank that saw no episode
     (its metric states are zeros, so it adds nothing to the means). Returns {} when no rank
     finished an episode.
     """
 
-    def __init__(self, success: bool = False):
+    def __init__(self, fields: tuple = ()):
         super().__init__()
-        self.track_success = success
-        self.episode_return = MeanMetric()
-        self.episode_length = MeanMetric()
-        self.episode_success = MeanMetric()
+        self.keys = {"return": "return", "length": "length", **{f: f for f in fields}}
+        self.means = nn.ModuleDict({name: MeanMetric() for name in self.keys})
         self.episodes = SumMetric()
         self.rank_min = MinMetric()
         self.rank_max = MaxMetric()
 
-    def _means(self) -> dict:
-        means = {"charts/episode_return": (self.episode_return, "return"),
-                 "charts/episode_length": (self.episode_length, "length")}
-        if self.track_success:
-            means["charts/episode_success"] = (self.episode_success, "success")
-        return means
-
     def forward(self, episodes: list, device) -> dict:
         count = torch.tensor(float(len(episodes)), device=device)
-        for metric, key in self._means().values():
+        for name, metric in self.means.items():
             if episodes:
-                metric.update(torch.tensor([float(e[key]) for e in episodes], device=device))
+                metric.update(torch.tensor([float(e[self.keys[name]]) for e in episodes], device=device))
             else:  # a zero-weight update keeps the metric states defined (and torchmetrics quiet)
                 metric.update(torch.zeros(1, device=device), weight=0.0)
         self.episodes.update(count)
@@ -99,15 +91,14 @@ class EpisodeMetrics(nn.Module):
         self.rank_max.update(count)
         total = float(self.episodes.compute())
         metrics = {"charts/episodes": total}
-        means = {name: float(metric.compute()) for name, (metric, _) in self._means().items()}
+        means = {f"charts/episode_{name}": float(metric.compute()) for name, metric in self.means.items()}
         if total > 0:
             metrics.update(means)
         if torch.distributed.is_available() and torch.distributed.is_initialized() \
                 and torch.distributed.get_world_size() > 1:
             metrics["charts/episodes_rank_min"] = float(self.rank_min.compute())
             metrics["charts/episodes_rank_max"] = float(self.rank_max.compute())
-        for metric in (self.episode_return, self.episode_length, self.episode_success, self.episodes,
-                       self.rank_min, self.rank_max):
+        for metric in (*self.means.values(), self.episodes, self.rank_min, self.rank_max):
             metric.reset()
         return metrics if total > 0 else {}
 

@@ -1,0 +1,116 @@
+"""What PPO and A2C share, as one LightningModule base: the agent, the rollout it receives, the
+training step, the epoch's metrics (synced across DDP ranks in its own hook), checkpoint hooks.
+
+An algorithm subclass defines its optimizer (`configure_optimizers`), its loss on a minibatch
+(`loss`, returning the total and its terms named in LOSS_TERMS) and its update schedule
+(`minibatch_schedule`: which env sequences form each minibatch of one update). The DataModule is
+given the module as its learner: the module's agent acts, and the module receives each rollout
+as `self.rollout` (src/rollout/rollout.py), the documented read-point for callbacks. Metrics use
+cleanrl's names, logged once per update with the env-step count as the MLflow step.
+"""
+from __future__ import annotations
+
+import time
+from typing import Iterator, Optional
+
+import lightning as L
+import torch
+from omegaconf import OmegaConf
+from torch import nn
+from torch.distributions import Categorical
+from torchmetrics import MeanMetric
+from torchmetrics.functional import explained_variance
+
+from src.envs import env_spec
+from src.models.build import build_agent
+from src.rollout.rollout import Rollout
+from src.runtime.checkpoints import rng_state, set_rng_state
+from src.runtime.distributed import EpisodeMetrics, reseed_per_rank, world_size
+
+PROGRESS_BAR = ("charts/env_steps", "charts/SPS", "charts/episode_return")
+
+
+class ActorCriticModule(L.LightningModule):
+    LOSS_TERMS: tuple = ()  # logged as losses/<term>, means over the update's minibatches
+
+    def __init__(self, cfg: dict):
+        super().__init__()
+        self.save_hyperparameters({"cfg": cfg}, logger=False)
+        self.cfg = OmegaConf.create(cfg)
+        self.agent = build_agent(self.cfg)
+        self.rollout: Optional[Rollout] = None
+        self._fit_start = None
+        self._steps_at_start = None
+        # episode means (return, length, and the env family's own fields), synced across ranks
+        self.episode_metrics = EpisodeMetrics(fields=env_spec(self.cfg).episode_fields)
+        self.loss_means = nn.ModuleDict({k: MeanMetric() for k in self.LOSS_TERMS})
+
+    # ---- what an algorithm defines ---------------------------------------------------------
+    def loss(self, batch: dict, out: dict, dist: Categorical) -> dict:
+        """{"loss": total, term: value for each of LOSS_TERMS} on one minibatch."""
+        raise NotImplementedError
+
+    def minibatch_schedule(self, num_envs: int) -> Iterator[torch.Tensor]:
+        """The env indices of each minibatch of one update, in order."""
+        raise NotImplementedError
+
+    def minibatches_per_update(self) -> int:
+        raise NotImplementedError
+
+    # ---- the learner interface the DataModule drives ---------------------------------------
+    def receive(self, rollout: Rollout) -> None:
+        """The rollout just collected (before this update's minibatches)."""
+        self.rollout = rollout
+        if self._steps_at_start is None:
+            self._steps_at_start = rollout.env_steps - rollout.num_steps
+
+    # ---- training --------------------------------------------------------------------------
+    def on_fit_start(self) -> None:
+        self._fit_start = time.perf_counter()
+        self._steps_at_start = None
+        reseed_per_rank(self.trainer)
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
+                         batch.get("state"))
+        terms = self.loss(batch, out, Categorical(logits=out["logits"].float()))
+        self.track_losses(terms, batch["action"].numel())
+        return terms["loss"]
+
+    def track_losses(self, terms: dict, batch_size: int) -> None:
+        """Accumulate this minibatch's loss terms (weighted by its size) for the update's means."""
+        for name, metric in self.loss_means.items():
+            metric.update(terms[name].detach().float(), weight=float(batch_size))
+
+    def on_train_epoch_end(self) -> None:
+        r, s = self.rollout, self.rollout.storage
+        workers = world_size(self.trainer)
+        # env steps per worker (the x axis, and trainer.total_steps); SPS counts all workers.
+        metrics = {"losses/explained_variance": explained_variance(s.value.flatten(), s.returns.flatten()),
+                   "charts/env_steps": float(r.env_steps),
+                   "charts/SPS": workers * (r.env_steps - self._steps_at_start) / (time.perf_counter() - self._fit_start),
+                   "charts/rollout_seconds": r.seconds}
+        if workers > 1:
+            metrics["charts/env_steps_all_workers"] = float(workers * r.env_steps)
+        # The collectives, in the same order on every rank: the loss means, then the episodes.
+        for name, metric in self.loss_means.items():
+            metrics[f"losses/{name}"] = metric.compute()
+            metric.reset()
+        metrics.update(self.episode_metrics(r.episodes, self.device))
+        for name, value in metrics.items():
+            self.log(name, torch.as_tensor(value, dtype=torch.float32), on_step=False, on_epoch=True,
+                     prog_bar=name in PROGRESS_BAR)
+        # Lightning's logger connector takes a logged "step" as the x axis: env steps, not Adam steps.
+        self.log("step", float(r.env_steps), on_step=False, on_epoch=True)
+
+    # ---- checkpoints -----------------------------------------------------------------------
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        logger = self.logger
+        if logger is not None and hasattr(logger, "run_id"):
+            checkpoint["mlflow"] = {"tracking_uri": logger._tracking_uri, "run_id": logger.run_id,
+                                    "experiment_id": logger.experiment_id}
+        checkpoint["rng"] = rng_state()  # torch, numpy and python generators, restored on resume
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        if "rng" in checkpoint:
+            set_rng_state(checkpoint["rng"])

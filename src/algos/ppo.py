@@ -1,0 +1,32 @@
+"""Recurrent PPO (Schulman et al. 2017) as the ActorCriticModule's PPO form.
+
+One update is `update_epochs` shuffled passes over the rollout, each split into `num_minibatches`
+minibatches of whole env sequences (each starting from its stored LSTM state); one Adam step per
+minibatch on the clipped objective of src.algos.losses.ppo_loss.
+"""
+from __future__ import annotations
+
+import torch
+
+from src.algos.base import ActorCriticModule
+from src.algos.losses import ppo_loss
+
+
+class PPOModule(ActorCriticModule):
+    LOSS_TERMS = ("policy", "value", "entropy", "approx_kl", "clipfrac")
+
+    def configure_optimizers(self):
+        a = self.cfg.algo
+        return torch.optim.Adam(self.agent.parameters(), lr=a.lr, eps=a.adam_eps)
+
+    def loss(self, batch, out, dist) -> dict:
+        a = self.cfg.algo
+        return ppo_loss(dist.log_prob(batch["action"]), dist.entropy(), out["value"].float(), batch,
+                        a.clip_coef, a.ent_coef, a.vf_coef, a.clip_vloss, a.norm_adv)
+
+    def minibatch_schedule(self, num_envs: int):
+        for _ in range(self.cfg.algo.update_epochs):
+            yield from torch.randperm(num_envs).chunk(self.cfg.algo.num_minibatches)
+
+    def minibatches_per_update(self) -> int:
+        return self.cfg.algo.update_epochs * self.cfg.algo.num_minibatches

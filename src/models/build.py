@@ -1,0 +1,24 @@
+"""build_agent: the network for a run config (its env family decides which one)."""
+from __future__ import annotations
+
+from omegaconf import DictConfig, OmegaConf
+
+from src.envs import env_spec
+from src.models.agent import ActorCritic
+
+
+def build_agent(cfg: DictConfig):
+    """The agent for cfg's env family: SAVN's navigation model, else the IMPALA-LSTM ActorCritic."""
+    spec = env_spec(cfg)
+    m = cfg.model
+    if cfg.env.name == "navigation":
+        from src.models.nav_agent import NavigationAgent
+        return NavigationAgent(spec.num_actions, tuple(spec.obs_shape["features"]), spec.obs_shape["target"][0],
+                               critic=m.critic, num_basis=m.num_basis, hidden_size=m.hidden_size)
+    agent = ActorCritic(spec.num_actions, spec.obs_shape, critic=m.critic, num_basis=m.num_basis,
+                        recurrent=m.recurrent, rl2_inputs=m.rl2_inputs, channels=tuple(m.channels),
+                        hidden_size=m.hidden_size)
+    agent.trunk.use_channels_last(cfg.trainer.channels_last)
+    if OmegaConf.select(cfg, "trainer.compile", default=False):
+        agent.trunk.compile()  # in place: state_dict keys stay those of the eager module
+    return agent

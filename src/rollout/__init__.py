@@ -1,0 +1,1 @@
+"""The rollout: the recurrent runner, the rollout DataModule and its storage, and evaluation."""

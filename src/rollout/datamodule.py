@@ -1,0 +1,156 @@
+"""The rollout DataModule: it owns the training envs, the rollout storage and reward normalization.
+
+It is given its learner (the algorithm's LightningModule): the learner's agent acts, the
+learner's schedule splits each rollout into minibatches, and the learner receives every rollout
+as a typed `Rollout` (src/rollout/rollout.py). One pass over the train dataloader is one
+Lightning epoch = one iteration: the first `next()` collects a fresh rollout with the current
+agent (under no_grad), then the learner's schedule yields minibatches of whole env sequences.
+"""
+from __future__ import annotations
+
+import time
+import warnings
+
+import lightning as L
+import torch
+from omegaconf import DictConfig
+from torch.utils.data import DataLoader, IterableDataset
+
+from src.algos.returns import RewardNormalizer, gae
+from src.config import ConfigError, rollout_envs
+from src.envs import env_spec, make_env
+from src.rollout.obs import assign_obs
+from src.rollout.rollout import Rollout
+from src.rollout.runner import Carry, RecurrentRunner
+from src.rollout.storage import RolloutStorage
+
+# Our iterable is consumed in the main process only (num_workers=0), so its __len__ is exact.
+warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
+
+
+class _RolloutIterable(IterableDataset):
+    def __init__(self, dm: "RolloutDataModule"):
+        self.dm = dm
+
+    def __len__(self) -> int:
+        return self.dm.learner.minibatches_per_update()
+
+    def __iter__(self):
+        dm = self.dm
+        with dm.trainer.profiler.profile("rollout"):  # the phase a failed DDP collective names
+            dm.learner.receive(dm.collect(dm.learner.agent))
+        for env_idx in dm.learner.minibatch_schedule(dm.storage.num_envs):
+            yield dm.storage.minibatch(env_idx)
+
+
+class RolloutDataModule(L.LightningDataModule):
+    """`learner`: anything with `agent`, `minibatch_schedule(num_envs)`, `minibatches_per_update()`
+    and `receive(rollout)`; src.algos.base.ActorCriticModule is one."""
+
+    def __init__(self, cfg: DictConfig, learner):
+        super().__init__()
+        self.cfg = cfg
+        self.learner = learner
+        self.spec = env_spec(cfg)
+        self.env = None
+        self.storage = None
+        self.rollout: Rollout | None = None
+        self.env_steps = 0
+        self._pending_state: dict | None = None
+
+    # ---- lifecycle -------------------------------------------------------------------------
+    def setup(self, stage: str = "fit") -> None:
+        if self.env is not None:
+            return
+        cfg = self.cfg
+        rank = self.trainer.global_rank if self.trainer is not None else 0
+        self.env = make_env(cfg, "train", num_envs=rollout_envs(cfg), seed_offset=rank)
+        B = self.env.num_envs
+        state = self.learner.agent.initial_state(B)  # the agent's own tuple: (h, c), (h, c, prev_probs) or None
+        state = None if state is None else tuple(x.detach().float().cpu() for x in state)
+        self.storage = RolloutStorage(cfg.algo.num_steps, B, self.spec.obs_shape, obs_dtype=self.spec.obs_dtype,
+                                      initial_state=state)
+        # the running std of the discounted return, with OpenAI's VecNormalize discount (0.99 by default)
+        self.normalizer = RewardNormalizer(B, cfg.algo.reward_norm_gamma) if cfg.algo.norm_reward else None
+        self.runner = RecurrentRunner(self.env, self.learner.agent, carry=Carry.start(self.env.observe(), state))
+        if self._pending_state is not None:
+            self._restore(self._pending_state)
+
+    def teardown(self, stage: str = "fit") -> None:
+        if self.env is not None:
+            self.env.close()
+            self.env = None
+
+    def train_dataloader(self) -> DataLoader:
+        return DataLoader(_RolloutIterable(self), batch_size=None, num_workers=0)
+
+    # ---- rollout ---------------------------------------------------------------------------
+    @torch.no_grad()
+    def collect(self, agent) -> Rollout:
+        """Fill the storage with `num_steps` steps of every env with `agent`, then compute GAE."""
+        cfg, s, runner = self.cfg, self.storage, self.runner
+        runner.agent = agent
+        context = self.trainer.precision_plugin.forward_context() if self.trainer is not None \
+            else torch.autocast("cpu", enabled=False)
+        start, env_start = time.perf_counter(), runner.env_seconds
+        episodes = []
+        if s.init_state is not None:
+            s.init_state = tuple(x.detach().float().cpu().clone() for x in runner.carry.state)
+        with context:
+            for t in range(s.num_steps):
+                self._check_stop()
+                c = runner.carry
+                assign_obs(s.obs, t, c.obs)
+                s.first[t], s.level_seed[t] = c.first, c.level_seed
+                s.prev_action[t], s.prev_reward[t] = c.prev_action, c.prev_reward
+                out = runner.act()
+                s.action[t], s.logprob[t], s.value[t] = out.action, out.logprob, out.value
+                s.store_extra("logits", t, out.logits)  # pi_old, for KL(old || new)
+                for name, value in out.extras.items():  # the critic's: alpha, mu
+                    s.store_extra(name, t, value)
+                res = runner.step(out)
+                reward = runner.carry.prev_reward  # the raw reward of this step (the RL^2 input)
+                s.raw_reward[t] = reward
+                s.reward[t] = self.normalizer(reward, runner.carry.first) if self.normalizer else reward
+                episodes.extend(res.episodes)
+            # Bootstrap V(o_T); the LSTM state it produces is discarded: o_T is step 0 next time.
+            next_value = runner.bootstrap().value
+        s.next_first = runner.carry.first.clone()
+        advantages, returns = gae(s.reward, s.value, s.first, next_value, s.next_first,
+                                  cfg.algo.gamma, cfg.algo.gae_lambda)
+        s.advantages.copy_(advantages)  # into the preallocated storage
+        s.returns.copy_(returns)
+        self.env_steps += s.num_steps * s.num_envs
+        self.rollout = Rollout(s, episodes, next_value, time.perf_counter() - start, runner.env_seconds - env_start,
+                               self.env_steps)
+        return self.rollout
+
+    def _check_stop(self) -> None:
+        """A SIGTERM/SIGINT (see src/runtime/faults.py) abandons the rollout at once: the partial
+        rollout is discarded and the last completed update's checkpoint is the resume point."""
+        if self.trainer is not None and self.trainer.received_sigterm:
+            from lightning.pytorch.utilities.exceptions import SIGTERMException
+            raise SIGTERMException
+
+    # ---- checkpointing ---------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        state = {"env_steps": self.env_steps}
+        if getattr(self, "normalizer", None) is not None:
+            state["normalizer"] = self.normalizer.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        if "env_steps" not in state:
+            raise ConfigError("checkpoint's datamodule state lacks 'env_steps'; it was not written by this project")
+        self._pending_state = state
+        if self.env is not None:
+            self._restore(state)
+
+    def _restore(self, state: dict) -> None:
+        self.env_steps = int(state["env_steps"])
+        if self.normalizer is not None and "normalizer" in state:
+            self.normalizer.load_state_dict(state["normalizer"])
+            # The running return statistics carry over; the per-env discounted returns belonged to
+            # the interrupted episodes, and the envs restart from fresh episodes.
+            self.normalizer.ret.zero_()
+        self._pending_state = None

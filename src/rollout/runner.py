@@ -1,0 +1,135 @@
+"""The one recurrent step loop: the RL^2 carry of a batch of envs, and a policy stepping them.
+
+What goes into an agent's next step is recurrent PPO's most bug-prone bookkeeping: the observation,
+its `first` flag (an episode starts here; the agent resets its state and zeroes the RL^2 inputs),
+the previous action and the previous *raw* reward (RL^2, Duan et al. 2016), and the recurrent
+state. `Carry` holds them for B envs; `policy_step` runs the agent one step on a carry and samples
+an action (or takes a given one); `RecurrentRunner` steps a VecEnv with a policy and advances the
+carry. Rollout collection, evaluation, the Monte Carlo true values and the analysis tools all go
+through these, and so do the asynchronous workers.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+
+import torch
+from torch.distributions import Categorical
+
+from src.envs.base import StepResult
+from src.rollout.obs import map_obs, obs_from_numpy
+
+
+@dataclass
+class Carry:
+    """The inputs of B envs' next step. Tensors are on the CPU except `state` (the agent's own
+    recurrent state tuple, each [1, B, ...], wherever the agent left it; None: feed-forward)."""
+    obs: object                   # [B, ...] tensor, or a dict of them
+    first: torch.Tensor           # [B] bool: obs starts an episode
+    prev_action: torch.Tensor     # [B] long: a_{t-1}
+    prev_reward: torch.Tensor     # [B] float: r_{t-1}, raw
+    state: Optional[tuple]
+    level_seed: Optional[torch.Tensor] = None  # [B] scene of obs
+
+    @classmethod
+    def start(cls, result: StepResult, state: Optional[tuple]) -> "Carry":
+        """The carry of an env batch's current observation, with zero RL^2 inputs."""
+        B = len(result.first)
+        return cls(obs_from_numpy(result.obs), torch.from_numpy(result.first), torch.zeros(B, dtype=torch.long),
+                   torch.zeros(B), state, torch.from_numpy(result.level_seed))
+
+    @property
+    def num_envs(self) -> int:
+        return len(self.first)
+
+    def select(self, idx) -> "Carry":
+        """The carry of the envs `idx` (a copy)."""
+        return Carry(map_obs(lambda x: x[idx], self.obs), self.first[idx], self.prev_action[idx],
+                     self.prev_reward[idx], None if self.state is None else tuple(s[:, idx] for s in self.state),
+                     None if self.level_seed is None else self.level_seed[idx])
+
+    def advance(self, action: torch.Tensor, result: StepResult, state: Optional[tuple], active=None) -> None:
+        """After env.step(action): the next step's inputs. `state` is the policy's new state, for
+        the `active` envs only when given (the others keep theirs)."""
+        self.obs = obs_from_numpy(result.obs)
+        self.first = torch.from_numpy(result.first)
+        self.prev_action = action.clone()
+        self.prev_reward = torch.from_numpy(result.reward)
+        self.level_seed = torch.from_numpy(result.level_seed)
+        if active is None or state is None:
+            self.state = state
+        else:
+            for dst, src in zip(self.state, state):
+                dst[:, active] = src
+
+
+@dataclass
+class StepOutput:
+    """One policy step of B envs. CPU tensors, but `state` (the next recurrent state, on the agent's
+    device); `extras` holds the critic's outputs besides the value (dynamic: alpha, mu)."""
+    action: torch.Tensor          # [B] long
+    logprob: torch.Tensor         # [B] log pi(a | .)
+    value: torch.Tensor           # [B] V_hat
+    logits: torch.Tensor          # [B, A]
+    state: Optional[tuple]
+    extras: dict = field(default_factory=dict)
+
+
+def sample_actions(logits: torch.Tensor, generator: Optional[torch.Generator] = None) -> torch.Tensor:
+    """a ~ softmax(logits): from torch's global RNG, or from `generator` (reproducible streams)."""
+    if generator is None:
+        return Categorical(logits=logits).sample()
+    return torch.multinomial(torch.softmax(logits, -1), 1, generator=generator).squeeze(-1)
+
+
+def policy_step(agent, carry: Carry, action: Optional[torch.Tensor] = None,
+                generator: Optional[torch.Generator] = None) -> StepOutput:
+    """The agent's output for one step of `carry` (a length-1 sequence on the agent's device), and
+    an action sampled from it unless `action` is given. The carry itself is not changed."""
+    device = next(agent.parameters()).device
+    to = lambda x: x.unsqueeze(0).to(device)  # noqa: E731
+    state = None if carry.state is None else tuple(s.to(device) for s in carry.state)
+    out = agent(map_obs(to, carry.obs), to(carry.prev_action), to(carry.prev_reward.float()), to(carry.first), state)
+    logits = out["logits"][0].float()
+    if action is None:
+        action = sample_actions(logits, generator)
+    action = action.to(device)
+    logprob = Categorical(logits=logits).log_prob(action)
+    extras = {k: v[0].float().cpu() for k, v in out.items() if k not in ("value", "logits", "state")}
+    return StepOutput(action.cpu(), logprob.cpu(), out["value"][0].float().cpu(), logits.cpu(), out["state"], extras)
+
+
+class RecurrentRunner:
+    """Steps `env` with `agent`: `act()` is the policy's output on the current carry, `step(out)`
+    applies its action to the env and advances the carry. With `active` (an index of envs) only
+    those envs are run through the agent, and the others step with action 0 (Monte Carlo rollouts
+    whose episodes have ended). `env_seconds` accumulates the time spent in env.step."""
+
+    def __init__(self, env, agent, carry: Optional[Carry] = None, generator: Optional[torch.Generator] = None):
+        self.env, self.agent, self.generator = env, agent, generator
+        if carry is None:
+            device = next(agent.parameters()).device
+            carry = Carry.start(env.observe(), agent.initial_state(env.num_envs, device))
+        self.carry = carry
+        self.env_seconds = 0.0
+
+    def act(self, action: Optional[torch.Tensor] = None, active=None) -> StepOutput:
+        carry = self.carry if active is None else self.carry.select(active)
+        return policy_step(self.agent, carry, action, self.generator)
+
+    def bootstrap(self) -> StepOutput:
+        """The policy's output on the current carry with no action sampled (no RNG drawn): V_hat of
+        the observation a rollout ends on. Its `state` is meant to be discarded."""
+        return policy_step(self.agent, self.carry, action=torch.zeros(self.carry.num_envs, dtype=torch.long))
+
+    def step(self, out: StepOutput, active=None) -> StepResult:
+        action = out.action
+        if active is not None:
+            action = torch.zeros(self.carry.num_envs, dtype=torch.long)
+            action[active] = out.action
+        start = time.perf_counter()
+        result = self.env.step(action.numpy())
+        self.env_seconds += time.perf_counter() - start
+        self.carry.advance(action, result, out.state, active)
+        return result

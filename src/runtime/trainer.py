@@ -1,0 +1,113 @@
+"""The Lightning wiring of a run, shared by a fresh run and a resumed one (src/train.py): the
+machine checks, threads and seeds, the algorithm module with its rollout DataModule, the
+callbacks a config names, and the Trainer with checkpoints, diagnostics, evaluation and DDP."""
+from __future__ import annotations
+
+import importlib
+import warnings
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from src.config import updates_for
+from src.errors import ConfigError
+
+
+def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks=()):
+    import lightning as L
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    from src.diagnostics import make_diagnostics
+    from src.runtime.distributed import ParameterSyncCheck, PhaseProfiler, RankZeroReportsFailures, ddp_strategy
+    from src.rollout.evaluation import EvaluationCallback
+    from src.runtime.progress import RLProgressBar
+
+    t = cfg.trainer
+    every = t.checkpoint_every_n_updates
+    # Periodic checkpoints update{N}.ckpt every `every` updates, and last.ckpt after every update.
+    # No "-v1" versions: last.ckpt (first written before update 0) is rewritten in place, and a
+    # resume goes on writing into the same folder.
+    callbacks = [ModelCheckpoint(dirpath=checkpoint_dir, filename="update{epoch:05d}", every_n_epochs=every,
+                                 save_top_k=-1, save_last=every == 1, save_on_train_epoch_end=True,
+                                 auto_insert_metric_name=False, enable_version_counter=False)]
+    if every > 1:  # Lightning >= 2.5 writes save_last only with a top-k save, so last.ckpt is a top-1 file
+        callbacks.append(ModelCheckpoint(dirpath=checkpoint_dir, filename="last", every_n_epochs=1, save_top_k=1,
+                                         save_on_train_epoch_end=True, enable_version_counter=False))
+    callbacks.extend(make_diagnostics(cfg))
+    callbacks.extend(extra_callbacks)
+    parallel = t.devices * t.num_nodes > 1
+    if parallel:
+        callbacks.extend([ParameterSyncCheck(), RankZeroReportsFailures(t.collective_timeout_s)])
+        # Diagnostics are rank zero's measurements by design (src/distributed.py); losses and
+        # episode metrics are synced explicitly, so Lightning's generic sync_dist hint is noise.
+        warnings.filterwarnings("ignore", message=r"It is recommended to use `self.log\(.*sync_dist=True")
+    if cfg.eval.every_n_updates:
+        callbacks.append(EvaluationCallback(cfg))
+    if t.progress_bar:
+        callbacks.append(RLProgressBar())
+    return L.Trainer(max_epochs=updates_for(cfg), accelerator=t.accelerator, devices=t.devices,
+                     num_nodes=t.num_nodes, strategy=ddp_strategy(t.collective_timeout_s) if parallel else "auto",
+                     precision=t.precision, profiler=PhaseProfiler(),
+                     logger=logger if hasattr(logger, "experiment") else False, callbacks=callbacks,
+                     gradient_clip_val=cfg.algo.max_grad_norm, gradient_clip_algorithm="norm",
+                     log_every_n_steps=1, num_sanity_val_steps=0, limit_val_batches=0,
+                     enable_progress_bar=t.progress_bar, enable_model_summary=False,
+                     default_root_dir=cfg.output_dir)
+
+
+def preflight(cfg: DictConfig, uri: str) -> None:
+    """Checks that need the machine rather than the config alone; nothing is created."""
+    import torch
+
+    from src.runtime.tracking import check_tracking_uri
+
+    from lightning.pytorch.utilities.rank_zero import rank_zero_only
+
+    t = cfg.trainer
+    if t.accelerator in ("gpu", "cuda") and torch.cuda.device_count() < t.devices:
+        raise ConfigError(f"trainer.accelerator={t.accelerator!r} with trainer.devices={t.devices}, but this "
+                          f"machine has {torch.cuda.device_count()} CUDA devices; allowed here: cpu, auto")
+    if rank_zero_only.rank == 0:  # the other DDP ranks never touch the store (a fresh sqlite db would race)
+        check_tracking_uri(uri)
+
+
+def config_callbacks(cfg: DictConfig) -> list:
+    """The Lightning callbacks of `trainer.callbacks`: items {_target_: "package.module.Class", **kwargs}."""
+    from lightning.pytorch import Callback
+
+    callbacks = []
+    for i, item in enumerate(cfg.trainer.callbacks):
+        where = f"trainer.callbacks[{i}]"
+        spec = OmegaConf.to_container(item, resolve=True) if OmegaConf.is_config(item) else item
+        if not isinstance(spec, dict) or not isinstance(spec.get("_target_"), str) or "." not in spec["_target_"]:
+            raise ConfigError(f"{where} must be a mapping with _target_: package.module.Class and its keyword arguments")
+        target = spec.pop("_target_")
+        path, name = target.rsplit(".", 1)
+        try:
+            cls = getattr(importlib.import_module(path), name)
+        except (ImportError, AttributeError) as exc:
+            raise ConfigError(f"{where}: cannot import {target} ({type(exc).__name__}: {exc})") from None
+        if not (isinstance(cls, type) and issubclass(cls, Callback)):
+            raise ConfigError(f"{where}: {target} is not a lightning.pytorch.Callback class")
+        try:
+            callbacks.append(cls(**spec))
+        except TypeError as exc:
+            raise ConfigError(f"{where}: {target}({', '.join(spec)}): {exc}") from None
+    return callbacks
+
+
+def prepare_run(cfg: DictConfig, uri: str):
+    """(module, datamodule, config callbacks) of `cfg`, set up alike for a fresh and a resumed run:
+    the machine checks (preflight), torch's thread count, the seeds, then the objects."""
+    preflight(cfg, uri)
+    import lightning as L
+    import torch
+
+    from src.algos import build_module
+    from src.rollout.datamodule import RolloutDataModule
+
+    if cfg.trainer.torch_threads:
+        torch.set_num_threads(cfg.trainer.torch_threads)
+    L.seed_everything(cfg.seed, workers=True, verbose=False)  # a resume's checkpoint RNG states win later
+    module = build_module(cfg)
+    return module, RolloutDataModule(cfg, module), config_callbacks(cfg)

@@ -1,0 +1,204 @@
+"""The typed run configuration: the schema of every key (dataclasses, read by OmegaConf's structured
+merge), the allowed choices it refers to, and small derived quantities of a config. Loading and
+overrides are src/config.py's; the value checks that types cannot express are src/validation.py's."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+from omegaconf import DictConfig
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+GAMES = ("coinrun", "caveflyer", "plunder", "bigfish", "jumper",
+         "chaser", "climber", "dodgeball", "fruitbot", "bossfight")
+VARIANTS = ("baseline", "dynamic", "control")
+ALL_PROCGEN_GAMES = GAMES + ("heist", "leaper", "maze", "miner", "ninja", "starpilot")
+DISTRIBUTION_MODES = ("easy", "hard", "extreme", "memory", "exploration")
+# Procgen asserts (and aborts the process) on a mode a game lacks; 'exploration' fixes the levels
+# itself, which our level-range settings would contradict, so it is not offered.
+PROCGEN_MODE_GAMES = {"easy": ALL_PROCGEN_GAMES, "hard": ALL_PROCGEN_GAMES,
+                      "extreme": ("chaser", "dodgeball", "leaper", "starpilot"),
+                      "memory": ("caveflyer", "dodgeball", "heist", "jumper", "maze", "miner"),
+                      "exploration": ()}
+INT32_MAX = 2**31 - 1
+MAX_SEED = 2_000_000                 # Procgen's int32 rand_seed is seed * 1000 + offsets
+TRACKING_SCHEMES = ("sqlite", "file", "http", "https", "postgresql", "mysql", "mssql", "databricks")
+
+
+@dataclass
+class MultiSceneConfig:
+    """The multi-scene benchmark (src/envs/multiscene.py); used when env.name == multiscene."""
+    num_scenes: int = 64             # training scenes [0, num_scenes)
+    test_num_scenes: int = 256       # test scenes [num_scenes, num_scenes + test_num_scenes)
+    num_clusters: int = 3            # K designed value clusters (scene M is in cluster M mod K), <= 16
+    horizon: int = 16                # fixed episode length
+    obs_noise: float = 0.1           # std of the Gaussian pixel noise, as a fraction of 255
+    cluster_gap: float = 0.1         # background reward step between clusters
+    cluster_std: float = 0.015       # background reward std inside a cluster
+    goal_reward: float = 0.5         # per step on the cluster's goal cell
+    design_seed: int = 0             # fixes the scenes (not the run seed)
+
+
+NAV_ROOM_TYPES = ("kitchen", "living_room", "bedroom", "bathroom")
+NAV_TARGETS = {  # SAVN's target classes per room type (Wortsman et al. 2019)
+    "kitchen": ["Toaster", "Microwave", "Fridge", "CoffeeMachine", "GarbageCan", "Bowl"],
+    "living_room": ["Pillow", "Laptop", "Television", "GarbageCan", "Bowl"],
+    "bedroom": ["HousePlant", "Lamp", "Book", "AlarmClock"],
+    "bathroom": ["Sink", "ToiletPaper", "SoapBottle", "LightSwitch"],
+}
+
+
+@dataclass
+class NavigationConfig:
+    """AI2-THOR-style visual navigation from offline scenes (src/envs/navigation.py, docs/navigation.md)."""
+    data_dir: str = "data/nav_scenes"  # relative paths resolve against the repository root
+    generate: bool = True            # generate synthetic scenes (src/envs/nav_generator.py) when missing
+    room_types: list = field(default_factory=lambda: list(NAV_ROOM_TYPES))
+    train_scenes: int = 20           # per room type: scenes 1-20 train, 21-25 val, 26-30 test (SAVN)
+    val_scenes: int = 5
+    test_scenes: int = 5
+    train_max_steps: int = 30
+    eval_max_steps: int = 100
+    step_reward: float = -0.01
+    success_reward: float = 5.0      # paid, instead of step_reward, by a successful Done (SAVN)
+    targets: dict = field(default_factory=lambda: {k: list(v) for k, v in NAV_TARGETS.items()})
+    generator_seed: int = 0          # synthetic rooms, colours, extractor and embeddings
+    feature_channels: int = 32       # synthetic feature maps C x 7 x 7 (512: the ResNet-18 shape)
+
+
+@dataclass
+class EnvConfig:
+    name: str = "procgen"
+    game: str = "coinrun"
+    num_levels: int = 500
+    start_level: int = 0
+    distribution_mode: str = "hard"
+    num_envs: int = 64
+    num_threads: int = 0             # Procgen stepping threads; 0: this rank's share of the cores
+    # Unseen evaluation levels: [test_start_level, test_start_level + test_num_levels);
+    # test_start_level defaults to start_level + num_levels, outside the training range.
+    test_start_level: Optional[int] = None
+    test_num_levels: int = 100_000
+    multiscene: MultiSceneConfig = field(default_factory=MultiSceneConfig)
+    navigation: NavigationConfig = field(default_factory=NavigationConfig)
+
+
+@dataclass
+class ModelConfig:
+    critic: str = "dynamic"          # baseline | dynamic | control
+    num_basis: int = 6               # N_b (Eq. 8-9); control uses a 2*N_b hidden layer
+    recurrent: bool = True           # IMPALA-CNN + LSTM (RL^2); False: feed-forward IMPALA-CNN
+    rl2_inputs: bool = True          # feed previous action and reward to the LSTM
+    channels: list = field(default_factory=lambda: [16, 32, 32])
+    hidden_size: int = 256
+
+
+@dataclass
+class AlgoConfig:
+    name: str = "ppo"
+    num_steps: int = 256
+    update_epochs: int = 3
+    num_minibatches: int = 8
+    lr: float = 5e-4
+    gamma: float = 0.999
+    gae_lambda: float = 0.95
+    clip_coef: float = 0.2
+    clip_vloss: bool = True
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    adam_eps: float = 1e-5
+    norm_adv: bool = True
+    norm_reward: bool = True
+    reward_norm_gamma: float = 0.99  # the normalizer's return discount: VecNormalize's default, as Cobbe et al.
+    num_workers: int = 12            # a2c: parallel env workers (= the rollout's env batch), as A3C's 12
+    amsgrad: bool = False            # Adam's AMSGrad variant (SAVN's A3C optimizer uses it)
+
+
+@dataclass
+class TrainerConfig:
+    total_steps: int = 25_000_000
+    accelerator: str = "cpu"
+    devices: int = 1                 # > 1: Lightning DDP, one rank per device (src/distributed.py)
+    collective_timeout_s: int = 300  # DDP: a collective that waits longer fails the run (gloo/nccl timeout)
+    num_nodes: int = 1               # multi-node DDP (torchrun / SLURM launch every rank)
+    precision: str = "bf16-mixed"   # conv trunk in bf16 autocast (AMX); LSTM and heads stay fp32
+    channels_last: bool = True
+    checkpoint_every_n_updates: int = 50
+    progress_bar: bool = True
+    torch_threads: int = 0           # 0: leave torch's default
+    compile: bool = False            # torch.compile the conv trunk (Module.compile: checkpoint keys unchanged)
+    # Extra Lightning callbacks, each {_target_: package.module.Class, **kwargs} (src/runtime/trainer.py)
+    callbacks: list = field(default_factory=list)
+
+
+@dataclass
+class EvalConfig:
+    every_n_updates: int = 50        # 0 disables evaluation during training
+    num_episodes: int = 64
+    num_envs: int = 32
+    max_steps: int = 20_000          # per evaluation, a safety bound on env steps
+
+
+@dataclass
+class DiagnosticsConfig:
+    """The paper's analysis quantities, logged by Lightning callbacks (src/diagnostics/)."""
+    kl: bool = True                  # diagnostics/kl_old_new after each update
+    kl_envs: int = 8                 # env sequences the KL is measured on (a random subset)
+    advantage_variance: bool = True  # diagnostics/advantage_variance, value_error, per-level table
+    clusters: bool = True            # alpha, confusion, contribution (dynamic critic only)
+    figures_every_n_updates: int = 50  # figures and per-level tables; 0: only at the end
+    sample_episodes: int = 4         # recent complete episodes kept for the alpha/confusion plots
+    true_values: bool = False        # variance/* (Eq. 5) from Monte Carlo true values (on in the multiscene configs)
+    true_values_every_n_updates: int = 5  # and at the last update; 0: only the last
+    true_values_states: int = 64     # sampled (s_t, M) per measurement
+    true_values_final_states: int = 256  # at the last update
+    true_values_rollouts: int = 8    # Monte Carlo rollouts per (state, first action)
+    true_values_max_start: int = 100  # Procgen: states drawn at steps [0, this); the others use their horizon
+
+
+@dataclass
+class LoggerConfig:
+    tracking_uri: Optional[str] = None   # None: $MLFLOW_TRACKING_URI or sqlite:///mlruns/mlflow.db
+    artifact_location: Optional[str] = None  # None: mlruns/artifacts for the default sqlite store
+    experiment: Optional[str] = None     # None: the game's name
+    run_name: Optional[str] = None
+    tags: dict = field(default_factory=dict)
+
+
+@dataclass
+class RunConfig:
+    seed: int = 0
+    output_dir: str = "outputs"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    diagnostics: DiagnosticsConfig = field(default_factory=DiagnosticsConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+
+
+def rollout_envs(cfg: DictConfig) -> int:
+    """The env batch of one rollout: algo.num_workers for a2c (A3C's workers), else env.num_envs."""
+    return cfg.algo.num_workers if cfg.algo.name == "a2c" else cfg.env.num_envs
+
+
+def flat_tags(tags) -> dict:
+    """logger.tags as MLflow tag names: a dotted override (logger.tags.mlflow.parentRunId=ID)
+    nests in OmegaConf, and is flattened back to 'mlflow.parentRunId' here."""
+    out = {}
+    for key, value in (tags or {}).items():
+        if isinstance(value, (dict, DictConfig)):
+            out.update({f"{key}.{k}": v for k, v in flat_tags(value).items()})
+        else:
+            out[str(key)] = value
+    return out
+
+
+def updates_for(cfg: DictConfig) -> int:
+    """Number of rollout+update epochs that covers `trainer.total_steps` env steps (per worker)."""
+    per_update = rollout_envs(cfg) * cfg.algo.num_steps
+    return max(1, -(-cfg.trainer.total_steps // per_update))

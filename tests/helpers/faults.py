@@ -1,0 +1,41 @@
+"""Test callbacks that plant faults in a real run, passed in-process (`train(cfg, callbacks=[...])`)
+or from the command line through the `trainer.callbacks` config key, e.g.
+
+    python -m src.train --config X 'trainer.callbacks=[{_target_: tests.helpers.faults.InjectNaN, at_update: 1}]'
+"""
+from __future__ import annotations
+
+import lightning as L
+from omegaconf import OmegaConf
+
+
+class InjectNaN(L.Callback):
+    """Make update `at_update` (0-based) produce a NaN loss (`into="loss"`: the training step's loss
+    times NaN) or a NaN gradient (`into="grad"`: one parameter's gradient after backward). With
+    `when="dotted.key=value"`, only in runs whose config has that value (e.g. one sweep cell)."""
+
+    def __init__(self, at_update: int, into: str = "loss", when: str | None = None):
+        if into not in ("loss", "grad"):
+            raise ValueError(f"into={into!r}: choose loss or grad")
+        self.at_update, self.into, self.when = at_update, into, when
+        self._step = None
+
+    def _armed(self, trainer, pl_module) -> bool:
+        if trainer.current_epoch != self.at_update:
+            return False
+        if self.when is None:
+            return True
+        key, value = self.when.split("=", 1)
+        return str(OmegaConf.select(pl_module.cfg, key)) == value
+
+    def on_train_epoch_start(self, trainer, pl_module):
+        if self._step is not None:  # the update after the planted one runs normally
+            pl_module.training_step = self._step
+            self._step = None
+        if self.into == "loss" and self._armed(trainer, pl_module):
+            step = self._step = pl_module.training_step
+            pl_module.training_step = lambda *args, **kwargs: step(*args, **kwargs) * float("nan")
+
+    def on_after_backward(self, trainer, pl_module):
+        if self.into == "grad" and self._armed(trainer, pl_module):
+            next(p for p in pl_module.parameters() if p.grad is not None).grad.fill_(float("nan"))
