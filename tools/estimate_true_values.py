@@ -118,7 +118,7 @@ def figure(result: dict, title: str):
 def estimate(args, log=print) -> dict:
     import torch
 
-    from src.runtime.checkpoints import load_checkpoint
+    from src.runtime.checkpoints import datamodule_state, load_checkpoint
 
     torch.set_num_threads(args.threads)
     cfg, agent, ckpt = load_checkpoint(args.checkpoint)
@@ -168,7 +168,7 @@ def estimate(args, log=print) -> dict:
     run = ckpt.get("mlflow") or {}
     meta = {"checkpoint": str(Path(args.checkpoint).resolve()), "source_run_id": run.get("run_id"),
             "env_family": cfg.env.name, "game": cfg.env.game, "critic": cfg.model.critic,
-            "env_steps": int(ckpt.get("RolloutDataModule", {}).get("env_steps", 0)),
+            "env_steps": int(datamodule_state(ckpt).get("env_steps", 0)),
             "method": args.method, "num_levels": int(len(levels)), "num_states": int(args.states),
             "rollouts": args.rollouts, "finetune_envs": args.finetune_envs, "finetune_steps": args.finetune_steps,
             "epochs": args.epochs, "lr": args.lr, "seed": args.seed, "gamma": cfg.algo.gamma,

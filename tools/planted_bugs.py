@@ -21,7 +21,7 @@ BUGS = [
   "tests/algos/test_ppo.py::test_optimizer_settings_are_read_back_from_the_built_objects"),
  ("1 dropped AMSGrad (A2C)", "src/algos/a2c.py", "eps=a.adam_eps, amsgrad=a.amsgrad)", "eps=a.adam_eps)",
   "tests/algos/test_ppo.py::test_optimizer_settings_are_read_back_from_the_built_objects"),
- ("1 dropped gradient clip", "src/runtime/trainer.py", "gradient_clip_val=cfg.algo.max_grad_norm,", "gradient_clip_val=None,",
+ ("1 dropped gradient clip", "src/runtime/trainer.py", "else cfg.algo.max_grad_norm,", "else None,",
   "tests/algos/test_ppo.py::test_optimizer_settings_are_read_back_from_the_built_objects"),
  ("1 A2C value term with a mean over steps instead of SAVN's sum", "src/algos/losses.py",
   "    per_worker = lambda x: x.sum(0).mean()  # noqa: E731", "    per_worker = lambda x: x.mean()  # noqa: E731",

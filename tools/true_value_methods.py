@@ -33,7 +33,9 @@ def reward_scale(cfg, ckpt) -> float:
     """sigma: the critic learned V of r / sigma (src/returns.RewardNormalizer, frozen at the checkpoint)."""
     if not cfg.algo.norm_reward:
         return 1.0
-    rms = ckpt.get("RolloutDataModule", {}).get("normalizer", {}).get("rms")
+    from src.runtime.checkpoints import datamodule_state
+
+    rms = datamodule_state(ckpt).get("normalizer", {}).get("rms")
     if rms is None:
         raise ConfigError("checkpoint has algo.norm_reward=true but no saved reward normalizer")
     return float((rms["var"] + 1e-8) ** 0.5)

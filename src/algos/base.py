@@ -57,6 +57,12 @@ class ActorCriticModule(L.LightningModule):
     def minibatches_per_update(self) -> int:
         raise NotImplementedError
 
+    def make_datamodule(self):
+        """The DataModule that feeds this algorithm (the rollout DataModule; A3C: its workers')."""
+        from src.rollout.datamodule import RolloutDataModule
+
+        return RolloutDataModule(self.cfg, self)
+
     # ---- the learner interface the DataModule drives ---------------------------------------
     def receive(self, rollout: Rollout) -> None:
         """The rollout just collected (before this update's minibatches)."""
@@ -83,10 +89,10 @@ class ActorCriticModule(L.LightningModule):
             metric.update(terms[name].detach().float(), weight=float(batch_size))
 
     def on_train_epoch_end(self) -> None:
-        r, s = self.rollout, self.rollout.storage
+        r = self.rollout
         workers = world_size(self.trainer)
         # env steps per worker (the x axis, and trainer.total_steps); SPS counts all workers.
-        metrics = {"losses/explained_variance": explained_variance(s.value.flatten(), s.returns.flatten()),
+        metrics = {"losses/explained_variance": explained_variance(r.cat("value"), r.cat("returns")),
                    "charts/env_steps": float(r.env_steps),
                    "charts/SPS": workers * (r.env_steps - self._steps_at_start) / (time.perf_counter() - self._fit_start),
                    "charts/rollout_seconds": r.seconds}

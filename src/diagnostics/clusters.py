@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 import src.diagnostics.figures as figures
+from src.config import rollout_envs
 from src.diagnostics.base import DiagnosticCallback
 from src.diagnostics.variance import LevelAccumulator
 
@@ -30,51 +31,57 @@ def contribution(alpha_episode: torch.Tensor) -> torch.Tensor:
 
 
 class EpisodeContributions:
-    """Accumulates sum_t delta_t alpha_t per env across rollouts; emits rho when an episode ends.
+    """Accumulates sum_t delta_t alpha_t per lane (env, or A3C worker) across rollouts; emits rho
+    when an episode ends.
 
-    At the start of training every env starts a fresh episode; after a resume, an env's first
-    episode counts from the first tracked step. The first `keep_envs` envs also keep their alpha
+    At the start of training every lane starts a fresh episode; after a resume, a lane's first
+    episode counts from the first tracked step. The first `keep_envs` lanes also keep their alpha
     history, for the per-episode figures.
     """
 
     def __init__(self, num_envs: int, num_basis: int, keep_envs: int, keep_episodes: int):
         self.sum = torch.zeros(num_envs, num_basis, dtype=torch.float64)
         self.steps = torch.zeros(num_envs, dtype=torch.long)
+        self.level = torch.zeros(num_envs, dtype=torch.long)  # the scene each lane was last seen in
         self.keep_envs = keep_envs
         self.history = [[] for _ in range(keep_envs)]
         self.recent = deque(maxlen=keep_episodes)
 
     def update(self, alpha: torch.Tensor, first: torch.Tensor, next_first: torch.Tensor,
-               level_seed: torch.Tensor) -> list:
-        """alpha [T, B, N_b], first [T, B], next_first [B], level_seed [T, B] -> [(level, rho)]."""
-        T = alpha.shape[0]
+               level_seed: torch.Tensor, lanes: torch.Tensor | None = None) -> list:
+        """alpha [T, B, N_b], first [T, B], next_first [B], level_seed [T, B] of a segment whose
+        column j continues lane lanes[j] (default: lane j) -> [(level, rho)] of the ended episodes."""
+        T, B = first.shape
+        lanes = torch.arange(B) if lanes is None else lanes
         ends = torch.cat([first[1:], next_first.unsqueeze(0)], 0)  # step t is the last of its episode
         weighted = (confusion(alpha).unsqueeze(-1) * alpha).double()
+        kept = [(j, int(lane)) for j, lane in enumerate(lanes.tolist()) if lane < self.keep_envs]
         done = []
         for t in range(T):
-            self.sum += weighted[t]
-            self.steps += 1
-            for b in range(self.keep_envs):
-                self.history[b].append(alpha[t, b])
-            for b in torch.nonzero(ends[t]).flatten().tolist():
-                level = int(level_seed[t, b])
-                done.append((level, (self.sum[b] / self.steps[b]).float()))
-                if b < self.keep_envs:
-                    self.recent.append({"alpha": torch.stack(self.history[b]).numpy(), "level_seed": level})
-                    self.history[b] = []
-                self.sum[b] = 0.0
-                self.steps[b] = 0
+            self.sum[lanes] += weighted[t]
+            self.steps[lanes] += 1
+            for j, lane in kept:
+                self.history[lane].append(alpha[t, j])
+            for j in torch.nonzero(ends[t]).flatten().tolist():
+                lane, level = int(lanes[j]), int(level_seed[t, j])
+                done.append((level, (self.sum[lane] / self.steps[lane]).float()))
+                if lane < self.keep_envs:
+                    self.recent.append({"alpha": torch.stack(self.history[lane]).numpy(), "level_seed": level})
+                    self.history[lane] = []
+                self.sum[lane] = 0.0
+                self.steps[lane] = 0
+        self.level[lanes] = level_seed[-1].long()
         return done
 
-    def samples(self, current_level: torch.Tensor) -> list:
-        """Recent complete episodes, topped up with the kept envs' episodes still in progress."""
+    def samples(self) -> list:
+        """Recent complete episodes, topped up with the kept lanes' episodes still in progress."""
         episodes = list(self.recent)
         for b in range(self.keep_envs):
             if len(episodes) >= self.recent.maxlen:
                 break
             if self.history[b]:
                 episodes.append({"alpha": torch.stack(self.history[b]).numpy(),
-                                 "level_seed": int(current_level[b]), "in_progress": True})
+                                 "level_seed": int(self.level[b]), "in_progress": True})
         return episodes
 
 
@@ -88,8 +95,12 @@ class ClusterCallback(DiagnosticCallback):
         self.deltas = []
 
     def measure(self, trainer, pl_module) -> None:
-        s = pl_module.rollout.storage
-        alpha, mu = s.extras["alpha"], s.extras["mu"]
+        segments = pl_module.rollout.segments
+        if len(segments) == 1:
+            alpha, mu = segments[0].storage.extras["alpha"], segments[0].storage.extras["mu"]
+        else:  # A3C: the workers' rollouts, as one list of steps
+            alpha, mu = (torch.cat([seg.storage.extras[k].reshape(-1, self.num_basis) for seg in segments])
+                         for k in ("alpha", "mu"))
         delta = confusion(alpha)
         metrics = {f"diagnostics/alpha/{i}": alpha[..., i].mean() for i in range(self.num_basis)}
         metrics.update({"diagnostics/alpha_entropy": alpha_entropy(alpha).mean(),
@@ -97,9 +108,13 @@ class ClusterCallback(DiagnosticCallback):
                         "diagnostics/mu_std": mu.std(-1).mean(),
                         "diagnostics/mu_range": (mu.max(-1).values - mu.min(-1).values).mean()})
         if self.tracker is None:
-            self.tracker = EpisodeContributions(s.num_envs, self.num_basis,
-                                                min(self.sample_episodes, s.num_envs), self.sample_episodes)
-        finished = self.tracker.update(alpha, s.first, s.next_first, s.level_seed)
+            lanes = rollout_envs(pl_module.cfg)  # envs, or A3C's workers
+            self.tracker = EpisodeContributions(lanes, self.num_basis, min(self.sample_episodes, lanes),
+                                                self.sample_episodes)
+        finished = []
+        for seg in segments:
+            s = seg.storage
+            finished += self.tracker.update(s.extras["alpha"], s.first, s.next_first, s.level_seed, seg.lanes)
         if finished:
             rho = torch.stack([r for _, r in finished])
             metrics.update({f"diagnostics/contribution/{i}": rho[:, i].mean() for i in range(self.num_basis)})
@@ -115,7 +130,7 @@ class ClusterCallback(DiagnosticCallback):
         rows = self.rho_levels.rows()
         self.log_csv(trainer, rows, ["level_seed", "episodes"] + [f"rho_{i}" for i in range(self.num_basis)],
                      f"diagnostics/per_level/contribution_{tag}.csv")
-        episodes = self.tracker.samples(pl_module.rollout.storage.level_seed[-1]) if self.tracker else []
+        episodes = self.tracker.samples() if self.tracker else []
         if episodes:
             self.log_figure(trainer, figures.alpha_over_time(episodes), f"figures/alpha_over_time_{tag}.png")
             self.log_figure(trainer, figures.confusion_over_time(episodes, confusion),

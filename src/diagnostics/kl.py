@@ -29,14 +29,27 @@ class KLCallback(DiagnosticCallback):
 
     @torch.no_grad()
     def measure(self, trainer, pl_module) -> None:
-        s = pl_module.rollout.storage
-        idx = torch.randperm(s.num_envs)[: min(self.num_envs, s.num_envs)]
-        batch = s.minibatch(idx)
+        segments = pl_module.rollout.segments
+        if len(segments) == 1:  # PPO, A2C: a random subset of the env sequences
+            s = segments[0].storage
+            picks = [(s, torch.randperm(s.num_envs)[: min(self.num_envs, s.num_envs)])]
+        else:  # A3C: a random subset of the workers' rollouts (one sequence each)
+            chosen = torch.randperm(len(segments))[: self.num_envs].tolist()
+            picks = [(segments[i].storage, torch.arange(segments[i].storage.num_envs)) for i in chosen]
+        total, steps = 0.0, 0
+        for s, idx in picks:
+            n = s.num_steps * len(idx)
+            total += self._kl(trainer, pl_module, s, idx) * n
+            steps += n
+        self.log_metrics(pl_module, {"diagnostics/kl_old_new": total / steps})
+
+    @staticmethod
+    def _kl(trainer, pl_module, s, idx) -> torch.Tensor:
+        """KL(pi_old || pi_new) over the sequences `idx` of storage `s`, re-run from their stored state."""
         device = pl_module.device
         batch = {k: (tuple(x.to(device) for x in v) if isinstance(v, tuple) else map_obs(lambda x: x.to(device), v))
-                 for k, v in batch.items()}
+                 for k, v in s.minibatch(idx).items()}
         with trainer.precision_plugin.forward_context():
             out = pl_module.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
                                   batch.get("state"))
-        kl = kl_old_new(s.extras["logits"][:, idx].to(device), out["logits"])
-        self.log_metrics(pl_module, {"diagnostics/kl_old_new": kl})
+        return kl_old_new(s.extras["logits"][:, idx].to(device), out["logits"])

@@ -45,16 +45,17 @@ class AdvantageVarianceCallback(DiagnosticCallback):
         self.levels = LevelAccumulator(("advantage_variance", "value_error"))
 
     def measure(self, trainer, pl_module) -> None:
-        rollout = pl_module.rollout
-        s = rollout.storage
-        psi2 = s.advantages ** 2
-        _, mc_returns = gae(s.reward, s.value, s.first, rollout.next_value,
-                            s.next_first, pl_module.cfg.algo.gamma, 1.0)
-        verr = (mc_returns - s.value) ** 2
-        self.log_metrics(pl_module, {"diagnostics/advantage_variance": psi2.mean(),
-                             "diagnostics/value_error": verr.mean(),
-                             "diagnostics/advantage_mean": s.advantages.mean()})
-        self.levels.add(s.level_seed, advantage_variance=psi2, value_error=verr)
+        psi2, verr, adv = [], [], []
+        for seg in pl_module.rollout.segments:
+            s = seg.storage
+            _, mc_returns = gae(s.reward, s.value, s.first, seg.next_value, s.next_first, pl_module.cfg.algo.gamma, 1.0)
+            psi2.append((s.advantages ** 2).flatten())
+            verr.append(((mc_returns - s.value) ** 2).flatten())
+            adv.append(s.advantages.flatten())
+            self.levels.add(s.level_seed, advantage_variance=psi2[-1], value_error=verr[-1])
+        self.log_metrics(pl_module, {"diagnostics/advantage_variance": torch.cat(psi2).mean(),
+                                     "diagnostics/value_error": torch.cat(verr).mean(),
+                                     "diagnostics/advantage_mean": torch.cat(adv).mean()})
         if self.due(trainer):
             self.dump(trainer)
 

@@ -20,7 +20,7 @@ from src.algos.returns import RewardNormalizer, gae
 from src.config import ConfigError, rollout_envs
 from src.envs import env_spec, make_env
 from src.rollout.obs import assign_obs
-from src.rollout.rollout import Rollout
+from src.rollout.rollout import Rollout, Segment
 from src.rollout.runner import Carry, RecurrentRunner
 from src.rollout.storage import RolloutStorage
 
@@ -121,8 +121,8 @@ class RolloutDataModule(L.LightningDataModule):
         s.advantages.copy_(advantages)  # into the preallocated storage
         s.returns.copy_(returns)
         self.env_steps += s.num_steps * s.num_envs
-        self.rollout = Rollout(s, episodes, next_value, time.perf_counter() - start, runner.env_seconds - env_start,
-                               self.env_steps)
+        self.rollout = Rollout([Segment(s, next_value, torch.arange(s.num_envs))], episodes,
+                               time.perf_counter() - start, runner.env_seconds - env_start, self.env_steps)
         return self.rollout
 
     def _check_stop(self) -> None:

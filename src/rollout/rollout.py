@@ -9,20 +9,60 @@ from src.rollout.storage import RolloutStorage
 
 
 @dataclass
-class Rollout:
-    """The latest rollout of one rank. `storage` holds the T x B transitions with their GAE
-    advantages and returns and the critic's extras (logits, alpha, mu); `episodes` the episodes
-    that finished during it (dicts: return, length, level_seed, env, and what the env family adds,
-    e.g. navigation's success); `next_value` is V_hat(o_T), the bootstrap; `env_steps` counts this
-    worker's env steps once the rollout is done. Valid until the next rollout overwrites storage."""
+class Segment:
+    """T x B consecutive transitions of B env lanes: `storage` (with its GAE advantages and returns
+    and the critic's extras: logits, alpha, mu), `next_value` = V_hat of the observation after its
+    last step, and `lanes` [B], the lane (env or worker) each column continues. A lane's segments
+    follow each other in time, so per-lane state (e.g. an episode's contribution) carries over."""
     storage: RolloutStorage
-    episodes: list
     next_value: torch.Tensor
+    lanes: torch.Tensor
+
+    @property
+    def num_steps(self) -> int:
+        return self.storage.num_steps * self.storage.num_envs
+
+    @classmethod
+    def from_report(cls, report: dict) -> "Segment":
+        """An asynchronous worker's reported segment (numpy arrays; see RolloutStorage.to_arrays)."""
+        seg = report["segment"]
+        return cls(RolloutStorage.from_arrays(seg["storage"]), torch.as_tensor(seg["next_value"]),
+                   torch.tensor([report["worker"]]))
+
+
+@dataclass
+class Rollout:
+    """The latest rollout of one rank, as segments: PPO and A2C collect one T x B segment of all
+    their envs; A3C's workers report one segment each per rollout (1 lane, up to num_steps steps).
+    `episodes` are the episodes that finished during it (dicts: return, length, level_seed, env,
+    and what the env family adds, e.g. navigation's success); `env_steps` counts this worker's (or
+    for A3C: all workers') env steps once the rollout is done. Valid until the next rollout."""
+    segments: list
+    episodes: list
     seconds: float          # wall time of the collection (env stepping included)
     env_seconds: float      # of which inside env.step
     env_steps: int
 
     @property
     def num_steps(self) -> int:
-        """Env steps in this rollout (T x B)."""
-        return self.storage.num_steps * self.storage.num_envs
+        """Env steps in this rollout."""
+        return sum(seg.num_steps for seg in self.segments)
+
+    @property
+    def num_lanes(self) -> int:
+        return 1 + max(int(seg.lanes.max()) for seg in self.segments)
+
+    @property
+    def storage(self) -> RolloutStorage:
+        """The storage of a one-segment rollout (PPO, A2C)."""
+        if len(self.segments) != 1:
+            raise ValueError(f"this rollout has {len(self.segments)} segments; iterate rollout.segments")
+        return self.segments[0].storage
+
+    @property
+    def next_value(self) -> torch.Tensor:
+        return self.segments[0].next_value if len(self.segments) == 1 else None
+
+    def cat(self, name: str) -> torch.Tensor:
+        """A storage field of every segment, flattened and concatenated (e.g. "value", "returns")."""
+        return torch.cat([getattr(seg.storage, name).flatten() for seg in self.segments])

@@ -1,0 +1,55 @@
+"""src.runtime.trainer: a resumed run is wired as a fresh one (threads, checks, callbacks), and the
+callbacks a config names are built, or refused with one line before anything is created."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+
+import src.runtime.trainer as wiring
+from src.config import ConfigError
+from src.train import resume, train
+from tiny import STEPS_PER_UPDATE, count_runs, tiny_cfg
+
+
+class Seen(L.Callback):
+    """torch's thread count when training starts, and the config callbacks the run got."""
+
+    def __init__(self):
+        self.threads, self.callbacks = [], []
+
+    def on_train_start(self, trainer, pl_module):
+        self.threads.append(torch.get_num_threads())
+        self.callbacks.append(sorted(type(c).__name__ for c in trainer.callbacks if type(c).__name__ in ("InjectNaN", "Seen")))
+
+
+def test_a_resumed_run_gets_the_same_threads_checks_and_callbacks_as_a_fresh_one(tmp_path, mlflow_uri, monkeypatch):
+    checked = []
+    preflight = wiring.preflight
+    monkeypatch.setattr(wiring, "preflight", lambda cfg, uri: (checked.append((cfg.trainer.torch_threads, uri)),
+                                                               preflight(cfg, uri))[1])
+    named = "trainer.callbacks=[{_target_: tests.helpers.faults.InjectNaN, at_update: 99}]"
+    seen = Seen()
+    torch.set_num_threads(2)
+    result = train(tiny_cfg(tmp_path, mlflow_uri, 1, named), callbacks=[seen])  # tiny: trainer.torch_threads=1
+    torch.set_num_threads(2)  # as a new process would start
+    resume(str(Path(result["checkpoint_dir"]) / "last.ckpt"), overrides=[f"trainer.total_steps={2 * STEPS_PER_UPDATE}"],
+           callbacks=[seen])
+    assert seen.threads == [1, 1]
+    assert checked == [(1, mlflow_uri), (1, mlflow_uri)]  # the machine checks ran both times
+    assert seen.callbacks == [["InjectNaN", "Seen"], ["InjectNaN", "Seen"]]
+
+
+@pytest.mark.parametrize("item,fragment", [
+    ("{_target_: tests.helpers.no_such_module.Callback}", "cannot import tests.helpers.no_such_module.Callback"),
+    ("{_target_: src.config.RunConfig}", "is not a lightning.pytorch.Callback class"),
+    ("{_target_: tests.helpers.faults.InjectNaN, bogus: 1}", "unexpected keyword argument 'bogus'"),
+])
+def test_a_bad_config_callback_is_one_line_before_any_run(tmp_path, mlflow_uri, item, fragment):
+    with pytest.raises(ConfigError) as info:
+        train(tiny_cfg(tmp_path, mlflow_uri, 1, f"trainer.callbacks=[{item}]"))
+    message = str(info.value)
+    assert message.startswith("trainer.callbacks[0]") and fragment in message and "\n" not in message
+    assert count_runs(mlflow_uri) == 0 and not (tmp_path / "out").exists()
