@@ -1,22 +1,24 @@
-# Visual navigation (paper §5) with SAVN's non-adaptive A3C setup (Wortsman et al. 2019), trained
-# by A2C, the synchronous form of A3C (src/a2c.py). Shared by navigation_{a3c,dynamic_a3c,control_a3c}.yaml.
+# Visual navigation (paper §5) with SAVN's non-adaptive A3C setup (Wortsman et al. 2019): 12
+# asynchronous Hogwild workers (src/algos/a3c.py). Shared by navigation_{a3c,dynamic_a3c,control_a3c}.yaml;
+# navigation_a2c.yaml is the synchronous form (src/algos/a2c.py).
 # Scenes: env.navigation.data_dir (synthetic ones are generated there on first use; real THOR
 # dumps: docs/navigation.md).
 _base_: base.yaml
 env:
   name: navigation
   game: navigation          # the task's name in MLflow tags and run names
-  num_envs: 12              # = algo.num_workers (A2C's env batch is algo.num_workers)
+  num_envs: 12              # = algo.num_workers (one env per A3C worker; A2C's env batch)
 model:
   critic: dynamic
   num_basis: 6
   hidden_size: 512          # SAVN's LSTM cell
   rl2_inputs: false         # SAVN feeds the previous action distribution instead (src/models/nav_agent.py)
 algo:
-  name: a2c
-  num_workers: 12           # the paper's 12 A3C workers, here stepped synchronously
-  num_steps: 50             # SAVN's rollout length per worker
-  update_epochs: 1          # one gradient step per rollout
+  name: a3c
+  num_workers: 12           # the paper's 12 A3C workers, one process each
+  worker_threads: 1         # torch threads per worker
+  num_steps: 50             # SAVN's rollout length per worker (or to the episode's end)
+  update_epochs: 1          # (PPO only) one gradient step per rollout
   num_minibatches: 1
   lr: 1.0e-4
   adam_eps: 1.0e-3          # SAVN's SharedAdam
@@ -30,10 +32,10 @@ algo:
   norm_reward: false
   clip_vloss: false         # (PPO only)
 trainer:
-  total_steps: 6000000      # per worker; SAVN trains 5M episodes (~10^8 steps) on real THOR
+  total_steps: 6000000      # all workers together; SAVN trains 5M episodes (~10^8 steps) on real THOR
   precision: 32-true        # NavigationAgent computes in fp32 whatever this says (its forward disables autocast)
   channels_last: false
-  checkpoint_every_n_updates: 500
+  checkpoint_every_n_updates: 500   # an update = 12 x 50 env steps reported by the workers
 eval:
   every_n_updates: 500      # every 300k env steps, and at the end
   num_episodes: 100         # per split (val, test); each episode capped at env.navigation.eval_max_steps
@@ -42,6 +44,6 @@ eval:
 diagnostics:
   kl_envs: 12
   figures_every_n_updates: 500
-  true_values: false        # navigation envs cannot clone their state
+  true_values: false        # Monte Carlo true values: possible (the envs clone), but costly
 logger:
   experiment: navigation

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import mlflow
 
-from src.runtime.checkpoints import load_checkpoint
+from src.runtime.checkpoints import datamodule_state, load_checkpoint
 from src.config import ConfigError
 from src.rollout.evaluation import evaluate_splits
 from src.runtime.tracking import tracking_uri
@@ -27,7 +27,7 @@ def evaluate_checkpoint(path: Path, episodes: int, num_envs: int, max_steps: int
                         log: bool = True, uri: str | None = None) -> dict:
     cfg, agent, ckpt = load_checkpoint(Path(path))
     metrics = evaluate_splits(agent, cfg, episodes, num_envs, max_steps, seed_offset=20_000)
-    env_steps = int(ckpt.get("RolloutDataModule", {}).get("env_steps", 0))
+    env_steps = int(datamodule_state(ckpt).get("env_steps", 0))
     run = ckpt.get("mlflow")
     if log and run:
         client = mlflow.MlflowClient(uri or run.get("tracking_uri") or tracking_uri(cfg))

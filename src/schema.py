@@ -66,6 +66,7 @@ class NavigationConfig:
     targets: dict = field(default_factory=lambda: {k: list(v) for k, v in NAV_TARGETS.items()})
     generator_seed: int = 0          # synthetic rooms, colours, extractor and embeddings
     feature_channels: int = 32       # synthetic feature maps C x 7 x 7 (512: the ResNet-18 shape)
+    max_shortest_path: int = 0       # start states only with shortest path L <= this (0: any L >= 1)
 
 
 @dataclass
@@ -113,7 +114,8 @@ class AlgoConfig:
     norm_adv: bool = True
     norm_reward: bool = True
     reward_norm_gamma: float = 0.99  # the normalizer's return discount: VecNormalize's default, as Cobbe et al.
-    num_workers: int = 12            # a2c: parallel env workers (= the rollout's env batch), as A3C's 12
+    num_workers: int = 12            # a3c: worker processes (SAVN's 12); a2c: the synchronous env batch
+    worker_threads: int = 1          # a3c: torch threads per worker process
     amsgrad: bool = False            # Adam's AMSGrad variant (SAVN's A3C optimizer uses it)
 
 
@@ -182,8 +184,9 @@ class RunConfig:
 
 
 def rollout_envs(cfg: DictConfig) -> int:
-    """The env batch of one rollout: algo.num_workers for a2c (A3C's workers), else env.num_envs."""
-    return cfg.algo.num_workers if cfg.algo.name == "a2c" else cfg.env.num_envs
+    """The env batch of one rollout: algo.num_workers for a2c and a3c (one env per A3C worker), else
+    env.num_envs; an update (Lightning epoch) covers this many envs x algo.num_steps env steps."""
+    return cfg.algo.num_workers if cfg.algo.name in ("a2c", "a3c") else cfg.env.num_envs
 
 
 def flat_tags(tags) -> dict:

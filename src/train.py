@@ -6,7 +6,8 @@ run of that config with a checkpoint); only `trainer.total_steps=N` may be overr
 
 Exit codes: 0 done; 2 bad config, checkpoint or tracking store (nothing created or overwritten);
 3 non-finite loss or gradient (run FAILED); 4 a DDP collective timed out or lost a rank (run
-FAILED); 130/143 SIGINT/SIGTERM (checkpoint kept, run KILLED).
+FAILED); 5 an A3C worker failed or died (run FAILED); 130/143 SIGINT/SIGTERM (checkpoint kept,
+run KILLED).
 `train(cfg)` and `resume(...)` are the library entry points; torch, Lightning and MLflow are
 imported only once the config is valid, so a bad command line fails in a fraction of a second.
 """
@@ -213,6 +214,7 @@ def _main(argv=None, callbacks=()) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:
+        from src.rollout.workers import WorkerFailure
         from src.runtime.distributed import CollectiveFailure
         from src.runtime.faults import NonFiniteError, TrainingInterrupted
 
@@ -222,7 +224,7 @@ def _main(argv=None, callbacks=()) -> int:
         if isinstance(exc, NonFiniteError):
             print(f"error: {exc}", file=sys.stderr)
             return 3
-        if isinstance(exc, CollectiveFailure):
+        if isinstance(exc, (CollectiveFailure, WorkerFailure)):
             print(f"error: {exc}", file=sys.stderr)
             return exc.exit_code
         raise

@@ -10,6 +10,7 @@ import re
 
 from omegaconf import DictConfig, OmegaConf
 
+from src.algos import ALGORITHMS
 from src.errors import ConfigError
 from src.schema import (ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES,
                         PROCGEN_MODE_GAMES, TRACKING_SCHEMES, VARIANTS, flat_tags, rollout_envs)
@@ -19,13 +20,13 @@ _CHOICES = {
     "env.game": ALL_PROCGEN_GAMES,
     "env.distribution_mode": DISTRIBUTION_MODES,
     "model.critic": VARIANTS,
-    "algo.name": ("ppo", "a2c"),
+    "algo.name": tuple(ALGORITHMS),
     "trainer.accelerator": ("cpu", "gpu", "cuda", "auto"),
     "trainer.precision": ("32-true", "bf16-mixed", "16-mixed"),
 }
 _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_size",
              "algo.num_steps", "algo.update_epochs", "algo.num_minibatches", "algo.lr",
-             "algo.clip_coef", "algo.adam_eps", "env.test_num_levels", "algo.num_workers",
+             "algo.clip_coef", "algo.adam_eps", "env.test_num_levels", "algo.num_workers", "algo.worker_threads",
              "trainer.total_steps", "trainer.devices", "trainer.num_nodes", "trainer.collective_timeout_s", "trainer.checkpoint_every_n_updates",
              "eval.num_episodes", "eval.num_envs", "eval.max_steps",
              "diagnostics.kl_envs", "diagnostics.sample_episodes", "diagnostics.true_values_states",
@@ -51,6 +52,8 @@ def validate(cfg: DictConfig) -> None:
     if cfg.algo.name == "a2c" and cfg.algo.update_epochs != 1:
         raise ConfigError(f"algo.name=a2c uses each rollout once: algo.update_epochs must be 1, got "
                           f"{cfg.algo.update_epochs} (algo.num_minibatches splits it into per-worker steps)")
+    if cfg.algo.name == "a3c":
+        _validate_a3c(cfg)
     envs = rollout_envs(cfg)
     if envs % cfg.algo.num_minibatches:
         divisors = [d for d in range(1, envs + 1) if envs % d == 0][:12]
@@ -87,6 +90,17 @@ def validate(cfg: DictConfig) -> None:
             raise ConfigError(f"{key}={OmegaConf.select(cfg, key)} must be >= 0")
 
 
+def _validate_a3c(cfg: DictConfig) -> None:
+    """A3C's Hogwild workers share CPU memory with the main process, one env each."""
+    t, a = cfg.trainer, cfg.algo
+    if t.devices * t.num_nodes != 1 or t.accelerator not in ("cpu", "auto"):
+        raise ConfigError(f"algo.name=a3c runs its workers on this machine's CPU: trainer.devices and num_nodes "
+                          f"must be 1 and trainer.accelerator cpu; got devices={t.devices}, num_nodes={t.num_nodes}, "
+                          f"accelerator={t.accelerator!r}")
+    if a.norm_reward:
+        raise ConfigError("algo.name=a3c trains on raw rewards (as SAVN): set algo.norm_reward=false")
+
+
 def _validate_navigation(nav) -> None:
     bad = [r for r in nav.room_types if r not in NAV_ROOM_TYPES]
     if bad or not nav.room_types or len(set(nav.room_types)) != len(nav.room_types):
@@ -98,6 +112,8 @@ def _validate_navigation(nav) -> None:
         if room not in NAV_ROOM_TYPES or not classes:
             raise ConfigError(f"env.navigation.targets.{room}: keys are room types ({', '.join(NAV_ROOM_TYPES)}), "
                               "values non-empty lists of object classes")
+    if nav.max_shortest_path < 0:
+        raise ConfigError(f"env.navigation.max_shortest_path={nav.max_shortest_path} must be >= 0 (0: no limit)")
     if not str(nav.data_dir).strip():
         raise ConfigError("env.navigation.data_dir must be a non-empty path")
 

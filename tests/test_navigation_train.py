@@ -49,7 +49,7 @@ def _artifacts(client, run_id, path=None):
 
 
 def test_dynamic_a2c_navigation_run_is_tracked(scene_dir, tmp_path, mlflow_uri):
-    result = train(nav_cfg("navigation_dynamic_a3c.yaml", scene_dir, tmp_path, mlflow_uri, "seed=1"))
+    result = train(nav_cfg("navigation_a2c.yaml", scene_dir, tmp_path, mlflow_uri, "seed=1"))
     assert result["env_steps"] == 80  # 2 updates x 4 workers x 10 steps
     client = mlflow.MlflowClient(mlflow_uri)
     run = client.get_run(result["run_id"])
@@ -100,7 +100,7 @@ def test_three_navigation_configs_build_the_three_critics(scene_dir):
     for name, critic in (("navigation_a3c", "baseline"), ("navigation_dynamic_a3c", "dynamic"),
                          ("navigation_control_a3c", "control")):
         cfg = load_config(name, SCENES + [f"env.navigation.data_dir={scene_dir}", "env.navigation.generate=false"])
-        assert (cfg.algo.name, cfg.model.critic, cfg.algo.num_workers, cfg.algo.num_steps) == ("a2c", critic, 12, 50)
+        assert (cfg.algo.name, cfg.model.critic, cfg.algo.num_workers, cfg.algo.num_steps) == ("a3c", critic, 12, 50)
         assert cfg.algo.lr == pytest.approx(1e-4) and cfg.algo.max_grad_norm == 100 and cfg.algo.amsgrad
         counts[critic] = build_agent(cfg).num_parameters()
     assert counts["dynamic"] - counts["baseline"] == 2 * (512 * 6 + 6) - 513

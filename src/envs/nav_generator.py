@@ -361,7 +361,7 @@ def ensure_scenes(nav, data_dir=None, workers: int = 1, progress=None) -> list:
     if (missing or not emb.is_file()) and not nav.generate:
         what = missing[0][2] if missing else emb
         raise ns.NavSceneError(f"{what}: missing and env.navigation.generate=false; make scenes with "
-                               f"python tools/make_nav_scenes.py --out {root} (or tools/dump_thor_scenes.py)")
+                               f"python -m tools.make_nav_scenes --out {root} (or python -m tools.dump_thor_scenes)")
     jobs = [(str(root), rt, i, want["seed"], want["feature_channels"]) for rt, i, _ in missing]
     if jobs and progress:
         progress(0, len(jobs))

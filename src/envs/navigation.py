@@ -101,7 +101,7 @@ class SceneSet:
     starts: dict               # (scene, k) -> (global start state ids, their shortest paths L)
 
     @classmethod
-    def build(cls, scenes: list, embeddings_path, targets: dict) -> "SceneSet":
+    def build(cls, scenes: list, embeddings_path, targets: dict, max_shortest_path: int = 0) -> "SceneSet":
         per_scene, classes = [], set()
         for sc in scenes:
             if sc.features.shape[1:] != scenes[0].features.shape[1:]:
@@ -125,13 +125,13 @@ class SceneSet:
             for c in usable:
                 visible[offsets[s] + sc.visible[c], k_of[c]] = True
                 dist = sc.distances(c)
-                idx = np.flatnonzero(dist >= 1)
+                idx = np.flatnonzero((dist >= 1) & ((dist <= max_shortest_path) if max_shortest_path else True))
                 if len(idx):
                     starts[(s, k_of[c])] = (offsets[s] + idx, dist[idx])
                     ok.append(k_of[c])
             if not ok:
-                raise ns.NavSceneError(f"{sc.name}: every target is visible from every reachable state "
-                                       "(no start with L >= 1)")
+                limit = f" and L <= {max_shortest_path} (env.navigation.max_shortest_path)" if max_shortest_path else ""
+                raise ns.NavSceneError(f"{sc.name}: no start state with L >= 1{limit} for any of its targets")
             scene_targets.append(ok)
         return cls([sc.name for sc in scenes], np.array([sc.number for sc in scenes], dtype=np.int64), offsets,
                    np.concatenate([sc.features for sc in scenes]),
@@ -139,16 +139,16 @@ class SceneSet:
                    classes, visible, np.stack([emb[c] for c in classes]), scene_targets, starts)
 
 
-def scene_set(folders: list, embeddings_path, targets: dict) -> SceneSet:
-    """Load (once per process: cached by folder list, targets and file times) a split's scenes."""
+def scene_set(folders: list, embeddings_path, targets: dict, max_shortest_path: int = 0) -> SceneSet:
+    """Load (once per process: cached by folder list, targets, start limit and file times) a split's scenes."""
     folders = [Path(f) for f in folders]
     stamp = tuple((str(f), (f / "metadata.json").stat().st_mtime_ns if (f / "metadata.json").exists() else 0)
                   for f in folders)
-    key = (stamp, str(embeddings_path), tuple(sorted((k, tuple(v)) for k, v in targets.items())))
+    key = (stamp, str(embeddings_path), tuple(sorted((k, tuple(v)) for k, v in targets.items())), max_shortest_path)
     if key not in _CACHE:
         if len(_CACHE) >= 4:
             _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = SceneSet.build([ns.load_scene(f) for f in folders], embeddings_path, targets)
+        _CACHE[key] = SceneSet.build([ns.load_scene(f) for f in folders], embeddings_path, targets, max_shortest_path)
     return _CACHE[key]
 
 
@@ -180,7 +180,7 @@ class NavigationVecEnv(VecEnv):
         nav = cfg.env.navigation
         root = prepare(nav)
         scenes = scene_set(split_scenes(nav, split), root / ns.EMBEDDINGS_FILE,
-                           {k: list(v) for k, v in nav.targets.items()})
+                           {k: list(v) for k, v in nav.targets.items()}, nav.max_shortest_path)
         return cls(scenes, num_envs, nav.train_max_steps if split == "train" else nav.eval_max_steps,
                    nav.step_reward, nav.success_reward, seed=seed)
 

@@ -23,6 +23,7 @@ class RolloutStorage:
 
     SEQUENCE_KEYS = ("obs", "prev_action", "prev_reward", "first", "action", "logprob",
                      "value", "advantages", "returns")
+    FIELDS = SEQUENCE_KEYS + ("reward", "raw_reward", "level_seed")  # the [T, B, ...] buffers
 
     def __init__(self, num_steps: int, num_envs: int, obs_shape, hidden_size: Optional[int] = None,
                  obs_dtype="uint8", initial_state: Optional[tuple] = None):
@@ -58,3 +59,24 @@ class RolloutStorage:
         if self.init_state is not None:
             batch["state"] = tuple(s[:, env_idx] for s in self.init_state)
         return batch
+
+    # ---- across processes (A3C workers report their segments as plain numpy arrays) ---------
+    def to_arrays(self) -> dict:
+        """Every buffer as numpy (pickled by value: no shared-memory handle per tensor)."""
+        np_ = lambda x: x.numpy()  # noqa: E731
+        return {"fields": {k: map_obs(np_, getattr(self, k)) for k in self.FIELDS},
+                "extras": {k: np_(v) for k, v in self.extras.items()}, "next_first": np_(self.next_first),
+                "init_state": None if self.init_state is None else tuple(np_(x) for x in self.init_state)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict) -> "RolloutStorage":
+        fields = arrays["fields"]
+        action = fields["action"]
+        s = cls.__new__(cls)
+        s.num_steps, s.num_envs = action.shape
+        for k, v in fields.items():
+            setattr(s, k, map_obs(torch.from_numpy, v))
+        s.extras = {k: torch.from_numpy(v) for k, v in arrays["extras"].items()}
+        s.next_first = torch.from_numpy(arrays["next_first"])
+        s.init_state = None if arrays["init_state"] is None else tuple(torch.from_numpy(x) for x in arrays["init_state"])
+        return s

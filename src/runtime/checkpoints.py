@@ -19,7 +19,9 @@ from src.validation import validate
 
 # What a resume needs beyond the weights: Lightning's optimizer and loop states, the DataModule's
 # env-step count and reward normalizer, the MLflow run to reopen and the RNG states.
-RESUME_KEYS = ("optimizer_states", "loops", "RolloutDataModule", "mlflow", "rng")
+RESUME_KEYS = ("optimizer_states", "loops", "mlflow", "rng")
+# Lightning keeps a DataModule's state under its class name: the rollout's, or A3C's workers'.
+DATAMODULE_KEYS = ("RolloutDataModule", "WorkerDataModule")
 # The sections that define a run; a resume with --config must agree with the checkpoint on them.
 IDENTITY_SECTIONS = ("seed", "env", "model", "algo")
 
@@ -59,15 +61,22 @@ def read_checkpoint(path: Path, for_resume: bool = False) -> dict:
                               "(it lacks hyper_parameters.cfg or state_dict)")
     if for_resume:
         missing = [k for k in RESUME_KEYS if k not in ckpt]
+        if not any(k in ckpt for k in DATAMODULE_KEYS):
+            missing.append("RolloutDataModule")
         if missing:
             raise CheckpointError(f"checkpoint '{path}' cannot be resumed: it lacks {', '.join(missing)} "
                                   "(written by an older version, or weights only)")
-        dm, run = ckpt["RolloutDataModule"], ckpt["mlflow"]
+        dm, run = datamodule_state(ckpt), ckpt["mlflow"]
         if not isinstance(dm, dict) or not isinstance(dm.get("env_steps"), int) or dm["env_steps"] < 0:
             raise CheckpointError(f"checkpoint '{path}' has no valid RolloutDataModule.env_steps")
         if not isinstance(run, dict) or not run.get("run_id") or not run.get("tracking_uri"):
             raise CheckpointError(f"checkpoint '{path}' does not name its MLflow run (mlflow.run_id, tracking_uri)")
     return ckpt
+
+
+def datamodule_state(ckpt: dict) -> dict:
+    """The DataModule's saved state (env_steps, the reward normalizer), {} if there is none."""
+    return next((ckpt[k] for k in DATAMODULE_KEYS if k in ckpt), {})
 
 
 def checkpoint_config(ckpt: dict, path: Path) -> DictConfig:

@@ -15,7 +15,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from src.runtime.checkpoints import CheckpointError, check_weights, checkpoint_config, config_differences, read_checkpoint
+from src.runtime.checkpoints import (CheckpointError, check_weights, checkpoint_config, config_differences,
+                                     datamodule_state, read_checkpoint)
 from src.config import ConfigError, load_config, merge_overrides
 from src.validation import validate
 
@@ -91,7 +92,7 @@ def plan_resume(target: str, config: str | None = None, overrides=()) -> ResumeP
                                   f"({'; '.join(diffs[:3])}); pass the run's overrides or --resume PATH alone")
     cfg = apply_overrides(cfg, overrides)
     OmegaConf.set_readonly(cfg, True)
-    env_steps = ckpt["RolloutDataModule"]["env_steps"]
+    env_steps = datamodule_state(ckpt)["env_steps"]
     if env_steps >= cfg.trainer.total_steps:
         raise ConfigError(f"checkpoint '{path}' is at env step {env_steps}, which already reaches "
                           f"trainer.total_steps={cfg.trainer.total_steps}; pass a larger trainer.total_steps=N")

@@ -49,7 +49,9 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
                      num_nodes=t.num_nodes, strategy=ddp_strategy(t.collective_timeout_s) if parallel else "auto",
                      precision=t.precision, profiler=PhaseProfiler(),
                      logger=logger if hasattr(logger, "experiment") else False, callbacks=callbacks,
-                     gradient_clip_val=cfg.algo.max_grad_norm, gradient_clip_algorithm="norm",
+                     # A3C's workers clip their own gradients (manual optimization)
+                     gradient_clip_val=None if cfg.algo.name == "a3c" else cfg.algo.max_grad_norm,
+                     gradient_clip_algorithm="norm",
                      log_every_n_steps=1, num_sanity_val_steps=0, limit_val_batches=0,
                      enable_progress_bar=t.progress_bar, enable_model_summary=False,
                      default_root_dir=cfg.output_dir)
@@ -104,10 +106,9 @@ def prepare_run(cfg: DictConfig, uri: str):
     import torch
 
     from src.algos import build_module
-    from src.rollout.datamodule import RolloutDataModule
 
     if cfg.trainer.torch_threads:
         torch.set_num_threads(cfg.trainer.torch_threads)
     L.seed_everything(cfg.seed, workers=True, verbose=False)  # a resume's checkpoint RNG states win later
     module = build_module(cfg)
-    return module, RolloutDataModule(cfg, module), config_callbacks(cfg)
+    return module, module.make_datamodule(), config_callbacks(cfg)

@@ -124,7 +124,7 @@ def test_one_ppo_update_lowers_its_own_loss():
 
 
 @pytest.mark.parametrize("config,amsgrad,lr,eps", [("coinrun_dynamic.yaml", False, 5e-4, 1e-5),
-                                                   ("navigation_dynamic_a3c.yaml", True, 1e-4, 1e-3)])
+                                                   ("navigation_a2c.yaml", True, 1e-4, 1e-3)])
 def test_optimizer_settings_are_read_back_from_the_built_objects(tmp_path, config, amsgrad, lr, eps):
     extra = []
     if config.startswith("navigation"):
@@ -161,7 +161,7 @@ def _a2c_batch(module, seed: int = 3) -> dict:
 def test_a2c_training_step_equals_savns_loss_written_out(tmp_path):
     """SAVN's A3C loss per worker, summed over its steps, then averaged over the workers."""
     write_tiny_data_dir(tmp_path)
-    module = _module("navigation_dynamic_a3c.yaml", *tiny_overrides(tmp_path), "model.hidden_size=16")
+    module = _module("navigation_a2c.yaml", *tiny_overrides(tmp_path), "model.hidden_size=16")
     batch = _a2c_batch(module)
     module.agent.zero_grad()
     loss = module.training_step(batch, 0)

@@ -1,0 +1,160 @@
+"""Asynchronous A3C (Mnih et al. 2016) as in SAVN (Wortsman et al. 2019): Hogwild workers, one
+shared agent and one shared optimizer, driven by Lightning.
+
+The `algo.num_workers` worker processes (src/rollout/workers.py) each step their own env with a
+local copy of the agent. Per rollout a worker (`WorkerRollouts`): copies the shared weights; runs
+the recurrent runner for up to `algo.num_steps` steps, or to the episode's end; computes the A3C
+loss of src.algos.losses.a2c_loss on that segment (bootstrapped from V_hat unless the episode
+ended; gamma 0.99, SAVN's tau = gae_lambda 1.0, entropy 0.01, value coefficient 0.5); clips its
+gradient to `algo.max_grad_norm` (100); copies it onto the shared parameters and steps the shared
+optimizer (SharedAdam: lr 1e-4, AMSGrad, eps 1e-3). The LSTM state is carried across rollouts of
+an episode and detached between them. So each worker makes one optimizer step per rollout of at
+most 50 steps: many more steps per env step than A2C's one per num_workers x num_steps.
+
+`A3CModule` lives in the main process: it holds the shared agent and optimizer (which Lightning
+checkpoints and restores) and consumes the workers' reports in `training_step` (manual
+optimization: the workers optimize); it logs, evaluates and checkpoints like any module.
+"""
+from __future__ import annotations
+
+import time
+
+import torch
+from torch.distributions import Categorical
+
+from src.algos.base import ActorCriticModule
+from src.algos.losses import a2c_loss
+from src.algos.returns import gae
+from src.algos.shared_adam import SharedAdam
+from src.rollout.obs import assign_obs
+from src.rollout.storage import RolloutStorage
+
+
+class A3CModule(ActorCriticModule):
+    LOSS_TERMS = ("policy", "value", "entropy")
+
+    def __init__(self, cfg: dict):
+        super().__init__(cfg)
+        self.automatic_optimization = False  # the workers step the shared optimizer
+        self.agent.share_memory()
+        self._optimizer_steps = 0
+
+    def configure_optimizers(self):
+        a = self.cfg.algo
+        return SharedAdam(self.agent.parameters(), lr=a.lr, eps=a.adam_eps, amsgrad=a.amsgrad)
+
+    @property
+    def shared_optimizer(self) -> SharedAdam:
+        return self.trainer.optimizers[0]
+
+    def make_datamodule(self):
+        from src.rollout.workers import WorkerDataModule
+
+        return WorkerDataModule(self.cfg, self, WorkerRollouts)
+
+    def training_step(self, report: dict, batch_idx: int):
+        """One worker's report: its loss terms (weighted by its env steps) and its step count."""
+        self.track_losses({k: torch.tensor(v) for k, v in report["losses"].items()}, report["env_steps"])
+        self._optimizer_steps = max(self._optimizer_steps, report["optimizer_steps"])
+        # Each report is one step of the shared optimizer, taken in a worker. Lightning counts
+        # manual-optimization steps only through its own optimizer wrapper, so count it here: the
+        # trainer's global_step (checkpoint names, ModelCheckpoint's "anything new?" test) is then
+        # the number of worker updates consumed.
+        progress = self.trainer.fit_loop.epoch_loop.manual_optimization.optim_step_progress
+        progress.increment_ready()
+        progress.increment_completed()
+        return None
+
+    def on_train_epoch_end(self) -> None:
+        super().on_train_epoch_end()
+        steps = float(self._optimizer_steps)
+        self.log("charts/optimizer_steps", torch.tensor(steps), on_step=False, on_epoch=True)
+        self.log("charts/optimizer_steps_per_env_step", torch.tensor(steps / max(1, self.rollout.env_steps)),
+                 on_step=False, on_epoch=True)
+
+
+class WorkerRollouts:
+    """A worker's side of A3C: its env, its local agent, and one rollout plus update at a time."""
+
+    def __init__(self, cfg, rank: int, shared_agent, optimizer: SharedAdam):
+        from src.envs import env_seed, make_env
+        from src.models.build import build_agent
+        from src.rollout.runner import RecurrentRunner
+
+        torch.manual_seed(env_seed(cfg, "train", rank))  # this worker's own sampling stream
+        self.cfg, self.rank, self.shared, self.optimizer = cfg, rank, shared_agent, optimizer
+        self.env = make_env(cfg, "train", num_envs=1, seed_offset=rank)
+        self.agent = build_agent(cfg)
+        self.agent.load_state_dict(shared_agent.state_dict())
+        self.runner = RecurrentRunner(self.env, self.agent)
+
+    def rollout_and_update(self) -> dict:
+        a, runner = self.cfg.algo, self.runner
+        self.agent.load_state_dict(self.shared.state_dict())  # sync with the shared weights
+        c = runner.carry
+        if c.state is not None:  # truncated backpropagation: no gradient into the previous rollout
+            c.state = tuple(x.detach() for x in c.state)
+        init_state = None if c.state is None else tuple(x.clone() for x in c.state)
+        start, env_start = time.perf_counter(), runner.env_seconds
+        steps, outs, episodes = [], [], []
+        for _ in range(a.num_steps):
+            c = runner.carry
+            steps.append({"obs": c.obs, "first": c.first, "prev_action": c.prev_action, "prev_reward": c.prev_reward,
+                          "level_seed": c.level_seed})
+            out = runner.act()
+            res = runner.step(out)
+            outs.append(out)
+            steps[-1]["reward"] = runner.carry.prev_reward
+            for e in res.episodes:
+                episodes.append({**e, "env": self.rank})
+            if bool(runner.carry.first.all()):  # the episode ended: the rollout ends with it
+                break
+        next_first = runner.carry.first.clone()
+        with torch.no_grad():
+            next_value = torch.zeros(1) if bool(next_first.all()) else runner.bootstrap().value
+        s = self._storage(steps, outs, init_state, next_first)
+        advantages, returns = gae(s.reward, s.value, s.first, next_value, next_first, a.gamma, a.gae_lambda)
+        s.advantages.copy_(advantages)
+        s.returns.copy_(returns)
+        logprob = torch.stack([o.logprob for o in outs])
+        entropy = torch.stack([Categorical(logits=o.logits).entropy() for o in outs])
+        value = torch.stack([o.value for o in outs])
+        terms = a2c_loss(logprob, entropy, value, advantages, returns, a.ent_coef, a.vf_coef)
+        self._update(terms["loss"])
+        return {"worker": self.rank, "env_steps": len(steps), "episodes": episodes,
+                "losses": {k: float(terms[k].detach()) for k in A3CModule.LOSS_TERMS},
+                "optimizer_steps": self.optimizer.steps, "env_seconds": runner.env_seconds - env_start,
+                "seconds": time.perf_counter() - start,
+                "segment": {"storage": s.to_arrays(), "next_value": next_value.numpy()}}
+
+    def _update(self, loss: torch.Tensor) -> None:
+        """Backward, clip, and a Hogwild step of the shared optimizer with this worker's gradient."""
+        from src.runtime.faults import NonFiniteError
+
+        self.agent.zero_grad(set_to_none=True)
+        loss.backward()
+        norm = torch.nn.utils.clip_grad_norm_(self.agent.parameters(), self.cfg.algo.max_grad_norm)
+        if not (torch.isfinite(loss) and torch.isfinite(norm)):
+            raise NonFiniteError(f"non-finite {'loss' if not torch.isfinite(loss) else 'gradient'} "
+                                 f"(loss {float(loss)}, gradient norm {float(norm)}) after optimizer step "
+                                 f"{self.optimizer.steps}; the shared weights were not updated")
+        for local, shared in zip(self.agent.parameters(), self.shared.parameters()):
+            shared.grad = local.grad
+        self.optimizer.step()
+
+    def _storage(self, steps: list, outs: list, init_state, next_first) -> RolloutStorage:
+        """The segment as a [T, 1] RolloutStorage (detached), as the diagnostics read it."""
+        spec = self.env.spec
+        T = len(steps)
+        s = RolloutStorage(T, 1, spec.obs_shape, obs_dtype=spec.obs_dtype, initial_state=init_state)
+        for t, (step, out) in enumerate(zip(steps, outs)):
+            for key in ("first", "prev_action", "prev_reward", "level_seed"):
+                getattr(s, key)[t] = step[key]
+            assign_obs(s.obs, t, step["obs"])
+            s.action[t], s.logprob[t], s.value[t] = out.action, out.logprob.detach(), out.value.detach()
+            s.reward[t] = s.raw_reward[t] = step["reward"]
+            s.store_extra("logits", t, out.logits.detach())
+            for name, value in out.extras.items():
+                s.store_extra(name, t, value.detach())
+        s.next_first = next_first
+        return s

@@ -1,0 +1,226 @@
+"""Asynchronous A3C workers (Mnih et al. 2016; SAVN's Hogwild setup) and the DataModule that owns them.
+
+`WorkerDataModule` starts `algo.num_workers` processes (spawn, `algo.worker_threads` torch threads
+each). Worker i steps its own single-env batch (env seed offset i) with a local copy of the agent
+through the recurrent runner: it syncs the local weights from the shared agent, runs up to
+`algo.num_steps` steps or to the episode's end, computes A3C's loss on that segment, clips its
+gradient, copies it onto the shared parameters and steps the shared optimizer (SharedAdam),
+without locks. It then reports the segment, its episodes and loss terms through a queue.
+
+The main process (Lightning) consumes the reports: one Lightning epoch is `num_workers x
+num_steps` reported env steps (summed over workers), after which the workers are paused (each
+finishes its segment and says so), the queue is drained, and the epoch-end hooks (evaluation,
+diagnostics, checkpoint) see frozen shared weights and an exact env-step count. A worker that
+raises reports its error and the run fails naming it; a worker that dies is noticed within a
+second; SIGINT/SIGTERM in the main process stop the workers through a flag. Workers ignore
+SIGINT/SIGTERM themselves and exit when the main process is gone, so none is left behind.
+"""
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import time
+
+import lightning as L
+import torch
+import torch.multiprocessing as mp
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.data import DataLoader, IterableDataset
+
+from src.errors import ConfigError
+
+POLL_S = 0.5
+
+
+class WorkerFailure(RuntimeError):
+    """An asynchronous worker raised or died; one line naming it (the run is marked FAILED)."""
+
+    exit_code = 5
+
+
+# ---- the worker process ----------------------------------------------------------------------
+def worker_main(rank: int, cfg: dict, work, shared_agent, optimizer, reports, running, stop, parent: int) -> None:
+    """One worker: `work(cfg, rank, shared_agent, optimizer).rollout_and_update()` (e.g. A3C's
+    WorkerRollouts) over and over, until `stop` (or until the main process is gone)."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)  # the main process decides; it stops us through `stop`
+    reports.cancel_join_thread()  # never block this process's exit on unread reports
+    try:
+        cfg = OmegaConf.create(cfg)
+        torch.set_num_threads(cfg.algo.worker_threads)
+        work = work(cfg, rank, shared_agent, optimizer)
+        while not stop.is_set() and os.getppid() == parent:
+            if not running.is_set():
+                reports.put({"worker": rank, "idle": True})
+                while not running.wait(POLL_S):
+                    if stop.is_set() or os.getppid() != parent:
+                        return
+                continue
+            reports.put(work.rollout_and_update())
+    except BaseException as exc:  # noqa: BLE001 - reported, then this worker ends
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        reports.put({"worker": rank, "error": text, "kind": type(exc).__name__})
+
+
+class WorkerPool:
+    """The worker processes, their report queue and the run/pause/stop flags."""
+
+    def __init__(self, cfg: DictConfig, work, shared_agent, optimizer):
+        ctx = mp.get_context("spawn")
+        self.reports, self.running, self.stop_event = ctx.Queue(), ctx.Event(), ctx.Event()
+        container = OmegaConf.to_container(cfg, resolve=True)
+        self.procs = [ctx.Process(target=worker_main, name=f"a3c-worker-{i}", daemon=True,
+                                  args=(i, container, work, shared_agent, optimizer, self.reports, self.running,
+                                        self.stop_event, os.getpid()))
+                      for i in range(cfg.algo.num_workers)]
+        for p in self.procs:
+            p.start()
+
+    def resume(self) -> None:
+        self.running.set()
+
+    def get(self, should_stop=lambda: False) -> dict:
+        """The next data report; raises on a worker's error or death, and when `should_stop()`."""
+        while True:
+            if should_stop():
+                from lightning.pytorch.utilities.exceptions import SIGTERMException
+                raise SIGTERMException
+            try:
+                report = self.reports.get(timeout=POLL_S)
+            except queue.Empty:
+                self._check_alive()
+                continue
+            if "error" in report:
+                raise failure(report)
+            if not report.get("idle"):
+                return report
+
+    def pause(self) -> list:
+        """Stop the workers after their current segment; returns the reports that came meanwhile."""
+        self.running.clear()
+        idle, pending = set(), []
+        while len(idle) < len(self.procs):
+            try:
+                report = self.reports.get(timeout=POLL_S)
+            except queue.Empty:
+                self._check_alive()
+                continue
+            if "error" in report:
+                raise failure(report)
+            if report.get("idle"):
+                idle.add(report["worker"])
+            else:
+                pending.append(report)
+        return pending
+
+    def _check_alive(self) -> None:
+        for i, p in enumerate(self.procs):
+            if not p.is_alive():
+                try:  # a report of its error may still be in flight
+                    report = self.reports.get(timeout=POLL_S)
+                    if "error" in report:
+                        raise failure(report)
+                except queue.Empty:
+                    pass
+                raise WorkerFailure(f"A3C worker {i} died (exit code {p.exitcode}) without reporting an error")
+
+    def close(self, grace_s: float = 10.0) -> None:
+        """Stop every worker: the flag first, then SIGTERM, then SIGKILL; none is left running."""
+        self.stop_event.set()
+        self.running.set()
+        deadline = time.monotonic() + grace_s
+        while any(p.is_alive() for p in self.procs) and time.monotonic() < deadline:
+            try:
+                self.reports.get(timeout=0.1)  # drain, so that no worker waits on a full pipe
+            except queue.Empty:
+                pass
+        for p in self.procs:
+            if p.is_alive():
+                p.kill()
+            p.join(timeout=5)
+        self.reports.cancel_join_thread()
+        self.reports.close()
+
+
+def failure(report: dict) -> Exception:
+    """The exception a worker's error report stands for."""
+    from src.runtime.faults import NonFiniteError
+
+    if report.get("kind") == "NonFiniteError":
+        return NonFiniteError(f"A3C worker {report['worker']}: {report['error']}")
+    return WorkerFailure(f"A3C worker {report['worker']} failed: {report['kind']}: {report['error']}")
+
+
+# ---- the DataModule --------------------------------------------------------------------------
+class _Reports(IterableDataset):
+    """One Lightning epoch of reports: resume the workers, yield reports until the epoch's quota
+    of env steps (summed over workers) is reached, pause them, yield what came meanwhile, and hand
+    the epoch's segments to the learner as one Rollout."""
+
+    def __init__(self, dm: "WorkerDataModule"):
+        self.dm = dm
+
+    def __iter__(self):
+        from src.rollout.rollout import Rollout, Segment
+
+        dm = self.dm
+        pool = dm.start()
+        quota = dm.cfg.algo.num_workers * dm.cfg.algo.num_steps
+        start, done, segments, episodes, env_seconds = time.perf_counter(), 0, [], [], 0.0
+        pool.resume()
+        stop = lambda: dm.trainer is not None and dm.trainer.received_sigterm  # noqa: E731
+        with dm.trainer.profiler.profile("rollout"):
+            while done < quota:
+                report = pool.get(stop)
+                done += report["env_steps"]
+                dm.env_steps += report["env_steps"]
+                segments.append(Segment.from_report(report))
+                episodes += report["episodes"]
+                env_seconds += report["env_seconds"]
+                yield report
+            pending = pool.pause()
+        for report in pending:
+            dm.env_steps += report["env_steps"]
+            segments.append(Segment.from_report(report))
+            episodes += report["episodes"]
+            env_seconds += report["env_seconds"]
+            yield report
+        dm.learner.receive(Rollout(segments, episodes, time.perf_counter() - start, env_seconds, dm.env_steps))
+
+
+class WorkerDataModule(L.LightningDataModule):
+    """The asynchronous workers' DataModule: it owns the worker pool (and so the envs); the learner
+    (A3CModule) owns the shared agent and the shared optimizer the workers update."""
+
+    def __init__(self, cfg: DictConfig, learner, work):
+        super().__init__()
+        self.cfg, self.learner, self.work = cfg, learner, work
+        self.pool = None
+        self.env_steps = 0
+        self.rollout = None
+
+    def start(self) -> WorkerPool:
+        if self.pool is None:
+            self.pool = WorkerPool(self.cfg, self.work, self.learner.agent, self.learner.shared_optimizer)
+        return self.pool
+
+    def train_dataloader(self) -> DataLoader:
+        return DataLoader(_Reports(self), batch_size=None, num_workers=0)
+
+    def teardown(self, stage: str = "fit") -> None:
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
+
+    def on_exception(self, exception: BaseException) -> None:
+        """A failure or a stop ends the workers too (Lightning's teardown hook runs only on success)."""
+        self.teardown()
+
+    def state_dict(self) -> dict:
+        return {"env_steps": self.env_steps}
+
+    def load_state_dict(self, state: dict) -> None:
+        if "env_steps" not in state:
+            raise ConfigError("checkpoint's datamodule state lacks 'env_steps'; it was not written by this project")
+        self.env_steps = int(state["env_steps"])

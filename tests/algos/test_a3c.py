@@ -1,0 +1,156 @@
+"""Asynchronous A3C with real spawned workers: one shared parameter set and one shared optimizer
+state, a Lightning run stopped by SIGTERM and resumed, a failing worker, and no process left behind."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import mlflow
+import pytest
+import torch
+
+from nav_tiny import tiny_overrides, write_tiny_data_dir
+from src.algos import build_module
+from src.algos.a3c import WorkerRollouts
+from src.config import load_config
+from src.rollout.workers import WorkerPool
+from src.train import main, resume
+from tiny import count_runs, metric_steps
+
+ROOT = Path(__file__).resolve().parents[2]
+WORKERS, STEPS = 4, 10  # an update (Lightning epoch) = 4 x 10 reported env steps
+
+
+def _overrides(data: Path, tmp_path: Path, uri: str, total: int, workers: int = WORKERS) -> list:
+    return [*tiny_overrides(data), f"algo.num_workers={workers}", f"algo.num_steps={STEPS}",
+            f"trainer.total_steps={total}", "model.hidden_size=32", "model.num_basis=3",
+            "eval.every_n_updates=3", "eval.num_episodes=4", "eval.num_envs=2", "diagnostics.kl_envs=2",
+            "diagnostics.figures_every_n_updates=0", "trainer.checkpoint_every_n_updates=1",
+            "trainer.progress_bar=false", "trainer.torch_threads=1", f"logger.tracking_uri={uri}",
+            f"output_dir={tmp_path}/out"]
+
+
+def _stat(pid: int):
+    """(state, parent pid) of a process, None once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return fields[0], int(fields[1])
+
+
+def _children(pid: int) -> set:
+    """Live processes whose parent is `pid`, but multiprocessing's resource tracker (one per
+    process that ever spawned, alive as long as that process)."""
+    found = set()
+    for entry in Path("/proc").iterdir():
+        stat = _stat(int(entry.name)) if entry.name.isdigit() else None
+        if stat and stat[1] == pid and stat[0] != "Z":
+            try:
+                if b"resource_tracker" not in (entry / "cmdline").read_bytes():
+                    found.add(int(entry.name))
+            except OSError:
+                pass
+    return found
+
+
+def _alive(pids) -> set:
+    return {p for p in pids if (_stat(p) or ("Z",))[0] != "Z"}
+
+
+def test_two_workers_update_one_shared_parameter_set_and_optimizer(tmp_path):
+    write_tiny_data_dir(tmp_path / "scenes")
+    cfg = load_config("navigation_dynamic_a3c.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400, 2))
+    module = build_module(cfg)
+    optimizer = module.configure_optimizers()
+    assert all(p.is_shared() for p in module.agent.parameters())
+    assert all(v.is_shared() for s in optimizer.state.values() for v in s.values())
+    before = [p.detach().clone() for p in module.agent.parameters()]
+    pool = WorkerPool(cfg, WorkerRollouts, module.agent, optimizer)
+    try:
+        pool.resume()
+        reports, deadline = [], time.monotonic() + 120
+        while min(sum(r["worker"] == w for r in reports) for w in (0, 1)) < 4:  # spawn start-up differs
+            assert time.monotonic() < deadline, "both workers did not report four updates"
+            reports.append(pool.get())
+        reports += pool.pause()
+        # paused: the shared weights hold still, and they moved away from the initial ones
+        frozen = [p.detach().clone() for p in module.agent.parameters()]
+        time.sleep(1.0)
+        assert all(torch.equal(a, b) for a, b in zip(frozen, module.agent.parameters()))
+        assert any(not torch.equal(a, b) for a, b in zip(before, frozen))
+        by_worker = {w: [r["optimizer_steps"] for r in reports if r["worker"] == w] for w in (0, 1)}
+        assert by_worker[0] and by_worker[1]  # both workers stepped
+        # one step counter for both: this process sees every step either worker took, and each
+        # worker's count jumps over the other's steps (with separate states each would count 1, 2, ...)
+        assert optimizer.steps == max(r["optimizer_steps"] for r in reports) >= len(reports) - 1
+        for w in (0, 1):
+            assert by_worker[w][-1] > len(by_worker[w])
+        assert all(r["env_steps"] <= STEPS for r in reports) and {r["worker"] for r in reports} == {0, 1}
+    finally:
+        pool.close()
+    assert not any(p.is_alive() for p in pool.procs)
+
+
+def test_sigterm_leaves_a_checkpoint_a_killed_run_and_no_worker_and_resume_continues(tmp_path, mlflow_uri):
+    write_tiny_data_dir(tmp_path / "scenes")
+    overrides = _overrides(tmp_path / "scenes", tmp_path, mlflow_uri, 400_000)
+    proc = subprocess.Popen([sys.executable, "-m", "src.train", "--config", "navigation_dynamic_a3c.yaml", *overrides],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline, workers = time.monotonic() + 240, set()
+    while len(metric_steps(mlflow_uri)) < 3:  # three updates logged: mid-run
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.monotonic() < deadline, "the A3C run did not reach three updates"
+        workers |= _children(proc.pid)
+        time.sleep(0.2)
+    workers |= _children(proc.pid)
+    assert len(workers) >= WORKERS  # the spawned workers (and multiprocessing's resource tracker)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err[-3000:]
+    assert err.strip().splitlines()[-1].startswith("stopped: interrupted by SIGTERM"), err[-2000:]
+    time.sleep(0.5)
+    assert not _alive(workers), "a worker outlived the run"
+    client = mlflow.MlflowClient(mlflow_uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("navigation").experiment_id])
+    assert run.info.status == "KILLED"
+    last = Path(run.data.tags["checkpoint_dir"]) / "last.ckpt"
+    ckpt = torch.load(last, weights_only=True)
+    steps = metric_steps(mlflow_uri)
+    assert ckpt["epoch"] == len(steps) - 1 and ckpt["global_step"] >= len(steps) * WORKERS
+    assert ckpt["WorkerDataModule"]["env_steps"] == steps[-1] >= 3 * WORKERS * STEPS
+    assert int(ckpt["optimizer_states"][0]["state"][0]["step"]) > 0  # the shared optimizer's state
+
+    budget = steps[-1] + 3 * WORKERS * STEPS
+    result = resume(str(last), overrides=[f"trainer.total_steps={budget}"])
+    assert result["run_id"] == run.info.run_id and result["env_steps"] >= budget and count_runs(mlflow_uri) == 1
+    run = client.get_run(run.info.run_id)
+    assert run.info.status == "FINISHED"
+    resumed = metric_steps(mlflow_uri)
+    assert resumed[:len(steps)] == steps and resumed[-1] == result["env_steps"] and len(resumed) > len(steps)
+    m = run.data.metrics
+    assert {"eval/val/success", "eval/test/spl", "charts/episode_success", "charts/optimizer_steps",
+            "diagnostics/alpha/0", "diagnostics/confusion", "diagnostics/advantage_variance",
+            "diagnostics/kl_old_new"} <= set(m)
+    assert m["charts/optimizer_steps"] > int(ckpt["optimizer_states"][0]["state"][0]["step"])
+    assert sum(m[f"diagnostics/alpha/{i}"] for i in range(3)) == pytest.approx(1.0, abs=1e-4)
+    assert run.data.tags["algo"] == "a3c"
+
+
+def test_a_failing_worker_stops_the_run_with_one_line_and_a_failed_run(tmp_path, mlflow_uri, capsys):
+    write_tiny_data_dir(tmp_path / "scenes")
+    (tmp_path / "scenes" / "FloorPlan1" / "features.hdf5").write_bytes(b"not an hdf5 file")  # the train scene
+    start = time.monotonic()
+    code = main(["--config", "navigation_dynamic_a3c.yaml", *_overrides(tmp_path / "scenes", tmp_path, mlflow_uri, 4000)])
+    assert code == 5 and time.monotonic() - start < 120
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "A3C worker" in errors[0] and "features.hdf5: not a readable HDF5 file" in errors[0]
+    client = mlflow.MlflowClient(mlflow_uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("navigation").experiment_id])
+    assert run.info.status == "FAILED" and "features.hdf5" in run.data.tags["failure"]
+    time.sleep(0.5)
+    assert not _children(os.getpid()), "a worker outlived the run"
