@@ -16,14 +16,15 @@ algo:
   num_workers: 4
   num_steps: 10
   lr: 1.0e-3
+  update_steps: 2000        # log, measure the diagnostics and pause the workers every 2000 env steps
 trainer:
-  total_steps: 200000
-  checkpoint_every_n_updates: 100
+  total_steps: 100000
+  checkpoint_every_n_updates: 10
 eval:
-  every_n_updates: 100
+  every_n_updates: 10
   num_episodes: 100
   num_envs: 10
 diagnostics:
-  figures_every_n_updates: 100
+  figures_every_n_updates: 10
 logger:
   experiment: navigation_small

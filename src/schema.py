@@ -116,6 +116,8 @@ class AlgoConfig:
     reward_norm_gamma: float = 0.99  # the normalizer's return discount: VecNormalize's default, as Cobbe et al.
     num_workers: int = 12            # a3c: worker processes (SAVN's 12); a2c: the synchronous env batch
     worker_threads: int = 1          # a3c: torch threads per worker process
+    update_steps: int = 0            # a3c: env steps (all workers) per update, i.e. per Lightning epoch of
+                                     # logging, diagnostics and eval/checkpoint cadence; 0: num_workers x num_steps
     amsgrad: bool = False            # Adam's AMSGrad variant (SAVN's A3C optimizer uses it)
 
 
@@ -201,7 +203,14 @@ def flat_tags(tags) -> dict:
     return out
 
 
+def steps_per_update(cfg: DictConfig) -> int:
+    """Env steps (per DDP worker) of one update, i.e. one Lightning epoch: one rollout of the env
+    batch; for a3c the workers' reported steps summed, algo.update_steps when set."""
+    if cfg.algo.name == "a3c" and cfg.algo.update_steps:
+        return cfg.algo.update_steps
+    return rollout_envs(cfg) * cfg.algo.num_steps
+
+
 def updates_for(cfg: DictConfig) -> int:
-    """Number of rollout+update epochs that covers `trainer.total_steps` env steps (per worker)."""
-    per_update = rollout_envs(cfg) * cfg.algo.num_steps
-    return max(1, -(-cfg.trainer.total_steps // per_update))
+    """Number of updates (Lightning epochs) that covers `trainer.total_steps` env steps (per worker)."""
+    return max(1, -(-cfg.trainer.total_steps // steps_per_update(cfg)))

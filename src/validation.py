@@ -99,6 +99,8 @@ def _validate_a3c(cfg: DictConfig) -> None:
                           f"accelerator={t.accelerator!r}")
     if a.norm_reward:
         raise ConfigError("algo.name=a3c trains on raw rewards (as SAVN): set algo.norm_reward=false")
+    if a.update_steps < 0:
+        raise ConfigError(f"algo.update_steps={a.update_steps} must be >= 0 (0: algo.num_workers x algo.num_steps)")
 
 
 def _validate_navigation(nav) -> None:

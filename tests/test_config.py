@@ -212,3 +212,24 @@ def test_dotted_tag_overrides_become_mlflow_tag_names():
     assert tags["mlflow.parentRunId"] == "abc123" and tags["sweep_cell"] == "2" and "mlflow" not in tags
     with pytest.raises(ConfigError, match="logger.tags.a.b c!"):
         load_config("coinrun_baseline.yaml", ["logger.tags.a.b c!=1"])
+
+
+@pytest.mark.parametrize("override, fragments", [
+    ("algo.update_steps=-1", ["algo.update_steps=-1", ">= 0"]),
+    ("algo.norm_reward=true", ["a3c", "algo.norm_reward=false"]),
+    ("trainer.devices=2", ["algo.name=a3c", "devices", "must be 1"]),
+    ("algo.worker_threads=0", ["algo.worker_threads=0", "> 0"]),
+])
+def test_a3c_settings_are_checked_in_one_line(override, fragments):
+    with pytest.raises(ConfigError) as info:
+        load_config("navigation_small.yaml", [override])
+    assert "\n" not in str(info.value) and all(f in str(info.value) for f in fragments), str(info.value)
+
+
+def test_a3c_update_length_sets_the_number_of_updates():
+    from src.config import steps_per_update, updates_for
+
+    cfg = load_config("navigation_small.yaml", ["trainer.total_steps=5001"])
+    assert (steps_per_update(cfg), updates_for(cfg)) == (2000, 3)
+    cfg = load_config("navigation_small.yaml", ["algo.update_steps=0", "trainer.total_steps=400"])
+    assert (steps_per_update(cfg), updates_for(cfg)) == (40, 10)  # num_workers x num_steps

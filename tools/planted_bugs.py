@@ -83,6 +83,18 @@ BUGS = [
   "tests/runtime/test_tracking.py::test_tool_run_finishes_or_fails_with_its_block"),
  ("8 a signal before fit is ignored", "src/runtime/faults.py", "        self.guard.request_stop()\n        if trainer.received_sigterm:", "        if False:",
   "tests/runtime/test_faults.py::test_a_signal_before_fit_starts_stops_at_its_start_with_a_killed_run"),
+ ("15 worker gradients not copied to the shared parameters", "src/algos/a3c.py",
+  "            shared.grad = local.grad", "            shared.grad = None",
+  "tests/algos/test_a3c.py::test_two_workers_update_one_shared_parameter_set_and_optimizer"),
+ ("15 worker never syncs its local weights from the shared ones", "src/algos/a3c.py",
+  "        self.agent.load_state_dict(self.shared.state_dict())  # sync with the shared weights", "        pass",
+  "tests/algos/test_a3c.py::test_the_loss_replays_the_acting_steps_exactly"),
+ ("15 the loss replay starts from a zero state instead of the rollout's", "src/algos/a3c.py",
+  'batch["first"], batch.get("state"))\n        dist', 'batch["first"], None)\n        dist',
+  "tests/algos/test_a3c.py::test_the_loss_replays_the_acting_steps_exactly"),
+ ("15 LSTM input-weight gradient dropped", "src/models/stepwise_lstm.py",
+  "        return g.t() @ x, None", "        return torch.zeros_like(g.t() @ x), None",
+  "tests/models/test_stepwise_lstm.py::test_values_and_gradients_equal_lstmcell_across_an_episode_cut"),
 ]
 
 

@@ -92,34 +92,38 @@ class WorkerRollouts:
         a, runner = self.cfg.algo, self.runner
         self.agent.load_state_dict(self.shared.state_dict())  # sync with the shared weights
         c = runner.carry
-        if c.state is not None:  # truncated backpropagation: no gradient into the previous rollout
-            c.state = tuple(x.detach() for x in c.state)
         init_state = None if c.state is None else tuple(x.clone() for x in c.state)
         start, env_start = time.perf_counter(), runner.env_seconds
         steps, outs, episodes = [], [], []
-        for _ in range(a.num_steps):
-            c = runner.carry
-            steps.append({"obs": c.obs, "first": c.first, "prev_action": c.prev_action, "prev_reward": c.prev_reward,
-                          "level_seed": c.level_seed})
-            out = runner.act()
-            res = runner.step(out)
-            outs.append(out)
-            steps[-1]["reward"] = runner.carry.prev_reward
-            for e in res.episodes:
-                episodes.append({**e, "env": self.rank})
-            if bool(runner.carry.first.all()):  # the episode ended: the rollout ends with it
-                break
-        next_first = runner.carry.first.clone()
-        with torch.no_grad():
+        with torch.no_grad():  # acting; the loss below replays the segment in one forward pass
+            for _ in range(a.num_steps):
+                c = runner.carry
+                steps.append({"obs": c.obs, "first": c.first, "prev_action": c.prev_action,
+                              "prev_reward": c.prev_reward, "level_seed": c.level_seed})
+                out = runner.act()
+                res = runner.step(out)
+                outs.append(out)
+                steps[-1]["reward"] = runner.carry.prev_reward
+                for e in res.episodes:
+                    episodes.append({**e, "env": self.rank})
+                if bool(runner.carry.first.all()):  # the episode ended: the rollout ends with it
+                    break
+            next_first = runner.carry.first.clone()
             next_value = torch.zeros(1) if bool(next_first.all()) else runner.bootstrap().value
-        s = self._storage(steps, outs, init_state, next_first)
-        advantages, returns = gae(s.reward, s.value, s.first, next_value, next_first, a.gamma, a.gae_lambda)
-        s.advantages.copy_(advantages)
-        s.returns.copy_(returns)
-        logprob = torch.stack([o.logprob for o in outs])
-        entropy = torch.stack([Categorical(logits=o.logits).entropy() for o in outs])
-        value = torch.stack([o.value for o in outs])
-        terms = a2c_loss(logprob, entropy, value, advantages, returns, a.ent_coef, a.vf_coef)
+            s = self._storage(steps, outs, init_state, next_first)
+            advantages, returns = gae(s.reward, s.value, s.first, next_value, next_first, a.gamma, a.gae_lambda)
+            s.advantages.copy_(advantages)
+            s.returns.copy_(returns)
+        # The segment's loss from one forward pass over its T steps, started from the state the
+        # rollout started from: the same weights and inputs as the acting steps, so the same
+        # values and log-probs, and the state carried into the next rollout stays detached
+        # (truncated backpropagation). One pass lets the LSTM weight gradients be one matmul
+        # each (src/models/stepwise_lstm.py) instead of T outer products.
+        batch = s.minibatch(torch.arange(1))
+        out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], batch.get("state"))
+        dist = Categorical(logits=out["logits"].float())
+        terms = a2c_loss(dist.log_prob(batch["action"]), dist.entropy(), out["value"].float(),
+                         batch["advantages"], batch["returns"], a.ent_coef, a.vf_coef)
         self._update(terms["loss"])
         return {"worker": self.rank, "env_steps": len(steps), "episodes": episodes,
                 "losses": {k: float(terms[k].detach()) for k in A3CModule.LOSS_TERMS},

@@ -21,6 +21,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from src.models.critics import make_critic
+from src.models.stepwise_lstm import StepwiseLSTM
 
 
 class NavigationAgent(nn.Module):
@@ -65,11 +66,12 @@ class NavigationAgent(nn.Module):
             h, c, p = (x[0] for x in state)
             keep = 1.0 - first.float().unsqueeze(-1)
             hs, logits = [], []
+            lstm = StepwiseLSTM(self.lstm)  # weight gradients as one matmul per sequence
             for t in range(T):
                 h, c, p = h * keep[t], c * keep[t], p * keep[t]
                 act = self._tile(F.relu(self.action(p)))
                 x = F.relu(self.pointwise(torch.cat([static[t], act], 1)))
-                h, c = self.lstm(x.flatten(1), (h, c))
+                h, c = lstm(x.flatten(1), (h, c))
                 logits.append(self.actor(h))
                 p = torch.softmax(logits[-1], -1)
                 hs.append(h)

@@ -7,8 +7,8 @@ through the recurrent runner: it syncs the local weights from the shared agent, 
 gradient, copies it onto the shared parameters and steps the shared optimizer (SharedAdam),
 without locks. It then reports the segment, its episodes and loss terms through a queue.
 
-The main process (Lightning) consumes the reports: one Lightning epoch is `num_workers x
-num_steps` reported env steps (summed over workers), after which the workers are paused (each
+The main process (Lightning) consumes the reports: one Lightning epoch is `algo.update_steps`
+(default `num_workers x num_steps`) reported env steps (summed over workers), after which the workers are paused (each
 finishes its segment and says so), the queue is drained, and the epoch-end hooks (evaluation,
 diagnostics, checkpoint) see frozen shared weights and an exact env-step count. A worker that
 raises reports its error and the run fails naming it; a worker that dies is noticed within a
@@ -162,11 +162,12 @@ class _Reports(IterableDataset):
         self.dm = dm
 
     def __iter__(self):
+        from src.config import steps_per_update
         from src.rollout.rollout import Rollout, Segment
 
         dm = self.dm
         pool = dm.start()
-        quota = dm.cfg.algo.num_workers * dm.cfg.algo.num_steps
+        quota = steps_per_update(dm.cfg)
         start, done, segments, episodes, env_seconds = time.perf_counter(), 0, [], [], 0.0
         pool.resume()
         stop = lambda: dm.trainer is not None and dm.trainer.received_sigterm  # noqa: E731

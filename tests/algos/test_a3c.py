@@ -154,3 +154,44 @@ def test_a_failing_worker_stops_the_run_with_one_line_and_a_failed_run(tmp_path,
     assert run.info.status == "FAILED" and "features.hdf5" in run.data.tags["failure"]
     time.sleep(0.5)
     assert not _children(os.getpid()), "a worker outlived the run"
+
+
+def test_the_loss_replays_the_acting_steps_exactly(tmp_path, monkeypatch):
+    """The worker acts without a graph and computes its loss from one forward pass over the
+    segment: that pass must see the acting steps' log-probs and values (on-policy), and its
+    gradient must reach the shared parameters through one shared-optimizer step."""
+    import src.algos.a3c as a3c
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    cfg = load_config("navigation_dynamic_a3c.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400, 1))
+    module = build_module(cfg)
+    optimizer = module.configure_optimizers()
+    seen = {}
+
+    def spy(logprob, entropy, value, advantages, returns, ent_coef, vf_coef):
+        seen.update(logprob=logprob.detach(), value=value.detach(), returns=returns)
+        return a3c_loss(logprob, entropy, value, advantages, returns, ent_coef, vf_coef)
+
+    a3c_loss = a3c.a2c_loss
+    monkeypatch.setattr(a3c, "a2c_loss", spy)
+    worker = WorkerRollouts(cfg, 0, module.agent, optimizer)
+    update, local = worker._update, {}
+
+    def recorded_update(loss):  # the local weights the loss was computed with
+        local["params"] = [p.detach().clone() for p in worker.agent.parameters()]
+        update(loss)
+
+    worker._update = recorded_update
+    mid_episode = 0  # rollouts that start from a carried (non-zero) LSTM state
+    while mid_episode < 2:
+        before = [p.detach().clone() for p in module.agent.parameters()]
+        report = worker.rollout_and_update()
+        assert all(torch.equal(a, b) for a, b in zip(local["params"], before))  # synced from the shared weights
+        fields = report["segment"]["storage"]["fields"]
+        torch.testing.assert_close(seen["logprob"], torch.from_numpy(fields["logprob"]), rtol=0, atol=1e-5)
+        torch.testing.assert_close(seen["value"], torch.from_numpy(fields["value"]), rtol=0, atol=1e-5)
+        assert seen["logprob"].shape == (report["env_steps"], 1)
+        assert report["optimizer_steps"] == optimizer.steps
+        assert any(not torch.equal(a, b) for a, b in zip(before, module.agent.parameters()))
+        mid_episode += not bool(fields["first"][0, 0])
+        assert report["optimizer_steps"] < 50, "no rollout started mid-episode"
