@@ -10,6 +10,7 @@ import torch
 
 from src.config import load_config
 from src.train import train
+from tiny import fresh_store
 
 TINY = ["trainer.total_steps=256", "env.num_envs=4", "algo.num_steps=32", "algo.num_minibatches=2",
         "algo.update_epochs=2", "eval.every_n_updates=1", "eval.num_episodes=2", "eval.num_envs=2",
@@ -21,7 +22,7 @@ EXPECTED_METRICS = {"charts/SPS", "charts/env_steps", "losses/policy", "losses/v
 
 
 def tiny_cfg(tmp_path, config: str, *extra: str):
-    return load_config(config, TINY + [f"logger.tracking_uri=sqlite:///{tmp_path}/mlflow.db",
+    return load_config(config, TINY + [f"logger.tracking_uri={fresh_store(tmp_path)}",
                                        f"output_dir={tmp_path}/out", *extra])
 
 

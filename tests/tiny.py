@@ -23,6 +23,27 @@ def tiny_cfg(tmp_path: Path, uri: str, updates: int, *extra: str):
     return load_config(CONFIG, tiny_overrides(tmp_path, uri, updates, *extra))
 
 
+_TEMPLATE: list = []
+
+
+def fresh_store(folder: Path) -> str:
+    """sqlite:///<folder>/mlflow.db, an empty MLflow store copied from one made once per process
+    (creating the tables runs MLflow's migrations: seconds per store). conftest's `mlflow_uri`
+    fixture does the same for tests that take fixtures."""
+    import shutil
+    import tempfile
+
+    if not _TEMPLATE:
+        import mlflow
+
+        path = Path(tempfile.mkdtemp(prefix="mlflow_template_")) / "mlflow.db"
+        mlflow.MlflowClient(f"sqlite:///{path}").search_experiments()
+        _TEMPLATE.append(path)
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    shutil.copy(_TEMPLATE[0], Path(folder) / "mlflow.db")
+    return f"sqlite:///{folder}/mlflow.db"
+
+
 def db_path(uri: str) -> Path:
     return Path(uri[len("sqlite:///"):])
 

@@ -35,7 +35,6 @@ class DynamicCritic(nn.Module):
 
     def __init__(self, in_features: int = 256, num_basis: int = 6):
         super().__init__()
-        self.num_basis = num_basis
         self.alpha_logits = _init(nn.Linear(in_features, num_basis), 0.01)
         self.mu = _init(nn.Linear(in_features, num_basis), 1.0)
 

@@ -96,6 +96,7 @@ def test_two_workers_update_one_shared_parameter_set_and_optimizer(tmp_path):
     assert not any(p.is_alive() for p in pool.procs)
 
 
+@pytest.mark.slow  # ~80 s: two runs of 4 spawned workers; the failing-worker test checks the teardown in the default suite
 def test_sigterm_leaves_a_checkpoint_a_killed_run_and_no_worker_and_resume_continues(tmp_path, mlflow_uri):
     write_tiny_data_dir(tmp_path / "scenes")
     overrides = _overrides(tmp_path / "scenes", tmp_path, mlflow_uri, 400_000)

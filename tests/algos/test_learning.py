@@ -1,4 +1,5 @@
-"""Learning, shown rather than assumed: PPO on the multi-scene benchmark (slow: a few minutes)."""
+"""Learning, shown rather than assumed: PPO on the multi-scene benchmark and A3C on the navigation
+sanity setting (slow: minutes each)."""
 from __future__ import annotations
 
 import lightning as L
@@ -25,3 +26,24 @@ def test_ppo_beats_the_untrained_agent_on_the_multiscene_benchmark(tmp_path):
     trained = mlflow.MlflowClient(uri).get_run(result["run_id"]).data.metrics["eval/test_levels/episode_return"]
     print(f"test-scene return: trained {trained:.2f}, untrained {untrained:.2f}")
     assert trained > untrained + MARGIN, (trained, untrained)
+
+
+NAV_MARGIN = 0.15  # training success: the untrained agent ~0.08, A3C 0.3-0.45 after 30-40k env steps (README)
+
+
+@pytest.mark.slow
+def test_a3c_beats_the_untrained_agent_on_navigation_small(tmp_path):
+    from src.envs.nav_metrics import navigation_metrics
+    from src.rollout.evaluation import split_episodes
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    cfg = load_config("navigation_small.yaml", ["trainer.total_steps=40000", "eval.every_n_updates=0",
+                                                f"logger.tracking_uri={uri}", f"output_dir={tmp_path}/out"])
+    L.seed_everything(cfg.seed, verbose=False)
+    episodes = split_episodes(build_agent(cfg), cfg, "train", 200, 10, cfg.env.navigation.train_max_steps, 10_000)
+    untrained = navigation_metrics(episodes)["success"]
+    result = train(cfg)  # 20 updates of 2000 env steps, 4 workers (~15 min here)
+    history = mlflow.MlflowClient(uri).get_metric_history(result["run_id"], "charts/episode_success")
+    trained = sum(m.value for m in history[-3:]) / 3  # the last 6000 env steps
+    print(f"training success: trained {trained:.3f}, untrained {untrained:.3f}")
+    assert trained > float(untrained) + NAV_MARGIN, (trained, untrained)

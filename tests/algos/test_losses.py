@@ -119,3 +119,37 @@ def test_ppo_loss_with_adv_norm_and_no_value_clip():
     assert out["loss"].item() == pytest.approx(pg - 0.01 * 1.25 + 0.5 * v, abs=1e-7)
     # The batch's stored advantages are not modified in place.
     assert batch["advantages"].tolist() == ADV
+
+
+# ---- boundaries that the hand-computed cases above do not reach (found by mutation testing) --
+def test_normalize_adds_eps_to_the_std():
+    x = torch.tensor([0.0, 2e-8], dtype=torch.float64)  # std = sqrt(2) 1e-8, comparable to eps
+    expected = 1e-8 / (2 ** 0.5 * 1e-8 + 1e-8)
+    torch.testing.assert_close(normalize(x), torch.tensor([-expected, expected], dtype=torch.float64))
+
+
+def test_policy_loss_clips_a_ratio_below_one_minus_clip():
+    # A < 0 and r = 0.5 < 1 - 0.2: max(-A r, -A clip(r)) = -A (1 - 0.2) = 0.8
+    loss, _, clipfrac = policy_loss(torch.log(torch.tensor([0.5])), torch.zeros(1), torch.tensor([-1.0]), 0.2)
+    torch.testing.assert_close(loss, torch.tensor(0.8))
+    assert clipfrac == 1.0
+
+
+def test_value_loss_clips_an_increase_beyond_clip():
+    # V_old 0, V 1, clip 0.2, R 2: max((1 - 2)^2, (0.2 - 2)^2) / 2 = 3.24 / 2
+    v = value_loss(torch.tensor([1.0]), torch.tensor([0.0]), torch.tensor([2.0]), 0.2, clip=True)
+    torch.testing.assert_close(v, torch.tensor(1.62))
+
+
+def test_ppo_loss_defaults_clip_the_value_and_normalize_advantages():
+    torch.manual_seed(0)
+    batch = {"advantages": torch.randn(16) * 3 + 2, "logprob": torch.randn(16) * 0.1,
+             "value": torch.zeros(16), "returns": torch.randn(16) * 2}
+    new_logprob, entropy, new_value = batch["logprob"] + 0.3 * torch.randn(16), torch.rand(16), torch.randn(16)
+    default = ppo_loss(new_logprob, entropy, new_value, batch, 0.2, 0.01, 0.5)
+    explicit = ppo_loss(new_logprob, entropy, new_value, batch, 0.2, 0.01, 0.5, clip_vloss=True, norm_adv=True)
+    for key in ("loss", "policy", "value"):
+        torch.testing.assert_close(default[key], explicit[key])
+    for flip in ({"clip_vloss": False}, {"norm_adv": False}):
+        other = ppo_loss(new_logprob, entropy, new_value, batch, 0.2, 0.01, 0.5, **flip)
+        assert not torch.allclose(default["loss"], other["loss"]), flip

@@ -155,3 +155,21 @@ def test_reward_normalizer_state_dict_round_trip():
     # The saved state is a copy, not a view of the live return.
     a(torch.ones(3), torch.tensor([F, F, F]))
     assert not torch.equal(state["ret"], a.ret)
+
+
+# ---- the normalizer's clip and epsilon (found by mutation testing) ---------------------------
+def test_reward_normalizer_clips_at_ten_by_default():
+    norm = RewardNormalizer(1, gamma=0.99)
+    done = torch.tensor([True])
+    for _ in range(200):  # a constant return: its running variance shrinks towards 0
+        norm(torch.tensor([1e-3]), done)
+    assert float(norm(torch.tensor([1e3]), done)) == 10.0 and float(norm(torch.tensor([-1e3]), done)) == -10.0
+
+
+def test_reward_normalizer_stays_finite_when_the_return_variance_vanishes():
+    norm = RewardNormalizer(2, gamma=0.99)
+    # a long run of the same return 0.5: mean 0.5, variance exactly 0
+    norm.load_state_dict({"ret": torch.zeros(2, dtype=torch.float64), "rms": {"mean": 0.5, "var": 0.0, "count": 1e9}})
+    out = norm(torch.tensor([0.5, 0.5]), torch.tensor([True, True]))
+    assert norm.rms.var == 0.0
+    assert torch.equal(out, torch.full((2,), 10.0))  # 0.5 / sqrt(0 + 1e-8) = 5000, clipped

@@ -6,6 +6,7 @@ import pytest
 
 from src.config import load_config
 from src.train import train
+from tiny import fresh_store
 from tools import compare_runs
 
 TINY = ["trainer.total_steps=512", "env.num_envs=4", "algo.num_steps=64", "algo.num_minibatches=2",
@@ -20,7 +21,8 @@ FIGURES = {"alpha_over_time", "confusion_over_time", "contribution_per_level", "
 
 
 def _run(tmp_path, variant, seed=0, extra=(), game="coinrun"):
-    cfg = load_config(f"{game}_{variant}.yaml", TINY + [f"logger.tracking_uri=sqlite:///{tmp_path}/mlflow.db",
+    uri = f"sqlite:///{tmp_path}/mlflow.db" if (tmp_path / "mlflow.db").exists() else fresh_store(tmp_path)
+    cfg = load_config(f"{game}_{variant}.yaml", TINY + [f"logger.tracking_uri={uri}",
                                                          f"output_dir={tmp_path}/out", f"seed={seed}", *extra])
     return train(cfg)["run_id"]
 
@@ -80,6 +82,7 @@ def test_diagnostics_can_be_switched_off(tmp_path):
     assert not [m for m in metrics if m.startswith("diagnostics/")]
 
 
+@pytest.mark.slow  # ~60 s of training; tests/tools/test_compare_runs.py covers the tool on seeded stores
 def test_compare_tool_on_runs_trained_here(tmp_path, capsys):
     for seed in range(3):
         for variant in ("baseline", "dynamic"):

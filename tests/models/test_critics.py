@@ -139,3 +139,32 @@ def test_make_critic_kinds():
     assert isinstance(make_critic("control", 8, 3), ControlCritic)
     with pytest.raises(ValueError, match="bogus"):
         make_critic("bogus", 8, 3)
+
+
+def test_make_critic_passes_sizes_through():
+    for kind, count in (("baseline", 8 + 1), ("dynamic", 2 * (8 * 3 + 3)), ("control", 8 * 6 + 6 + 6 + 1)):
+        assert n_params(make_critic(kind, 8, 3)) == count, kind
+
+
+def test_default_sizes_are_the_papers():
+    assert BaselineCritic().fc.in_features == 256
+    for cls in (DynamicCritic, ControlCritic):
+        critic = cls()
+        first = critic.alpha_logits if cls is DynamicCritic else critic.hidden
+        assert first.in_features == 256 and first.out_features == (6 if cls is DynamicCritic else 12)
+
+
+@pytest.mark.parametrize("make, layers", [
+    (lambda: BaselineCritic(64), {"fc": 1.0}),
+    (lambda: DynamicCritic(64, 4), {"alpha_logits": 0.01, "mu": 1.0}),  # near-uniform alpha at the start
+    (lambda: ControlCritic(64, 4), {"hidden": 2 ** 0.5, "out": 1.0}),
+])
+def test_heads_start_orthogonal_with_their_gains_and_zero_bias(make, layers):
+    """Orthogonal init with gain g: the weight's singular values all equal g (cleanrl's heads)."""
+    torch.manual_seed(0)
+    critic = make()
+    for name, gain in layers.items():
+        layer = getattr(critic, name)
+        singular = torch.linalg.svdvals(layer.weight.detach())
+        torch.testing.assert_close(singular, torch.full_like(singular, gain), rtol=1e-4, atol=1e-6, msg=name)
+        assert torch.equal(layer.bias, torch.zeros_like(layer.bias)), name

@@ -53,7 +53,8 @@ def _processes_mentioning(marker: str) -> list:
     return found
 
 
-@pytest.mark.parametrize("launcher", ["lightning", "torchrun"])
+# torchrun: the same run through torchrun (slow: ~50 s; Lightning's launcher stays in the default suite)
+@pytest.mark.parametrize("launcher", ["lightning", pytest.param("torchrun", marks=pytest.mark.slow)])
 def test_two_rank_cpu_run_with_default_settings(tmp_path, mlflow_uri, launcher):
     # Lightning's launcher re-runs the command for rank 1; torchrun starts both ranks itself (as
     # SLURM does), so rank 1 does not know rank zero's run id and must not touch the store.
@@ -107,6 +108,7 @@ def test_two_rank_cpu_run_with_default_settings(tmp_path, mlflow_uri, launcher):
     assert not _processes_mentioning(str(tmp_path))
 
 
+@pytest.mark.slow  # ~70 s; the default-settings run above covers the same launcher and settings
 def test_the_readme_ddp_command_finishes(tmp_path, mlflow_uri):
     """The README's multi-worker command on a CPU (accelerator cpu, 2 ranks), shortened by overrides."""
     cmd = [sys.executable, "-m", "src.train", "--config", "coinrun_dynamic.yaml",

@@ -20,6 +20,7 @@ def _bench(*args):
                           timeout=300)
 
 
+@pytest.mark.slow  # ~30 s; the planted-delay test covers the timer on the real loop
 def test_loop_benchmark_on_a_tiny_real_run(tmp_path):
     out = tmp_path / "bench.json"
     proc = _bench("--config", "bossfight_baseline.yaml", *TINY, "--updates", "2", "--variants", "baseline",

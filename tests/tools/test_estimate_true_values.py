@@ -91,6 +91,7 @@ def test_refusals_write_nothing(multiscene_ckpt, tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.ckpt", "v.npz"]
 
 
+@pytest.mark.slow  # ~25 s of Procgen rollouts; the multiscene test covers both methods against known values
 def test_procgen_bossfight_both_methods(tmp_path, mlflow_uri):
     result = train(tiny_cfg(tmp_path, mlflow_uri, 1, "trainer.precision=32-true"))
     out = tmp_path / "pg.npz"

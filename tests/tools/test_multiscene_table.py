@@ -2,10 +2,12 @@
 import csv
 
 import mlflow
+import pytest
 
 from tools import multiscene_table
 
 
+@pytest.mark.slow  # ~35 s: trains the quick table's runs
 def test_quick_table_writes_everything(tmp_path, capsys):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     out = tmp_path / "table"

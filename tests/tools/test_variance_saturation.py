@@ -38,6 +38,7 @@ def _run_exists(uri, cell):
         return con.execute("SELECT COUNT(*) FROM tags WHERE key = 'sweep_cell' AND value = ?", (str(cell),)).fetchone()[0]
 
 
+@pytest.mark.slow  # ~70 s; the failed-child test below covers the sweep's process handling
 def test_sweep_resumes_after_a_child_is_killed(tmp_path, mlflow_uri):
     argv = _argv(tmp_path, mlflow_uri, "4,16", 8192, "--jobs", "2",
                  "--levels-key", "env.multiscene.num_scenes", "trainer.torch_threads=1")
