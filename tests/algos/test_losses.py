@@ -153,3 +153,11 @@ def test_ppo_loss_defaults_clip_the_value_and_normalize_advantages():
     for flip in ({"clip_vloss": False}, {"norm_adv": False}):
         other = ppo_loss(new_logprob, entropy, new_value, batch, 0.2, 0.01, 0.5, **flip)
         assert not torch.allclose(default["loss"], other["loss"]), flip
+
+
+def test_a_ratio_exactly_at_the_clip_edge_is_not_counted_as_clipped():
+    # r = exp(log 2) = 2 exactly in float32, |r - 1| = clip_coef = 1: on the edge, not beyond it
+    new_logprob = torch.log(torch.tensor([2.0, 3.0]))
+    assert torch.exp(new_logprob)[0].item() == 2.0
+    _, _, clipfrac = policy_loss(new_logprob, torch.zeros(2), torch.ones(2), 1.0)
+    assert clipfrac.item() == 0.5

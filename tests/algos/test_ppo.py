@@ -183,3 +183,43 @@ def test_a2c_training_step_equals_savns_loss_written_out(tmp_path):
             torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-6)
     assert module.loss_means["value"].compute().item() == pytest.approx(per_worker_v.mean().item(), rel=1e-5)
     assert set(module.loss_means) == {"policy", "value", "entropy"}
+
+
+def test_ppo_honours_clip_vloss_and_norm_adv_off():
+    """algo.clip_vloss=false and algo.norm_adv=false reach the loss: raw advantages, no value clip."""
+    module = _module("coinrun_baseline.yaml", "algo.clip_vloss=false", "algo.norm_adv=false")
+    batch = _ppo_batch(module, perturb_old=0.3)
+    with torch.no_grad():
+        loss = module.training_step(batch, 0)
+        a = module.cfg.algo
+        out = module.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], batch["state"])
+        logp_all = torch.log_softmax(out["logits"].float(), -1)
+        new_logprob = logp_all.gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
+        entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
+        adv, ratio = batch["advantages"], (new_logprob - batch["logprob"]).exp()
+        pg = torch.max(-adv * ratio, -adv * ratio.clamp(1 - a.clip_coef, 1 + a.clip_coef)).mean()
+        vloss = 0.5 * ((out["value"].float() - batch["returns"]) ** 2).mean()
+    torch.testing.assert_close(loss, pg - a.ent_coef * entropy + a.vf_coef * vloss, rtol=1e-5, atol=1e-6)
+
+
+def test_loss_means_weigh_each_minibatch_by_its_size():
+    module = _module("coinrun_baseline.yaml")
+    module.track_losses({k: torch.tensor(1.0) for k in module.loss_means}, 1)
+    module.track_losses({k: torch.tensor(5.0) for k in module.loss_means}, 3)
+    assert module.loss_means["value"].compute().item() == pytest.approx((1.0 + 3 * 5.0) / 4)
+
+
+def test_the_module_keeps_its_config_as_hyperparameters_not_logged_by_lightning(tmp_path):
+    from omegaconf import OmegaConf
+
+    cfg = load_config("coinrun_dynamic.yaml", SMALL)
+    module = build_module(cfg)
+    assert OmegaConf.to_container(OmegaConf.create(module.hparams["cfg"])) == OmegaConf.to_container(cfg)
+    assert set(module.hparams) == {"cfg"}
+    assert module._log_hyperparams is False  # the run's params are logged by src.runtime.tracking instead
+
+
+def test_navigation_modules_track_episode_success(tmp_path):
+    write_tiny_data_dir(tmp_path / "scenes")
+    module = build_module(load_config("navigation_a2c.yaml", tiny_overrides(tmp_path / "scenes")))
+    assert "success" in module.episode_metrics.keys
