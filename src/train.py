@@ -190,16 +190,22 @@ def parse_args(argv=None):
 
 def main(argv=None, callbacks=()) -> int:
     """The CLI; a DDP rank other than zero that fails waits for rank zero to mark the run."""
-    from src.runtime.distributed import wait_for_rank_zero
-
     try:
         code = _main(argv, callbacks)
     except BaseException:
-        wait_for_rank_zero()
+        _wait_for_rank_zero()
         raise
     if code != 0:
-        wait_for_rank_zero()
+        _wait_for_rank_zero()
     return code
+
+
+def _wait_for_rank_zero() -> None:
+    if "lightning.pytorch" not in sys.modules:
+        return  # failed before training was set up (e.g. a bad config): no DDP rank exists yet
+    from src.runtime.distributed import wait_for_rank_zero
+
+    wait_for_rank_zero()
 
 
 def _main(argv=None, callbacks=()) -> int:

@@ -233,3 +233,10 @@ def test_a3c_update_length_sets_the_number_of_updates():
     assert (steps_per_update(cfg), updates_for(cfg)) == (2000, 3)
     cfg = load_config("navigation_small.yaml", ["algo.update_steps=0", "trainer.total_steps=400"])
     assert (steps_per_update(cfg), updates_for(cfg)) == (40, 10)  # num_workers x num_steps
+
+
+def test_a_bad_command_line_fails_before_torch_lightning_or_mlflow_are_imported():
+    code = ("import sys; from src.train import main; rc = main(['--config', 'coinrun_dynamic.yaml', 'env.bogus=1']); "
+            "print(rc, sorted(m for m in ('torch', 'lightning', 'mlflow') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.stdout.split("\n")[0] == "2 []", (proc.stdout, proc.stderr[-2000:])
