@@ -44,6 +44,7 @@ def test_a3c_beats_the_untrained_agent_on_navigation_small(tmp_path):
     untrained = navigation_metrics(episodes)["success"]
     result = train(cfg)  # 20 updates of 2000 env steps, 4 workers (~15 min here)
     history = mlflow.MlflowClient(uri).get_metric_history(result["run_id"], "charts/episode_success")
+    assert len(history) == 20  # 20 updates of 2000 env steps
     trained = sum(m.value for m in history[-3:]) / 3  # the last 6000 env steps
     print(f"training success: trained {trained:.3f}, untrained {untrained:.3f}")
     assert trained > float(untrained) + NAV_MARGIN, (trained, untrained)
