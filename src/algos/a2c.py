@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import torch
 
-from src.algos.base import ActorCriticModule
+from src.algos.base import MinibatchModule
 from src.algos.losses import a2c_loss
 
 
-class A2CModule(ActorCriticModule):
+class A2CModule(MinibatchModule):
     LOSS_TERMS = ("policy", "value", "entropy")
 
     def configure_optimizers(self):

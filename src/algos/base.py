@@ -1,7 +1,9 @@
-"""What PPO and A2C share, as one LightningModule base: the agent, the rollout it receives, the
-training step, the epoch's metrics (synced across DDP ranks in its own hook), checkpoint hooks.
+"""What the algorithms share, as LightningModule bases.
 
-An algorithm subclass defines its optimizer (`configure_optimizers`), its loss on a minibatch
+`ActorCriticModule` (PPO, A2C and A3C): the agent, the rollout it receives, the epoch's metrics
+(synced across DDP ranks in its own hook), checkpoint hooks; a subclass names its DataModule.
+`MinibatchModule` (PPO and A2C) adds the training step on minibatches of the RolloutDataModule's
+storage: a subclass defines its optimizer (`configure_optimizers`), its loss on a minibatch
 (`loss`, returning the total and its terms named in LOSS_TERMS) and its update schedule
 (`minibatch_schedule`: which env sequences form each minibatch of one update). The DataModule is
 given the module as its learner: the module's agent acts, and the module receives each rollout
@@ -11,6 +13,7 @@ cleanrl's names, logged once per update with the env-step count as the MLflow st
 from __future__ import annotations
 
 import time
+from abc import ABC, abstractmethod
 from typing import Iterator, Optional
 
 import lightning as L
@@ -30,7 +33,7 @@ from src.runtime.distributed import EpisodeMetrics, reseed_per_rank, world_size
 PROGRESS_BAR = ("charts/env_steps", "charts/SPS", "charts/episode_return")
 
 
-class ActorCriticModule(L.LightningModule):
+class ActorCriticModule(L.LightningModule, ABC):
     LOSS_TERMS: tuple = ()  # logged as losses/<term>, means over the update's minibatches
 
     def __init__(self, cfg: dict):
@@ -45,23 +48,9 @@ class ActorCriticModule(L.LightningModule):
         self.episode_metrics = EpisodeMetrics(fields=env_spec(self.cfg).episode_fields)
         self.loss_means = nn.ModuleDict({k: MeanMetric() for k in self.LOSS_TERMS})
 
-    # ---- what an algorithm defines ---------------------------------------------------------
-    def loss(self, batch: dict, out: dict, dist: Categorical) -> dict:
-        """{"loss": total, term: value for each of LOSS_TERMS} on one minibatch."""
-        raise NotImplementedError
-
-    def minibatch_schedule(self, num_envs: int) -> Iterator[torch.Tensor]:
-        """The env indices of each minibatch of one update, in order."""
-        raise NotImplementedError
-
-    def minibatches_per_update(self) -> int:
-        raise NotImplementedError
-
-    def make_datamodule(self):
-        """The DataModule that feeds this algorithm (the rollout DataModule; A3C: its workers')."""
-        from src.rollout.datamodule import RolloutDataModule
-
-        return RolloutDataModule(self.cfg, self)
+    @abstractmethod
+    def make_datamodule(self) -> L.LightningDataModule:
+        """The DataModule that feeds this algorithm (it owns the envs)."""
 
     # ---- the learner interface the DataModule drives ---------------------------------------
     def receive(self, rollout: Rollout) -> None:
@@ -75,13 +64,6 @@ class ActorCriticModule(L.LightningModule):
         self._fit_start = time.perf_counter()
         self._steps_at_start = None
         reseed_per_rank(self.trainer)
-
-    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
-                         batch.get("state"))
-        terms = self.loss(batch, out, Categorical(logits=out["logits"].float()))
-        self.track_losses(terms, batch["action"].numel())
-        return terms["loss"]
 
     def track_losses(self, terms: dict, batch_size: int) -> None:
         """Accumulate this minibatch's loss terms (weighted by its size) for the update's means."""
@@ -120,3 +102,31 @@ class ActorCriticModule(L.LightningModule):
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         if "rng" in checkpoint:
             set_rng_state(checkpoint["rng"])
+
+
+class MinibatchModule(ActorCriticModule):
+    """PPO and A2C: updates on minibatches of whole env sequences from the RolloutDataModule."""
+
+    @abstractmethod
+    def loss(self, batch: dict, out: dict, dist: Categorical) -> dict:
+        """{"loss": total, term: value for each of LOSS_TERMS} on one minibatch."""
+
+    @abstractmethod
+    def minibatch_schedule(self, num_envs: int) -> Iterator[torch.Tensor]:
+        """The env indices of each minibatch of one update, in order."""
+
+    @abstractmethod
+    def minibatches_per_update(self) -> int:
+        """How many minibatches `minibatch_schedule` yields (the DataModule's epoch length)."""
+
+    def make_datamodule(self):
+        from src.rollout.datamodule import RolloutDataModule
+
+        return RolloutDataModule(self.cfg, self)
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
+                         batch.get("state"))
+        terms = self.loss(batch, out, Categorical(logits=out["logits"].float()))
+        self.track_losses(terms, batch["action"].numel())
+        return terms["loss"]

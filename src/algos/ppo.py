@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import torch
 
-from src.algos.base import ActorCriticModule
+from src.algos.base import MinibatchModule
 from src.algos.losses import ppo_loss
 
 
-class PPOModule(ActorCriticModule):
+class PPOModule(MinibatchModule):
     LOSS_TERMS = ("policy", "value", "entropy", "approx_kl", "clipfrac")
 
     def configure_optimizers(self):

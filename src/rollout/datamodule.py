@@ -45,7 +45,7 @@ class _RolloutIterable(IterableDataset):
 
 class RolloutDataModule(L.LightningDataModule):
     """`learner`: anything with `agent`, `minibatch_schedule(num_envs)`, `minibatches_per_update()`
-    and `receive(rollout)`; src.algos.base.ActorCriticModule is one."""
+    and `receive(rollout)`; src.algos.base.MinibatchModule is one."""
 
     def __init__(self, cfg: DictConfig, learner):
         super().__init__()

@@ -86,14 +86,8 @@ class WorkerPool:
             if should_stop():
                 from lightning.pytorch.utilities.exceptions import SIGTERMException
                 raise SIGTERMException
-            try:
-                report = self.reports.get(timeout=POLL_S)
-            except queue.Empty:
-                self._check_alive()
-                continue
-            if "error" in report:
-                raise failure(report)
-            if not report.get("idle"):
+            report = self._receive()
+            if report is not None and not report.get("idle"):
                 return report
 
     def pause(self) -> list:
@@ -101,18 +95,25 @@ class WorkerPool:
         self.running.clear()
         idle, pending = set(), []
         while len(idle) < len(self.procs):
-            try:
-                report = self.reports.get(timeout=POLL_S)
-            except queue.Empty:
-                self._check_alive()
+            report = self._receive()
+            if report is None:
                 continue
-            if "error" in report:
-                raise failure(report)
             if report.get("idle"):
                 idle.add(report["worker"])
             else:
                 pending.append(report)
         return pending
+
+    def _receive(self):
+        """A report, or None after POLL_S without one; raises on a worker's error or death."""
+        try:
+            report = self.reports.get(timeout=POLL_S)
+        except queue.Empty:
+            self._check_alive()
+            return None
+        if "error" in report:
+            raise failure(report)
+        return report
 
     def _check_alive(self) -> None:
         for i, p in enumerate(self.procs):
