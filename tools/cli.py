@@ -29,3 +29,33 @@ def one_line_errors(main):
             return 2
 
     return wrapper
+
+
+def add_launcher_arguments(p: argparse.ArgumentParser) -> None:
+    """The sweep launcher's options (src/sweep.py, submitit): local processes or a SLURM job array."""
+    g = p.add_argument_group("launcher (submitit)")
+    g.add_argument("--launcher", choices=("local", "slurm"), default="local")
+    g.add_argument("--jobs", type=int, default=1, help="cells at a time (slurm: the array's parallelism)")
+    g.add_argument("--partition", default=None, help="slurm partition")
+    g.add_argument("--gpus-per-task", type=int, default=None)
+    g.add_argument("--cpus-per-task", type=int, default=None)
+    g.add_argument("--mem", default=None, help="slurm --mem, e.g. 32G")
+    g.add_argument("--time", type=int, default=None, help="slurm time limit per cell in minutes "
+                   "(a cell that reaches it is checkpointed and requeued)")
+    g.add_argument("--account", default=None)
+    g.add_argument("--qos", default=None)
+    g.add_argument("--setup", action="append", default=None,
+                   help="a shell line run before each cell on the node, e.g. 'source .venv/bin/activate'; repeatable")
+
+
+def launcher_options(args) -> dict:
+    """SlurmExecutor parameters from add_launcher_arguments' options (None: submitit's default)."""
+    if args.jobs <= 0:
+        raise ConfigError(f"--jobs must be > 0, got {args.jobs}")
+    if args.launcher == "local" and any(getattr(args, k) is not None for k in SLURM_ONLY):
+        given = [f"--{k.replace('_', '-')}" for k in SLURM_ONLY if getattr(args, k) is not None]
+        raise ConfigError(f"{', '.join(given)} only apply to --launcher slurm")
+    return {k: getattr(args, k) for k in SLURM_ONLY}
+
+
+SLURM_ONLY = ("partition", "gpus_per_task", "cpus_per_task", "mem", "time", "account", "qos", "setup")

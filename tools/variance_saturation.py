@@ -1,24 +1,22 @@
 """Advantage variance against the number of training levels (paper App. B, Fig. 8): a resumable sweep.
 
-    python tools/variance_saturation.py --config coinrun_baseline.yaml --levels 10,50,100,500,1000
-        --steps 5000000 --seeds 3 [--jobs 2] [--levels-key env.num_levels] [--name NAME]
-        [--tracking-uri URI] [--out DIR] [overrides key=value ...]
+    python -m tools.variance_saturation --config coinrun_baseline.yaml --levels 10,50,100,500,1000
+        --steps 5000000 --seeds 3 [--launcher local --jobs 2 | --launcher slurm --partition P ...]
+        [--levels-key env.num_levels] [--name NAME] [--tracking-uri URI] [--out DIR] [overrides key=value ...]
     ... --init          create the sweep's parent run only (then run cells anywhere)
-    ... --cell INDEX    run one cell (a SLURM array task), skipped if already finished
+    ... --cell INDEX    run one cell in this process, skipped if already finished
     ... --collect       no training: table, plot and JSON from the finished cells
 
-A cell is (levels L, seed S), index = position in [(L, S) for L in levels for S in 0..seeds-1].
-Each cell is an ordinary training run, a subprocess
+A thin definition on the sweep engine (src/sweep.py, launched through submitit): a cell is
+(levels L, seed S), index = position in [(L, S) for L in levels for S in 0..seeds-1], the run
     python -m src.train --config C <levels-key>=L seed=S trainer.total_steps=X
-        logger.tags.mlflow.parentRunId=<parent> logger.tags.sweep_cell=<index> ... [overrides]
-so it is tracked, checkpointed and resumable like any run, and a cluster scheduler can run it.
+        diagnostics.advantage_variance=true [overrides] (+ the sweep's tags)
 In MLflow the sweep is one parent run (tag kind=variance_saturation, sweep_key = a hash of the
 config, levels, steps, seeds and overrides) in the children's experiment, each cell a nested child.
-Resumable: a cell is finished if a FINISHED child run exists for (parent, levels, seed); such cells
-are skipped, every other cell (never run, killed, failed) is (re)run. A failed child does not stop
-the sweep: its exit code and log (<out>/cell<index>.log) are reported. Cells are run by --jobs
-threads (concurrent.futures), each waiting on its subprocess; <out>/cell<index>.pid holds a
-running child's process id.
+Rerunning skips finished cells and resumes killed ones from their checkpoint (src/sweep.py). A
+failed child does not stop the sweep: its exit code and log (<out>/cell<index>.log) are reported;
+<out>/cell<index>.pid holds a running child's process id. With --launcher slurm the cells go out
+as one job array and the command returns; --collect afterwards makes the outputs.
 At the end (and with --collect): the mean of diagnostics/advantage_variance over each finished run's
 updates (E[psi^2] of the raw GAE advantages, in normalized-reward units; the paper averages over
 the first 5M steps of baseline PPO), per cell and per level count (mean and 95% bootstrap CI over
@@ -30,15 +28,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from src.config import ConfigError
-from tools.cli import ArgumentParser, one_line_errors
+from src import sweep
+from tools.cli import ArgumentParser, add_launcher_arguments, launcher_options, one_line_errors
 
 METRIC = "diagnostics/advantage_variance"
 KIND = "variance_saturation"
@@ -50,11 +47,11 @@ def parse_args(argv):
     p.add_argument("--levels", required=True, help="comma-separated level counts, e.g. 10,50,100")
     p.add_argument("--steps", type=int, required=True, help="trainer.total_steps of every cell")
     p.add_argument("--seeds", type=int, default=1, help="seeds 0..S-1 per level count")
-    p.add_argument("--jobs", type=int, default=1, help="cells run in parallel")
     p.add_argument("--levels-key", default="env.num_levels", help="multiscene: env.multiscene.num_scenes")
     p.add_argument("--name", default=None, help="parent run name (default variance_saturation_<config>)")
     p.add_argument("--tracking-uri", default=None)
     p.add_argument("--out", type=Path, default=None, help="default outputs/variance_saturation/<sweep_key>")
+    add_launcher_arguments(p)
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--init", action="store_true", help="create the parent run and exit")
     mode.add_argument("--cell", type=int, default=None, help="run only this cell index")
@@ -76,91 +73,36 @@ def parse_args(argv):
     return args
 
 
-def cell_overrides(args, parent: str, index: int, uri: str) -> list:
-    L, seed = args.cells[index]
-    return [f"{args.levels_key}={L}", f"seed={seed}", f"trainer.total_steps={args.steps}",
-            f"logger.tracking_uri={uri}", "trainer.progress_bar=false", "diagnostics.advantage_variance=true",
-            *args.overrides, f"logger.tags.mlflow.parentRunId={parent}", f"logger.tags.sweep_cell={index}",
-            f"logger.tags.sweep_levels={L}", f"logger.tags.sweep_seed={seed}"]
-
-
-def setup(args):
-    """(client, experiment id, sweep key, uri): the config and every cell's overrides are checked first."""
-    import mlflow
-
+def definition(args) -> "sweep.Sweep":
+    """The sweep: one cell per (levels, seed), in the config's experiment; nothing is created."""
     from src.config import load_config
-    from src.runtime.tracking import experiment_name, prepare_store, tracking_uri
+    from src.runtime.tracking import experiment_name, tracking_uri
 
     cfg = load_config(args.config, args.overrides)
-    uri = args.tracking_uri or tracking_uri(cfg)
-    for i in range(len(args.cells)):  # a bad override or level count fails here, before any run
-        load_config(args.config, cell_overrides(args, "0" * 32, i, uri))
     key = hashlib.sha1(json.dumps([args.config, args.level_counts, args.steps, args.seeds, args.levels_key,
                                    sorted(args.overrides)]).encode()).hexdigest()[:16]
-    prepare_store(uri)
-    client = mlflow.MlflowClient(uri)
-    name = experiment_name(cfg)
-    exp = client.get_experiment_by_name(name)
-    exp_id = exp.experiment_id if exp else client.create_experiment(name)
-    return client, exp_id, key, uri
+    cells = [sweep.Cell(args.config, (f"{args.levels_key}={L}", f"seed={seed}", f"trainer.total_steps={args.steps}",
+                                      "diagnostics.advantage_variance=true", *args.overrides),
+                        (("levels", L), ("seed", seed)))
+             for L, seed in args.cells]
+    params = {"config": args.config, "levels": args.levels, "steps": args.steps, "seeds": args.seeds,
+              "levels_key": args.levels_key, "overrides": " ".join(args.overrides)}
+    return sweep.Sweep(KIND, args.name or f"variance_saturation_{Path(args.config).stem}", experiment_name(cfg),
+                       args.tracking_uri or tracking_uri(cfg), cells, out=args.out or Path("outputs/variance_saturation") / key,
+                       params=params, key=key)
 
 
-def find_parent(client, exp_id: str, key: str):
-    runs = client.search_runs([exp_id], f"tags.kind = '{KIND}' and tags.sweep_key = '{key}'",
-                              order_by=["attributes.start_time ASC"])
-    return runs[0].info.run_id if runs else None
-
-
-def create_parent(client, exp_id: str, key: str, args) -> str:
-    run = client.create_run(exp_id, run_name=args.name or f"variance_saturation_{Path(args.config).stem}",
-                            tags={"kind": KIND, "sweep_key": key})
-    rid = run.info.run_id
-    for k, v in (("config", args.config), ("levels", args.levels), ("steps", args.steps), ("seeds", args.seeds),
-                 ("levels_key", args.levels_key), ("overrides", " ".join(args.overrides)[:6000]),
-                 ("cells", len(args.cells))):
-        client.log_param(rid, k, v)
-    return rid
-
-
-def children(client, exp_id: str, parent: str, status: str | None = None) -> dict:
-    """cell index -> the child runs (newest first), optionally only those with `status`."""
-    query = f"tags.`mlflow.parentRunId` = '{parent}'" + (f" and attributes.status = '{status}'" if status else "")
-    out: dict = {}
-    for run in client.search_runs([exp_id], query, order_by=["attributes.start_time DESC"], max_results=50000):
-        if "sweep_cell" in run.data.tags:
-            out.setdefault(int(run.data.tags["sweep_cell"]), []).append(run)
-    return out
-
-
-def run_cell(args, client, exp_id: str, parent: str, index: int, uri: str, out: Path) -> dict:
-    """One child process; on a non-zero exit its still-RUNNING run (killed, crashed) is marked FAILED."""
-    L, seed = args.cells[index]
-    cmd = [sys.executable, "-m", "src.train", "--config", args.config, *cell_overrides(args, parent, index, uri)]
-    log, pid = out / f"cell{index}.log", out / f"cell{index}.pid"
-    with open(log, "w") as f:
-        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=Path(__file__).resolve().parent.parent)
-        pid.write_text(str(proc.pid))
-        rc = proc.wait()
-    pid.unlink(missing_ok=True)
-    if rc != 0:
-        for run in children(client, exp_id, parent, "RUNNING").get(index, []):
-            client.set_tag(run.info.run_id, "sweep_failure", f"exit code {rc}")
-            client.set_terminated(run.info.run_id, "FAILED")
-    print(f"[cell {index}: levels={L} seed={seed}] exit {rc}" + ("" if rc == 0 else f", log {log}"), file=sys.stderr)
-    return {"cell": index, "levels": L, "seed": seed, "exit_code": rc, "log": str(log)}
-
-
-def collect(args, client, exp_id: str, parent: str) -> dict:
+def collect(args, tracker, parent: str) -> dict:
     from src import stats
 
-    done = children(client, exp_id, parent, "FINISHED")
+    done = tracker.children(parent, "FINISHED")
     cells = []
     for i, (L, seed) in enumerate(args.cells):
         if i not in done:
             cells.append({"cell": i, "levels": L, "seed": seed, "run_id": None, "mean_advantage_variance": None})
             continue
         run = done[i][0]
-        hist = client.get_metric_history(run.info.run_id, METRIC)
+        hist = tracker.client.get_metric_history(run.info.run_id, METRIC)
         mean = float(np.mean([m.value for m in hist])) if hist else None
         cells.append({"cell": i, "levels": L, "seed": seed, "run_id": run.info.run_id, "updates": len(hist),
                       "mean_advantage_variance": mean})
@@ -218,19 +160,17 @@ def markdown(result: dict, failures: list) -> str:
     return "\n".join(lines) + "\n"
 
 
-def finish(args, client, exp_id: str, parent: str, out: Path, failures: list) -> int:
-    result = collect(args, client, exp_id, parent)
+def finish(args, tracker, parent: str, out: Path, failures: list, status: str | None = None) -> int:
+    result = collect(args, tracker, parent)
     result["failures"] = failures
-    missing = [c["cell"] for c in result["cells"] if c["run_id"] is None]
     files = [out / "variance_saturation.json", out / "variance_saturation.md", out / "variance_saturation.png"]
     files[0].write_text(json.dumps(result, indent=2))
     md = markdown(result, failures)
     files[1].write_text(md)
     plot(result, files[2], f"{Path(args.config).stem}: {args.steps} env steps per run, {args.seeds} seed(s)")
     for f in files:
-        client.log_artifact(parent, str(f))
-    client.set_tag(parent, "missing_cells", ",".join(map(str, missing)))
-    client.set_terminated(parent, "FAILED" if missing else "FINISHED")
+        tracker.client.log_artifact(parent, str(f))
+    missing = tracker.finish(parent, status)
     print(md, end="")
     print(f"parent run {parent}: {len(args.cells) - len(missing)}/{len(args.cells)} cells finished"
           + (f"; missing {missing}" if missing else ""), file=sys.stderr)
@@ -240,34 +180,30 @@ def finish(args, client, exp_id: str, parent: str, out: Path, failures: list) ->
 @one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
-    client, exp_id, key, uri = setup(args)
-    out = args.out or Path("outputs/variance_saturation") / key
-    out.mkdir(parents=True, exist_ok=True)
-    parent = find_parent(client, exp_id, key)
-    if parent is None:
-        if args.cell is not None or args.collect:
-            print(f"error: no sweep parent run with sweep_key={key} in {uri}; run with --init first", file=sys.stderr)
-            return 2
-        parent = create_parent(client, exp_id, key, args)
-    print(f"sweep {key}: parent run {parent}, {len(args.cells)} cells", file=sys.stderr)
-    if args.init:
-        print(parent)
-        return 0
-    if args.collect:
-        return finish(args, client, exp_id, parent, out, [])
-    if args.cell is None:
-        client.update_run(parent, "RUNNING")
-    done = children(client, exp_id, parent, "FINISHED")
-    todo = [i for i in ([args.cell] if args.cell is not None else range(len(args.cells))) if i not in done]
-    skipped = sorted(set(done) & set([args.cell] if args.cell is not None else range(len(args.cells))))
-    if skipped:
-        print(f"skipping finished cells {skipped}", file=sys.stderr)
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        results = list(pool.map(lambda i: run_cell(args, client, exp_id, parent, i, uri, out), todo))
-    failures = [r for r in results if r["exit_code"] != 0]
+    definition_ = definition(args)
+    if args.init or args.collect:
+        tracker, parent = sweep.open_sweep(definition_, create=args.init)
+        if parent is None:
+            raise ConfigError(f"no sweep parent run with sweep_key={definition_.key} in {definition_.uri}; "
+                              "run with --init first")
+        if args.init:
+            print(parent)
+            return 0
+        return finish(args, tracker, parent, definition_.out, [])
+    if args.cell is not None:
+        tracker, parent = sweep.open_sweep(definition_, create=False)
+        if parent is None:
+            raise ConfigError(f"no sweep parent run with sweep_key={definition_.key} in {definition_.uri}; "
+                              "run with --init first")
+    done = sweep.run(definition_, args.launcher, args.jobs, launcher_options(args), only=args.cell)
+    failures = [r for r in done["results"] if r["exit_code"] != 0]
     if args.cell is not None:
         return 1 if failures else 0
-    return finish(args, client, exp_id, parent, out, failures)
+    if args.launcher == "slurm":
+        return 0
+    code = finish(args, done["tracker"], done["parent"], definition_.out, failures,
+                  "KILLED" if done["signal"] else None)
+    return 128 + done["signal"] if done["signal"] else code
 
 
 if __name__ == "__main__":

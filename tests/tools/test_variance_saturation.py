@@ -38,7 +38,7 @@ def _run_exists(uri, cell):
         return con.execute("SELECT COUNT(*) FROM tags WHERE key = 'sweep_cell' AND value = ?", (str(cell),)).fetchone()[0]
 
 
-@pytest.mark.slow  # ~70 s; the failed-child test below covers the sweep's process handling
+@pytest.mark.slow  # ~70 s; the failed-child test below and tests/test_sweep.py cover the engine
 def test_sweep_resumes_after_a_child_is_killed(tmp_path, mlflow_uri):
     argv = _argv(tmp_path, mlflow_uri, "4,16", 8192, "--jobs", "2",
                  "--levels-key", "env.multiscene.num_scenes", "trainer.torch_threads=1")
@@ -60,11 +60,13 @@ def test_sweep_resumes_after_a_child_is_killed(tmp_path, mlflow_uri):
     assert [f["cell"] for f in report["failures"]] == [1] and report["failures"][0]["exit_code"] == -9
     assert report["cells"][1]["run_id"] is None and report["cells"][0]["mean_advantage_variance"] > 0
 
-    # the same command again: cell 0 is skipped, the killed cell 1 is rerun
+    # the same command again: cell 0 is skipped, the killed cell 1 is resumed from its checkpoint when
+    # --resume accepts it (SIGKILL may land between an update's metrics and its checkpoint), else rerun
     assert vs.main(argv) == 0
     second = _cell_runs(mlflow_uri)
     assert [rid for (cell, rid), s in second.items() if cell == 0] == [finished0]
-    assert sorted(s for (cell, _), s in second.items() if cell == 1) == ["FAILED", "FINISHED"]
+    resumed = "$ python -m src.train --resume " in (tmp_path / "sweep" / "cell1.log").read_text()
+    assert sorted(s for (cell, _), s in second.items() if cell == 1) == (["FINISHED"] if resumed else ["FAILED", "FINISHED"])
     report = json.loads((tmp_path / "sweep" / "variance_saturation.json").read_text())
     assert report["failures"] == [] and all(c["mean_advantage_variance"] > 0 for c in report["cells"])
     assert [r["levels"] for r in report["per_level"]] == [4, 16] and all(r["seeds"] == 1 for r in report["per_level"])

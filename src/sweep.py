@@ -1,0 +1,397 @@
+"""One sweep engine for every grid of runs (Table 1's games x variants x seeds, Table 2's systems,
+App. B's level counts x seeds), launched through submitit (local processes or a SLURM job array).
+
+A sweep is a list of cells, each a config plus overrides. In MLflow it is one parent run (tag
+`kind`, `sweep_key` = a hash of the definition); every cell is an ordinary `python -m src.train`
+run nested under it (tags `mlflow.parentRunId`, `sweep`, `sweep_cell`, `sweep_<label>`), so it is
+tracked, checkpointed and resumable like any run. Rerunning a sweep skips its FINISHED cells and
+reruns the others: with `--resume` from the cell's newest checkpoint when `src.runtime.resume`
+accepts it (a cell killed by a signal, a time limit or a crash), from scratch otherwise. A failed
+cell never stops the others; it is reported with its exit code and its log (`<out>/cell<i>.log`).
+
+Each cell runs as one submitit job (`CellJob`), which starts the training process and forwards
+SIGINT/SIGTERM to it; on a SLURM time limit or preemption (submitit's USR2) it stops the training
+with SIGTERM, which writes the checkpoint, and requeues itself, so the requeued job resumes. The
+training process gets SIGTERM if its job process dies (Linux parent-death signal), so no training
+outlives its job.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from src.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parent.parent
+POLL_S = 0.5
+STOP_GRACE_S = 300   # how long a stopped sweep waits for its cells' checkpoints before SIGKILL
+LOCAL_TIMEOUT_MIN = 60 * 24 * 30  # submitit's local default (2 min) would kill any real cell
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One run of a sweep: `python -m src.train --config <config> <overrides>`; labels become tags."""
+    config: str
+    overrides: tuple = ()
+    labels: tuple = ()   # ((name, value), ...), e.g. (("levels", 16), ("seed", 0))
+
+    def describe(self) -> str:
+        return " ".join(f"{k}={v}" for k, v in self.labels) or self.config
+
+
+@dataclass
+class Sweep:
+    kind: str                 # the parent's `kind` tag, e.g. "sweep", "variance_saturation"
+    name: str                 # the parent's run name
+    experiment: str           # MLflow experiment of the parent and of every cell
+    uri: str
+    cells: list
+    out: Path | None = None   # logs, pid files, submitit folders; default outputs/<kind>/<key>
+    params: dict = field(default_factory=dict)   # logged on the parent
+    key: str | None = None    # default: a hash of the kind, experiment and cells
+
+    def __post_init__(self):
+        if self.key is None:
+            spec = [self.kind, self.experiment, [(c.config, list(c.overrides)) for c in self.cells]]
+            self.key = hashlib.sha1(json.dumps(spec, default=str).encode()).hexdigest()[:16]
+        self.out = Path(self.out or Path("outputs") / self.kind / self.key)
+
+    def overrides(self, index: int, parent: str) -> list:
+        """The cell's overrides plus the sweep's: the store, the experiment, quiet output, the tags."""
+        cell = self.cells[index]
+        return [f"logger.tracking_uri={self.uri}", f"logger.experiment={self.experiment}",
+                "trainer.progress_bar=false", *cell.overrides, f"logger.tags.mlflow.parentRunId={parent}",
+                f"logger.tags.sweep={self.key}", f"logger.tags.sweep_cell={index}",
+                *(f"logger.tags.sweep_{k}={v}" for k, v in cell.labels)]
+
+    def validate(self) -> None:
+        """Every cell's config and overrides load and validate (a ConfigError otherwise); nothing is created."""
+        from src.config import load_config
+        from src.validation import validate
+
+        if not self.cells:
+            raise ConfigError("the sweep has no cells")
+        for i, cell in enumerate(self.cells):
+            validate(load_config(cell.config, self.overrides(i, "0" * 32)))
+
+
+class Tracker:
+    """The sweep's parent run and its children in MLflow."""
+
+    def __init__(self, sweep: Sweep, create: bool = True):
+        import mlflow
+
+        from src.runtime.tracking import check_tracking_uri, prepare_store
+
+        check_tracking_uri(sweep.uri)
+        if create:
+            prepare_store(sweep.uri)
+        self.sweep, self.client = sweep, mlflow.MlflowClient(sweep.uri)
+        exp = self.client.get_experiment_by_name(sweep.experiment) if create or _store_exists(sweep.uri) else None
+        self.exp_id = exp.experiment_id if exp else (self.client.create_experiment(sweep.experiment) if create else None)
+
+    def find_parent(self) -> str | None:
+        if self.exp_id is None:
+            return None
+        runs = self.client.search_runs([self.exp_id], f"tags.kind = '{self.sweep.kind}' and "
+                                       f"tags.sweep_key = '{self.sweep.key}'", order_by=["attributes.start_time ASC"])
+        return runs[0].info.run_id if runs else None
+
+    def create_parent(self) -> str:
+        s = self.sweep
+        rid = self.client.create_run(self.exp_id, run_name=s.name, tags={"kind": s.kind, "sweep_key": s.key}).info.run_id
+        for k, v in {**s.params, "cells": len(s.cells)}.items():
+            self.client.log_param(rid, k, str(v)[:6000])
+        return rid
+
+    def children(self, parent: str, status: str | None = None) -> dict:
+        """cell index -> its child runs, newest first (optionally only those with `status`)."""
+        query = f"tags.`mlflow.parentRunId` = '{parent}'" + (f" and attributes.status = '{status}'" if status else "")
+        out: dict = {}
+        for run in self.client.search_runs([self.exp_id], query, order_by=["attributes.start_time DESC"],
+                                           max_results=50000):
+            if "sweep_cell" in run.data.tags:
+                out.setdefault(int(run.data.tags["sweep_cell"]), []).append(run)
+        return out
+
+    def finish(self, parent: str, status: str | None = None) -> list:
+        """Mark the parent FINISHED when every cell has a FINISHED run (else FAILED, or `status`); the missing cells."""
+        done = self.children(parent, "FINISHED")
+        missing = [i for i in range(len(self.sweep.cells)) if i not in done]
+        self.client.set_tag(parent, "missing_cells", ",".join(map(str, missing)))
+        self.client.set_terminated(parent, status or ("FAILED" if missing else "FINISHED"))
+        return missing
+
+
+def _store_exists(uri: str) -> bool:
+    return not uri.startswith("sqlite:///") or Path(uri[len("sqlite:///"):]).exists()
+
+
+def _die_with_parent() -> None:
+    """preexec_fn: SIGTERM this process when the process that started it dies (Linux prctl)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def resume_target(client, exp_id: str, parent: str, index: int) -> str | None:
+    """The newest checkpoint of the cell's newest run, if `--resume` would accept it."""
+    from src.runtime.resume import plan_resume
+
+    runs = client.search_runs([exp_id], f"tags.`mlflow.parentRunId` = '{parent}' and tags.sweep_cell = '{index}'",
+                              order_by=["attributes.start_time DESC"], max_results=1)
+    folder = runs[0].data.tags.get("checkpoint_dir") if runs else None
+    if not folder or not (Path(folder) / "last.ckpt").is_file():
+        return None
+    try:
+        plan_resume(str(Path(folder) / "last.ckpt"))
+    except ConfigError as exc:  # CheckpointError and TrackingError are ConfigErrors
+        print(f"cell {index}: not resumable ({exc}); rerunning it from scratch", file=sys.stderr)
+        return None
+    return str(Path(folder) / "last.ckpt")
+
+
+class CellJob:
+    """What one submitit job runs: one cell's training process (resumed when it can be).
+
+    `spec`: {index, describe, fresh (argv after `python -m src.train`), uri, exp_id, parent, log, pid}.
+    Returns {cell, exit_code, log, resumed}. On a non-zero exit, the cell's runs still RUNNING
+    (a crash, SIGKILL) are marked FAILED with tag `sweep_failure`.
+    """
+
+    def __init__(self):
+        self._proc = None
+
+    def __getstate__(self):
+        return {}
+
+    def __setstate__(self, state):
+        self._proc = None
+
+    def __call__(self, spec: dict) -> dict:
+        import mlflow
+
+        client = mlflow.MlflowClient(spec["uri"])
+        ckpt = resume_target(client, spec["exp_id"], spec["parent"], spec["index"])
+        argv = ["--resume", ckpt] if ckpt else list(spec["fresh"])
+        log, pid = Path(spec["log"]), Path(spec["pid"])
+        forward = lambda signum, frame: self._proc and self._proc.poll() is None and self._proc.send_signal(signum)
+        saved = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            with open(log, "a") as f:
+                f.write(f"$ python -m src.train {' '.join(argv)}\n")
+                f.flush()
+                self._proc = subprocess.Popen([sys.executable, "-m", "src.train", *argv], stdout=f,
+                                              stderr=subprocess.STDOUT, cwd=ROOT, preexec_fn=_die_with_parent)
+                pid.write_text(str(self._proc.pid))
+                rc = self._proc.wait()
+        finally:
+            for s, h in saved.items():
+                signal.signal(s, h)
+            pid.unlink(missing_ok=True)
+        if rc != 0:
+            for run in client.search_runs([spec["exp_id"]], f"tags.`mlflow.parentRunId` = '{spec['parent']}' and "
+                                          f"tags.sweep_cell = '{spec['index']}' and attributes.status = 'RUNNING'"):
+                client.set_tag(run.info.run_id, "sweep_failure", f"exit code {rc}")
+                client.set_terminated(run.info.run_id, "FAILED")
+        return {"cell": spec["index"], "exit_code": rc, "log": str(log), "resumed": ckpt is not None}
+
+    def checkpoint(self, spec: dict):
+        """submitit's time-limit / preemption hook: stop the training (it writes its checkpoint), requeue."""
+        from submitit.helpers import DelayedSubmission
+
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.send_signal(signal.SIGTERM)
+            try:
+                self._proc.wait(timeout=STOP_GRACE_S)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+        return DelayedSubmission(CellJob(), spec)
+
+
+def cell_spec(sweep: Sweep, tracker: Tracker, parent: str, index: int) -> dict:
+    cell = sweep.cells[index]
+    return {"index": index, "describe": cell.describe(), "uri": sweep.uri, "exp_id": tracker.exp_id,
+            "parent": parent, "fresh": ["--config", cell.config, *sweep.overrides(index, parent)],
+            "log": str((sweep.out / f"cell{index}.log").resolve()), "pid": str((sweep.out / f"cell{index}.pid").resolve())}
+
+
+def _report(sweep: Sweep, result: dict) -> dict:
+    i, rc = result["cell"], result["exit_code"]
+    where = "" if rc == 0 else f", log {result['log']}"
+    print(f"[cell {i}: {sweep.cells[i].describe()}] exit {rc}{where}", file=sys.stderr)
+    return {**result, **dict(sweep.cells[i].labels)}
+
+
+class _Stop:
+    """SIGINT/SIGTERM in the sweep's own process: stop submitting, stop the running cells, then exit."""
+
+    def __init__(self):
+        self.signum = None
+
+    def __enter__(self):
+        self._saved = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def _handle(self, signum, frame):
+        self.signum = self.signum or signum
+
+    def __exit__(self, *exc):
+        for s, h in self._saved.items():
+            signal.signal(s, h)
+
+
+def _stop_cells(specs: list, jobs: list) -> None:
+    """SIGTERM every running training process (each writes its checkpoint); SIGKILL what is left after the grace."""
+    pids = []
+    for spec in specs:
+        try:
+            pids.append(int(Path(spec["pid"]).read_text()))
+        except (OSError, ValueError):
+            continue
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+    deadline = time.time() + STOP_GRACE_S
+    while time.time() < deadline and not all(job.done() for job in jobs):
+        time.sleep(POLL_S)
+    for job in jobs:
+        if not job.done():
+            job.cancel()
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def run_local(sweep: Sweep, tracker: Tracker, parent: str, todo: list, jobs: int) -> tuple[list, int | None]:
+    """At most `jobs` cells at a time as submitit local jobs; (results, the signal that stopped the sweep or None)."""
+    import submitit
+
+    executor = submitit.LocalExecutor(folder=sweep.out / "submitit")
+    executor.update_parameters(timeout_min=LOCAL_TIMEOUT_MIN)
+    queue, running, results = list(todo), [], []
+    with _Stop() as stop:
+        while (queue or running) and stop.signum is None:
+            while queue and len(running) < jobs:
+                spec = cell_spec(sweep, tracker, parent, queue.pop(0))
+                running.append((spec, executor.submit(CellJob(), spec)))
+            time.sleep(POLL_S)
+            for spec, job in [r for r in running if r[1].done()]:
+                running.remove((spec, job))
+                results.append(_report(sweep, _result(spec, job)))
+        if stop.signum is not None:
+            print(f"sweep: {signal.Signals(stop.signum).name}: stopping {len(running)} running cell(s); "
+                  "the same command resumes the sweep", file=sys.stderr)
+            _stop_cells([s for s, _ in running], [j for _, j in running])
+            results += [_report(sweep, _result(s, j)) for s, j in running]
+    return results, stop.signum
+
+
+def _result(spec: dict, job) -> dict:
+    try:
+        return job.result()
+    except Exception as exc:  # the job process itself died (killed, out of memory)
+        line = (str(exc).strip().splitlines() or [type(exc).__name__])[-1][:300]
+        return {"cell": spec["index"], "exit_code": None, "log": spec["log"], "resumed": False, "error": line}
+
+
+def slurm_executor(sweep: Sweep, slurm: dict, jobs: int):
+    """submitit's SlurmExecutor with the sweep's parameters; a ConfigError off a SLURM login node."""
+    import shutil
+
+    import submitit
+
+    missing = [tool for tool in ("sbatch", "srun") if shutil.which(tool) is None]
+    if missing:
+        raise ConfigError(f"--launcher slurm: {' and '.join(missing)} not found on PATH; run it on a SLURM "
+                          "login node (or --launcher local)")
+    executor = submitit.SlurmExecutor(folder=sweep.out / "submitit")
+    executor.update_parameters(array_parallelism=jobs, job_name=f"{sweep.kind}-{sweep.key}",
+                               **{k: v for k, v in slurm.items() if v is not None})
+    return executor
+
+
+def submit_slurm(sweep: Sweep, tracker: Tracker, parent: str, todo: list, executor) -> list:
+    """One SLURM job array of the cells to do; the array's job ids."""
+    specs = [cell_spec(sweep, tracker, parent, i) for i in todo]
+    submitted = executor.map_array(CellJob(), specs)
+    ids = [job.job_id for job in submitted]
+    (sweep.out / "slurm_jobs.json").write_text(json.dumps({"cells": todo, "job_ids": ids}, indent=2))
+    return ids
+
+
+def open_sweep(sweep: Sweep, create: bool = True) -> tuple[Tracker, str | None]:
+    """Validate every cell, then find the parent run (or create it, and the output folder)."""
+    sweep.validate()
+    tracker = Tracker(sweep, create)
+    parent = tracker.find_parent()
+    if parent is None and create:
+        parent = tracker.create_parent()
+    if parent is not None:
+        sweep.out.mkdir(parents=True, exist_ok=True)
+    return tracker, parent
+
+
+def run(sweep: Sweep, launcher: str = "local", jobs: int = 1, slurm: dict | None = None,
+        only: int | None = None) -> dict:
+    """Validate, find or create the parent, skip finished cells, run (local) or submit (slurm) the rest.
+
+    Returns {parent, tracker, results, skipped, submitted, signal}. `only` runs that one cell in
+    this process (a SLURM array task of a hand-written script), without touching the parent's status.
+    """
+    if launcher not in ("local", "slurm"):
+        raise ConfigError(f"--launcher {launcher!r}: expected local or slurm")
+    executor = slurm_executor(sweep, slurm or {}, jobs) if launcher == "slurm" and only is None else None
+    tracker, parent = open_sweep(sweep)
+    print(f"sweep {sweep.key}: parent run {parent}, {len(sweep.cells)} cells, experiment {sweep.experiment}",
+          file=sys.stderr)
+    done = tracker.children(parent, "FINISHED")
+    wanted = [only] if only is not None else list(range(len(sweep.cells)))
+    skipped = [i for i in wanted if i in done]
+    todo = [i for i in wanted if i not in done]
+    if skipped:
+        print(f"skipping finished cells {skipped}", file=sys.stderr)
+    out = {"parent": parent, "tracker": tracker, "results": [], "skipped": skipped, "submitted": [], "signal": None}
+    if only is not None:
+        out["results"] = [_report(sweep, CellJob()(cell_spec(sweep, tracker, parent, i))) for i in todo]
+        return out
+    if todo:
+        tracker.client.update_run(parent, "RUNNING")
+    if launcher == "slurm":
+        out["submitted"] = submit_slurm(sweep, tracker, parent, todo, executor) if todo else []
+        print(f"submitted {len(todo)} cell(s) as SLURM array job(s) {sorted(set(j.split('_')[0] for j in out['submitted']))}; "
+              "when they are done, run the same command with --collect", file=sys.stderr)
+    else:
+        out["results"], out["signal"] = run_local(sweep, tracker, parent, todo, jobs)
+    return out
+
+
+def status_table(sweep: Sweep, tracker: Tracker, parent: str, failures: list) -> str:
+    """Markdown: each cell's labels, newest run, its status and, for failures, the exit code and log."""
+    runs = tracker.children(parent)
+    failed = {f["cell"]: f for f in failures}
+    names = [k for k, _ in sweep.cells[0].labels] if sweep.cells else []
+    lines = ["| cell | config | " + " | ".join(names) + " | status | run | note |",
+             "|---|---|" + "---|" * len(names) + "---|---|---|"]
+    for i, cell in enumerate(sweep.cells):
+        run = runs.get(i, [None])[0]
+        note = ""
+        if i in failed:
+            note = f"exit {failed[i]['exit_code']}, log {failed[i]['log']}" + (f" ({failed[i]['error']})"
+                                                                               if failed[i].get("error") else "")
+        lines.append(f"| {i} | {cell.config} | " + " | ".join(str(v) for _, v in cell.labels) +
+                     f" | {run.info.status if run else 'not run'} | {run.info.run_id if run else ''} | {note} |")
+    return "\n".join(lines) + "\n"

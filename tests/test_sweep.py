@@ -1,0 +1,151 @@
+"""src/sweep.py through tools/sweep.py, with real submitit local jobs and real training processes:
+a signal stops the sweep and its running cell (checkpoint, KILLED, nothing left running), the rerun
+skips the finished cell and resumes the killed one in the same MLflow run; SLURM submission is
+checked against a fake `sbatch` that records what submitit gives it."""
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import mlflow
+import pytest
+
+from src import sweep
+from tools import sweep as sweep_tool
+
+ROOT = Path(__file__).resolve().parents[1]
+# tiny multiscene cells: 8 envs x 32 steps an update, no evaluation, no Monte Carlo diagnostics
+CELL = ["env.num_envs=8", "algo.num_steps=32", "algo.num_minibatches=2", "algo.update_epochs=1",
+        "eval.every_n_updates=0", "diagnostics.true_values=false", "diagnostics.kl=false",
+        "diagnostics.clusters=false", "trainer.torch_threads=1"]
+
+
+def _argv(tmp_path, uri, steps, *extra):
+    return ["--configs", "multiscene_baseline", "--seeds", "2", "--steps", str(steps), "--tracking-uri", uri,
+            "--out", str(tmp_path / "sweep"), *extra, *CELL, f"output_dir={tmp_path}/ck"]
+
+
+def _children(uri):
+    client = mlflow.MlflowClient(uri)
+    exp = client.get_experiment_by_name("sweeps")
+    if exp is None:
+        return {}
+    runs = client.search_runs([exp.experiment_id], "tags.sweep_cell != ''")
+    return {r.info.run_id: r for r in runs}
+
+
+def _alive(pattern: str) -> list:
+    out = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True).stdout.split()
+    return [p for p in out if int(p) != os.getpid()]
+
+
+def test_signal_stops_the_sweep_and_the_rerun_resumes_the_killed_cell(tmp_path, mlflow_uri):
+    argv = _argv(tmp_path, mlflow_uri, 2048)
+    proc = subprocess.Popen([sys.executable, "-m", "tools.sweep", *argv], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    pid_file, deadline = tmp_path / "sweep" / "cell1.pid", time.time() + 240
+    while True:  # cell 0 has finished and cell 1 has logged an update
+        assert time.time() < deadline and proc.poll() is None, "cell 1 never got going"
+        runs = _children(mlflow_uri)
+        cell1 = [r for r in runs.values() if r.data.tags["sweep_cell"] == "1"]
+        if pid_file.exists() and cell1 and "losses/policy" in cell1[0].data.metrics:
+            break
+        time.sleep(0.2)
+    train_pid = int(pid_file.read_text())
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 143, err
+    assert "SIGTERM: stopping 1 running cell(s)" in err and "[cell 1: config=multiscene_baseline seed=1] exit 143" in err
+    assert not _alive(str(tmp_path / "sweep")) and not _alive(f"output_dir={tmp_path}/ck")
+    with pytest.raises(ProcessLookupError):
+        os.kill(train_pid, 0)
+    runs = _children(mlflow_uri)
+    status = {r.data.tags["sweep_cell"]: (rid, r.info.status) for rid, r in runs.items()}
+    assert status["0"][1] == "FINISHED" and status["1"][1] == "KILLED" and len(runs) == 2
+    client = mlflow.MlflowClient(mlflow_uri)
+    parent = client.get_run(runs[status["0"][0]].data.tags["mlflow.parentRunId"])
+    assert parent.info.status == "KILLED" and parent.data.tags["kind"] == "sweep"
+    assert parent.data.tags["missing_cells"] == "1"
+    killed_at = max(m.step for m in client.get_metric_history(status["1"][0], "losses/policy"))
+    assert 0 < killed_at < 2048
+
+    # the same command again: cell 0 is skipped, cell 1 resumes in its own run and finishes
+    assert sweep_tool.main(argv) == 0
+    runs = _children(mlflow_uri)
+    assert len(runs) == 2 and all(r.info.status == "FINISHED" for r in runs.values())
+    resumed = runs[status["1"][0]]
+    assert resumed.data.tags["resumes"] == "1" and int(resumed.data.tags["resumed_at_env_steps"]) == killed_at
+    steps = [m.step for m in client.get_metric_history(status["1"][0], "losses/policy")]
+    assert len(steps) == len(set(steps)) and max(steps) == 2048  # no update logged twice
+    log = (tmp_path / "sweep" / "cell1.log").read_text()
+    assert "$ python -m src.train --resume " in log
+    parent = client.get_run(parent.info.run_id)
+    assert parent.info.status == "FINISHED" and parent.data.tags["missing_cells"] == ""
+    for r in runs.values():  # the tags the MLflow UI groups by
+        assert {"variant", "env", "algo", "seed", "sweep"} <= set(r.data.tags)
+        assert r.data.tags["sweep"] == parent.data.tags["sweep_key"] and r.info.experiment_id == parent.info.experiment_id
+    assert {a.path for a in client.list_artifacts(parent.info.run_id)} >= {"sweep.md", "sweep.json"}
+
+
+FAKE_SBATCH = """#!/bin/sh
+echo "$@" >> "{log}"
+cp "$1" "{script}"
+echo "Submitted batch job 4242"
+"""
+
+
+def test_slurm_submission_goes_through_sbatch(tmp_path, mlflow_uri, monkeypatch, capsys):
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    sbatch = bin_dir / "sbatch"
+    sbatch.write_text(FAKE_SBATCH.format(log=tmp_path / "sbatch.args", script=tmp_path / "sbatch.sh"))
+    sbatch.chmod(0o755)
+    (bin_dir / "srun").write_text("#!/bin/sh\nexit 1\n")  # submitit looks for srun; the test never runs it
+    (bin_dir / "srun").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}:{os.environ['PATH']}")
+    argv = ["--games", "coinrun,caveflyer", "--variants", "baseline,dynamic", "--seeds", "2", "--steps", "50000000",
+            "--tracking-uri", mlflow_uri, "--out", str(tmp_path / "sweep"), "--launcher", "slurm", "--jobs", "3",
+            "--partition", "gpu", "--gpus-per-task", "1", "--cpus-per-task", "8", "--time", "4320", "--mem", "64G"]
+    assert sweep_tool.main(argv) == 0
+    parent = capsys.readouterr().out.strip()
+    (args,) = (tmp_path / "sbatch.args").read_text().splitlines()  # one sbatch call: one job array
+    script = (tmp_path / "sbatch.sh").read_text()
+    for line in ("#SBATCH --array=0-7%3", "#SBATCH --partition=gpu", "#SBATCH --gpus-per-task=1",
+                 "#SBATCH --cpus-per-task=8", "#SBATCH --time=4320", "#SBATCH --mem=64G", "#SBATCH --signal=USR2@"):
+        assert line in script, line
+    assert "submitit.core._submit" in script and args.endswith(".sh")
+    jobs = sweep_tool.json.loads((tmp_path / "sweep" / "slurm_jobs.json").read_text())
+    assert jobs["cells"] == list(range(8)) and jobs["job_ids"] == [f"4242_{i}" for i in range(8)]
+    # each array task unpickles to a CellJob and the spec of its cell
+    pickles = sorted((tmp_path / "sweep" / "submitit").glob("*_submitted.pkl"))
+    assert len(pickles) == 8
+    specs = {}
+    for path in pickles:
+        with open(path, "rb") as f:
+            delayed = pickle.load(f)
+        assert isinstance(delayed.function, sweep.CellJob)
+        spec = delayed.args[0]
+        specs[spec["index"]] = spec
+    assert specs[5]["fresh"][:2] == ["--config", "caveflyer_baseline.yaml"] and "seed=1" in specs[5]["fresh"]
+    assert specs[5]["parent"] == parent and "trainer.total_steps=50000000" in specs[5]["fresh"]
+    # before the array has run, --collect reports every cell missing
+    assert sweep_tool.main(argv + ["--collect"]) == 1
+    assert "0/8 cells finished" in capsys.readouterr().err
+
+
+def test_bad_arguments_create_nothing(tmp_path, mlflow_uri, capsys, monkeypatch):
+    base = ["--steps", "64", "--tracking-uri", mlflow_uri, "--out", str(tmp_path / "sweep")]
+    monkeypatch.setenv("PATH", str(Path(sys.executable).parent))  # no sbatch, no srun
+    for bad in (["--games", "coinrun,pong", *base], ["--games", "coinrun", "--variants", "dynamic,fancy", *base],
+                ["--games", "coinrun,coinrun", *base], ["--configs", "nothere", *base],
+                ["--games", "coinrun", "--seeds", "0", *base], ["--games", "coinrun", "--partition", "gpu", *base],
+                ["--games", "coinrun", "--jobs", "0", *base], ["--games", "coinrun", *base, "no.such.key=1"],
+                ["--games", "coinrun", "--collect", *base], ["--games", "coinrun", "--launcher", "slurm", *base]):
+        assert sweep_tool.main(bad) == 2, bad
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: "), (bad, err)
+    assert not (tmp_path / "sweep").exists()
+    assert _children(mlflow_uri) == {}
