@@ -247,4 +247,10 @@ def _main(argv=None, callbacks=()) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    # Everything is logged and closed by now. The interpreter's final cyclic garbage collection
+    # over the envs, models and MLflow/Lightning objects took 1-10 s here; a signalled run should
+    # exit at once (SLURM kills after its grace period), so that last collection is skipped.
+    import gc
+    gc.freeze()
+    sys.exit(code)

@@ -19,13 +19,21 @@ from src.envs import eval_splits, make_env
 from src.rollout.runner import RecurrentRunner
 
 
+class EvaluationStopped(Exception):
+    """A signal arrived during an evaluation: its episodes are dropped, nothing is logged."""
+
+
 @torch.no_grad()
-def run_episodes(agent, env, episodes_per_env: int, max_steps: int) -> list:
-    """The first `episodes_per_env` episodes each env of `env` finishes (the others are dropped)."""
+def run_episodes(agent, env, episodes_per_env: int, max_steps: int, stop=None) -> list:
+    """The first `episodes_per_env` episodes each env of `env` finishes (the others are dropped).
+    `stop()` is asked before every step: when it is true (SIGINT/SIGTERM during a training run's
+    evaluation) EvaluationStopped is raised and nothing partial is returned."""
     runner = RecurrentRunner(env, agent)
     done_count = np.zeros(env.num_envs, dtype=np.int64)
     episodes = []
     for _ in range(max_steps):
+        if stop is not None and stop():
+            raise EvaluationStopped
         res = runner.step(runner.act())
         for ep in res.episodes:
             if done_count[ep["env"]] < episodes_per_env:
@@ -37,12 +45,12 @@ def run_episodes(agent, env, episodes_per_env: int, max_steps: int) -> list:
 
 
 def split_episodes(agent, cfg: DictConfig, split: str, num_episodes: int, num_envs: int,
-                   max_steps: int, seed_offset: int = 10_000) -> list:
+                   max_steps: int, seed_offset: int = 10_000, stop=None) -> list:
     """The finished episodes of `num_episodes` (rounded up to a multiple of the env count) on a split."""
     num_envs = min(num_envs, num_episodes)
     env = make_env(cfg, split, num_envs=num_envs, seed_offset=seed_offset)
     try:
-        return run_episodes(agent, env, math.ceil(num_episodes / num_envs), max_steps)
+        return run_episodes(agent, env, math.ceil(num_episodes / num_envs), max_steps, stop)
     finally:
         env.close()
 
@@ -92,14 +100,19 @@ class EvaluationCallback(L.Callback):
 
     def _evaluate(self, trainer, pl_module) -> None:
         """Under DDP every rank runs its share of the episodes (its own envs and seeds) and rank
-        zero logs the pooled episodes: no rank idles in a collective while another evaluates."""
+        zero logs the pooled episodes: no rank idles in a collective while another evaluates.
+        A signal stops it at the next env step: nothing is logged, and it returns False."""
         e, world, rank = self.cfg.eval, trainer.world_size, trainer.global_rank
         episodes = {}
         with trainer.profiler.profile("evaluation"):
             for split in eval_splits(self.cfg):
-                episodes[split] = split_episodes(pl_module.agent, self.cfg, split, math.ceil(e.num_episodes / world),
-                                                 math.ceil(e.num_envs / world), e.max_steps,
-                                                 seed_offset=10_000 + trainer.current_epoch * world + rank)
+                try:
+                    episodes[split] = split_episodes(pl_module.agent, self.cfg, split, math.ceil(e.num_episodes / world),
+                                                     math.ceil(e.num_envs / world), e.max_steps,
+                                                     seed_offset=10_000 + trainer.current_epoch * world + rank,
+                                                     stop=lambda: trainer.received_sigterm)
+                except EvaluationStopped:
+                    return False
         if world > 1:
             gathered = [None] * world
             torch.distributed.all_gather_object(gathered, episodes)
@@ -109,13 +122,18 @@ class EvaluationCallback(L.Callback):
             metrics.update(split_metrics(self.cfg, split, finished))
         if trainer.is_global_zero and trainer.logger is not None:
             trainer.logger.log_metrics(metrics, step=pl_module.rollout.env_steps)
+        return True
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
+        """A periodic evaluation cut short by a signal returns quietly: the update's checkpoint is
+        still written (ModelCheckpoint runs after this), then Lightning stops the loop."""
         every = self.cfg.eval.every_n_updates
         if every and (trainer.current_epoch + 1) % every == 0 and \
-                trainer.current_epoch + 1 < trainer.max_epochs:
+                trainer.current_epoch + 1 < trainer.max_epochs and not trainer.received_sigterm:
             self._evaluate(trainer, pl_module)
 
     def on_train_end(self, trainer, pl_module) -> None:
-        if self.cfg.eval.every_n_updates:
-            self._evaluate(trainer, pl_module)
+        """The final evaluation; a signal during it (or before it) ends the run KILLED, not FINISHED."""
+        if self.cfg.eval.every_n_updates and (trainer.received_sigterm or not self._evaluate(trainer, pl_module)):
+            from lightning.pytorch.utilities.exceptions import SIGTERMException
+            raise SIGTERMException

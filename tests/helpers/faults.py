@@ -39,3 +39,25 @@ class InjectNaN(L.Callback):
     def on_after_backward(self, trainer, pl_module):
         if self.into == "grad" and self._armed(trainer, pl_module):
             next(p for p in pl_module.parameters() if p.grad is not None).grad.fill_(float("nan"))
+
+
+class MarkEvaluations(L.Callback):
+    """Touch `<folder>/split<k>_<name>` as each evaluation split starts (k counts splits over the
+    run), so that a test can signal a real run while it evaluates."""
+
+    def __init__(self, folder: str):
+        self.folder = folder
+
+    def setup(self, trainer, pl_module, stage):
+        import itertools
+        from pathlib import Path
+
+        import src.rollout.evaluation as evaluation
+
+        original, count = evaluation.split_episodes, itertools.count()
+
+        def marked(agent, cfg, split, *args, **kwargs):
+            (Path(self.folder) / f"split{next(count)}_{split}").touch()
+            return original(agent, cfg, split, *args, **kwargs)
+
+        evaluation.split_episodes = marked

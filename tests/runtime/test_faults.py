@@ -153,3 +153,38 @@ def test_a_signal_before_fit_starts_stops_at_its_start_with_a_killed_run(tmp_pat
     assert torch.load(stop.checkpoint, weights_only=True)["RolloutDataModule"]["env_steps"] == 0
     run = mlflow.MlflowClient(mlflow_uri).get_run(stop.run_id)
     assert run.info.status == "KILLED" and run.data.tags["resume_checkpoint"] == str(stop.checkpoint)
+
+
+@pytest.mark.parametrize("updates", [2, 1], ids=["periodic", "final"])
+def test_sigterm_during_an_evaluation_stops_within_seconds(tmp_path, mlflow_uri, updates):
+    """SIGTERM while a real run evaluates (untrained bossfight episodes last long): exit 143 within
+    10 s, run KILLED, no partial evaluation logged. A periodic evaluation still leaves the update's
+    checkpoint in step with the logged history, so --resume accepts it."""
+    from src.runtime.resume import plan_resume
+
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    proc = _cli("--config", CONFIG, *tiny_overrides(
+        tmp_path, mlflow_uri, updates, "eval.every_n_updates=1", "eval.num_episodes=64", "eval.num_envs=4",
+        "eval.max_steps=100000", f"trainer.callbacks=[{{_target_: tests.helpers.faults.MarkEvaluations, folder: {marks}}}]"))
+    deadline = time.monotonic() + 240
+    while not (marks / "split0_train").exists():  # the first evaluation (periodic or final) has started
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.monotonic() < deadline, "no evaluation started"
+        time.sleep(0.1)
+    time.sleep(1.0)
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    elapsed = time.monotonic() - sent
+    assert proc.returncode == 143 and elapsed < 10, (elapsed, err[-3000:])
+    assert "interrupted by SIGTERM" in err.strip().splitlines()[-1]
+    client = mlflow.MlflowClient(mlflow_uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("bossfight").experiment_id])
+    assert run.info.status == "KILLED"
+    assert not [k for k in run.data.metrics if k.startswith("eval/")]  # nothing partial
+    assert metric_steps(mlflow_uri) == [STEPS_PER_UPDATE]
+    last = Path(run.data.tags["checkpoint_dir"]) / "last.ckpt"
+    assert torch.load(last, weights_only=True)["RolloutDataModule"]["env_steps"] == STEPS_PER_UPDATE
+    if updates == 2:
+        assert plan_resume(str(last)).env_steps == STEPS_PER_UPDATE
