@@ -36,6 +36,9 @@ _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_
              "env.navigation.test_scenes", "env.navigation.train_max_steps", "env.navigation.eval_max_steps",
              "env.navigation.feature_channels")
 
+# Bounds where the paper gives a range: N_b is chosen by GMM/AIC over 1..10 clusters (Fig. 7), 6 by default.
+_RANGES = {"model.num_basis": (1, 64, "the paper's N_b: a GMM/AIC choice over 1..10 clusters, 6 by default")}
+
 
 def validate(cfg: DictConfig) -> None:
     """Value checks that the types alone cannot express."""
@@ -49,6 +52,10 @@ def validate(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not value > 0:
             raise ConfigError(f"{key}={value!r} must be > 0")
+    for key, (low, high, why) in _RANGES.items():
+        value = OmegaConf.select(cfg, key)
+        if not low <= value <= high:
+            raise ConfigError(f"{key}={value!r} must lie in {low}..{high} ({why})")
     if cfg.algo.name == "a2c" and cfg.algo.update_epochs != 1:
         raise ConfigError(f"algo.name=a2c uses each rollout once: algo.update_epochs must be 1, got "
                           f"{cfg.algo.update_epochs} (algo.num_minibatches splits it into per-worker steps)")

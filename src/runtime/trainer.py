@@ -58,9 +58,11 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
 
 
 def preflight(cfg: DictConfig, uri: str) -> None:
-    """Checks that need the machine rather than the config alone; nothing is created."""
+    """Checks that need the machine rather than the config alone (devices, memory, the tracking
+    store); nothing is created."""
     import torch
 
+    from src.runtime import memory
     from src.runtime.tracking import check_tracking_uri
 
     from lightning.pytorch.utilities.rank_zero import rank_zero_only
@@ -70,6 +72,7 @@ def preflight(cfg: DictConfig, uri: str) -> None:
         raise ConfigError(f"trainer.accelerator={t.accelerator!r} with trainer.devices={t.devices}, but this "
                           f"machine has {torch.cuda.device_count()} CUDA devices; allowed here: cpu, auto")
     if rank_zero_only.rank == 0:  # the other DDP ranks never touch the store (a fresh sqlite db would race)
+        memory.check(cfg)
         check_tracking_uri(uri)
 
 

@@ -1,0 +1,75 @@
+"""The memory preflight (src/runtime/memory.py): its estimate against what a run really allocates,
+and the CLI's refusals (one line, exit 2, no MLflow run, no outputs)."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from src.config import load_config
+from src.errors import ConfigError
+from src.envs import env_spec
+from src.models.build import build_agent
+from src.rollout.storage import RolloutStorage
+from src.runtime import memory
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("name", ["multiscene_dynamic.yaml", "multiscene_control.yaml", "navigation_a2c.yaml"])
+def test_storage_and_parameters_match_what_a_run_allocates(name):
+    cfg = load_config(name, ["env.num_envs=12", "algo.num_steps=16", "model.num_basis=5"])
+    est = memory.estimate(cfg)
+    agent = build_agent(cfg)
+    assert est["parameters"] == agent.num_parameters()
+    spec = env_spec(cfg)
+    B, T = (cfg.algo.num_workers if cfg.algo.name == "a2c" else cfg.env.num_envs), cfg.algo.num_steps
+    s = RolloutStorage(T, B, spec.obs_shape, obs_dtype=spec.obs_dtype, initial_state=agent.initial_state(B))
+    s.store_extra("logits", 0, torch.zeros(B, spec.num_actions))
+    if cfg.model.critic == "dynamic":
+        for k in ("alpha", "mu"):
+            s.store_extra(k, 0, torch.zeros(B, cfg.model.num_basis))
+    tensors = [getattr(s, k) for k in RolloutStorage.FIELDS] + list(s.extras.values()) + list(s.init_state)
+    flat = [x for t in tensors for x in (t.values() if isinstance(t, dict) else [t])]
+    real = sum(x.numel() * x.element_size() for x in flat)
+    storage, why = est["parts"]["rollout storage"]
+    assert abs(storage - real) <= B * 4 * 512, (storage, real)  # the state term allows for a third state tensor
+    assert f"algo.num_steps={T}" in why
+    model, _ = est["parts"]["model"]
+    assert model == 4 * 4 * agent.num_parameters()  # params, grads, Adam's two moments (fp32)
+
+
+def test_a3c_counts_every_worker_copy_and_ddp_every_rank():
+    a3c = memory.estimate(load_config("navigation_dynamic_a3c.yaml", ["algo.num_workers=3", "env.num_envs=3"]))
+    assert a3c["parts"]["model"][0] == 4 * a3c["parameters"] * (4 + 2 * 3)
+    one = memory.estimate(load_config("multiscene_baseline.yaml"))
+    two = memory.estimate(load_config("multiscene_baseline.yaml", ["trainer.devices=2"]))
+    assert two["ranks"] == 2 and all(two["parts"][k][0] == 2 * one["parts"][k][0] for k in one["parts"])
+
+
+def test_check_names_the_dominant_part_and_setting():
+    cfg = load_config("multiscene_dynamic.yaml", ["model.num_basis=64"])
+    est = memory.check(cfg, available=10**12)
+    total = sum(b for b, _ in est["parts"].values())
+    with pytest.raises(ConfigError) as exc:
+        memory.check(cfg, available=int(total) - 1)
+    msg = str(exc.value)
+    assert "\n" not in msg and msg.endswith(f"{(total - 1) / 1e9:.1f} GB is available")
+    part = max(est["parts"], key=lambda k: est["parts"][k][0])
+    assert msg.startswith(f"{part} needs ")
+
+
+@pytest.mark.parametrize("override, says", [
+    ("env.num_envs=100000", "env.num_envs=100000"),
+    ("model.num_basis=1000000", "model.num_basis=1000000 must lie in 1..64"),
+])
+def test_the_cli_refuses_a_run_that_cannot_fit(tmp_path, override, says):
+    uri = f"sqlite:///{tmp_path}/store/mlflow.db"
+    proc = subprocess.run([sys.executable, "-m", "src.train", "--config", "coinrun_dynamic.yaml", override,
+                           f"logger.tracking_uri={uri}", f"output_dir={tmp_path}/out"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and says in lines[0], lines
+    assert not (tmp_path / "store").exists() and not (tmp_path / "out").exists()
