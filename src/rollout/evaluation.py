@@ -129,7 +129,8 @@ class EvaluationCallback(L.Callback):
         still written (ModelCheckpoint runs after this), then Lightning stops the loop."""
         every = self.cfg.eval.every_n_updates
         if every and (trainer.current_epoch + 1) % every == 0 and \
-                trainer.current_epoch + 1 < trainer.max_epochs and not trainer.received_sigterm:
+                trainer.current_epoch + 1 < trainer.max_epochs and not trainer.should_stop and \
+                not trainer.received_sigterm:
             self._evaluate(trainer, pl_module)
 
     def on_train_end(self, trainer, pl_module) -> None:

@@ -189,6 +189,11 @@ class _Reports(IterableDataset):
             env_seconds += report["env_seconds"]
             yield report
         dm.learner.receive(Rollout(segments, episodes, time.perf_counter() - start, env_seconds, dm.env_steps))
+        if dm.env_steps >= dm.cfg.trainer.total_steps:
+            # The budget is reached: this update is the last (Lightning's max_epochs assumes exactly
+            # algo.update_steps per update, but the workers' segments in flight at a pause add more).
+            # Set before the epoch-end hooks, so the final evaluation is not preceded by a periodic one.
+            dm.trainer.should_stop = True
 
 
 class WorkerDataModule(L.LightningDataModule):

@@ -18,7 +18,7 @@ from src.algos import build_module
 from src.algos.a3c import WorkerRollouts
 from src.config import load_config
 from src.rollout.workers import WorkerPool
-from src.train import main, resume
+from src.train import main, resume, train
 from tiny import count_runs, metric_steps
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -196,3 +196,19 @@ def test_the_loss_replays_the_acting_steps_exactly(tmp_path, monkeypatch):
         assert any(not torch.equal(a, b) for a, b in zip(before, module.agent.parameters()))
         mid_episode += not bool(fields["first"][0, 0])
         assert report["optimizer_steps"] < 50, "no rollout started mid-episode"
+
+
+def test_the_run_ends_at_the_first_update_that_reaches_the_budget(tmp_path, mlflow_uri):
+    """Each update is at least algo.update_steps env steps (segments in flight at the pause add
+    more), so a fixed number of epochs would overshoot trainer.total_steps: the run stops at the
+    first update that reaches it, and the final evaluation is the only one at that step."""
+    write_tiny_data_dir(tmp_path / "scenes")
+    total = 100
+    result = train(load_config("navigation_dynamic_a3c.yaml", _overrides(
+        tmp_path / "scenes", tmp_path, mlflow_uri, total, workers=2) + ["eval.every_n_updates=1"]))
+    steps = metric_steps(mlflow_uri)
+    assert steps[-1] == result["env_steps"] >= total and all(s < total for s in steps[:-1])
+    assert len(steps) < -(-total // (2 * STEPS))  # fewer updates than max_epochs
+    evals = metric_steps(mlflow_uri, "eval/val/success")
+    assert evals == steps  # one evaluation per update, none twice at the last step
+    assert count_runs(mlflow_uri) == 1
