@@ -181,10 +181,14 @@ def parse_args(argv=None):
     parser.add_argument("--config", help="a file in configs/ (e.g. coinrun_dynamic.yaml) or a path")
     parser.add_argument("--resume", metavar="PATH|last",
                         help="continue a run from a checkpoint, or 'last' with --config: its newest run's")
+    parser.add_argument("--dry-run", action="store_true", help="print the resolved config, parameters, memory, "
+                        "schedule and a time estimate; write nothing")
     parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. trainer.total_steps=20000")
     args = parser.parse_args(argv)
     if args.config is None and args.resume is None:
         parser.error("one of --config or --resume is required")
+    if args.dry_run and args.resume is not None:
+        parser.error("--dry-run takes --config, not --resume")
     return args
 
 
@@ -211,6 +215,11 @@ def _wait_for_rank_zero() -> None:
 def _main(argv=None, callbacks=()) -> int:
     args = parse_args(argv)
     try:
+        if args.dry_run:
+            from src.runtime.dry_run import report
+
+            print(report(load_config(args.config, args.overrides)), end="")
+            return 0
         if args.resume is None:
             cfg = load_config(args.config, args.overrides)
             result = train(cfg, callbacks)

@@ -1,0 +1,151 @@
+"""`python -m src.train --config X --dry-run`: what a run would do, with nothing written.
+
+It prints the resolved config, the parameters per part of the agent, the memory estimate
+(src/runtime/memory.py), the number of updates, evaluations and checkpoints, and a time estimate
+from a short timed warm-up: a few real env steps of the policy (the rollout) and one forward and
+backward pass over a few steps of a minibatch, scaled to the run's sizes. No MLflow run, no
+outputs folder, no checkpoint; navigation scenes that are not there yet are generated into a
+temporary folder for the estimates and removed.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+from omegaconf import DictConfig, OmegaConf
+
+from src.schema import rollout_envs, steps_per_update, updates_for
+
+WARMUP_STEPS = 8
+
+
+def parameter_parts(agent) -> dict:
+    """{top-level part (trunk, lstm, actor, critic, ...): parameter count}."""
+    return {name: sum(p.numel() for p in child.parameters()) for name, child in agent.named_children()
+            if any(True for _ in child.parameters())}
+
+
+def schedule(cfg: DictConfig) -> dict:
+    updates = updates_for(cfg)
+    every, ckpt = cfg.eval.every_n_updates, cfg.trainer.checkpoint_every_n_updates
+    return {"updates": updates, "env steps per update": steps_per_update(cfg),
+            "evaluations": ((updates - 1) // every + 1) if every else 0,
+            "checkpoints": f"last.ckpt after every update; {updates // ckpt} x update<N>.ckpt (every {ckpt})"}
+
+
+def _scenes_missing(cfg: DictConfig) -> bool:
+    if cfg.env.name != "navigation":
+        return False
+    from src.envs.navigation import data_dir
+
+    return not (data_dir(cfg.env.navigation) / "embeddings.hdf5").exists()
+
+
+def warmup(cfg: DictConfig) -> dict:
+    """Seconds per env step of the policy in the run's env batch, and of one minibatch's forward and
+    backward per time step."""
+    import torch
+
+    from src.envs import make_env
+    from src.models.build import build_agent
+    from src.rollout.obs import allocate_obs
+    from src.rollout.runner import RecurrentRunner
+
+    if cfg.trainer.torch_threads:
+        torch.set_num_threads(cfg.trainer.torch_threads)
+    a3c = cfg.algo.name == "a3c"
+    envs = 1 if a3c else rollout_envs(cfg)
+    agent = build_agent(cfg)
+    env = make_env(cfg, "train", num_envs=envs)
+    try:
+        runner = RecurrentRunner(env, agent)
+        with torch.no_grad():
+            runner.step(runner.act())  # first step: lazy init, not timed
+            start = time.perf_counter()
+            for _ in range(WARMUP_STEPS):
+                runner.step(runner.act())
+            step_s = (time.perf_counter() - start) / WARMUP_STEPS
+    finally:
+        env.close()
+    batch = envs if a3c else max(1, envs // cfg.algo.num_minibatches)
+    T = min(WARMUP_STEPS, cfg.algo.num_steps)
+    spec = _spec(cfg)
+    obs = allocate_obs((T, batch), spec.obs_shape, spec.obs_dtype)
+    zeros = torch.zeros((T, batch))
+    bf16 = cfg.trainer.precision == "bf16-mixed"
+
+    def forward_backward():
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = agent(obs, zeros.long(), zeros, zeros.bool(), agent.initial_state(batch))
+        (out["logits"].float().sum() + out["value"].float().sum()).backward()
+
+    forward_backward()  # first pass: lazy init, not timed
+    start = time.perf_counter()
+    forward_backward()
+    fb_s = (time.perf_counter() - start) / T
+    return {"step_s": step_s, "fb_s": fb_s}
+
+
+def _spec(cfg):
+    from src.envs import env_spec
+
+    return env_spec(cfg)
+
+
+def time_estimate(cfg: DictConfig, w: dict) -> str:
+    T, upd = cfg.algo.num_steps, updates_for(cfg)
+    if cfg.algo.name == "a3c":
+        segment = T * (w["step_s"] + w["fb_s"])
+        parallel = min(cfg.algo.num_workers, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                       else os.cpu_count() or 1)
+        sps = parallel * T / segment
+        total = cfg.trainer.total_steps / sps
+        what = f"{sps:.0f} env steps/s ({parallel} workers at a time, {segment:.2f} s a segment of {T} steps)"
+    else:
+        rollout = T * w["step_s"]
+        update = cfg.algo.update_epochs * cfg.algo.num_minibatches * T * w["fb_s"]
+        total = upd * (rollout + update)
+        what = f"{upd} updates x ({rollout:.1f} s rollout + {update:.1f} s update)"
+    return f"~{_duration(total)}: {what}"
+
+
+def _duration(s: float) -> str:
+    if s < 120:
+        return f"{s:.0f} s"
+    if s < 7200:
+        return f"{s / 60:.0f} min"
+    if s < 3 * 86400:
+        return f"{s / 3600:.1f} h"
+    return f"{s / 86400:.1f} days"
+
+
+def report(cfg: DictConfig) -> str:
+    """The dry run's text. Navigation scenes that are missing (the first real run would generate
+    them) are generated into a temporary folder for the estimates, and removed."""
+    if not _scenes_missing(cfg):
+        return _report(cfg, cfg, "")
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="dve_dry_run_scenes_") as tmp:
+        from src.config import merge_overrides
+
+        work = cfg.copy()
+        OmegaConf.set_readonly(work, False)
+        work = merge_overrides(work, [f"env.navigation.data_dir={tmp}"])
+        return _report(cfg, work, f" (on scenes generated into a temporary folder, now removed; the first run "
+                                  f"generates them into {cfg.env.navigation.data_dir})")
+
+
+def _report(cfg: DictConfig, work: DictConfig, note: str) -> str:
+    from src.runtime import memory
+
+    est = memory.estimate(work)
+    agent = memory._meta_agent(work)
+    lines = ["# resolved config", OmegaConf.to_yaml(cfg, resolve=True).rstrip(), "",
+             f"# parameters: {est['parameters']:,}"]
+    lines += [f"  {name}: {n:,}" for name, n in parameter_parts(agent).items()]
+    lines += ["", "# memory (per machine)", memory.describe(est), "", "# schedule"]
+    lines += [f"  {k}: {v}" for k, v in schedule(cfg).items()]
+    lines += ["", f"# time (estimate from a warm-up of {WARMUP_STEPS} env steps and one forward/backward; "
+              f"evaluation and diagnostics not included){note}", "  " + time_estimate(cfg, warmup(work))]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,56 @@
+"""`python -m src.train --dry-run`: the report's numbers against the real objects, and nothing written."""
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from src.config import load_config
+from src.models.build import build_agent
+from src.runtime.dry_run import parameter_parts, schedule
+from src.schema import updates_for
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _dry(tmp_path, config, *extra):
+    return subprocess.run([sys.executable, "-m", "src.train", "--config", config, "--dry-run",
+                           f"logger.tracking_uri=sqlite:///{tmp_path}/store/mlflow.db", f"output_dir={tmp_path}/out",
+                           *extra], cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+
+def test_dry_run_reports_and_writes_nothing(tmp_path):
+    extra = ["trainer.total_steps=100000", "eval.every_n_updates=10", "trainer.checkpoint_every_n_updates=25"]
+    proc = _dry(tmp_path, "multiscene_dynamic.yaml", *extra)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = proc.stdout
+    cfg = load_config("multiscene_dynamic.yaml", extra)
+    agent = build_agent(cfg)
+    assert f"# parameters: {agent.num_parameters():,}" in out
+    parts = parameter_parts(agent)
+    assert sum(parts.values()) == agent.num_parameters() and {"trunk", "critic", "actor"} <= set(parts)
+    for name, n in parts.items():
+        assert f"  {name}: {n:,}" in out
+    updates = updates_for(cfg)  # 100000 / (32 envs x 32 steps) -> 98
+    assert updates == 98 and f"  updates: {updates}" in out
+    assert "  evaluations: 10" in out  # after updates 10, 20, ..., 90, and the final one
+    assert "3 x update<N>.ckpt (every 25)" in out and schedule(cfg)["evaluations"] == 10
+    assert re.search(r"rollout storage: [0-9.]+ GB", out) and "total:" in out
+    assert re.search(r"\n  ~[0-9.]+ (s|min|h|days): 98 updates x \([0-9.]+ s rollout \+ [0-9.]+ s update\)", out), out
+    assert "model:\n  critic: dynamic" in out and "seed: 0" in out  # the resolved config
+    assert not (tmp_path / "store").exists() and not (tmp_path / "out").exists()
+
+
+def test_dry_run_of_a3c_without_scenes_leaves_no_scenes_behind(tmp_path):
+    proc = _dry(tmp_path, "navigation_small.yaml", f"env.navigation.data_dir={tmp_path}/scenes")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "on scenes generated into a temporary folder, now removed" in proc.stdout
+    assert re.search(r"\n  ~[0-9.]+ (s|min|h|days): [0-9]+ env steps/s \(2 workers at a time", proc.stdout), proc.stdout
+    assert "x 12 copies" in proc.stdout  # 4 workers' local copies and gradients, the shared model and Adam
+    assert f"data_dir: {tmp_path}/scenes" in proc.stdout
+    assert not (tmp_path / "scenes").exists() and not (tmp_path / "store").exists() and not (tmp_path / "out").exists()
+
+
+def test_dry_run_takes_a_config_not_a_checkpoint(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "src.train", "--resume", "x.ckpt", "--dry-run"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--dry-run takes --config, not --resume" in proc.stderr
