@@ -218,10 +218,22 @@ class CellJob:
         return DelayedSubmission(CellJob(), spec)
 
 
-def cell_spec(sweep: Sweep, tracker: Tracker, parent: str, index: int) -> dict:
+def _thread_overrides(cell: Cell, jobs: int) -> list:
+    """Cells that share this machine split its cores: torch and env threads per cell, unless set."""
+    if jobs <= 1:
+        return []
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    given = {item.split("=", 1)[0].strip() for item in cell.overrides}
+    return [f"{key}={max(1, cores // jobs)}" for key in ("trainer.torch_threads", "env.num_threads")
+            if key not in given]
+
+
+def cell_spec(sweep: Sweep, tracker: Tracker, parent: str, index: int, local_jobs: int = 1) -> dict:
+    """What a CellJob needs. `local_jobs`: cells at a time on this machine (their threads are split)."""
     cell = sweep.cells[index]
+    fresh = ["--config", cell.config, *sweep.overrides(index, parent), *_thread_overrides(cell, local_jobs)]
     return {"index": index, "describe": cell.describe(), "uri": sweep.uri, "exp_id": tracker.exp_id,
-            "parent": parent, "fresh": ["--config", cell.config, *sweep.overrides(index, parent)],
+            "parent": parent, "fresh": fresh,
             "log": str((sweep.out / f"cell{index}.log").resolve()), "pid": str((sweep.out / f"cell{index}.pid").resolve())}
 
 
@@ -286,7 +298,7 @@ def run_local(sweep: Sweep, tracker: Tracker, parent: str, todo: list, jobs: int
     with _Stop() as stop:
         while (queue or running) and stop.signum is None:
             while queue and len(running) < jobs:
-                spec = cell_spec(sweep, tracker, parent, queue.pop(0))
+                spec = cell_spec(sweep, tracker, parent, queue.pop(0), jobs)
                 running.append((spec, executor.submit(CellJob(), spec)))
             time.sleep(POLL_S)
             for spec, job in [r for r in running if r[1].done()]:
