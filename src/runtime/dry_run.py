@@ -46,7 +46,7 @@ def warmup(cfg: DictConfig) -> dict:
     backward per time step."""
     import torch
 
-    from src.envs import make_env
+    from src.envs import env_spec, make_env
     from src.models.build import build_agent
     from src.rollout.obs import allocate_obs
     from src.rollout.runner import RecurrentRunner
@@ -69,7 +69,7 @@ def warmup(cfg: DictConfig) -> dict:
         env.close()
     batch = envs if a3c else max(1, envs // cfg.algo.num_minibatches)
     T = min(WARMUP_STEPS, cfg.algo.num_steps)
-    spec = _spec(cfg)
+    spec = env_spec(cfg)
     obs = allocate_obs((T, batch), spec.obs_shape, spec.obs_dtype)
     zeros = torch.zeros((T, batch))
     bf16 = cfg.trainer.precision == "bf16-mixed"
@@ -84,12 +84,6 @@ def warmup(cfg: DictConfig) -> dict:
     forward_backward()
     fb_s = (time.perf_counter() - start) / T
     return {"step_s": step_s, "fb_s": fb_s}
-
-
-def _spec(cfg):
-    from src.envs import env_spec
-
-    return env_spec(cfg)
 
 
 def time_estimate(cfg: DictConfig, w: dict) -> str:
@@ -140,7 +134,7 @@ def _report(cfg: DictConfig, work: DictConfig, note: str) -> str:
     from src.runtime import memory
 
     est = memory.estimate(work)
-    agent = memory._meta_agent(work)
+    agent = memory.meta_agent(work)
     lines = ["# resolved config", OmegaConf.to_yaml(cfg, resolve=True).rstrip(), "",
              f"# parameters: {est['parameters']:,}"]
     lines += [f"  {name}: {n:,}" for name, n in parameter_parts(agent).items()]

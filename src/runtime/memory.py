@@ -33,7 +33,7 @@ def _obs_bytes(spec) -> int:
     return sum(int(np.prod(s)) * np.dtype(dtypes[k]).itemsize for k, s in shapes.items())
 
 
-def _meta_agent(cfg: DictConfig):
+def meta_agent(cfg: DictConfig):
     import torch
 
     from src.models.build import build_agent
@@ -54,7 +54,7 @@ def _activation_elems(cfg: DictConfig, spec, params: int) -> int:
     hook = lambda m, i, o: total.append(sum(t.numel() for t in (o if isinstance(o, tuple) else (o,))  # noqa: E731
                                             if torch.is_tensor(t)))
     if 4 * params > GB:
-        agent = _meta_agent(cfg)
+        agent = meta_agent(cfg)
         run = lambda: agent.trunk(torch.zeros((1, *spec.obs_shape), dtype=torch.uint8, device="meta"))  # noqa: E731
     else:
         agent = build_agent(cfg)
@@ -78,7 +78,7 @@ def estimate(cfg: DictConfig) -> dict:
     spec = env_spec(cfg)
     T, B = cfg.algo.num_steps, rollout_envs(cfg)
     ranks = cfg.trainer.devices if cfg.trainer.accelerator in ("cpu", "auto") else 1
-    agent = _meta_agent(cfg)
+    agent = meta_agent(cfg)
     params = sum(p.numel() for p in agent.parameters())
     hidden = getattr(agent, "hidden_size", cfg.model.hidden_size)
     per_step = _obs_bytes(spec) + 4 * STEP_SCALARS + 4 * spec.num_actions
