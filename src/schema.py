@@ -27,6 +27,9 @@ MAX_SEED = 2_000_000                 # Procgen's int32 rand_seed is seed * 1000 
 TRACKING_SCHEMES = ("sqlite", "file", "http", "https", "postgresql", "mysql", "mssql", "databricks")
 
 
+ASYNCHRONOUS = ("a3c", "savn")  # algo.name values run by Hogwild worker processes (src/rollout/workers.py)
+
+
 @dataclass
 class MultiSceneConfig:
     """The multi-scene benchmark (src/envs/multiscene.py); used when env.name == multiscene."""
@@ -97,6 +100,15 @@ class ModelConfig:
 
 
 @dataclass
+class SAVNConfig:
+    """SAVN's inner loop (algo.name=savn; Wortsman et al. 2019, allenai/savn)."""
+    adapt_every: int = 6             # k: an inner step after every k steps; the learned loss reads their rows
+                                     # (SAVN's main.py sets args.num_steps = 6 for its SAVN model)
+    gradient_limit: int = 4          # at most this many inner steps per episode (SAVN's --gradient_limit)
+    inner_lr: float = 1e-4           # the inner SGD step size (SAVN's --inner_lr)
+
+
+@dataclass
 class AlgoConfig:
     name: str = "ppo"
     num_steps: int = 256
@@ -119,6 +131,7 @@ class AlgoConfig:
     update_steps: int = 0            # a3c: env steps (all workers) per update, i.e. per Lightning epoch of
                                      # logging, diagnostics and eval/checkpoint cadence; 0: num_workers x num_steps
     amsgrad: bool = False            # Adam's AMSGrad variant (SAVN's A3C optimizer uses it)
+    savn: SAVNConfig = field(default_factory=SAVNConfig)
 
 
 @dataclass
@@ -188,7 +201,7 @@ class RunConfig:
 def rollout_envs(cfg: DictConfig) -> int:
     """The env batch of one rollout: algo.num_workers for a2c and a3c (one env per A3C worker), else
     env.num_envs; an update (Lightning epoch) covers this many envs x algo.num_steps env steps."""
-    return cfg.algo.num_workers if cfg.algo.name in ("a2c", "a3c") else cfg.env.num_envs
+    return cfg.algo.num_workers if cfg.algo.name in ("a2c", *ASYNCHRONOUS) else cfg.env.num_envs
 
 
 def flat_tags(tags) -> dict:
@@ -206,7 +219,7 @@ def flat_tags(tags) -> dict:
 def steps_per_update(cfg: DictConfig) -> int:
     """Env steps (per DDP worker) of one update, i.e. one Lightning epoch: one rollout of the env
     batch; for a3c the workers' reported steps summed, algo.update_steps when set."""
-    if cfg.algo.name == "a3c" and cfg.algo.update_steps:
+    if cfg.algo.name in ASYNCHRONOUS and cfg.algo.update_steps:
         return cfg.algo.update_steps
     return rollout_envs(cfg) * cfg.algo.num_steps
 

@@ -12,7 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from src.algos import ALGORITHMS
 from src.errors import ConfigError
-from src.schema import (ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES,
+from src.schema import (ALL_PROCGEN_GAMES, ASYNCHRONOUS, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES,
                         PROCGEN_MODE_GAMES, TRACKING_SCHEMES, VARIANTS, flat_tags, rollout_envs)
 
 _CHOICES = {
@@ -59,8 +59,10 @@ def validate(cfg: DictConfig) -> None:
     if cfg.algo.name == "a2c" and cfg.algo.update_epochs != 1:
         raise ConfigError(f"algo.name=a2c uses each rollout once: algo.update_epochs must be 1, got "
                           f"{cfg.algo.update_epochs} (algo.num_minibatches splits it into per-worker steps)")
-    if cfg.algo.name == "a3c":
+    if cfg.algo.name in ASYNCHRONOUS:
         _validate_a3c(cfg)
+    if cfg.algo.name == "savn":
+        _validate_savn(cfg)
     envs = rollout_envs(cfg)
     if envs % cfg.algo.num_minibatches:
         divisors = [d for d in range(1, envs + 1) if envs % d == 0][:12]
@@ -99,15 +101,32 @@ def validate(cfg: DictConfig) -> None:
 
 def _validate_a3c(cfg: DictConfig) -> None:
     """A3C's Hogwild workers share CPU memory with the main process, one env each."""
-    t, a = cfg.trainer, cfg.algo
+    t, a, name = cfg.trainer, cfg.algo, cfg.algo.name
     if t.devices * t.num_nodes != 1 or t.accelerator not in ("cpu", "auto"):
-        raise ConfigError(f"algo.name=a3c runs its workers on this machine's CPU: trainer.devices and num_nodes "
+        raise ConfigError(f"algo.name={name} runs its workers on this machine's CPU: trainer.devices and num_nodes "
                           f"must be 1 and trainer.accelerator cpu; got devices={t.devices}, num_nodes={t.num_nodes}, "
                           f"accelerator={t.accelerator!r}")
     if a.norm_reward:
-        raise ConfigError("algo.name=a3c trains on raw rewards (as SAVN): set algo.norm_reward=false")
+        raise ConfigError(f"algo.name={name} trains on raw rewards (as SAVN): set algo.norm_reward=false")
     if a.update_steps < 0:
         raise ConfigError(f"algo.update_steps={a.update_steps} must be >= 0 (0: algo.num_workers x algo.num_steps)")
+
+
+def _validate_savn(cfg: DictConfig) -> None:
+    """SAVN adapts within navigation episodes, and its meta-update spans a whole training episode."""
+    s, nav = cfg.algo.savn, cfg.env.navigation
+    if cfg.env.name != "navigation":
+        raise ConfigError(f"algo.name=savn is SAVN's navigation agent: env.name must be navigation, got {cfg.env.name!r}")
+    if cfg.algo.num_steps < nav.train_max_steps:
+        raise ConfigError(f"algo.name=savn meta-updates on whole episodes: algo.num_steps={cfg.algo.num_steps} must be "
+                          f">= env.navigation.train_max_steps={nav.train_max_steps}")
+    if not 1 <= s.adapt_every <= nav.train_max_steps:
+        raise ConfigError(f"algo.savn.adapt_every={s.adapt_every} must lie in 1..env.navigation.train_max_steps="
+                          f"{nav.train_max_steps} (steps between inner steps; SAVN: 6)")
+    if s.gradient_limit < 0:
+        raise ConfigError(f"algo.savn.gradient_limit={s.gradient_limit} must be >= 0 (inner steps per episode; SAVN: 4)")
+    if not s.inner_lr >= 0:
+        raise ConfigError(f"algo.savn.inner_lr={s.inner_lr!r} must be >= 0 (SAVN: 1e-4)")
 
 
 def _validate_navigation(nav) -> None:

@@ -8,7 +8,7 @@ from omegaconf import DictConfig, OmegaConf
 
 # algo.name -> "module:class"; imported only when built (the config checks import this file)
 ALGORITHMS = {"ppo": "src.algos.ppo:PPOModule", "a2c": "src.algos.a2c:A2CModule",
-              "a3c": "src.algos.a3c:A3CModule"}
+              "a3c": "src.algos.a3c:A3CModule", "savn": "src.algos.savn:SAVNModule"}
 
 
 def module_class(name: str):

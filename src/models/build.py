@@ -13,8 +13,13 @@ def build_agent(cfg: DictConfig):
     m = cfg.model
     if cfg.env.name == "navigation":
         from src.models.nav_agent import NavigationAgent
-        return NavigationAgent(spec.num_actions, tuple(spec.obs_shape["features"]), spec.obs_shape["target"][0],
-                               critic=m.critic, num_basis=m.num_basis, hidden_size=m.hidden_size)
+        shape = (spec.num_actions, tuple(spec.obs_shape["features"]), spec.obs_shape["target"][0])
+        if cfg.algo.name == "savn":
+            from src.models.savn import SAVNAgent
+            s = cfg.algo.savn
+            return SAVNAgent(*shape, critic=m.critic, num_basis=m.num_basis, hidden_size=m.hidden_size,
+                             adapt_every=s.adapt_every, gradient_limit=s.gradient_limit, inner_lr=s.inner_lr)
+        return NavigationAgent(*shape, critic=m.critic, num_basis=m.num_basis, hidden_size=m.hidden_size)
     agent = ActorCritic(spec.num_actions, spec.obs_shape, critic=m.critic, num_basis=m.num_basis,
                         recurrent=m.recurrent, rl2_inputs=m.rl2_inputs, channels=tuple(m.channels),
                         hidden_size=m.hidden_size)

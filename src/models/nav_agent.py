@@ -41,6 +41,7 @@ class NavigationAgent(nn.Module):
         nn.init.orthogonal_(self.actor.weight, 0.01)
         nn.init.zeros_(self.actor.bias)
         self.critic = make_critic(critic, hidden_size, num_basis)
+        self.stepwise_grads = True  # StepwiseLSTM's one-matmul weight gradients (first order only)
 
     def initial_state(self, batch_size: int, device=None) -> tuple:
         zeros = lambda n: torch.zeros(1, batch_size, n, device=device)  # noqa: E731
@@ -60,13 +61,14 @@ class NavigationAgent(nn.Module):
         T, B = first.shape
         with torch.autocast(device_type=feats.device.type, enabled=False):
             # The non-recurrent parts for all T x B steps at once.
-            image = F.relu(self.image(feats.reshape(T * B, *feats.shape[2:]).float()))
-            goal = self._tile(F.relu(self.target(target.reshape(T * B, -1).float())))
+            dtype = self.image.weight.dtype  # fp32 (float64 in the gradient-check tests)
+            image = F.relu(self.image(feats.reshape(T * B, *feats.shape[2:]).to(dtype)))
+            goal = self._tile(F.relu(self.target(target.reshape(T * B, -1).to(dtype))))
             static = torch.cat([image, goal], 1).view(T, B, 128, *self.grid)
             h, c, p = (x[0] for x in state)
-            keep = 1.0 - first.float().unsqueeze(-1)
+            keep = 1.0 - first.to(dtype).unsqueeze(-1)
             hs, logits = [], []
-            lstm = StepwiseLSTM(self.lstm)  # weight gradients as one matmul per sequence
+            lstm = StepwiseLSTM(self.lstm, gather=self.stepwise_grads)  # weight gradients as one matmul per sequence
             for t in range(T):
                 h, c, p = h * keep[t], c * keep[t], p * keep[t]
                 act = self._tile(F.relu(self.action(p)))

@@ -53,11 +53,12 @@ class _Linear(torch.autograd.Function):
 
 
 class StepwiseLSTM:
-    """One sequence's steps of `cell`: call it as cell(x, (h, c)) once per step."""
+    """One sequence's steps of `cell`: call it as cell(x, (h, c)) once per step. `gather=False`:
+    plain autograd ops throughout (twice differentiable, as SAVN's inner steps need)."""
 
-    def __init__(self, cell: nn.LSTMCell):
+    def __init__(self, cell: nn.LSTMCell, gather: bool = True):
         self.cell = cell
-        self.track = torch.is_grad_enabled() and cell.weight_ih.requires_grad
+        self.track = gather and torch.is_grad_enabled() and cell.weight_ih.requires_grad
         if self.track:
             self.stash_ih, self.stash_hh = [], []
             self.w_ih = _Gather.apply(cell.weight_ih, self.stash_ih)

@@ -27,8 +27,11 @@ class EvaluationStopped(Exception):
 def run_episodes(agent, env, episodes_per_env: int, max_steps: int, stop=None) -> list:
     """The first `episodes_per_env` episodes each env of `env` finishes (the others are dropped).
     `stop()` is asked before every step: when it is true (SIGINT/SIGTERM during a training run's
-    evaluation) EvaluationStopped is raised and nothing partial is returned."""
-    runner = RecurrentRunner(env, agent)
+    evaluation) EvaluationStopped is raised and nothing partial is returned. A self-adaptive agent
+    (SAVN) acts through its episode policy: it takes its inner steps on val/test scenes too, as
+    SAVN's savn_val.py does (with autograd switched on where it adapts), and leaves `agent` as it was."""
+    policy = agent.episode_policy() if hasattr(agent, "episode_policy") else agent
+    runner = RecurrentRunner(env, policy)
     done_count = np.zeros(env.num_envs, dtype=np.int64)
     episodes = []
     for _ in range(max_steps):

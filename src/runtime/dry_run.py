@@ -14,7 +14,7 @@ import time
 
 from omegaconf import DictConfig, OmegaConf
 
-from src.schema import rollout_envs, steps_per_update, updates_for
+from src.schema import ASYNCHRONOUS, rollout_envs, steps_per_update, updates_for
 
 WARMUP_STEPS = 8
 
@@ -53,7 +53,7 @@ def warmup(cfg: DictConfig) -> dict:
 
     if cfg.trainer.torch_threads:
         torch.set_num_threads(cfg.trainer.torch_threads)
-    a3c = cfg.algo.name == "a3c"
+    a3c = cfg.algo.name in ASYNCHRONOUS
     envs = 1 if a3c else rollout_envs(cfg)
     agent = build_agent(cfg)
     env = make_env(cfg, "train", num_envs=envs)
@@ -88,7 +88,7 @@ def warmup(cfg: DictConfig) -> dict:
 
 def time_estimate(cfg: DictConfig, w: dict) -> str:
     T, upd = cfg.algo.num_steps, updates_for(cfg)
-    if cfg.algo.name == "a3c":
+    if cfg.algo.name in ASYNCHRONOUS:
         segment = T * (w["step_s"] + w["fb_s"])
         parallel = min(cfg.algo.num_workers, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                        else os.cpu_count() or 1)

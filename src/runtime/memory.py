@@ -20,7 +20,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from src.errors import ConfigError
-from src.schema import rollout_envs
+from src.schema import ASYNCHRONOUS, rollout_envs
 
 GB = 1e9
 STEP_SCALARS = 11   # first, prev_action, prev_reward, action, logprob, value, reward, raw_reward,
@@ -84,12 +84,16 @@ def estimate(cfg: DictConfig) -> dict:
     per_step = _obs_bytes(spec) + 4 * STEP_SCALARS + 4 * spec.num_actions
     extras = 2 * 4 * cfg.model.num_basis if cfg.model.critic == "dynamic" else 0
     storage = T * B * (per_step + extras) + B * 4 * 3 * hidden
-    envs = "algo.num_workers" if cfg.algo.name in ("a2c", "a3c") else "env.num_envs"
+    asynchronous = cfg.algo.name in ASYNCHRONOUS
+    envs = "algo.num_workers" if cfg.algo.name == "a2c" or asynchronous else "env.num_envs"
     dominant = (f"model.num_basis={cfg.model.num_basis} x {T} steps x {B} envs" if extras > per_step
                 else f"{envs}={B} x algo.num_steps={T} x {_obs_bytes(spec):,} bytes an observation")
-    copies = 4 + (2 * cfg.algo.num_workers if cfg.algo.name == "a3c" else 0)
+    # A worker: its local agent and its gradient; SAVN's also keeps each inner step's fast weights
+    # and their (graph-carrying) gradients until the meta-update.
+    per_worker = 2 + (2 * cfg.algo.savn.gradient_limit if cfg.algo.name == "savn" else 0)
+    copies = 4 + (per_worker * cfg.algo.num_workers if asynchronous else 0)
     model = 4 * params * copies
-    if cfg.algo.name == "a3c":  # every worker's segment at once
+    if asynchronous:  # every worker's segment at once
         samples, batch = T * B, f"algo.num_workers={B} x algo.num_steps={T} samples"
     else:
         samples = T * B // cfg.algo.num_minibatches

@@ -25,8 +25,10 @@ ROOT = Path(__file__).resolve().parents[2]
 WORKERS, STEPS = 4, 10  # an update (Lightning epoch) = 4 x 10 reported env steps
 
 
-def _overrides(data: Path, tmp_path: Path, uri: str, total: int, workers: int = WORKERS) -> list:
-    return [*tiny_overrides(data), f"algo.num_workers={workers}", f"algo.num_steps={STEPS}",
+def _overrides(data: Path, tmp_path: Path, uri: str, total: int, workers: int = WORKERS, algo: str = "a3c") -> list:
+    # SAVN: whole episodes of at most STEPS steps, an inner step after every 3
+    savn = ["env.navigation.train_max_steps=10", "algo.update_steps=0", "algo.savn.adapt_every=3"] if algo == "savn" else []
+    return [*tiny_overrides(data), *savn, f"algo.num_workers={workers}", f"algo.num_steps={STEPS}",
             f"trainer.total_steps={total}", "model.hidden_size=32", "model.num_basis=3",
             "eval.every_n_updates=3", "eval.num_episodes=4", "eval.num_envs=2", "diagnostics.kl_envs=2",
             "diagnostics.figures_every_n_updates=0", "trainer.checkpoint_every_n_updates=1",
@@ -96,11 +98,12 @@ def test_two_workers_update_one_shared_parameter_set_and_optimizer(tmp_path):
     assert not any(p.is_alive() for p in pool.procs)
 
 
-@pytest.mark.slow  # ~80 s: two runs of 4 spawned workers; the failing-worker test checks the teardown in the default suite
-def test_sigterm_leaves_a_checkpoint_a_killed_run_and_no_worker_and_resume_continues(tmp_path, mlflow_uri):
+@pytest.mark.slow  # ~80 s each: two runs of 4 spawned workers; the failing-worker test checks the teardown in the default suite
+@pytest.mark.parametrize("algo", ["a3c", "savn"])
+def test_sigterm_leaves_a_checkpoint_a_killed_run_and_no_worker_and_resume_continues(tmp_path, mlflow_uri, algo):
     write_tiny_data_dir(tmp_path / "scenes")
-    overrides = _overrides(tmp_path / "scenes", tmp_path, mlflow_uri, 400_000)
-    proc = subprocess.Popen([sys.executable, "-m", "src.train", "--config", "navigation_dynamic_a3c.yaml", *overrides],
+    overrides = _overrides(tmp_path / "scenes", tmp_path, mlflow_uri, 400_000, algo=algo)
+    proc = subprocess.Popen([sys.executable, "-m", "src.train", "--config", f"navigation_dynamic_{algo}.yaml", *overrides],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline, workers = time.monotonic() + 240, set()
     while len(metric_steps(mlflow_uri)) < 3:  # three updates logged: mid-run
@@ -139,7 +142,9 @@ def test_sigterm_leaves_a_checkpoint_a_killed_run_and_no_worker_and_resume_conti
             "diagnostics/kl_old_new"} <= set(m)
     assert m["charts/optimizer_steps"] > int(ckpt["optimizer_states"][0]["state"][0]["step"])
     assert sum(m[f"diagnostics/alpha/{i}"] for i in range(3)) == pytest.approx(1.0, abs=1e-4)
-    assert run.data.tags["algo"] == "a3c"
+    assert run.data.tags["algo"] == algo
+    if algo == "savn":
+        assert m["savn/inner_steps"] > 0 and m["savn/learned_loss"] > 0
 
 
 def test_a_failing_worker_stops_the_run_with_one_line_and_a_failed_run(tmp_path, mlflow_uri, capsys):

@@ -1,0 +1,74 @@
+"""SAVN's workers (src/algos/savn.py): one whole episode per rollout with its inner steps, a
+meta-update that reaches the learned loss through them, and a real Lightning run."""
+from __future__ import annotations
+
+import mlflow
+import pytest
+import torch
+
+from nav_tiny import tiny_overrides, write_tiny_data_dir
+from src.algos import build_module
+from src.algos.savn import SAVNModule, SAVNRollouts
+from src.config import load_config
+from src.train import train
+from tiny import count_runs, metric_steps
+
+K, MAX_STEPS = 3, 10
+
+
+def _overrides(data, tmp_path, uri: str, total: int, workers: int = 2) -> list:
+    return [*tiny_overrides(data), f"env.navigation.train_max_steps={MAX_STEPS}", f"algo.num_steps={MAX_STEPS}",
+            f"algo.num_workers={workers}", "algo.update_steps=0", f"algo.savn.adapt_every={K}",
+            f"trainer.total_steps={total}", "model.hidden_size=32", "model.num_basis=3",
+            "eval.every_n_updates=2", "eval.num_episodes=4", "eval.num_envs=2", "diagnostics.kl_envs=2",
+            "diagnostics.figures_every_n_updates=0", "trainer.checkpoint_every_n_updates=1",
+            "trainer.progress_bar=false", "trainer.torch_threads=1", f"logger.tracking_uri={uri}",
+            f"output_dir={tmp_path}/out"]
+
+
+def test_a_rollout_is_one_episode_whose_meta_update_trains_the_learned_loss(tmp_path):
+    write_tiny_data_dir(tmp_path / "scenes")
+    cfg = load_config("navigation_dynamic_savn.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400))
+    module = build_module(cfg)
+    assert isinstance(module, SAVNModule)
+    optimizer = module.configure_optimizers()
+    worker = SAVNRollouts(cfg, 0, module.agent, optimizer)
+    learned = lambda: [p.detach().clone() for n, p in module.agent.named_parameters() if n.startswith("learned_loss.")]  # noqa: E731
+    adapted = 0
+    for _ in range(12):
+        before, others = learned(), [p.detach().clone() for p in module.agent.lstm.parameters()]
+        report = worker.rollout_and_update()
+        fields = report["segment"]["storage"]["fields"]
+        length = report["env_steps"]
+        assert fields["first"][0, 0] and not fields["first"][1:].any()  # one whole episode, from its start
+        (episode,) = report["episodes"]
+        assert episode["length"] == length <= MAX_STEPS
+        inner = report["savn"]["inner_steps"]
+        assert inner == min(cfg.algo.savn.gradient_limit, (length - 1) // K)
+        assert len(report["savn"]["learned_losses"]) == inner
+        assert any(not torch.equal(a, b) for a, b in zip(others, module.agent.lstm.parameters()))
+        moved = any(not torch.equal(a, b) for a, b in zip(before, learned()))
+        # the learned loss gets a gradient only through an inner step (the meta-gradient)
+        assert moved == (inner > 0), (inner, moved)
+        adapted += inner > 0
+    assert adapted >= 2
+
+
+def test_a_savn_run_finishes_with_its_inner_step_metrics_evaluation_and_diagnostics(tmp_path, mlflow_uri):
+    write_tiny_data_dir(tmp_path / "scenes")
+    total = 120
+    result = train(load_config("navigation_dynamic_savn.yaml", _overrides(tmp_path / "scenes", tmp_path, mlflow_uri, total)))
+    assert result["env_steps"] >= total and count_runs(mlflow_uri) == 1
+    client = mlflow.MlflowClient(mlflow_uri)
+    run = client.get_run(result["run_id"])
+    assert run.info.status == "FINISHED" and run.data.tags["algo"] == "savn"
+    m = run.data.metrics
+    assert {"eval/val/success", "eval/val/spl", "eval/test/success", "eval/test/total_reward", "charts/optimizer_steps",
+            "diagnostics/alpha/0", "diagnostics/confusion", "savn/inner_steps", "savn/learned_loss"} <= set(m)
+    assert 0 < m["savn/inner_steps"] <= cfg_limit() and m["savn/learned_loss"] > 0
+    assert sum(m[f"diagnostics/alpha/{i}"] for i in range(3)) == pytest.approx(1.0, abs=1e-4)
+    assert metric_steps(mlflow_uri, "savn/inner_steps") == metric_steps(mlflow_uri)
+
+
+def cfg_limit() -> int:
+    return load_config("navigation_savn.yaml", []).algo.savn.gradient_limit
