@@ -144,7 +144,8 @@ class TrainerConfig:
     precision: str = "bf16-mixed"   # conv trunk in bf16 autocast (AMX); LSTM and heads stay fp32
     channels_last: bool = True
     checkpoint_every_n_updates: int = 50
-    progress_bar: bool = True
+    progress_bar: bool = True        # a whole-run bar on a terminal; plain lines off one (src/runtime/progress.py)
+    log_every_s: float = 60.0        # off a terminal: one progress line this often (and one at each evaluation)
     torch_threads: int = 0           # 0: leave torch's default
     compile: bool = False            # torch.compile the conv trunk (Module.compile: checkpoint keys unchanged)
     # Extra Lightning callbacks, each {_target_: package.module.Class, **kwargs} (src/runtime/trainer.py)

@@ -48,7 +48,34 @@ def _set_status(logger, status: str, strict: bool = False, **tags) -> None:
 
 
 def _fit(cfg, module, datamodule, logger, checkpoint_dir: Path, guard, callbacks=(), ckpt_path=None) -> dict:
-    """trainer.fit with the NaN guard, under `guard` (a SignalGuard); maps failures to MLflow statuses."""
+    """trainer.fit with the NaN guard, under `guard` (a SignalGuard); maps failures to MLflow statuses.
+    Rank zero's console lines go to stdout and <run folder>/train.log, uploaded to the run however
+    fit ends; it ends with the line the CLI prints last (`finished_line`, or its stopped:/error:)."""
+    from src.runtime.progress import RunConsole
+
+    console = RunConsole(checkpoint_dir.parent / "train.log") if hasattr(logger, "experiment") else None
+    try:
+        result = _fit_run(cfg, module, datamodule, logger, checkpoint_dir, guard, callbacks, ckpt_path, console)
+    except BaseException as exc:
+        if console is not None:
+            from src.runtime.faults import TrainingInterrupted
+
+            what = "stopped" if isinstance(exc, (TrainingInterrupted, KeyboardInterrupt)) else "error"
+            console.write(f"{what}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", echo=False)
+            console.upload(logger)
+        raise
+    if console is not None:
+        console.write(finished_line(result), echo=False)  # the CLI prints it (library callers stay quiet)
+        console.upload(logger)
+    return result
+
+
+def finished_line(result: dict) -> str:
+    return (f"run {result['run_id']} finished after {result['env_steps']} env steps; "
+            f"checkpoints in {result['checkpoint_dir']}")
+
+
+def _fit_run(cfg, module, datamodule, logger, checkpoint_dir: Path, guard, callbacks, ckpt_path, console) -> dict:
     from src.runtime.distributed import collective_failure, stop_launched_ranks
     from src.runtime.faults import FaultCallback
 
@@ -57,7 +84,7 @@ def _fit(cfg, module, datamodule, logger, checkpoint_dir: Path, guard, callbacks
     faults = FaultCallback(guard, checkpoint_dir, resuming=ckpt_path is not None)
     trainer = None
     try:
-        trainer = build_trainer(cfg, logger, checkpoint_dir, [faults, *callbacks])
+        trainer = build_trainer(cfg, logger, checkpoint_dir, [faults, *callbacks], console)
         guard.trainer = trainer
         trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
     except BaseException as exc:
@@ -250,8 +277,7 @@ def _main(argv=None, callbacks=()) -> int:
 
     if rank_zero_only.rank != 0:
         return 0  # rank zero reports for the run
-    print(f"run {result['run_id']} finished after {result['env_steps']} env steps; "
-          f"checkpoints in {result['checkpoint_dir']}")
+    print(finished_line(result), flush=True)  # also the last line of the run's train.log
     return 0
 
 

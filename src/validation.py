@@ -28,6 +28,7 @@ _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_
              "algo.num_steps", "algo.update_epochs", "algo.num_minibatches", "algo.lr",
              "algo.clip_coef", "algo.adam_eps", "env.test_num_levels", "algo.num_workers", "algo.worker_threads",
              "trainer.total_steps", "trainer.devices", "trainer.num_nodes", "trainer.collective_timeout_s", "trainer.checkpoint_every_n_updates",
+             "trainer.log_every_s",
              "eval.num_episodes", "eval.num_envs", "eval.max_steps",
              "diagnostics.kl_envs", "diagnostics.sample_episodes", "diagnostics.true_values_states",
              "diagnostics.true_values_final_states", "diagnostics.true_values_rollouts", "diagnostics.true_values_max_start",

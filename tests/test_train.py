@@ -106,8 +106,9 @@ def test_default_settings_run_bar_periodic_checkpoints_and_tracking_uri_from_the
     counter = CountSteps()
     result = train(cfg, callbacks=[counter])
     assert counter.adam_steps == {4 * 2 * 2} and counter.global_step == 16  # 4 updates x 2 epochs x 2 minibatches
-    out = capsys.readouterr().out
-    assert "Epoch 3: 100%" in out and "env_steps=" in out and "SPS=" in out  # the bar, with our numbers
+    lines = capsys.readouterr().out.splitlines()  # not a terminal: the bar's plain lines, first and last
+    assert lines[0].startswith("train 0s | step 0/512 (0.0%) | - SPS | ETA - | return - |"), lines
+    assert lines[-1].startswith("done ") and " | step 512/512 (100.0%) | " in lines[-1] and " SPS | ETA 0s |" in lines[-1]
     run = mlflow.MlflowClient(uri).get_run(result["run_id"])  # the run is in the store the env named
     assert run.info.status == "FINISHED"
     assert sorted(p.name for p in result["checkpoint_dir"].glob("*.ckpt")) == \

@@ -129,14 +129,15 @@ def check_tracking_uri(uri: str, timeout: int = 5) -> None:
 
 
 def make_logger(cfg: DictConfig, run_id: str | None = None, uri: str | None = None) -> "MLFlowLogger":
-    """A logger for a new run of `cfg`, or one that reopens `run_id` (a resume)."""
-    from lightning.pytorch.loggers import MLFlowLogger  # heavy: imported only when a run starts
+    """A logger for a new run of `cfg`, or one that reopens `run_id` (a resume): an MLFlowLogger
+    that also tells the progress bar what it logs (src/runtime/progress.py)."""
+    from src.runtime.progress import RunLogger  # heavy (Lightning): imported only when a run starts
 
     uri = uri or tracking_uri(cfg)
     prepare_store(uri)
     run_name = cfg.logger.run_name or f"{cfg.env.game}_{cfg.model.critic}_s{cfg.seed}"
-    return MLFlowLogger(experiment_name=experiment_name(cfg), run_name=run_name, tracking_uri=uri,
-                        tags=run_tags(cfg), artifact_location=artifact_location(cfg, uri), run_id=run_id)
+    return RunLogger(experiment_name=experiment_name(cfg), run_name=run_name, tracking_uri=uri,
+                     tags=run_tags(cfg), artifact_location=artifact_location(cfg, uri), run_id=run_id)
 
 
 def log_config(logger: "MLFlowLogger", cfg: DictConfig) -> None:

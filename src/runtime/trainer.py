@@ -14,14 +14,15 @@ from src.schema import ASYNCHRONOUS
 from src.errors import ConfigError
 
 
-def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks=()):
+def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks=(), console=None):
+    """`console`: the run's RunConsole (stdout and train.log) for the progress bar's lines."""
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
 
     from src.diagnostics import make_diagnostics
     from src.runtime.distributed import ParameterSyncCheck, PhaseProfiler, RankZeroReportsFailures, ddp_strategy
     from src.rollout.evaluation import EvaluationCallback
-    from src.runtime.progress import RLProgressBar
+    from src.runtime.progress import RunProgressBar
 
     t = cfg.trainer
     every = t.checkpoint_every_n_updates
@@ -45,7 +46,7 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
     if cfg.eval.every_n_updates:
         callbacks.append(EvaluationCallback(cfg))
     if t.progress_bar:
-        callbacks.append(RLProgressBar())
+        callbacks.append(RunProgressBar.for_config(cfg, console))  # after evaluation: its lines follow it
     return L.Trainer(max_epochs=updates_for(cfg), accelerator=t.accelerator, devices=t.devices,
                      num_nodes=t.num_nodes, strategy=ddp_strategy(t.collective_timeout_s) if parallel else "auto",
                      precision=t.precision, profiler=PhaseProfiler(),

@@ -68,7 +68,11 @@ def test_two_rank_cpu_run_with_default_settings(tmp_path, mlflow_uri, launcher):
     proc = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)  # a hang fails
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.count("finished after") == 1  # rank zero reports
-    assert "Epoch 4: 100%" in proc.stdout  # the progress bar was drawn (by rank zero)
+    # the progress lines (stdout is not a terminal): rank zero's alone, one at each evaluation
+    lines = proc.stdout.splitlines()
+    assert sum(line.startswith("train 0s | step 0/320 (0.0%)") for line in lines) == 1, lines
+    assert [line.split(" | ")[1] for line in lines if line.startswith("eval ")] == \
+        ["step 128/320 (40.0%)", "step 256/320 (80.0%)", "step 320/320 (100.0%)"], lines
 
     client, run = _only_run(mlflow_uri)
     assert run.info.status == "FINISHED" and run.data.params["trainer.devices"] == "2"

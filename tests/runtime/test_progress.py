@@ -1,0 +1,179 @@
+"""The whole-run progress bar and its plain lines (src/runtime/progress.py): the off-terminal
+format and cadence with a fake clock, the terminal bar over env steps from a resumed step, rank
+zero only, and a real run whose stdout (redirected to a file) equals its train.log artifact."""
+from __future__ import annotations
+
+import io
+import re
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import mlflow
+import pytest
+
+from src.config import ConfigError, load_config
+from src.runtime.progress import RunConsole, RunProgressBar, duration
+from src.train import main
+from tiny import CONFIG, STEPS_PER_UPDATE, tiny_overrides
+
+ROOT = Path(__file__).resolve().parents[2]
+LINE = re.compile(r"(train|eval|done) \S+ \| step \d+/\d+ \(\d+\.\d%\) \| \S+ SPS \| ETA \S+ \| return \S+ \| "
+                  r"test return \S+ \| loss policy \S+ value \S+ entropy \S+")
+
+
+class FakeClock:
+    def __init__(self):
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+class FakeLogger:
+    """What the bar needs of a RunLogger: listeners that see every logged batch of metrics."""
+
+    def __init__(self):
+        self.listeners = []
+
+    def log_metrics(self, metrics: dict, step=None) -> None:
+        for listener in list(self.listeners):
+            listener(metrics, step)
+
+
+def _bar(tmp_path, stream, steps=0, total=4096, every=60.0, zero=True, family="procgen"):
+    clock = FakeClock()
+    trainer = SimpleNamespace(is_global_zero=zero, logger=FakeLogger(), datamodule=SimpleNamespace(env_steps=steps),
+                              callback_metrics={})
+    bar = RunProgressBar(total, every, family, RunConsole(tmp_path / "train.log", stream), clock)
+    bar.setup(trainer, None, "fit")
+    return bar, trainer, clock
+
+
+def _update(trainer, steps, ret, policy=-0.01, value=0.5, entropy=2.7):
+    trainer.datamodule.env_steps = steps
+    trainer.logger.log_metrics({"charts/env_steps": float(steps), "charts/episode_return": ret,
+                                "losses/policy": policy, "losses/value": value, "losses/entropy": entropy}, steps)
+
+
+def test_off_a_terminal_one_line_every_log_every_s_and_one_at_each_evaluation(tmp_path):
+    out = io.StringIO()
+    bar, trainer, clock = _bar(tmp_path, out)
+    bar.on_train_start(trainer, None)                       # t=0: a line
+    for t in (30, 60, 90, 120):                             # minibatches: lines at 60 and 120 only
+        clock.now = 1000 + t
+        bar.on_train_batch_end(trainer, None, None, None, 0)
+    clock.now = 1125
+    _update(trainer, 1024, 5.25)                            # an update's metrics, 5 s after a line: none
+    clock.now = 1130
+    trainer.logger.log_metrics({"eval/test_levels/episode_return": 4.5, "eval/train_levels/episode_return": 6.0}, 1024)
+    clock.now = 1131
+    _update(trainer, 2048, 5.5, policy=-0.02)               # the evaluated update's metrics: the eval line
+    clock.now = 1150
+    bar.on_train_batch_end(trainer, None, None, None, 0)    # 19 s after the eval line: none
+    clock.now = 1200
+    bar.on_train_end(trainer, None)                         # the end without an evaluation: "done"
+
+    lines = out.getvalue().splitlines()
+    assert "\r" not in out.getvalue() and "\x1b" not in out.getvalue()
+    assert [line.split(" |")[0] for line in lines] == ["train 0s", "train 1m00s", "train 2m00s", "eval 2m11s", "done 3m20s"]
+    assert all(LINE.fullmatch(line) for line in lines), lines
+    assert lines[0] == ("train 0s | step 0/4096 (0.0%) | - SPS | ETA - | return - | test return - | "
+                        "loss policy - value - entropy -")
+    # 2048 steps in 131 s: 15.6 SPS, 2048 left: 131 s
+    assert lines[3] == ("eval 2m11s | step 2048/4096 (50.0%) | 15.6 SPS | ETA 2m11s | return 5.50 | test return 4.50 | "
+                        "loss policy -0.02 value 0.5 entropy 2.7")
+    assert (tmp_path / "train.log").read_text() == out.getvalue()
+
+
+def test_navigation_lines_show_success_and_spl(tmp_path):
+    out = io.StringIO()
+    bar, trainer, clock = _bar(tmp_path, out, family="navigation")
+    bar.on_train_start(trainer, None)
+    trainer.logger.log_metrics({"eval/test/success": 0.25, "eval/test/spl": 0.125, "eval/val/success": 0.5}, 64)
+    clock.now += 10
+    trainer.datamodule.env_steps = 64
+    trainer.logger.log_metrics({"charts/env_steps": 64.0, "charts/episode_return": -1.5, "charts/episode_success": 0.5}, 64)
+    line = out.getvalue().splitlines()[-1]
+    assert line.startswith("eval 10s | step 64/4096 (1.6%) | 6.4 SPS")
+    assert "| return -1.50 | success 0.50 | test success 0.25 | test SPL 0.12 | loss" in line
+
+
+def test_the_terminal_bar_covers_the_run_from_a_resumed_step(tmp_path):
+    """A run resumed at env step 1000 of 4000: one bar over env steps that starts at 1000 (not 0),
+    periodic lines only in train.log, an evaluation's line above the bar."""
+    term = Terminal()
+    bar, trainer, clock = _bar(tmp_path, term, steps=1000, total=4000)
+    bar.on_train_start(trainer, None)
+    tqdm_bar = bar.train_progress_bar
+    assert (tqdm_bar.initial, tqdm_bar.n, tqdm_bar.total) == (1000, 1000, 4000)
+    bar.on_train_epoch_start(trainer, None)  # a new update does not restart the bar
+    clock.now += 100
+    _update(trainer, 2000, 3.0)
+    assert tqdm_bar.n == 2000 and bar.train_progress_bar is tqdm_bar
+    assert "env steps 2000/4000  50%" in term.getvalue() and "SPS=10.0, ETA=3m20s, return=3.00" in term.getvalue()
+    trainer.logger.log_metrics({"eval/test_levels/episode_return": 2.0}, 2000)
+    _update(trainer, 2000, 3.0)
+    logged = (tmp_path / "train.log").read_text().splitlines()
+    assert [line.split(" |")[:2] for line in logged] == [["train 0s", " step 1000/4000 (25.0%)"],
+                                                        ["train 1m40s", " step 2000/4000 (50.0%)"],
+                                                        ["eval 1m40s", " step 2000/4000 (50.0%)"]]
+    assert "train 0s" not in term.getvalue() and logged[2] + "\n" in term.getvalue()
+
+
+def test_only_rank_zero_draws(tmp_path):
+    out = io.StringIO()
+    bar, trainer, clock = _bar(tmp_path, out, zero=False)
+    assert bar.is_disabled and trainer.logger.listeners == []
+    bar.on_train_start(trainer, None)
+    clock.now += 120
+    bar.on_train_batch_end(trainer, None, None, None, 0)
+    _update(trainer, 1024, 1.0)
+    bar.on_train_end(trainer, None)
+    assert out.getvalue() == "" and not (tmp_path / "train.log").exists()
+
+
+def test_durations_and_the_log_every_s_check():
+    assert [duration(s) for s in (None, 0, 59.4, 61, 3600 * 3 + 300, 86400 * 2 + 3600 * 4)] == \
+        ["-", "0s", "59s", "1m01s", "3h05m", "2d04h"]
+    for bad in ("0", "-1"):
+        with pytest.raises(ConfigError, match=rf"^trainer.log_every_s={bad}.0 must be > 0$"):
+            load_config(CONFIG, [f"trainer.log_every_s={bad}"])
+
+
+def _artifact(client, run_id: str, path: str, folder: Path) -> str:
+    return Path(client.download_artifacts(run_id, path, str(folder))).read_text()
+
+
+def test_run_log_off_a_terminal_equals_train_log_and_a_resume_starts_at_its_step(tmp_path, mlflow_uri, capsys):
+    """`python -m src.train ... > run.log`: plain lines only, the same text as the run's train.log
+    artifact; `--resume` then starts its lines at the checkpoint's env step and appends to it."""
+    overrides = tiny_overrides(tmp_path, mlflow_uri, 2, "trainer.progress_bar=true", "trainer.log_every_s=3600", "eval.every_n_updates=1",
+                               "eval.num_episodes=4", "eval.num_envs=4", "eval.max_steps=64")
+    with open(tmp_path / "run.log", "w") as stdout:
+        proc = subprocess.run([sys.executable, "-m", "src.train", "--config", CONFIG, *overrides], cwd=ROOT,
+                              stdout=stdout, stderr=subprocess.PIPE, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = (tmp_path / "run.log").read_text()
+    lines = text.splitlines()
+    assert "\r" not in text and "\x1b" not in text
+    assert [line.split(" ")[0] for line in lines] == ["train", "eval", "eval", "run"], lines
+    assert all(LINE.fullmatch(line) for line in lines[:-1]), lines
+    assert " | step 256/256 (100.0%) | " in lines[2] and lines[3].startswith("run ") and "finished after 256" in lines[3]
+
+    client = mlflow.MlflowClient(mlflow_uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("bossfight").experiment_id])
+    assert _artifact(client, run.info.run_id, "train.log", tmp_path / "a") == text
+
+    last = Path(run.data.tags["checkpoint_dir"]) / "last.ckpt"
+    capsys.readouterr()
+    assert main(["--resume", str(last), f"trainer.total_steps={3 * STEPS_PER_UPDATE}"]) == 0
+    resumed = capsys.readouterr().out
+    assert resumed.splitlines()[0].startswith("train 0s | step 256/384 (66.7%) | - SPS")
+    assert _artifact(client, run.info.run_id, "train.log", tmp_path / "b") == text + resumed
