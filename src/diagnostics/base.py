@@ -8,6 +8,11 @@ import lightning as L
 import torch
 
 
+def stopping(trainer) -> bool:
+    """SIGINT/SIGTERM arrived (src/runtime/faults.py sets Lightning's stop flag)."""
+    return bool(getattr(trainer, "received_sigterm", False))
+
+
 class DiagnosticCallback(L.Callback):
     """Subclasses implement `measure(trainer, pl_module)`; its wall time is metered."""
 
@@ -24,9 +29,13 @@ class DiagnosticCallback(L.Callback):
         self.seconds += time.perf_counter() - start
 
     def on_train_end(self, trainer, pl_module) -> None:
+        """The final figures and tables; a signal during them (they are skipped) ends the run KILLED."""
         start = time.perf_counter()
         self.finish(trainer, pl_module)
         self.seconds += time.perf_counter() - start
+        if stopping(trainer):
+            from lightning.pytorch.utilities.exceptions import SIGTERMException
+            raise SIGTERMException
 
     def finish(self, trainer, pl_module) -> None:
         """Final figures and tables at the end of the run."""
@@ -57,9 +66,17 @@ class DiagnosticCallback(L.Callback):
             client.log_figure(run_id, fig, path)
         plt.close(fig)
 
+    def log_figures(self, trainer, figures: list) -> None:
+        """(path, make) pairs: each figure made and logged in turn. After SIGINT/SIGTERM the rest
+        are skipped, so a signal waits for one figure at most, and every logged one is whole."""
+        for path, make in figures:
+            if stopping(trainer):
+                return
+            self.log_figure(trainer, make(), path)
+
     def log_csv(self, trainer, rows: list, header: list, path: str) -> None:
         client, run_id = self._mlflow(trainer)
-        if client is None:
+        if client is None or stopping(trainer):  # a stopping run skips its tables too
             return
         buf = io.StringIO()
         buf.write(",".join(header) + "\n")

@@ -131,15 +131,18 @@ class ClusterCallback(DiagnosticCallback):
         self.log_csv(trainer, rows, ["level_seed", "episodes"] + [f"rho_{i}" for i in range(self.num_basis)],
                      f"diagnostics/per_level/contribution_{tag}.csv")
         episodes = self.tracker.samples() if self.tracker else []
+        made = []  # (path, make): made one at a time, so that a signal skips the rest
         if episodes:
-            self.log_figure(trainer, figures.alpha_over_time(episodes), f"figures/alpha_over_time_{tag}.png")
-            self.log_figure(trainer, figures.confusion_over_time(episodes, confusion),
-                            f"figures/confusion_over_time_{tag}.png")
+            made += [(f"figures/alpha_over_time_{tag}.png", lambda: figures.alpha_over_time(episodes)),
+                     (f"figures/confusion_over_time_{tag}.png",
+                      lambda: figures.confusion_over_time(episodes, confusion))]
         if rows:
-            self.log_figure(trainer, figures.contribution_bars(rows), f"figures/contribution_per_level_{tag}.png")
+            made.append((f"figures/contribution_per_level_{tag}.png", lambda: figures.contribution_bars(rows)))
         if self.deltas:
-            self.log_figure(trainer, figures.confusion_histogram(np.concatenate(self.deltas), self.num_basis),
-                            f"figures/confusion_histogram_{tag}.png")
+            deltas = np.concatenate(self.deltas)
+            made.append((f"figures/confusion_histogram_{tag}.png",
+                         lambda: figures.confusion_histogram(deltas, self.num_basis)))
+        self.log_figures(trainer, made)
         self.rho_levels.reset()
         self.deltas = []
 

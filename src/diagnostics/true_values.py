@@ -232,4 +232,4 @@ class TrueValueCallback(DiagnosticCallback):
     def finish(self, trainer, pl_module) -> None:
         if self.rows:
             self.log_csv(trainer, self.rows, self.HEADER, "true_values/scene_values.csv")
-            self.log_figure(trainer, value_histogram(self.rows), "figures/true_values_final.png")
+            self.log_figures(trainer, [("figures/true_values_final.png", lambda: value_histogram(self.rows))])

@@ -61,3 +61,53 @@ class MarkEvaluations(L.Callback):
             return original(agent, cfg, split, *args, **kwargs)
 
         evaluation.split_episodes = marked
+
+
+class SlowCheckpoints(L.Callback):
+    """Make the save of checkpoint file `name` take `seconds` longer (a slow disk), touching
+    `<folder>/saving_<name>` as it starts, so that a test can signal a real run while it saves."""
+
+    def __init__(self, folder: str, name: str = "update00000.ckpt", seconds: float = 4.0):
+        self.folder, self.name, self.seconds = folder, name, seconds
+
+    def setup(self, trainer, pl_module, stage):
+        import time
+        from pathlib import Path
+
+        io = trainer.strategy.checkpoint_io
+        original = io.save_checkpoint
+
+        def slow(checkpoint, path, storage_options=None):
+            if Path(path).name == self.name:
+                (Path(self.folder) / f"saving_{self.name}").touch()
+                time.sleep(self.seconds)
+            return original(checkpoint, path, storage_options=storage_options)
+
+        io.save_checkpoint = slow
+
+
+class SlowFigures(L.Callback):
+    """Make every diagnostics figure (src/diagnostics/figures.py) take `seconds` longer to draw,
+    touching `<folder>/figure<k>_<name>` as each one starts (k counts figures over the run)."""
+
+    def __init__(self, folder: str, seconds: float = 4.0):
+        self.folder, self.seconds = folder, seconds
+
+    def setup(self, trainer, pl_module, stage):
+        import itertools
+        import time
+        from pathlib import Path
+
+        import src.diagnostics.figures as figures
+
+        count = itertools.count()
+
+        def slowed(name, draw):
+            def slow(*args, **kwargs):
+                (Path(self.folder) / f"figure{next(count)}_{name}").touch()
+                time.sleep(self.seconds)
+                return draw(*args, **kwargs)
+            return slow
+
+        for name in ("alpha_over_time", "confusion_over_time", "contribution_bars", "confusion_histogram"):
+            setattr(figures, name, slowed(name, getattr(figures, name)))

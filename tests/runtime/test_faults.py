@@ -188,3 +188,67 @@ def test_sigterm_during_an_evaluation_stops_within_seconds(tmp_path, mlflow_uri,
     assert torch.load(last, weights_only=True)["RolloutDataModule"]["env_steps"] == STEPS_PER_UPDATE
     if updates == 2:
         assert plan_resume(str(last)).env_steps == STEPS_PER_UPDATE
+
+
+def _sigterm_when_marked(tmp_path, mlflow_uri, marker: str, callback: str, *extra: str):
+    """A real tiny run of two updates with `callback`; SIGTERM 1 s after `<tmp>/marks/<marker>`
+    appears. Returns (seconds from the signal to the exit, stderr, the MLflow run)."""
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    proc = _cli("--config", CONFIG, *tiny_overrides(
+        tmp_path, mlflow_uri, 2, *extra, f"trainer.callbacks=[{{_target_: {callback}, folder: {marks}}}]"))
+    deadline = time.monotonic() + 240
+    while not (marks / marker).exists():
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.monotonic() < deadline, f"{marker} never appeared"
+        time.sleep(0.1)
+    time.sleep(1.0)
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    elapsed = time.monotonic() - sent
+    assert proc.returncode == 143 and elapsed < 10, (proc.returncode, elapsed, err[-3000:])
+    assert "interrupted by SIGTERM" in err.strip().splitlines()[-1]
+    client = mlflow.MlflowClient(mlflow_uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("bossfight").experiment_id])
+    assert run.info.status == "KILLED" and "resume with: python -m src.train --resume" in run.data.tags["interrupted"]
+    log = Path(client.download_artifacts(run.info.run_id, "train.log", str(tmp_path))).read_text()
+    assert log.splitlines()[-1].startswith("stopped: interrupted by SIGTERM at env step 128")
+    return client, run
+
+
+def _resumable_at_first_update(run) -> None:
+    from src.runtime.resume import plan_resume
+
+    last = Path(run.data.tags["resume_checkpoint"])
+    assert last.name == "last.ckpt" and plan_resume(str(last)).env_steps == STEPS_PER_UPDATE
+
+
+def test_sigterm_while_a_checkpoint_is_written_stops_within_seconds(tmp_path, mlflow_uri):
+    """SIGTERM during a slow write of update00000.ckpt: the write completes (Lightning writes a
+    temporary file and renames it), the update's metrics are logged, then the run stops KILLED."""
+    client, run = _sigterm_when_marked(tmp_path, mlflow_uri, "saving_update00000.ckpt",
+                                       "tests.helpers.faults.SlowCheckpoints")
+    folder = Path(run.data.tags["checkpoint_dir"])
+    assert sorted(p.name for p in folder.iterdir()) == ["last.ckpt", "update00000.ckpt"]  # no temporary left
+    for name in ("update00000.ckpt", "last.ckpt"):
+        assert torch.load(folder / name, weights_only=True)["RolloutDataModule"]["env_steps"] == STEPS_PER_UPDATE
+    assert metric_steps(mlflow_uri) == [STEPS_PER_UPDATE]
+    _resumable_at_first_update(run)
+
+
+def test_sigterm_while_figures_are_drawn_skips_the_rest(tmp_path, mlflow_uri):
+    """SIGTERM while update 0's first diagnostics figure is drawn (4 figures, 4 s each): that one
+    is finished and logged whole, the other three are never started, the run stops KILLED."""
+    import matplotlib.image
+
+    client, run = _sigterm_when_marked(tmp_path, mlflow_uri, "figure0_alpha_over_time",
+                                       "tests.helpers.faults.SlowFigures", "diagnostics.clusters=true",
+                                       "diagnostics.figures_every_n_updates=1")
+    assert sorted(p.name for p in (tmp_path / "marks").iterdir()) == ["figure0_alpha_over_time"]
+    (figure,) = client.list_artifacts(run.info.run_id, "figures")
+    assert figure.path == "figures/alpha_over_time_update00000.png"
+    image = matplotlib.image.imread(client.download_artifacts(run.info.run_id, figure.path, str(tmp_path)))
+    assert image.ndim == 3 and min(image.shape[:2]) > 100  # a whole PNG
+    assert metric_steps(mlflow_uri) == [STEPS_PER_UPDATE]
+    _resumable_at_first_update(run)
