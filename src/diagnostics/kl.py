@@ -49,7 +49,25 @@ class KLCallback(DiagnosticCallback):
         device = pl_module.device
         batch = {k: (tuple(x.to(device) for x in v) if isinstance(v, tuple) else map_obs(lambda x: x.to(device), v))
                  for k, v in s.minibatch(idx).items()}
+        agent = pl_module.agent
         with trainer.precision_plugin.forward_context():
-            out = pl_module.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
-                                  batch.get("state"))
-        return kl_old_new(s.extras["logits"][:, idx].to(device), out["logits"])
+            if hasattr(agent, "episode_policy"):
+                new_logits = _adapted_logits(agent.episode_policy(), batch)
+            else:
+                new_logits = agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
+                                   batch.get("state"))["logits"]
+        return kl_old_new(s.extras["logits"][:, idx].to(device), new_logits)
+
+
+def _adapted_logits(policy, batch: dict) -> torch.Tensor:
+    """SAVN: the updated agent's logits along the stored episodes, with the inner steps it takes
+    on them (the acting policy was adapted too, so comparing with theta_0 alone would mix the
+    update with the adaptation)."""
+    state, logits = batch.get("state"), []
+    for t in range(batch["first"].shape[0]):
+        step = slice(t, t + 1)
+        out = policy(map_obs(lambda x: x[step], batch["obs"]), batch["prev_action"][step], batch["prev_reward"][step],
+                     batch["first"][step], state)
+        state = out["state"]
+        logits.append(out["logits"])
+    return torch.cat(logits)

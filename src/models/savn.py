@@ -72,7 +72,10 @@ class SAVNAgent(NavigationAgent):
 def sgd_step(params: dict, names: list, loss: torch.Tensor, lr: float, create_graph: bool) -> dict:
     """theta - lr * grad_theta loss over `names` (SAVN's SGD_step); other entries are kept as they
     are, and so are parameters the loss does not reach (e.g. the critic's)."""
-    grads = torch.autograd.grad(loss, [params[n] for n in names], create_graph=create_graph, allow_unused=True)
+    # retain_graph: envs stepped in one batch share their forward graphs, and another env's
+    # later inner step may still need them (they are freed once no state refers to them).
+    grads = torch.autograd.grad(loss, [params[n] for n in names], create_graph=create_graph, retain_graph=True,
+                                allow_unused=True)
     new = dict(params)
     for name, grad in zip(names, grads):
         if grad is not None:
@@ -143,24 +146,28 @@ class AdaptingPolicy:
                 self._start_episode(b)
             elif len(self.rows[b]) >= self.k and self.adapts(b):
                 self._adapt(b)
-        if not self.meta:  # cut the state's graph where a new window starts
-            cut = torch.tensor(self.cut, dtype=torch.bool).view(1, B, 1)
-            state = tuple(torch.where(cut, s.detach(), s) for s in state)
+        if not self.meta and any(self.cut):  # cut the state's graph where a new window starts
+            with torch.enable_grad():  # the other envs' states keep theirs (also under no_grad)
+                state = tuple(torch.stack([s[:, b].detach() if self.cut[b] else s[:, b] for b in range(B)], 1)
+                              for s in state)
             self.cut = [False] * B
         groups = {}
         for b in range(B):
             groups.setdefault(id(self.params[b]), []).append(b)
         parts, order = [], []
         for idx in groups.values():
-            with torch.set_grad_enabled(self.meta or self.adapts(idx[0])):
-                parts.append(self._forward(self.params[idx[0]], idx, B, obs, prev_action, prev_reward, first, state))
+            with torch.set_grad_enabled(self.meta or self.adapts(idx[0])):  # the rows keep their graph
+                out = self._forward(self.params[idx[0]], idx, B, obs, prev_action, prev_reward, first, state)
+                h, p = out["state"][0][0], out["state"][2][0]
+                for i, b in enumerate(idx):
+                    if self.adapts(b):
+                        self.rows[b].append(torch.cat([h[i], p[i]]))
+            parts.append(out)
             order += idx
-        out = parts[0] if len(parts) == 1 else _merge(parts, order)
-        h, p = out["state"][0][0], out["state"][2][0]
-        for b in range(B):
-            if self.adapts(b):
-                self.rows[b].append(torch.cat([h[b], p[b]]))
-        return out
+        if len(parts) == 1:
+            return parts[0]
+        with torch.enable_grad():  # the merged state keeps the adapting envs' graphs (also under no_grad)
+            return _merge(parts, order)
 
     def _forward(self, params, idx, B, obs, prev_action, prev_reward, first, state) -> dict:
         if len(idx) < B:

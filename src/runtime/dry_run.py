@@ -57,6 +57,11 @@ def warmup(cfg: DictConfig) -> dict:
     envs = 1 if a3c else rollout_envs(cfg)
     agent = build_agent(cfg)
     env = make_env(cfg, "train", num_envs=envs)
+    if cfg.algo.name == "savn":
+        try:
+            return _savn_warmup(agent, env)
+        finally:
+            env.close()
     try:
         runner = RecurrentRunner(env, agent)
         with torch.no_grad():
@@ -83,6 +88,28 @@ def warmup(cfg: DictConfig) -> dict:
     start = time.perf_counter()
     forward_backward()
     fb_s = (time.perf_counter() - start) / T
+    return {"step_s": step_s, "fb_s": fb_s}
+
+
+def _savn_warmup(agent, env) -> dict:
+    """SAVN acts with autograd on, takes its inner steps within the episode and backpropagates
+    through them: time a worker's WARMUP_STEPS + 1 steps that way (its first inner step included)
+    and the backward of their outputs."""
+    import torch
+
+    from src.rollout.runner import RecurrentRunner
+
+    with torch.enable_grad():
+        runner = RecurrentRunner(env, agent.episode_policy(meta=True))
+        runner.step(runner.act())  # first step: lazy init, not timed
+        start, outs = time.perf_counter(), []
+        for _ in range(WARMUP_STEPS):
+            outs.append(runner.act())
+            runner.step(outs[-1])
+        step_s = (time.perf_counter() - start) / WARMUP_STEPS
+        start = time.perf_counter()
+        torch.stack([o.logits.sum() + o.value.sum() for o in outs]).sum().backward()
+        fb_s = (time.perf_counter() - start) / WARMUP_STEPS
     return {"step_s": step_s, "fb_s": fb_s}
 
 

@@ -72,3 +72,29 @@ def test_a_savn_run_finishes_with_its_inner_step_metrics_evaluation_and_diagnost
 
 def cfg_limit() -> int:
     return load_config("navigation_savn.yaml", []).algo.savn.gradient_limit
+
+
+def test_the_kl_diagnostic_replays_the_adapted_acting_policy(tmp_path):
+    """With the weights unchanged, replaying a stored episode through the agent's episode policy
+    (inner steps included) gives the acting logits again, so diagnostics/kl_old_new measures the
+    update and not the adaptation; the unadapted agent alone does not reproduce them."""
+    from src.diagnostics.kl import _adapted_logits
+    from src.rollout.rollout import Segment
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    cfg = load_config("navigation_dynamic_savn.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400)
+                      + ["algo.savn.inner_lr=0.5"])
+    module = build_module(cfg)
+    worker = SAVNRollouts(cfg, 0, module.agent, module.configure_optimizers())
+    worker._update = lambda loss: None  # keep theta_0 as it acted
+    report = {"savn": {"inner_steps": 0}}
+    while report["savn"]["inner_steps"] < 2:
+        report = worker.rollout_and_update()
+    s = Segment.from_report(report).storage
+    batch = s.minibatch(torch.arange(1))
+    stored = s.extras["logits"]
+    with torch.no_grad():
+        replayed = _adapted_logits(module.agent.episode_policy(), batch)
+        plain = module.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], batch["state"])
+    torch.testing.assert_close(replayed, stored, rtol=0, atol=1e-5)
+    assert (plain["logits"] - stored).abs().max() > 1e-3  # the inner steps changed the policy

@@ -12,6 +12,7 @@ from torch.nn import functional as F
 
 from nav_tiny import tiny_overrides, write_tiny_data_dir
 from src.config import load_config
+from src.models import savn
 from src.models.savn import LEARNED, LearnedLoss, SAVNAgent
 from src.rollout import evaluation
 
@@ -62,13 +63,15 @@ def hand_learned_loss(loss: LearnedLoss, rows: torch.Tensor) -> torch.Tensor:
     return torch.sqrt((y ** 2).sum())
 
 
-def test_one_inner_step_is_the_hand_computed_sgd_step_and_leaves_the_learned_loss_alone():
+@pytest.mark.parametrize("grad_mode", [torch.enable_grad, torch.no_grad])  # evaluation runs under no_grad
+def test_one_inner_step_is_the_hand_computed_sgd_step_and_leaves_the_learned_loss_alone(grad_mode):
     k, lr = 2, 0.1
     agent = tiny_agent(k=k, lr=lr)
     before = {n: p.detach().clone() for n, p in agent.named_parameters()}
     steps = episode_inputs(k + 1)
     policy = agent.episode_policy()
-    run(policy, steps)
+    with grad_mode():
+        run(policy, steps)
     assert policy.inner_steps == 1 and len(policy.learned_losses) == 1  # taken before step k + 1
     adapted = policy.params[0]
 
@@ -161,6 +164,14 @@ def test_evaluation_takes_inner_steps_and_leaves_the_shared_weights_unchanged(tm
         return policies[-1]
 
     monkeypatch.setattr(SAVNAgent, "episode_policy", spy)
+    moved, sgd_step = [], savn.sgd_step
+
+    def recorded_step(params, names, *args, **kwargs):
+        new = sgd_step(params, names, *args, **kwargs)
+        moved.append(not torch.equal(new["lstm.weight_ih"], params["lstm.weight_ih"]))
+        return new
+
+    monkeypatch.setattr(savn, "sgd_step", recorded_step)
     episodes = evaluation.split_episodes(agent, cfg, "val", num_episodes=6, num_envs=1, max_steps=500)
     (policy,) = policies
     assert len(episodes) == 6
@@ -168,5 +179,33 @@ def test_evaluation_takes_inner_steps_and_leaves_the_shared_weights_unchanged(tm
     expected = sum(min(4, (e["length"] - 1) // 3) for e in episodes)
     assert policy.inner_steps == expected > 0
     assert len(policy.learned_losses) == expected and np.isfinite(policy.learned_losses).all()
+    assert len(moved) == expected and all(moved)  # each inner step changed the acting weights
     for name, p in agent.named_parameters():
         assert torch.equal(p, before[name]) and p.grad is None
+
+
+def test_a_batch_of_envs_adapts_each_env_as_if_it_ran_alone():
+    """Envs of one batch adapt at different steps (their episodes start at different times): each
+    env's outputs equal those of a policy that steps that env alone, under no_grad as in evaluation."""
+    agent = tiny_agent(k=2, limit=3)
+    T, restart = 9, 3
+    alone = [episode_inputs(T, seed=1), episode_inputs(T, seed=2)]
+    alone[1] = [(o, a, r, torch.tensor([[t in (0, restart)]])) for t, (o, a, r, _) in enumerate(alone[1])]
+    batched = []
+    for (o0, a0, r0, f0), (o1, a1, r1, f1) in zip(*alone):
+        batched.append(({k: torch.cat([o0[k], o1[k]], 1) for k in o0}, torch.cat([a0, a1], 1), torch.cat([r0, r1], 1),
+                        torch.cat([f0, f1], 1)))
+    with torch.no_grad():
+        policy = agent.episode_policy()
+        state, outs = tuple(s for s in agent.initial_state(2)), []
+        for inputs in batched:
+            outs.append(policy(*inputs, state))
+            state = outs[-1]["state"]
+        singles = [agent.episode_policy() for _ in alone]
+        single_outs = [run(p, steps) for p, steps in zip(singles, alone)]
+    for b in range(2):
+        for t in range(T):
+            torch.testing.assert_close(outs[t]["logits"][:, b], single_outs[b][t]["logits"][:, 0], rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(outs[t]["value"][:, b], single_outs[b][t]["value"][:, 0], rtol=1e-5, atol=1e-6)
+    # env 0: inner steps before steps 3, 5 and 7 (limit 3); env 1 restarts at step 3, then before 5 and 7 once more
+    assert policy.inner_steps == sum(p.inner_steps for p in singles) == 3 + 1 + 2
