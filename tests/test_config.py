@@ -226,6 +226,21 @@ def test_a3c_settings_are_checked_in_one_line(override, fragments):
     assert "\n" not in str(info.value) and all(f in str(info.value) for f in fragments), str(info.value)
 
 
+@pytest.mark.parametrize("override, fragments", [
+    ("env.name=multiscene", ["algo.name=savn", "env.name must be navigation"]),
+    ("algo.num_steps=10", ["algo.num_steps=10", "env.navigation.train_max_steps=30", "whole episodes"]),
+    ("algo.savn.adapt_every=0", ["algo.savn.adapt_every=0", "1..", "SAVN: 6"]),
+    ("algo.savn.gradient_limit=-1", ["algo.savn.gradient_limit=-1", ">= 0"]),
+    ("algo.savn.inner_lr=-0.1", ["algo.savn.inner_lr=-0.1", ">= 0"]),
+    ("algo.savn.bogus=1", ["algo.savn.bogus", "allowed keys here", "adapt_every"]),
+    ("trainer.devices=2", ["algo.name=savn", "devices", "must be 1"]),
+])
+def test_savn_settings_are_checked_in_one_line(override, fragments):
+    with pytest.raises(ConfigError) as info:
+        load_config("navigation_dynamic_savn.yaml", [override])
+    assert "\n" not in str(info.value) and all(f in str(info.value) for f in fragments), str(info.value)
+
+
 def test_a3c_update_length_sets_the_number_of_updates():
     from src.config import steps_per_update, updates_for
 

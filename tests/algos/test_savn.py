@@ -78,7 +78,10 @@ def test_the_kl_diagnostic_replays_the_adapted_acting_policy(tmp_path):
     """With the weights unchanged, replaying a stored episode through the agent's episode policy
     (inner steps included) gives the acting logits again, so diagnostics/kl_old_new measures the
     update and not the adaptation; the unadapted agent alone does not reproduce them."""
-    from src.diagnostics.kl import _adapted_logits
+    import contextlib
+    from types import SimpleNamespace
+
+    from src.diagnostics.kl import KLCallback, _adapted_logits
     from src.rollout.rollout import Segment
 
     write_tiny_data_dir(tmp_path / "scenes")
@@ -98,3 +101,6 @@ def test_the_kl_diagnostic_replays_the_adapted_acting_policy(tmp_path):
         plain = module.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], batch["state"])
     torch.testing.assert_close(replayed, stored, rtol=0, atol=1e-5)
     assert (plain["logits"] - stored).abs().max() > 1e-3  # the inner steps changed the policy
+    trainer = SimpleNamespace(precision_plugin=SimpleNamespace(forward_context=contextlib.nullcontext))
+    kl = KLCallback._kl(trainer, SimpleNamespace(agent=module.agent, device=torch.device("cpu")), s, torch.arange(1))
+    assert abs(float(kl)) < 1e-6  # the callback's own path replays the adaptation
