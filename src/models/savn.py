@@ -72,10 +72,7 @@ class SAVNAgent(NavigationAgent):
 def sgd_step(params: dict, names: list, loss: torch.Tensor, lr: float, create_graph: bool) -> dict:
     """theta - lr * grad_theta loss over `names` (SAVN's SGD_step); other entries are kept as they
     are, and so are parameters the loss does not reach (e.g. the critic's)."""
-    # retain_graph: envs stepped in one batch share their forward graphs, and another env's
-    # later inner step may still need them (they are freed once no state refers to them).
-    grads = torch.autograd.grad(loss, [params[n] for n in names], create_graph=create_graph, retain_graph=True,
-                                allow_unused=True)
+    grads = torch.autograd.grad(loss, [params[n] for n in names], create_graph=create_graph, allow_unused=True)
     new = dict(params)
     for name, grad in zip(names, grads):
         if grad is not None:
@@ -92,9 +89,10 @@ class AdaptingPolicy:
     Per env: its fast weights (the shared theta_0 at each episode start), the rows [h_t, pi_t] since
     its last inner step, and its inner-step count. Before a step, an env that has run k steps since
     its last inner step (and has fewer than gradient_limit) takes one inner step on the learned
-    loss of those rows. Envs with the same weights run as one batch. Evaluation (meta=False): the
-    gradients are plain (no graph) and the recurrent state is cut at each inner step, so nothing
-    reaches back into earlier windows; once an env can no longer adapt it runs without autograd.
+    loss of those rows. Training (meta=True, one env per worker) keeps the episode's whole graph.
+    Evaluation (meta=False): the gradients are plain (no graph); an env that still adapts runs
+    alone from its own state output, cut at each inner step, so an inner step backpropagates
+    through that env's last k steps only; envs that no longer adapt run batched without autograd.
     The agent's own parameters are never changed.
     """
 
@@ -102,7 +100,7 @@ class AdaptingPolicy:
         self.agent, self.k, self.limit, self.lr, self.meta = agent, adapt_every, gradient_limit, inner_lr, meta
         self.theta0 = dict(agent.named_parameters())
         self.names = agent.adapted_names()
-        self.params, self.rows, self.inner, self.cut = [], [], [], []
+        self.params, self.rows, self.inner, self.cut, self.own = [], [], [], [], []
         self.learned_losses = []  # every inner step's learned loss (floats), for logging
         self.episode_inner = []   # inner steps of each finished episode
 
@@ -121,12 +119,13 @@ class AdaptingPolicy:
         if b < len(self.params):
             if self.rows[b] or self.inner[b]:  # an episode ran in this env
                 self.episode_inner.append(self.inner[b])
-            self.params[b], self.rows[b], self.inner[b], self.cut[b] = self.theta0, [], 0, True
+            self.params[b], self.rows[b], self.inner[b], self.cut[b], self.own[b] = self.theta0, [], 0, True, None
         else:
             self.params.append(self.theta0)
             self.rows.append([])
             self.inner.append(0)
             self.cut.append(True)
+            self.own.append(None)
 
     def adapts(self, b: int) -> bool:
         return self.inner[b] < self.limit
@@ -146,35 +145,53 @@ class AdaptingPolicy:
                 self._start_episode(b)
             elif len(self.rows[b]) >= self.k and self.adapts(b):
                 self._adapt(b)
-        if not self.meta and any(self.cut):  # cut the state's graph where a new window starts
-            with torch.enable_grad():  # the other envs' states keep theirs (also under no_grad)
-                state = tuple(torch.stack([s[:, b].detach() if self.cut[b] else s[:, b] for b in range(B)], 1)
-                              for s in state)
+        if self.meta:  # training (one env per worker): the whole episode's graph is kept
+            groups = {}
+            for b in range(B):
+                groups.setdefault(id(self.params[b]), []).append(b)
+            runs = [(idx, True, state) for idx in groups.values()]
+        else:
+            # Evaluation: an env that still adapts runs alone, from its own state output, so its
+            # graph holds only its own steps since its last inner step (a batched forward would
+            # tie every env's history together, and each inner step would backpropagate through
+            # all of it); the others run batched per weights, without autograd.
+            runs = [([b], True, self._own_state(b, state)) for b in range(B) if self.adapts(b)]
+            frozen = {}
+            for b in range(B):
+                if not self.adapts(b):
+                    frozen.setdefault(id(self.params[b]), []).append(b)
+            runs += [(idx, False, tuple(s.detach() for s in state)) for idx in frozen.values()]
             self.cut = [False] * B
-        groups = {}
-        for b in range(B):
-            groups.setdefault(id(self.params[b]), []).append(b)
         parts, order = [], []
-        for idx in groups.values():
-            with torch.set_grad_enabled(self.meta or self.adapts(idx[0])):  # the rows keep their graph
-                out = self._forward(self.params[idx[0]], idx, B, obs, prev_action, prev_reward, first, state)
-                h, p = out["state"][0][0], out["state"][2][0]
-                for i, b in enumerate(idx):
-                    if self.adapts(b):
-                        self.rows[b].append(torch.cat([h[i], p[i]]))
+        for idx, grad, env_state in runs:
+            with torch.set_grad_enabled(grad):
+                out = self._forward(self.params[idx[0]], idx, B, obs, prev_action, prev_reward, first, env_state)
+                if grad:
+                    h, p = out["state"][0][0], out["state"][2][0]
+                    for i, b in enumerate(idx):
+                        if self.adapts(b):
+                            self.rows[b].append(torch.cat([h[i], p[i]]))
+                    if not self.meta:
+                        self.own[idx[0]] = out["state"]
             parts.append(out)
             order += idx
-        if len(parts) == 1:
-            return parts[0]
-        with torch.enable_grad():  # the merged state keeps the adapting envs' graphs (also under no_grad)
-            return _merge(parts, order)
+        return parts[0] if len(parts) == 1 else _merge(parts, order)
+
+    def _own_state(self, b: int, state) -> tuple:
+        """Env b's state input: its own last output (with its graph) within a window, else the
+        runner's (detached): at an episode start, or where an inner step has just cut it."""
+        if self.own[b] is None or self.cut[b]:
+            return tuple(s[:, b:b + 1].detach() for s in state)
+        return self.own[b]
 
     def _forward(self, params, idx, B, obs, prev_action, prev_reward, first, state) -> dict:
+        """The agent under `params` on the envs `idx`; `state` is theirs already when it has len(idx) envs."""
         if len(idx) < B:
             index = torch.tensor(idx)
             pick = lambda x: x.index_select(1, index.to(x.device))  # noqa: E731
             obs, prev_action, prev_reward, first = map_obs(pick, obs), pick(prev_action), pick(prev_reward), pick(first)
-            state = tuple(pick(s) for s in state)
+            if state[0].shape[1] != len(idx):
+                state = tuple(pick(s) for s in state)
         return functional_call(self.agent, params, (obs, prev_action, prev_reward, first, state))
 
 
