@@ -30,9 +30,6 @@ from src.rollout.rollout import Rollout
 from src.runtime.checkpoints import rng_state, set_rng_state
 from src.runtime.distributed import EpisodeMetrics, reseed_per_rank, world_size
 
-PROGRESS_BAR = ("charts/env_steps", "charts/SPS", "charts/episode_return")
-
-
 class ActorCriticModule(L.LightningModule, ABC):
     LOSS_TERMS: tuple = ()  # logged as losses/<term>, means over the update's minibatches
 
@@ -86,8 +83,7 @@ class ActorCriticModule(L.LightningModule, ABC):
             metric.reset()
         metrics.update(self.episode_metrics(r.episodes, self.device))
         for name, value in metrics.items():
-            self.log(name, torch.as_tensor(value, dtype=torch.float32), on_step=False, on_epoch=True,
-                     prog_bar=name in PROGRESS_BAR)
+            self.log(name, torch.as_tensor(value, dtype=torch.float32), on_step=False, on_epoch=True)
         # Lightning's logger connector takes a logged "step" as the x axis: env steps, not Adam steps.
         self.log("step", float(r.env_steps), on_step=False, on_epoch=True)
 

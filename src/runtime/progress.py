@@ -168,15 +168,16 @@ class RunProgressBar(TQDMProgressBar):
         else:
             self.console.write(text)
 
-    def _tick(self) -> None:
-        """Move the bar; a plain line when `log_every_s` has passed since the last line."""
+    def _tick(self, line: str | None = None) -> None:
+        """Move the bar; then the line `line` ("eval"), or a periodic one when `log_every_s` has
+        passed since the last line."""
         now = self.clock()
         if self.terminal and self._train_progress_bar is not None:
             bar = self.train_progress_bar
             bar.n = self._steps()
             bar.set_postfix(self.postfix(bar.n, now), refresh=True)
-        if now - self._last_line >= self.every:
-            self._write("train", now)
+        if line is not None or now - self._last_line >= self.every:
+            self._write(line or "train", now)
 
     def _logged(self, metrics, step) -> None:
         """RunLogger's listener: an evaluation's metrics wait for the update's own (logged after
@@ -185,11 +186,8 @@ class RunProgressBar(TQDMProgressBar):
         if any(k.startswith("eval/") for k in metrics):
             self._eval_pending = True
         elif "charts/env_steps" in metrics and self._start_time is not None:
-            if self._eval_pending:
-                self._eval_pending = False
-                self._write("eval")
-            else:
-                self._tick()
+            line, self._eval_pending = ("eval" if self._eval_pending else None), False
+            self._tick(line)
 
     # ---- Lightning hooks -------------------------------------------------------------------
     def setup(self, trainer, pl_module, stage: str) -> None:
@@ -231,9 +229,8 @@ class RunProgressBar(TQDMProgressBar):
         """The final evaluation's line (it ran in the hook before this one), else a last line."""
         if self.is_disabled or self._start_time is None:
             return
-        kind = "eval" if self._eval_pending else "done"
-        self._eval_pending = False
-        self._write(kind)
+        line, self._eval_pending = ("eval" if self._eval_pending else "done"), False
+        self._tick(line)
         self._close()
 
     def on_exception(self, trainer, pl_module, exception) -> None:

@@ -118,13 +118,15 @@ def test_the_terminal_bar_covers_the_run_from_a_resumed_step(tmp_path):
     _update(trainer, 2000, 3.0)
     assert tqdm_bar.n == 2000 and bar.train_progress_bar is tqdm_bar
     assert "env steps 2000/4000  50%" in term.getvalue() and "SPS=10.0, ETA=3m20s, return=3.00" in term.getvalue()
+    clock.now += 100  # an evaluation of 100 s
     trainer.logger.log_metrics({"eval/test_levels/episode_return": 2.0}, 2000)
     _update(trainer, 2000, 3.0)
     logged = (tmp_path / "train.log").read_text().splitlines()
     assert [line.split(" |")[:2] for line in logged] == [["train 0s", " step 1000/4000 (25.0%)"],
                                                         ["train 1m40s", " step 2000/4000 (50.0%)"],
-                                                        ["eval 1m40s", " step 2000/4000 (50.0%)"]]
+                                                        ["eval 3m20s", " step 2000/4000 (50.0%)"]]
     assert "train 0s" not in term.getvalue() and logged[2] + "\n" in term.getvalue()
+    assert term.getvalue().endswith("SPS=5.0, ETA=6m40s, return=3.00, test return=2.00")  # the bar, redrawn
 
 
 def test_only_rank_zero_draws(tmp_path):
