@@ -23,6 +23,7 @@ from src.rollout.obs import assign_obs
 from src.rollout.rollout import Rollout, Segment
 from src.rollout.runner import Carry, RecurrentRunner
 from src.rollout.storage import RolloutStorage
+from src.runtime.progress import ticker
 
 # Our iterable is consumed in the main process only (num_workers=0), so its __len__ is exact.
 warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
@@ -93,12 +94,14 @@ class RolloutDataModule(L.LightningDataModule):
         context = self.trainer.precision_plugin.forward_context() if self.trainer is not None \
             else torch.autocast("cpu", enabled=False)
         start, env_start = time.perf_counter(), runner.env_seconds
+        tick = ticker(self.trainer, "rollout")  # the progress lines go on during a long rollout
         episodes = []
         if s.init_state is not None:
             s.init_state = tuple(x.detach().float().cpu().clone() for x in runner.carry.state)
         with context:
             for t in range(s.num_steps):
                 self._check_stop()
+                tick()
                 c = runner.carry
                 assign_obs(s.obs, t, c.obs)
                 s.first[t], s.level_seed[t] = c.first, c.level_seed

@@ -17,6 +17,7 @@ from omegaconf import DictConfig
 
 from src.envs import eval_splits, make_env
 from src.rollout.runner import RecurrentRunner
+from src.runtime.progress import ticker
 
 
 class EvaluationStopped(Exception):
@@ -104,8 +105,15 @@ class EvaluationCallback(L.Callback):
     def _evaluate(self, trainer, pl_module) -> None:
         """Under DDP every rank runs its share of the episodes (its own envs and seeds) and rank
         zero logs the pooled episodes: no rank idles in a collective while another evaluates.
-        A signal stops it at the next env step: nothing is logged, and it returns False."""
+        A signal stops it at the next env step: nothing is logged, and it returns False. Each env
+        step also ticks the progress bar (an `evaluating` line every trainer.log_every_s)."""
         e, world, rank = self.cfg.eval, trainer.world_size, trainer.global_rank
+        tick = ticker(trainer, "evaluating")
+
+        def stop() -> bool:
+            tick()
+            return trainer.received_sigterm
+
         episodes = {}
         with trainer.profiler.profile("evaluation"):
             for split in eval_splits(self.cfg):
@@ -113,7 +121,7 @@ class EvaluationCallback(L.Callback):
                     episodes[split] = split_episodes(pl_module.agent, self.cfg, split, math.ceil(e.num_episodes / world),
                                                      math.ceil(e.num_envs / world), e.max_steps,
                                                      seed_offset=10_000 + trainer.current_epoch * world + rank,
-                                                     stop=lambda: trainer.received_sigterm)
+                                                     stop=stop)
                 except EvaluationStopped:
                     return False
         if world > 1:

@@ -29,6 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader, IterableDataset
 
 from src.errors import ConfigError
+from src.runtime.progress import ticker
 
 POLL_S = 0.5
 
@@ -171,7 +172,12 @@ class _Reports(IterableDataset):
         quota = steps_per_update(dm.cfg)
         start, done, segments, episodes, env_seconds = time.perf_counter(), 0, [], [], 0.0
         pool.resume()
-        stop = lambda: dm.trainer is not None and dm.trainer.received_sigterm  # noqa: E731
+        tick = ticker(dm.trainer, "train")  # a wait for a report (asked every POLL_S) writes lines too
+
+        def stop() -> bool:
+            tick()
+            return dm.trainer is not None and dm.trainer.received_sigterm
+
         with dm.trainer.profiler.profile("rollout"):
             while done < quota:
                 report = pool.get(stop)

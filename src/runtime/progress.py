@@ -4,8 +4,26 @@
   starts at its resumed step) with SPS, ETA, the mean episode return and the last evaluation's
   test numbers (navigation: success and SPL too). Off a terminal (SLURM, nohup, `> run.log`) it
   draws nothing: it prints one plain line every `trainer.log_every_s` seconds and one at each
-  evaluation. Lines are written from the training hooks (every minibatch, A3C report and
-  update), so a phase with no hook (a PPO rollout, an evaluation) delays a line until it ends.
+  evaluation. The training hooks (every minibatch, A3C report and update) and `tick()` write
+  them; `tick()` is called at every env step of the phases without a hook: the PPO/A2C rollout
+  (src/rollout/datamodule.py), an evaluation (src/rollout/evaluation.py) and an A3C wait for a
+  report, so no phase goes a `log_every_s` without a line. A line's first word is its kind:
+  `train` (periodic, from the training hooks: an update's minibatches, A3C), `rollout` (periodic,
+  while a PPO/A2C rollout steps its envs), `evaluating` (periodic, while an evaluation runs),
+  `eval` (after an evaluation, with its numbers), `done` (the end of a run without a final one).
+* Progress, the line's percentage and the ETA: PPO and A2C count updates, not env steps, since an
+  update's env steps are all counted when its rollout ends, before its optimisation (often the
+  longer part) has begun: progress = (updates completed + minibatches done in the current update
+  / minibatches per update) / updates, i.e. `(epoch + (batch_idx + 1) / trainer.num_training_batches)
+  / trainer.max_epochs`; its rollout counts as no progress. A3C (no fixed number of reports per
+  update) counts env steps: steps / `trainer.total_steps`. At update boundaries both read the same
+  (when `trainer.total_steps` is a whole number of updates). On a terminal the bar is drawn over env
+  steps; its ETA is this one.
+  ETA = elapsed * (1 - progress) / (progress - progress at this session's start), over wall time
+  (rollouts, evaluation and diagnostics included); `-` before any progress, and once training is
+  done but the run is not (the final evaluation's `evaluating` lines), `0s` on the run's last line.
+  SPS counts env steps. So the last update of a two-update run reads `step 32768/32768 (75.0%)`
+  halfway through its optimisation, never 100% and `ETA 0s` before it ends.
 * `RunConsole`: those plain lines, echoed to stdout and appended to `<run folder>/train.log`,
   which `src.train` uploads at the end of fit, on a signal and on a failure.
 * `RunLogger`: Lightning's MLFlowLogger that also hands what it logs to listeners (the bar reads
@@ -13,6 +31,7 @@
 """
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -45,6 +64,24 @@ def duration(seconds: float | None) -> str:
 
 def _number(value, spec: str = ".2f") -> str:
     return "-" if value is None else format(value, spec)
+
+
+PERIODIC = ("train", "rollout", "evaluating")  # kinds of the periodic lines (on a terminal: train.log only)
+DRAW_EVERY_S = 0.5  # on a terminal, `tick()` redraws the bar at most this often
+
+
+def _nothing() -> None:
+    pass
+
+
+def ticker(trainer, kind: str):
+    """The callable a phase without training hooks calls at each of its env steps: the trainer's
+    RunProgressBar's `tick(kind)`, or a no-op when there is none (`trainer.progress_bar=false`,
+    no trainer, a DDP rank other than zero)."""
+    bar = getattr(trainer, "progress_bar_callback", None) if trainer is not None else None
+    if isinstance(bar, RunProgressBar) and bar.is_enabled:
+        return lambda: bar.tick(kind)
+    return _nothing
 
 
 class RunConsole:
@@ -111,6 +148,10 @@ class RunProgressBar(TQDMProgressBar):
         self.metrics: dict = {}
         self.terminal = False
         self._start_time = self._start_steps = self._last_line = None
+        self._start_progress, self._last_draw = 0.0, float("-inf")
+        self._update = None  # the current update (Lightning epoch) and its minibatches done
+        self._batches = 0
+        self._finished = False
         self._eval_pending = False
         self._listeners = None
 
@@ -126,18 +167,32 @@ class RunProgressBar(TQDMProgressBar):
             value = self._trainer.callback_metrics.get(key)  # no RunLogger (e.g. no MLflow): Lightning's
         return None if value is None else float(value)
 
+    def progress(self, steps: int) -> float:
+        """The run's progress in [0, 1] (see the module docstring): updates and minibatches where an
+        update has a fixed number of them (PPO, A2C), env steps otherwise (A3C, no trainer)."""
+        t = self._trainer
+        updates, per_update = getattr(t, "max_epochs", None), getattr(t, "num_training_batches", None)
+        if self._update is not None and updates and updates > 0 and isinstance(per_update, (int, float)) \
+                and math.isfinite(per_update) and per_update > 0:
+            return min(1.0, (self._update + min(self._batches, per_update) / per_update) / updates)
+        return min(1.0, steps / self.total)
+
     def rates(self, steps: int, now: float) -> tuple:
-        """(SPS, ETA in seconds) over this session, or (None, None) before any progress."""
+        """(SPS, ETA in seconds) over this session; None where unknown (before any progress, and the
+        ETA once training is done but the run is not: its final evaluation)."""
         elapsed, done = now - self._start_time, steps - self._start_steps
-        if elapsed <= 0 or done <= 0:
-            return None, None
-        sps = done / elapsed
-        return sps, max(0, self.total - steps) / sps
+        sps = done / elapsed if elapsed > 0 and done > 0 else None
+        fraction = self.progress(steps)
+        gained = fraction - self._start_progress
+        eta = elapsed * (1 - fraction) / gained if elapsed > 0 and gained > 0 else None
+        if fraction >= 1 and not self._finished:
+            eta = None
+        return sps, eta
 
     def line(self, kind: str, steps: int, now: float) -> str:
         """e.g. 'train 7m02s | step 16384/32768 (50.0%) | 38.8 SPS | ETA 7m02s | return 5.20 | ...'."""
         sps, eta = self.rates(steps, now)
-        parts = [f"{kind} {duration(now - self._start_time)}", f"step {steps}/{self.total} ({100 * steps / self.total:.1f}%)",
+        parts = [f"{kind} {duration(now - self._start_time)}", f"step {steps}/{self.total} ({100 * self.progress(steps):.1f}%)",
                  f"{_number(sps, '.1f')} SPS", f"ETA {duration(eta)}"]
         for label, key in (*TRAIN_FIELDS[self.family], *EVAL_FIELDS[self.family]):
             parts.append(f"{label} {_number(self._metric(key))}")
@@ -160,7 +215,7 @@ class RunProgressBar(TQDMProgressBar):
         now = self.clock() if now is None else now
         text = self.line(kind, self._steps(), now)
         self._last_line = now
-        if self.terminal and kind == "train":
+        if self.terminal and kind in PERIODIC:
             self.console.write(text, echo=False)  # the bar shows it
         elif self.terminal and self._train_progress_bar is not None:
             self.train_progress_bar.write(text, file=self.console.stream)  # above the bar
@@ -168,16 +223,34 @@ class RunProgressBar(TQDMProgressBar):
         else:
             self.console.write(text)
 
-    def _tick(self, line: str | None = None) -> None:
-        """Move the bar; then the line `line` ("eval"), or a periodic one when `log_every_s` has
-        passed since the last line."""
-        now = self.clock()
+    def _draw(self, now: float) -> None:
         if self.terminal and self._train_progress_bar is not None:
+            self._last_draw = now
             bar = self.train_progress_bar
             bar.n = self._steps()
             bar.set_postfix(self.postfix(bar.n, now), refresh=True)
+
+    def _tick(self, line: str | None = None) -> None:
+        """From a training hook: move the bar; then the line `line` ("eval", "done"), or a periodic
+        `train` one when `log_every_s` has passed since the last line."""
+        now = self.clock()
+        self._draw(now)
         if line is not None or now - self._last_line >= self.every:
             self._write(line or "train", now)
+
+    def tick(self, kind: str = "train") -> None:
+        """From a phase without training hooks, at each env step (see `ticker`): a periodic line of
+        kind `kind` when `log_every_s` has passed since the last line; on a terminal, the bar redrawn
+        at most every DRAW_EVERY_S. Otherwise a clock read and two comparisons. Before the run
+        starts, after it ends and when the bar is disabled: nothing."""
+        if self._start_time is None or self._finished:
+            return
+        now = self.clock()
+        if now - self._last_line >= self.every:
+            self._draw(now)
+            self._write(kind, now)
+        elif self.terminal and now - self._last_draw >= DRAW_EVERY_S:
+            self._draw(now)
 
     def _logged(self, metrics, step) -> None:
         """RunLogger's listener: an evaluation's metrics wait for the update's own (logged after
@@ -210,16 +283,19 @@ class RunProgressBar(TQDMProgressBar):
         if self.is_disabled:
             return
         self.terminal = self.console.is_terminal()
+        self._update, self._batches, self._finished = getattr(trainer, "current_epoch", 0), 0, False
         self._start_time, self._start_steps = self.clock(), self._steps()
+        self._start_progress = self.progress(self._start_steps)
         if self.terminal:
             self.train_progress_bar = self.init_train_tqdm()
         self._write("train", self._start_time)
 
     def on_train_epoch_start(self, trainer, *_) -> None:
-        pass  # one bar for the whole run: nothing restarts per update
+        self._update, self._batches = getattr(trainer, "current_epoch", 0), 0  # one bar for the whole run: it goes on
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         if self.is_enabled and self._start_time is not None:
+            self._batches = batch_idx + 1
             self._tick()
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
@@ -230,6 +306,7 @@ class RunProgressBar(TQDMProgressBar):
         if self.is_disabled or self._start_time is None:
             return
         line, self._eval_pending = ("eval" if self._eval_pending else "done"), False
+        self._finished = True
         self._tick(line)
         self._close()
 

@@ -1,6 +1,8 @@
 """The whole-run progress bar and its plain lines (src/runtime/progress.py): the off-terminal
-format and cadence with a fake clock, the terminal bar over env steps from a resumed step, rank
-zero only, and a real run whose stdout (redirected to a file) equals its train.log artifact."""
+format and cadence with a fake clock, lines through a real rollout and a real evaluation (ticks),
+the progress and ETA of an update's optimisation, ticks that do nothing without a bar, the
+terminal bar over env steps from a resumed step, rank zero only, and a real run whose stdout
+(redirected to a file) equals its train.log artifact."""
 from __future__ import annotations
 
 import io
@@ -12,22 +14,30 @@ from types import SimpleNamespace
 
 import mlflow
 import pytest
+from lightning.pytorch.callbacks import TQDMProgressBar
+from lightning.pytorch.profilers import PassThroughProfiler
 
+import src.rollout.evaluation
+from coded_envs import CodedFrameEnv, make_rl2_datamodule
 from src.config import ConfigError, load_config
-from src.runtime.progress import RunConsole, RunProgressBar, duration
+from src.rollout.evaluation import EvaluationCallback
+from src.runtime.progress import RunConsole, RunProgressBar, duration, ticker
 from src.train import main
 from tiny import CONFIG, STEPS_PER_UPDATE, tiny_overrides
 
 ROOT = Path(__file__).resolve().parents[2]
-LINE = re.compile(r"(train|eval|done) \S+ \| step \d+/\d+ \(\d+\.\d%\) \| \S+ SPS \| ETA \S+ \| return \S+ \| "
+LINE = re.compile(r"(train|rollout|evaluating|eval|done) \S+ \| step \d+/\d+ \(\d+\.\d%\) \| \S+ SPS \| ETA \S+ \| return \S+ \| "
                   r"test return \S+ \| loss policy \S+ value \S+ entropy \S+")
 
 
 class FakeClock:
+    """`now`; with `step` set, each read first moves it on by `step` (an env step that takes `step` s)."""
+
     def __init__(self):
-        self.now = 1000.0
+        self.now, self.step = 1000.0, 0.0
 
     def __call__(self) -> float:
+        self.now += self.step
         return self.now
 
 
@@ -47,10 +57,12 @@ class FakeLogger:
             listener(metrics, step)
 
 
-def _bar(tmp_path, stream, steps=0, total=4096, every=60.0, zero=True, family="procgen"):
+def _bar(tmp_path, stream, steps=0, total=4096, every=60.0, zero=True, family="procgen", **trainer_fields):
+    """A bar on a stand-in trainer; `trainer_fields` (max_epochs, num_training_batches, current_epoch)
+    make it count updates and minibatches as a PPO run's does."""
     clock = FakeClock()
     trainer = SimpleNamespace(is_global_zero=zero, logger=FakeLogger(), datamodule=SimpleNamespace(env_steps=steps),
-                              callback_metrics={})
+                              callback_metrics={}, **trainer_fields)
     bar = RunProgressBar(total, every, family, RunConsole(tmp_path / "train.log", stream), clock)
     bar.setup(trainer, None, "fit")
     return bar, trainer, clock
@@ -90,6 +102,167 @@ def test_off_a_terminal_one_line_every_log_every_s_and_one_at_each_evaluation(tm
     assert lines[3] == ("eval 2m11s | step 2048/4096 (50.0%) | 15.6 SPS | ETA 2m11s | return 5.50 | test return 4.50 | "
                         "loss policy -0.02 value 0.5 entropy 2.7")
     assert (tmp_path / "train.log").read_text() == out.getvalue()
+
+
+def _kinds(lines) -> list:
+    return [line.split(" |")[0] for line in lines]
+
+
+def test_ticks_write_lines_through_a_long_rollout_and_an_evaluation(tmp_path, monkeypatch):
+    """The real rollout loop (150 s: 75 env steps of 2 s) and the real evaluation loop (80 s: 16 env
+    steps of 5 s) have no training hook; their ticks write a line every log_every_s (60 s) all the
+    same: `rollout` at 60 and 120 s, `evaluating` at 240 s, between a minibatch's `train` line at
+    180 s and the evaluation's `eval` line."""
+    out = io.StringIO()
+    bar, trainer, clock = _bar(tmp_path, out, total=300, max_epochs=2, num_training_batches=4, current_epoch=0,
+                               world_size=1, global_rank=0, received_sigterm=False, should_stop=False,
+                               profiler=PassThroughProfiler())
+    dm, agent, env, cfg = make_rl2_datamodule(monkeypatch, B=2, T=75)
+    trainer.datamodule, trainer.progress_bar_callback = dm, bar
+    dm.trainer.progress_bar_callback = bar
+    bar.on_train_start(trainer, None)                       # t=0
+    bar.on_train_epoch_start(trainer, None)
+    clock.step = 2.0
+    dm.collect(agent)                                       # t=2..150: a tick per env step
+    clock.step = 0.0
+    assert dm.env_steps == 150 and clock.now == 1150
+    for i in range(4):                                      # minibatches at 160..190: a line at 180
+        clock.now = 1160 + 10 * i
+        bar.on_train_batch_end(trainer, None, None, None, i)
+    monkeypatch.setattr(src.rollout.evaluation, "make_env",
+                        lambda cfg, split, num_envs=None, seed_offset=0: CodedFrameEnv(num_envs))
+    eval_cfg = load_config("coinrun_dynamic.yaml", ["env.num_envs=2", "algo.num_steps=75", "algo.num_minibatches=1",
+                                                    "model.hidden_size=16", "model.num_basis=3", "eval.every_n_updates=1",
+                                                    "eval.num_episodes=4", "eval.num_envs=2"])
+    clock.step = 5.0                                        # 2 splits x 8 env steps (env 1: 2 episodes of 4 steps)
+    EvaluationCallback(eval_cfg).on_train_epoch_end(trainer, SimpleNamespace(agent=agent, rollout=dm.rollout))
+    clock.step = 0.0
+    assert clock.now == 1270
+    _update(trainer, 150, 2.0)                              # the update's metrics: the eval line
+
+    lines = out.getvalue().splitlines()
+    assert _kinds(lines) == ["train 0s", "rollout 1m00s", "rollout 2m00s", "train 3m00s", "evaluating 4m00s",
+                             "eval 4m30s"], lines
+    assert all(LINE.fullmatch(line) for line in lines), lines
+    assert lines[2] == ("rollout 2m00s | step 0/300 (0.0%) | - SPS | ETA - | return - | test return - | "
+                        "loss policy - value - entropy -")
+    # 3 of the update's 4 minibatches: 3/8 of the run in 180 s, 5/8 left: 300 s
+    assert lines[3].startswith("train 3m00s | step 150/300 (37.5%) | 0.8 SPS | ETA 5m00s | ")
+    assert lines[4].startswith("evaluating 4m00s | step 150/300 (50.0%) | 0.6 SPS | ETA 4m00s | return - | test return - |")
+    # the coded env's test episodes return 1.5 (env 0) and 5.0 (env 1), two each
+    assert lines[5].startswith("eval 4m30s | step 150/300 (50.0%) | 0.6 SPS | ETA 4m30s | return 2.00 | test return 3.25 |")
+    assert (tmp_path / "train.log").read_text() == out.getvalue()
+
+
+def test_the_last_update_neither_reads_100_percent_nor_eta_0s_before_its_optimisation_ends(tmp_path):
+    """Two updates of 4 minibatches, 150 env steps each: after the last rollout the step count is
+    300/300, but the percentage and ETA follow the minibatches done (5/8, 6/8, 7/8 of the run);
+    100% only once its last minibatch is done, with ETA unknown until the run's end line."""
+    out = io.StringIO()
+    bar, trainer, clock = _bar(tmp_path, out, total=300, max_epochs=2, num_training_batches=4, current_epoch=0)
+    bar.on_train_start(trainer, None)
+    bar.on_train_epoch_start(trainer, None)
+    trainer.datamodule.env_steps = 150                      # the rollout took 100 s
+    for i in range(4):                                      # minibatches of 100 s each, a line after each
+        clock.now = 1200 + 100 * i
+        bar.on_train_batch_end(trainer, None, None, None, i)
+    _update(trainer, 150, 1.0)                              # t=500, 0 s after a line: none
+    trainer.current_epoch = 1
+    bar.on_train_epoch_start(trainer, None)
+    trainer.progress_bar_callback = bar
+    tick = ticker(trainer, "rollout")
+    for t in range(501, 600):                               # the last rollout, ticked each second
+        clock.now = 1000 + t
+        tick()
+    trainer.datamodule.env_steps = 300
+    for i in range(4):
+        clock.now = 1700 + 100 * i
+        bar.on_train_batch_end(trainer, None, None, None, i)
+    clock.now = 2010
+    _update(trainer, 300, 1.5)                              # 10 s after a line: none
+    bar.on_train_end(trainer, None)
+
+    lines = out.getvalue().splitlines()
+    shown = [re.search(r"^(\w+) \S+ \| step (\d+)/300 \((\S+)%\) \| \S+ SPS \| ETA (\S+) ", line).groups()
+             for line in lines]
+    assert shown == [("train", "0", "0.0", "-"),
+                     ("train", "150", "12.5", "23m20s"),  # 200 s for 1/8: 7/8 left in 1400 s
+                     ("train", "150", "25.0", "15m00s"),
+                     ("train", "150", "37.5", "11m07s"),
+                     ("train", "150", "50.0", "8m20s"),
+                     ("rollout", "150", "50.0", "9m20s"),  # t=560: the rollout adds no progress
+                     ("train", "300", "62.5", "7m00s"),    # 700 s for 5/8: 3/8 left in 420 s
+                     ("train", "300", "75.0", "4m27s"),
+                     ("train", "300", "87.5", "2m09s"),
+                     ("train", "300", "100.0", "-"),       # optimisation done, the run not yet
+                     ("done", "300", "100.0", "0s")], lines
+
+
+def test_ticks_without_a_running_bar_do_nothing(tmp_path, monkeypatch):
+    """No bar, Lightning's own bar, a bar on a DDP rank other than zero, a bar not yet started or
+    already ended: ticks write nothing and raise nothing; an evaluation without a bar logs as before."""
+    for trainer in (None, SimpleNamespace(), SimpleNamespace(progress_bar_callback=None),
+                    SimpleNamespace(progress_bar_callback=TQDMProgressBar())):
+        tick = ticker(trainer, "rollout")
+        for _ in range(3):
+            assert tick() is None
+    out = io.StringIO()
+    bar, trainer, clock = _bar(tmp_path, out, zero=False, progress_bar_callback=None)
+    trainer.progress_bar_callback = bar
+    assert bar.is_disabled
+    tick = ticker(trainer, "evaluating")
+    bar.on_train_start(trainer, None)
+    for _ in range(5):
+        clock.now += 100
+        tick()
+        bar.tick("evaluating")
+    assert out.getvalue() == "" and not (tmp_path / "train.log").exists()
+
+    bar, trainer, clock = _bar(tmp_path, out, progress_bar_callback=None)
+    trainer.progress_bar_callback = bar
+    bar.tick("rollout")                                     # not started: nothing
+    assert out.getvalue() == ""
+    bar.on_train_start(trainer, None)
+    clock.now += 100
+    bar.on_train_end(trainer, None)
+    clock.now += 100
+    ticker(trainer, "evaluating")()                         # ended: nothing after its last line
+    assert _kinds(out.getvalue().splitlines()) == ["train 0s", "done 1m40s"]
+
+    monkeypatch.setattr(src.rollout.evaluation, "make_env",
+                        lambda cfg, split, num_envs=None, seed_offset=0: CodedFrameEnv(num_envs))
+    dm, agent, env, cfg = make_rl2_datamodule(monkeypatch, B=2, T=4)
+    dm.collect(agent)                                       # a trainer without a bar: it collects
+    assert dm.env_steps == 8
+    logger = FakeLogger()
+    logged = []
+    logger.listeners.append(lambda metrics, step: logged.append((metrics, step)))
+    trainer = SimpleNamespace(world_size=1, global_rank=0, current_epoch=0, received_sigterm=False, is_global_zero=True,
+                              profiler=PassThroughProfiler(), logger=logger, progress_bar_callback=None)
+    eval_cfg = load_config("coinrun_dynamic.yaml", ["model.hidden_size=16", "model.num_basis=3", "eval.num_episodes=4",
+                                                    "eval.num_envs=2"])
+    assert EvaluationCallback(eval_cfg)._evaluate(trainer, SimpleNamespace(agent=agent, rollout=dm.rollout)) is True
+    ((metrics, step),) = logged
+    assert step == 8 and metrics["eval/test_levels/episode_return"] == 3.25 and metrics["eval/test_levels/episodes"] == 4
+
+
+def test_ticks_on_a_terminal_redraw_the_bar_at_most_every_half_second(tmp_path):
+    term = Terminal()
+    bar, trainer, clock = _bar(tmp_path, term, every=1.0, progress_bar_callback=None)
+    trainer.progress_bar_callback = bar
+    bar.on_train_start(trainer, None)
+    draws = []
+    postfix = bar.train_progress_bar.set_postfix
+    bar.train_progress_bar.set_postfix = lambda *a, **k: draws.append(clock.now) or postfix(*a, **k)
+    tick = ticker(trainer, "evaluating")
+    for k in range(1, 17):                                  # ticks every 0.125 s for 2 s
+        clock.now = 1000 + k * 0.125
+        tick()
+    assert draws == [1000.125, 1000.625, 1001.0, 1001.5, 1002.0]  # 0.5 s apart, and with each line (1 s)
+    logged = (tmp_path / "train.log").read_text().splitlines()
+    assert _kinds(logged) == ["train 0s", "evaluating 1s", "evaluating 2s"]
+    assert "evaluating 1s" not in term.getvalue()           # periodic lines: in train.log, the bar shows them
+    bar.on_train_end(trainer, None)                         # closes the bar (tqdm would place the next one below)
 
 
 def test_navigation_lines_show_success_and_spl(tmp_path):
@@ -179,3 +352,4 @@ def test_run_log_off_a_terminal_equals_train_log_and_a_resume_starts_at_its_step
     resumed = capsys.readouterr().out
     assert resumed.splitlines()[0].startswith("train 0s | step 256/384 (66.7%) | - SPS")
     assert _artifact(client, run.info.run_id, "train.log", tmp_path / "b") == text + resumed
+
