@@ -1,8 +1,8 @@
 """The whole-run progress bar and its plain lines (src/runtime/progress.py): the off-terminal
 format and cadence with a fake clock, lines through a real rollout and a real evaluation (ticks),
 the progress and ETA of an update's optimisation, ticks that do nothing without a bar, the
-terminal bar over env steps from a resumed step, rank zero only, and a real run whose stdout
-(redirected to a file) equals its train.log artifact."""
+terminal bar over env steps from a resumed step, rank zero only, and real runs: stdout (redirected
+to a file) equals the train.log artifact; a line in every phase."""
 from __future__ import annotations
 
 import io
@@ -353,3 +353,28 @@ def test_run_log_off_a_terminal_equals_train_log_and_a_resume_starts_at_its_step
     assert resumed.splitlines()[0].startswith("train 0s | step 256/384 (66.7%) | - SPS")
     assert _artifact(client, run.info.run_id, "train.log", tmp_path / "b") == text + resumed
 
+
+
+def test_a_real_run_writes_lines_in_its_rollouts_and_evaluations(tmp_path, mlflow_uri, capsys):
+    """A real two-update run with trainer.log_every_s=1e-6: every tick and hook writes a line, so
+    the lines show each phase in turn (rollout, minibatches, evaluation) as Lightning runs them, and
+    the percentage follows the updates: the last update's rollout reads 50%, its two minibatches
+    75% and 100%; no line claims `ETA 0s` but the last; the final evaluation's ETA is unknown."""
+    overrides = tiny_overrides(tmp_path, mlflow_uri, 2, "trainer.progress_bar=true", "trainer.log_every_s=1e-6",
+                               "eval.every_n_updates=1", "eval.num_episodes=4", "eval.num_envs=4", "eval.max_steps=8")
+    assert main(["--config", CONFIG, *overrides]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    kinds = [line.split(" ")[0] for line in lines]
+    runs = [kind for i, kind in enumerate(kinds) if i == 0 or kinds[i - 1] != kind]
+    assert runs == ["train", "rollout", "train", "evaluating", "eval", "rollout", "train", "evaluating", "eval", "run"], lines
+    # a line per env step: 32 per rollout, at most eval.max_steps per split and evaluation
+    assert kinds.count("rollout") == 2 * 32 and kinds.count("evaluating") <= 2 * 2 * 8
+    assert all(LINE.fullmatch(line) for line in lines[:-1]), lines
+    first, second = kinds.index("rollout"), kinds.index("rollout", kinds.index("eval"))
+    shown = [re.search(r"\| step (\d+)/256 \((\S+)%\) \| \S+ SPS \| ETA (\S+) ", line).groups() for line in lines[:-1]]
+    assert {s[:2] for s in shown[first:first + 32]} == {("0", "0.0")}
+    assert {s[:2] for s in shown[second:second + 32]} == {("128", "50.0")}
+    assert [s[:2] for s, kind in zip(shown[second + 32:], kinds[second + 32:]) if kind == "train"] == \
+        [("256", "75.0"), ("256", "100.0"), ("256", "100.0")]  # two minibatches, then the update's metrics
+    assert [s[2] for s in shown].count("0s") == 1 and shown[-1][2] == "0s"
+    assert {s for s, kind in zip(shown[second:], kinds[second:]) if kind == "evaluating"} == {("256", "100.0", "-")}
