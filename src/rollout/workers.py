@@ -13,7 +13,10 @@ finishes its segment and says so), the queue is drained, and the epoch-end hooks
 diagnostics, checkpoint) see frozen shared weights and an exact env-step count. A worker that
 raises reports its error and the run fails naming it; a worker that dies is noticed within a
 second; SIGINT/SIGTERM in the main process stop the workers through a flag. Workers ignore
-SIGINT/SIGTERM themselves and exit when the main process is gone, so none is left behind.
+SIGINT/SIGTERM themselves and exit when the main process is gone, so none is left behind. The
+run/pause/stop flags are lock-free shared bytes that the workers poll: a worker killed while it
+waits (e.g. by the OOM killer) can leave no lock held, where a multiprocessing Event's condition
+would block every later set() for ever.
 """
 from __future__ import annotations
 
@@ -32,6 +35,7 @@ from src.errors import ConfigError
 from src.runtime.progress import ticker
 
 POLL_S = 0.5
+FLAG_POLL_S = 0.02  # how often an idle worker looks at the run/stop flags
 
 
 class WorkerFailure(RuntimeError):
@@ -43,7 +47,8 @@ class WorkerFailure(RuntimeError):
 # ---- the worker process ----------------------------------------------------------------------
 def worker_main(rank: int, cfg: dict, work, shared_agent, optimizer, reports, running, stop, parent: int) -> None:
     """One worker: `work(cfg, rank, shared_agent, optimizer).rollout_and_update()` (e.g. A3C's
-    WorkerRollouts) over and over, until `stop` (or until the main process is gone)."""
+    WorkerRollouts) over and over while `running.value`, until `stop.value` (or until the main
+    process is gone)."""
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, signal.SIG_IGN)  # the main process decides; it stops us through `stop`
     reports.cancel_join_thread()  # never block this process's exit on unread reports
@@ -51,12 +56,13 @@ def worker_main(rank: int, cfg: dict, work, shared_agent, optimizer, reports, ru
         cfg = OmegaConf.create(cfg)
         torch.set_num_threads(cfg.algo.worker_threads)
         work = work(cfg, rank, shared_agent, optimizer)
-        while not stop.is_set() and os.getppid() == parent:
-            if not running.is_set():
+        while not stop.value and os.getppid() == parent:
+            if not running.value:
                 reports.put({"worker": rank, "idle": True})
-                while not running.wait(POLL_S):
-                    if stop.is_set() or os.getppid() != parent:
+                while not running.value:
+                    if stop.value or os.getppid() != parent:
                         return
+                    time.sleep(FLAG_POLL_S)
                 continue
             reports.put(work.rollout_and_update())
     except BaseException as exc:  # noqa: BLE001 - reported, then this worker ends
@@ -69,17 +75,18 @@ class WorkerPool:
 
     def __init__(self, cfg: DictConfig, work, shared_agent, optimizer):
         ctx = mp.get_context("spawn")
-        self.reports, self.running, self.stop_event = ctx.Queue(), ctx.Event(), ctx.Event()
+        self.reports = ctx.Queue()
+        self.running, self.stop_flag = ctx.RawValue("b", 0), ctx.RawValue("b", 0)
         container = OmegaConf.to_container(cfg, resolve=True)
         self.procs = [ctx.Process(target=worker_main, name=f"a3c-worker-{i}", daemon=True,
                                   args=(i, container, work, shared_agent, optimizer, self.reports, self.running,
-                                        self.stop_event, os.getpid()))
+                                        self.stop_flag, os.getpid()))
                       for i in range(cfg.algo.num_workers)]
         for p in self.procs:
             p.start()
 
     def resume(self) -> None:
-        self.running.set()
+        self.running.value = 1
 
     def get(self, should_stop=lambda: False) -> dict:
         """The next data report; raises on a worker's error or death, and when `should_stop()`."""
@@ -93,7 +100,7 @@ class WorkerPool:
 
     def pause(self) -> list:
         """Stop the workers after their current segment; returns the reports that came meanwhile."""
-        self.running.clear()
+        self.running.value = 0
         idle, pending = set(), []
         while len(idle) < len(self.procs):
             report = self._receive()
@@ -129,8 +136,8 @@ class WorkerPool:
 
     def close(self, grace_s: float = 10.0) -> None:
         """Stop every worker: the flag first, then SIGTERM, then SIGKILL; none is left running."""
-        self.stop_event.set()
-        self.running.set()
+        self.stop_flag.value = 1
+        self.running.value = 1
         deadline = time.monotonic() + grace_s
         while any(p.is_alive() for p in self.procs) and time.monotonic() < deadline:
             try:

@@ -71,6 +71,9 @@ def _activation_elems(cfg: DictConfig, spec, params: int) -> int:
     return sum(total)
 
 
+WORKER_PROCESS_BYTES = int(0.35e9)  # an A3C worker's RSS above its parent's (330 MiB), measured on the default scenes
+
+
 def estimate(cfg: DictConfig) -> dict:
     """{part: (bytes per machine, what dominates it)} and the parameter count, without allocating."""
     from src.envs import env_spec
@@ -88,9 +91,12 @@ def estimate(cfg: DictConfig) -> dict:
     envs = "algo.num_workers" if cfg.algo.name == "a2c" or asynchronous else "env.num_envs"
     dominant = (f"model.num_basis={cfg.model.num_basis} x {T} steps x {B} envs" if extras > per_step
                 else f"{envs}={B} x algo.num_steps={T} x {_obs_bytes(spec):,} bytes an observation")
-    # A worker: its local agent and its gradient; SAVN's also keeps each inner step's fast weights
-    # and their (graph-carrying) gradients until the meta-update.
-    per_worker = 2 + (2 * cfg.algo.savn.gradient_limit if cfg.algo.name == "savn" else 0)
+    # A worker: its local agent and its gradient. SAVN's also keeps, until the meta-update, each
+    # inner step's graph: its fast weights, its graph-carrying gradient and per-step weight-gradient
+    # terms, about 2k parameter copies per inner step (calibrated: a SAVN worker on the default
+    # scenes, k = 6, 4 inner steps, 7.5M parameters, peaked 1.43 GB above an A3C worker's RSS).
+    s = cfg.algo.savn
+    per_worker = 2 + (2 * s.adapt_every * s.gradient_limit if cfg.algo.name == "savn" else 0)
     copies = 4 + (per_worker * cfg.algo.num_workers if asynchronous else 0)
     model = 4 * params * copies
     if asynchronous:  # every worker's segment at once
@@ -102,8 +108,12 @@ def estimate(cfg: DictConfig) -> dict:
     activations = 2 * 4 * samples * _activation_elems(cfg, spec, params)
     size = (f"model.hidden_size={cfg.model.hidden_size}, model.num_basis={cfg.model.num_basis}: "
             f"{params:,} parameters x {copies} copies")
-    return {"parts": {"rollout storage": (ranks * storage, dominant), "model": (ranks * model, size),
-                      "activations (estimate)": (ranks * activations, batch)},
+    parts = {"rollout storage": (ranks * storage, dominant), "model": (ranks * model, size),
+             "activations (estimate)": (ranks * activations, batch)}
+    if asynchronous:  # each worker is a process of its own: interpreter, torch and its env
+        parts["worker processes"] = (cfg.algo.num_workers * WORKER_PROCESS_BYTES,
+                                     f"algo.num_workers={cfg.algo.num_workers} x {WORKER_PROCESS_BYTES / GB:.2f} GB")
+    return {"parts": parts,
             "parameters": params, "ranks": ranks}
 
 

@@ -217,3 +217,34 @@ def test_the_run_ends_at_the_first_update_that_reaches_the_budget(tmp_path, mlfl
     evals = metric_steps(mlflow_uri, "eval/val/success")
     assert evals == steps  # one evaluation per update, none twice at the last step
     assert count_runs(mlflow_uri) == 1
+
+
+def test_a_worker_killed_while_paused_neither_hangs_the_pool_nor_leaves_a_process(tmp_path):
+    """A worker SIGKILLed while it idles (as the OOM killer did to a SAVN worker) is reported, and
+    closing the pool returns at once. With multiprocessing Events it did not: the dead waiter
+    never acknowledged the wake-up, so the next Event.set() blocked for ever."""
+    import threading
+
+    from src.rollout.workers import WorkerFailure
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    cfg = load_config("navigation_dynamic_a3c.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400, 2))
+    module = build_module(cfg)
+    pool = WorkerPool(cfg, WorkerRollouts, module.agent, module.configure_optimizers())
+    try:
+        pool.resume()
+        pool.get()  # both running
+        pool.pause()
+        time.sleep(0.5)  # idle, polling their flags
+        os.kill(pool.procs[0].pid, signal.SIGKILL)
+        pool.procs[0].join(timeout=10)
+        pool.resume()  # must not block
+        with pytest.raises(WorkerFailure, match="worker 0 died"):
+            while True:
+                pool.get()
+    finally:
+        closer = threading.Thread(target=pool.close, daemon=True)
+        closer.start()
+        closer.join(timeout=30)
+        assert not closer.is_alive(), "closing the pool hung"
+    assert not any(p.is_alive() for p in pool.procs)

@@ -45,7 +45,8 @@ def test_a3c_counts_every_worker_copy_and_ddp_every_rank():
     assert a3c["parts"]["model"][0] == 4 * a3c["parameters"] * (4 + 2 * 3)
     # SAVN's workers also hold each inner step's fast weights and graph-carrying gradient
     savn = memory.estimate(load_config("navigation_dynamic_savn.yaml", ["algo.num_workers=3", "algo.savn.gradient_limit=2"]))
-    assert savn["parts"]["model"][0] == 4 * savn["parameters"] * (4 + (2 + 2 * 2) * 3)
+    assert savn["parts"]["model"][0] == 4 * savn["parameters"] * (4 + (2 + 2 * 6 * 2) * 3)  # 2k copies per inner step
+    assert savn["parts"]["worker processes"][0] == a3c["parts"]["worker processes"][0] == 3 * memory.WORKER_PROCESS_BYTES
     assert savn["parameters"] == a3c["parameters"] + 151  # the learned loss: 6x10x2 + 10, then 10x1x2 + 1
     one = memory.estimate(load_config("multiscene_baseline.yaml"))
     two = memory.estimate(load_config("multiscene_baseline.yaml", ["trainer.devices=2"]))
