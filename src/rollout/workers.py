@@ -84,6 +84,7 @@ class WorkerPool:
                       for i in range(cfg.algo.num_workers)]
         for p in self.procs:
             p.start()
+        self._checked = time.monotonic()
 
     def resume(self) -> None:
         self.running.value = 1
@@ -113,7 +114,12 @@ class WorkerPool:
         return pending
 
     def _receive(self):
-        """A report, or None after POLL_S without one; raises on a worker's error or death."""
+        """A report, or None after POLL_S without one; raises on a worker's error or death (also
+        checked every POLL_S while the other workers keep reporting)."""
+        now = time.monotonic()
+        if now - self._checked > POLL_S:
+            self._checked = now
+            self._check_alive()
         try:
             report = self.reports.get(timeout=POLL_S)
         except queue.Empty:
