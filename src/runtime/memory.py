@@ -107,7 +107,8 @@ def estimate(cfg: DictConfig) -> dict:
                  f"{samples:,} samples a minibatch")
     activations = 2 * 4 * samples * _activation_elems(cfg, spec, params)
     size = (f"model.hidden_size={cfg.model.hidden_size}, model.num_basis={cfg.model.num_basis}: "
-            f"{params:,} parameters x {copies} copies")
+            f"{params:,} parameters x {copies} copies"
+            + (f" = 4 + algo.num_workers={cfg.algo.num_workers} x {per_worker}" if asynchronous else ""))
     parts = {"rollout storage": (ranks * storage, dominant), "model": (ranks * model, size),
              "activations (estimate)": (ranks * activations, batch)}
     if asynchronous:  # each worker is a process of its own: interpreter, torch and its env
