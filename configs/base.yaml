@@ -27,5 +27,5 @@ algo:
   adam_eps: 1.0e-5
 trainer:
   total_steps: 50000000   # per worker, as in the paper (4 workers x 50M)
-  precision: bf16-mixed   # conv trunk only; 1.8x faster updates on this CPU (tools/benchmark.py)
+  precision: auto   # bf16-mixed (conv trunk only) with AMX-BF16 (1.7x faster updates) or CUDA bf16, else 32-true (bf16 without AMX: 3x slower)
   channels_last: true

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from src.config import load_config
 from tools.loop_benchmark import LOOP_TARGETS, check_targets, summarize
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -34,7 +35,8 @@ def test_loop_benchmark_on_a_tiny_real_run(tmp_path):
     assert update["env_steps"] == 4 * 16
     assert all(update[k] >= 0 for k in ("env", "inference", "update", "other"))
     assert summary["sps"] == pytest.approx(64 / update["wall"])
-    assert record["peak_rss_mib"] > 100 and record["precision"] == "bf16-mixed" and record["recurrent"]
+    assert record["peak_rss_mib"] > 100 and record["recurrent"]
+    assert record["precision"] == load_config("bossfight_baseline.yaml").trainer.precision != "auto"  # resolved
     # the SPS targets are for the 64 x 256 reference shape; the fraction target applies to any run
     assert set(results["targets"]) == {"non_network_fraction_max/baseline"}
     assert "| baseline |" in proc.stdout

@@ -1,0 +1,50 @@
+"""`trainer.precision: auto` resolves to bf16-mixed only on hardware where bf16 pays off."""
+from __future__ import annotations
+
+import pytest
+
+from src.config import load_config
+from src.runtime import precision
+from src.runtime.precision import cpu_has_amx_bf16, resolve_precision
+
+AMX = "processor\t: 0\nflags\t\t: fpu avx512f avx512bw amx_bf16 amx_tile amx_int8\n"
+NO_AMX = "processor\t: 0\nflags\t\t: fpu avx512f avx512bw avx512_vnni\n"
+
+
+def test_the_amx_flag_is_read_from_cpuinfo(tmp_path):
+    (tmp_path / "amx").write_text(AMX)
+    (tmp_path / "plain").write_text(NO_AMX)
+    (tmp_path / "near").write_text("flags\t\t: fpu amx_bf16x\nbugs\t\t: amx_bf16\n")
+    assert cpu_has_amx_bf16(tmp_path / "amx") is True
+    assert cpu_has_amx_bf16(tmp_path / "plain") is False
+    assert cpu_has_amx_bf16(tmp_path / "near") is False  # a whole flag on the flags line only
+    assert cpu_has_amx_bf16(tmp_path / "missing") is False
+
+
+@pytest.mark.parametrize("cpuinfo, expected", [(AMX, "bf16-mixed"), (NO_AMX, "32-true")])
+def test_auto_on_cpu_follows_amx_and_explicit_values_pass_through(tmp_path, monkeypatch, cpuinfo, expected):
+    (tmp_path / "cpuinfo").write_text(cpuinfo)
+    monkeypatch.setattr(precision, "CPUINFO", tmp_path / "cpuinfo")
+    assert resolve_precision("auto", "cpu") == expected
+    for explicit in ("32-true", "bf16-mixed", "16-mixed"):
+        assert resolve_precision(explicit, "cpu") == explicit
+    assert load_config("coinrun_dynamic.yaml").trainer.precision == expected  # the default is auto
+    assert load_config("coinrun_dynamic.yaml", ["trainer.precision=bf16-mixed"]).trainer.precision == "bf16-mixed"
+    assert load_config("multiscene_dynamic.yaml").trainer.precision == "32-true"  # set in its config
+
+
+def test_auto_on_cuda_asks_the_device(monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    for supported, expected in ((True, "bf16-mixed"), (False, "32-true")):
+        monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, s=supported, **k: s)
+        assert resolve_precision("auto", "gpu") == expected
+        assert resolve_precision("auto", "auto") == expected
+
+
+def test_a_bad_precision_names_the_allowed_values():
+    from src.config import ConfigError
+
+    with pytest.raises(ConfigError, match="trainer.precision.*auto"):
+        load_config("coinrun_dynamic.yaml", ["trainer.precision=fp8"])
