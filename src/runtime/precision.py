@@ -1,10 +1,11 @@
 """`trainer.precision: auto`: bf16 autocast of the conv trunk only where the hardware makes it faster.
 
-bf16-mixed doubles as fast as fp32 with AMX-BF16 (README, Speed: 1.7x on the benchmark CPU), but
-without AMX the CPU emulates bf16 convolutions: a tiny CoinRun run took 30.0 s in bf16-mixed
-against 10.3 s in 32-true on an AVX-512 Xeon without AMX. So `auto` picks bf16-mixed on a CUDA
+With AMX-BF16, bf16-mixed updates are 1.7x as fast as fp32 (README, Speed), but without AMX
+the CPU emulates bf16 convolutions: a tiny CoinRun run took 30.0 s in bf16-mixed against 10.3 s
+in 32-true on an AVX-512 Xeon without AMX. So `auto` picks bf16-mixed on a CUDA
 device with bf16 and on a CPU with AMX-BF16, and 32-true elsewhere. The resolved value is what
-the run's config, MLflow params and checkpoint record.
+the run's config, MLflow params and checkpoint record: load_config resolves it, the one way a
+config is made (a resume takes the resolved value from its checkpoint).
 """
 from __future__ import annotations
 

@@ -11,7 +11,6 @@ from omegaconf import DictConfig, OmegaConf
 
 from src.config import updates_for
 from src.schema import ASYNCHRONOUS
-from src.runtime.precision import resolve_precision
 from src.errors import ConfigError
 
 
@@ -50,7 +49,7 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
         callbacks.append(RunProgressBar.for_config(cfg, console))  # after evaluation: its lines follow it
     return L.Trainer(max_epochs=updates_for(cfg), accelerator=t.accelerator, devices=t.devices,
                      num_nodes=t.num_nodes, strategy=ddp_strategy(t.collective_timeout_s) if parallel else "auto",
-                     precision=resolve_precision(t.precision, t.accelerator), profiler=PhaseProfiler(),
+                     precision=t.precision, profiler=PhaseProfiler(),
                      logger=logger if hasattr(logger, "experiment") else False, callbacks=callbacks,
                      # A3C's workers clip their own gradients (manual optimization)
                      gradient_clip_val=None if cfg.algo.name in ASYNCHRONOUS else cfg.algo.max_grad_norm,
