@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from src.cores import usable_cores
 from src.errors import ConfigError
 from src.sweep_cell import STOP_GRACE_S, CellJob
 
@@ -134,7 +135,7 @@ def _thread_overrides(cell: Cell, jobs: int) -> list:
     """Cells that share this machine split its cores: torch and env threads per cell, unless set."""
     if jobs <= 1:
         return []
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = usable_cores()
     given = {item.split("=", 1)[0].strip() for item in cell.overrides}
     return [f"{key}={max(1, cores // jobs)}" for key in ("trainer.torch_threads", "env.num_threads")
             if key not in given]

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig
 
+from src.cores import usable_cores
 from src.envs import nav_scenes as ns
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv, state_repeat
 
@@ -49,7 +50,6 @@ def split_scenes(nav, split: str) -> list:
 
 def prepare(nav) -> Path:
     """The data dir, generated first if env.navigation.generate and scenes are missing."""
-    import os
     import sys
 
     from src.envs.nav_generator import ensure_scenes
@@ -58,7 +58,7 @@ def prepare(nav) -> Path:
         if done == 0:
             print(f"generating {total} synthetic navigation scenes into {data_dir(nav)} (once)", file=sys.stderr)
 
-    ensure_scenes(nav, data_dir(nav), workers=min(4, os.cpu_count() or 1), progress=progress)
+    ensure_scenes(nav, data_dir(nav), workers=min(4, usable_cores()), progress=progress)
     return data_dir(nav)
 
 

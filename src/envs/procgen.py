@@ -7,11 +7,10 @@ for it (`diagnostics.true_values=true`: costly on Procgen, so off in the Procgen
 """
 from __future__ import annotations
 
-import os
-
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+from src.cores import usable_cores
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
 
 PROCGEN_SPEC = EnvSpec(num_actions=15, obs_shape=(64, 64, 3), supports_cloning=True)
@@ -24,8 +23,7 @@ def spec(cfg) -> EnvSpec:
 def default_env_threads(local_ranks: int = 1) -> int:
     """Procgen's C++ stepping threads: the cores this process may use, shared among the DDP ranks
     of this machine (Procgen's own default is 4, whatever the machine)."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cores // max(1, local_ranks))
+    return max(1, usable_cores() // max(1, local_ranks))
 
 
 class ProcgenVecEnv(VecEnv):

@@ -9,11 +9,11 @@ temporary folder for the estimates and removed.
 """
 from __future__ import annotations
 
-import os
 import time
 
 from omegaconf import DictConfig, OmegaConf
 
+from src.cores import usable_cores
 from src.schema import ASYNCHRONOUS, rollout_envs, steps_per_update, updates_for
 
 WARMUP_STEPS = 8
@@ -117,8 +117,7 @@ def time_estimate(cfg: DictConfig, w: dict) -> str:
     T, upd = cfg.algo.num_steps, updates_for(cfg)
     if cfg.algo.name in ASYNCHRONOUS:
         segment = T * (w["step_s"] + w["fb_s"])
-        parallel = min(cfg.algo.num_workers, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
-                       else os.cpu_count() or 1)
+        parallel = min(cfg.algo.num_workers, usable_cores())
         sps = parallel * T / segment
         total = cfg.trainer.total_steps / sps
         what = f"{sps:.0f} env steps/s ({parallel} workers at a time, {segment:.2f} s a segment of {T} steps)"

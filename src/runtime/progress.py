@@ -21,7 +21,8 @@
   steps; its ETA is this one.
   ETA = elapsed * (1 - progress) / (progress - progress at this session's start), over wall time
   (rollouts, evaluation and diagnostics included); `-` before any progress, and once training is
-  done but the run is not (the final evaluation's `evaluating` lines), `0s` on the run's last line.
+  done but the run is not (the final evaluation's `evaluating` lines), `0s` on the run's last line
+  only: while work is left, a remaining time that rounds to 0 s reads `<1s` (`eta_text`).
   SPS counts env steps. So the last update of a two-update run reads `step 32768/32768 (75.0%)`
   halfway through its optimisation, never 100% and `ETA 0s` before it ends.
 * `RunConsole`: those plain lines, echoed to stdout and appended to `<run folder>/train.log`,
@@ -60,6 +61,14 @@ def duration(seconds: float | None) -> str:
     if s < 86400:
         return f"{s // 3600}h{s % 3600 // 60:02d}m"
     return f"{s // 86400}d{s % 86400 // 3600:02d}h"
+
+
+def eta_text(seconds: float | None, last: bool) -> str:
+    """The ETA as a line shows it: `0s` only on the run's last line (`last`); while work is left,
+    a time that rounds to 0 s reads `<1s`, never `0s`; '-' when unknown."""
+    if seconds is None or last:
+        return "-" if seconds is None else "0s"
+    return "<1s" if round(seconds) < 1 else duration(seconds)
 
 
 def _number(value, spec: str = ".2f") -> str:
@@ -185,7 +194,9 @@ class RunProgressBar(TQDMProgressBar):
         fraction = self.progress(steps)
         gained = fraction - self._start_progress
         eta = elapsed * (1 - fraction) / gained if elapsed > 0 and gained > 0 else None
-        if fraction >= 1 and not self._finished:
+        if self._finished:
+            eta = 0.0
+        elif fraction >= 1:
             eta = None
         return sps, eta
 
@@ -193,7 +204,7 @@ class RunProgressBar(TQDMProgressBar):
         """e.g. 'train 7m02s | step 16384/32768 (50.0%) | 38.8 SPS | ETA 7m02s | return 5.20 | ...'."""
         sps, eta = self.rates(steps, now)
         parts = [f"{kind} {duration(now - self._start_time)}", f"step {steps}/{self.total} ({100 * self.progress(steps):.1f}%)",
-                 f"{_number(sps, '.1f')} SPS", f"ETA {duration(eta)}"]
+                 f"{_number(sps, '.1f')} SPS", f"ETA {eta_text(eta, self._finished)}"]
         for label, key in (*TRAIN_FIELDS[self.family], *EVAL_FIELDS[self.family]):
             parts.append(f"{label} {_number(self._metric(key))}")
         losses = [(name, self._metric(f"losses/{name}")) for name in LOSSES]
@@ -202,7 +213,7 @@ class RunProgressBar(TQDMProgressBar):
 
     def postfix(self, steps: int, now: float) -> dict:
         sps, eta = self.rates(steps, now)
-        shown = {"SPS": _number(sps, ".1f"), "ETA": duration(eta)}
+        shown = {"SPS": _number(sps, ".1f"), "ETA": eta_text(eta, self._finished)}
         for label, key in (*TRAIN_FIELDS[self.family], *EVAL_FIELDS[self.family]):
             shown[label] = _number(self._metric(key))
         return shown

@@ -1,12 +1,15 @@
 """`python -m src.train --dry-run`: the report's numbers against the real objects, and nothing written."""
+import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from src.config import load_config
 from src.models.build import build_agent
-from src.runtime.dry_run import parameter_parts, schedule
+from src.runtime.dry_run import parameter_parts, schedule, time_estimate
 from src.schema import updates_for
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -44,10 +47,36 @@ def test_dry_run_of_a3c_without_scenes_leaves_no_scenes_behind(tmp_path):
     proc = _dry(tmp_path, "navigation_small.yaml", f"env.navigation.data_dir={tmp_path}/scenes")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "on scenes generated into a temporary folder, now removed" in proc.stdout
-    assert re.search(r"\n  ~[0-9.]+ (s|min|h|days): [0-9]+ env steps/s \(2 workers at a time", proc.stdout), proc.stdout
+    # the worker count depends on this machine's cores: test_a3c_estimate_takes_the_usable_cores checks it
+    assert re.search(r"\n  ~[0-9.]+ (s|min|h|days): [0-9]+ env steps/s \([0-9]+ workers at a time", proc.stdout), proc.stdout
     assert "x 12 copies" in proc.stdout  # 4 workers' local copies and gradients, the shared model and Adam
     assert f"data_dir: {tmp_path}/scenes" in proc.stdout
     assert not (tmp_path / "scenes").exists() and not (tmp_path / "store").exists() and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("cores", [1, 2, 8])
+def test_a3c_estimate_takes_the_usable_cores(monkeypatch, cores):
+    """navigation_small runs 4 workers of 10-step segments: min(4, cores) of them run at a time, each
+    at 10 x (step + forward/backward) s a segment, so env steps/s = parallel x 10 / segment."""
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cores)))
+    monkeypatch.setattr(os, "cpu_count", lambda: cores)
+    cfg = load_config("navigation_small.yaml", ["trainer.total_steps=100000"])
+    text = time_estimate(cfg, {"step_s": 0.004, "fb_s": 0.006})
+    parallel = min(4, cores)
+    sps = parallel * 10 / (10 * 0.01)  # 40, 80 or 160 env steps/s
+    assert text == f"~{100000 / sps / 60:.0f} min: {sps:.0f} env steps/s ({parallel} workers at a time, 0.10 s a " \
+                   f"segment of 10 steps)"
+
+
+def test_ppo_estimate_does_not_depend_on_the_cores(monkeypatch):
+    """The synchronous estimate is updates x (rollout + update) from the warm-up's timings alone."""
+    cfg = load_config("multiscene_dynamic.yaml", ["trainer.total_steps=100000"])
+    texts = set()
+    for cores in (1, 2, 8):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid, n=cores: set(range(n)))
+        texts.add(time_estimate(cfg, {"step_s": 0.01, "fb_s": 0.002}))
+    rollout, update = 32 * 0.01, cfg.algo.update_epochs * cfg.algo.num_minibatches * 32 * 0.002
+    assert texts == {f"~{98 * (rollout + update):.0f} s: 98 updates x ({rollout:.1f} s rollout + {update:.1f} s update)"}
 
 
 def test_dry_run_takes_a_config_not_a_checkpoint(tmp_path):

@@ -21,7 +21,7 @@ import src.rollout.evaluation
 from coded_envs import CodedFrameEnv, make_rl2_datamodule
 from src.config import ConfigError, load_config
 from src.rollout.evaluation import EvaluationCallback
-from src.runtime.progress import RunConsole, RunProgressBar, duration, ticker
+from src.runtime.progress import RunConsole, RunProgressBar, duration, eta_text, ticker
 from src.train import main
 from tiny import CONFIG, STEPS_PER_UPDATE, tiny_overrides
 
@@ -196,6 +196,32 @@ def test_the_last_update_neither_reads_100_percent_nor_eta_0s_before_its_optimis
                      ("train", "300", "87.5", "2m09s"),
                      ("train", "300", "100.0", "-"),       # optimisation done, the run not yet
                      ("done", "300", "100.0", "0s")], lines
+
+
+def test_no_line_with_work_left_reads_eta_0s_however_fast_the_end_comes(tmp_path):
+    """One update of 4,000 minibatches of 1 ms each, a line after every one: the ETA falls to
+    (4000 - i) ms, so the last 500 lines with work left would round to `0s`; they read `<1s`. Only
+    the run's last line reads `ETA 0s`."""
+    out = io.StringIO()
+    bar, trainer, clock = _bar(tmp_path, out, total=256, every=1e-9, max_epochs=1, num_training_batches=4000,
+                               current_epoch=0)
+    bar.on_train_start(trainer, None)
+    bar.on_train_epoch_start(trainer, None)
+    trainer.datamodule.env_steps = 256
+    for i in range(4000):
+        clock.now += 0.001
+        bar.on_train_batch_end(trainer, None, None, None, i)
+    bar.on_train_end(trainer, None)
+    etas = [re.search(r"\| ETA (\S+) \|", line).group(1) for line in out.getvalue().splitlines()]
+    assert len(etas) == 4002 and etas[0] == "-" and etas[-1] == "0s"
+    assert "0s" not in etas[:-1]
+    assert etas[3500:3999] == ["<1s"] * 499 and etas[3499] == "1s" and etas[4000] == "-"  # all done, the run not yet
+
+
+def test_eta_text():
+    assert [eta_text(s, last=False) for s in (None, 0.0, 0.49, 0.5, 0.51, 59.4, 61)] == \
+        ["-", "<1s", "<1s", "<1s", "1s", "59s", "1m01s"]
+    assert [eta_text(s, last=True) for s in (None, 0.0, 3.0)] == ["-", "0s", "0s"]
 
 
 def test_ticks_without_a_running_bar_do_nothing(tmp_path, monkeypatch):

@@ -76,43 +76,50 @@ def test_targets_follow_the_settings():
 
 
 def test_the_timer_puts_planted_delays_in_their_own_parts(tmp_path, monkeypatch):
-    """Two tiny in-process runs, the second with known sleeps in the env step (env), in each
-    minibatch (update) and at each update's end (other): each part grows by its own sleep only."""
-    import time
+    """A tiny in-process run timed by a fake clock that moves only by planted delays: in the env
+    step (env), in each minibatch (update) and at each update's end (other). Each part of every timed
+    update then reads exactly its own delays, and inference and everything else exactly 0, however
+    fast or busy the machine is."""
+    from types import SimpleNamespace
 
     import lightning as L
 
+    import src.rollout.datamodule
+    import src.rollout.runner
+    import tools.loop_benchmark
     from src.config import load_config
     from src.envs.multiscene import MultiSceneVecEnv
     from src.train import train
     from tools.loop_benchmark import make_timer
 
     ENV_S, BATCH_S, END_S, T, BATCHES = 0.01, 0.15, 0.4, 16, 2
+    clock = SimpleNamespace(now=0.0)
+    fake_time = SimpleNamespace(perf_counter=lambda: clock.now)
+    for module in (src.rollout.runner, src.rollout.datamodule, tools.loop_benchmark):
+        monkeypatch.setattr(module, "time", fake_time)
+
+    def delay(seconds: float) -> None:
+        clock.now += seconds
 
     class Delays(L.Callback):
         def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
-            time.sleep(BATCH_S)
+            delay(BATCH_S)
 
         def on_train_epoch_end(self, trainer, pl_module):
-            time.sleep(END_S)
+            delay(END_S)
 
-    def timed(delays: bool, name: str) -> dict:
-        cfg = load_config("multiscene_baseline.yaml", [
-            "trainer.total_steps=192", "env.num_envs=4", f"algo.num_steps={T}", f"algo.num_minibatches={BATCHES}",
-            "algo.update_epochs=1", "eval.every_n_updates=0", "trainer.progress_bar=false",
-            "diagnostics.true_values=false", f"logger.tracking_uri=sqlite:///{tmp_path}/{name}.db",
-            f"output_dir={tmp_path}/{name}"])
-        timer = make_timer()
-        train(cfg, callbacks=[timer, Delays()] if delays else [timer])
-        timed = timer.updates[1:]  # the warm-up is not timed
-        return {k: sum(u[k] for u in timed) / len(timed) for k in ("env", "inference", "update", "other", "wall")}
-
-    plain = timed(False, "plain")
     step = MultiSceneVecEnv.step
-    monkeypatch.setattr(MultiSceneVecEnv, "step", lambda self, a: (time.sleep(ENV_S), step(self, a))[1])
-    slow = timed(True, "slow")
-    grew = {k: slow[k] - plain[k] for k in plain}
-    planted = {"env": T * ENV_S, "update": BATCHES * BATCH_S, "other": END_S, "inference": 0.0}
-    for part, seconds in planted.items():
-        assert seconds - 0.05 < grew[part] < seconds + 0.12, (part, grew, planted)
-    assert grew["wall"] == pytest.approx(sum(planted.values()), abs=0.25)
+    monkeypatch.setattr(MultiSceneVecEnv, "step", lambda self, a: (delay(ENV_S), step(self, a))[1])
+    cfg = load_config("multiscene_baseline.yaml", [
+        "trainer.total_steps=192", "env.num_envs=4", f"algo.num_steps={T}", f"algo.num_minibatches={BATCHES}",
+        "algo.update_epochs=1", "eval.every_n_updates=0", "trainer.progress_bar=false",
+        "diagnostics.true_values=false", f"logger.tracking_uri=sqlite:///{tmp_path}/mlflow.db",
+        f"output_dir={tmp_path}/out"])
+    timer = make_timer()
+    train(cfg, callbacks=[timer, Delays()])
+    planted = {"env": T * ENV_S, "inference": 0.0, "update": BATCHES * BATCH_S, "other": END_S}
+    assert len(timer.updates) == 3
+    for update in timer.updates[1:]:  # the warm-up update also holds the first rollout's setup
+        assert {k: update[k] for k in planted} == pytest.approx(planted, abs=1e-9), update
+        assert update["wall"] == pytest.approx(sum(planted.values()), abs=1e-9)
+        assert update["env_steps"] == 4 * T
