@@ -12,6 +12,7 @@ model:
   critic: dynamic
   num_basis: 6
   hidden_size: 512          # SAVN's LSTM cell
+  dropout: 0.25             # SAVN's --dropout_rate, after both 1x1 convs (off at evaluation)
   rl2_inputs: false         # SAVN feeds the previous action distribution instead (src/models/nav_agent.py)
 algo:
   name: a3c
@@ -38,9 +39,10 @@ trainer:
   checkpoint_every_n_updates: 500   # an update = 12 x 50 env steps reported by the workers
 eval:
   every_n_updates: 500      # every 300k env steps, and at the end
-  num_episodes: 100         # per split (val, test); each episode capped at env.navigation.eval_max_steps
+  num_episodes: 200         # periodic: the first 200 of each split's fixed list (50 per room type); the
+                            # final evaluation plays the whole lists (eval.final_num_episodes 0: SAVN's 250 per room type)
   num_envs: 20
-  max_steps: 1000           # safety bound on batched env steps per split
+  max_steps: 1000           # (fixed lists are always played to their end: each episode is capped)
 diagnostics:
   kl_envs: 12
   figures_every_n_updates: 500

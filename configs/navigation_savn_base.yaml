@@ -11,5 +11,6 @@ algo:
     gradient_limit: 4       # SAVN's --gradient_limit
     inner_lr: 1.0e-4        # SAVN's --inner_lr
   update_steps: 600         # log, measure the diagnostics and pause the workers every 600 env steps (as A3C's 12 x 50)
+  max_grad_norm: .inf       # SAVN's savn_train.py does not clip its meta-gradient (A3C's 100 stays in navigation_base.yaml)
 logger:
   experiment: navigation

@@ -1,6 +1,7 @@
 # A sanity setting for the navigation agents: one room type (kitchen), 2 training scenes, one
-# target class (Bowl), and start states at most 3 steps from a view of it. An untrained agent
-# succeeds in a few episodes out of a hundred; A3C must learn it (README, Visual navigation).
+# target class (Bowl), and start states at most 3 steps from a view of it (not SAVN's: its starts
+# are any state at horizon 0). An untrained agent succeeds in a few episodes out of a hundred;
+# A3C must learn it (docs/navigation.md).
 _base_: navigation_base.yaml
 env:
   navigation:
@@ -22,7 +23,7 @@ trainer:
   checkpoint_every_n_updates: 10
 eval:
   every_n_updates: 10
-  num_episodes: 100
+  num_episodes: 100         # periodic: the first 100 of each split's fixed list
   num_envs: 10
 diagnostics:
   figures_every_n_updates: 10

@@ -1,10 +1,22 @@
-"""Evaluate a checkpoint on its training levels and on unseen test levels.
+"""Evaluate a checkpoint, or pick a run's best checkpoint on val and report it on test.
 
-    python -m src.evaluate --checkpoint PATH [--episodes 100] [--num-envs 32]
+    python -m src.evaluate --checkpoint PATH [--episodes N] [--num-envs 32]
+    python -m src.evaluate --best-of CHECKPOINT_DIR [--episodes N] [--num-envs 32]
 
-Logs eval/train_levels/* and eval/test_levels/* (navigation checkpoints: eval/val/* and
-eval/test/*, SPL, success and total reward with their _L5 variants, on the val and test scenes)
-to the checkpoint's own MLflow run, at the checkpoint's env-step count.
+--checkpoint logs eval/train_levels/* and eval/test_levels/* (navigation checkpoints: eval/val/*
+and eval/test/*, SPL, success and total reward with 95% intervals and their _L5 variants, on the
+val and test scenes' fixed episodes) to the checkpoint's own MLflow run, at its env-step count.
+
+--best-of is SAVN's model selection (allenai/savn evaluates its checkpoints on val and reports
+test for the one with the best val success): every checkpoint of a run's folder (update*.ckpt
+and last.ckpt; one per env-step count) is evaluated on val, the one with the highest val success
+(then SPL, then the later one) on test, all on the same fixed episodes. It logs select/val/* per
+checkpoint at its env step, best/val/* and best/test/* at the chosen one's, and the tags
+best_checkpoint and best_env_steps; tools/paper_table.py reports Table 2 from best/*. Families
+without a val split (Procgen, multi-scene) are refused in one line.
+
+--episodes defaults to the run's final evaluation size (src.schema.final_episodes): for
+navigation, the whole fixed list of each split.
 """
 from __future__ import annotations
 
@@ -15,46 +27,116 @@ from pathlib import Path
 
 import mlflow
 
-from src.runtime.checkpoints import datamodule_state, load_checkpoint
 from src.config import ConfigError
+from src.envs import eval_splits
 from src.rollout.evaluation import evaluate_splits
+from src.runtime.checkpoints import CheckpointError, datamodule_state, load_checkpoint, read_checkpoint
 from src.runtime.tracking import tracking_uri
+from src.schema import final_episodes
 
-__all__ = ["load_checkpoint", "evaluate_checkpoint", "main"]  # load_checkpoint lives in src.runtime.checkpoints
+__all__ = ["load_checkpoint", "evaluate_checkpoint", "select_best", "main"]  # load_checkpoint lives in src.runtime.checkpoints
+SEED_OFFSET = 20_000
 
 
-def evaluate_checkpoint(path: Path, episodes: int, num_envs: int, max_steps: int,
+def _client(ckpt: dict, cfg, uri: str | None):
+    run = ckpt.get("mlflow")
+    return run, (mlflow.MlflowClient(uri or run.get("tracking_uri") or tracking_uri(cfg)) if run else None)
+
+
+def evaluate_checkpoint(path: Path, episodes: int | None, num_envs: int, max_steps: int,
                         log: bool = True, uri: str | None = None) -> dict:
     cfg, agent, ckpt = load_checkpoint(Path(path))
-    metrics = evaluate_splits(agent, cfg, episodes, num_envs, max_steps, seed_offset=20_000)
+    metrics = evaluate_splits(agent, cfg, episodes or final_episodes(cfg), num_envs, max_steps, seed_offset=SEED_OFFSET)
     env_steps = int(datamodule_state(ckpt).get("env_steps", 0))
-    run = ckpt.get("mlflow")
+    run, client = _client(ckpt, cfg, uri)
     if log and run:
-        client = mlflow.MlflowClient(uri or run.get("tracking_uri") or tracking_uri(cfg))
         for key, value in metrics.items():
             client.log_metric(run["run_id"], key, float(value), step=env_steps)
         client.set_tag(run["run_id"], "evaluated_checkpoint", str(Path(path).resolve()))
     return {"run_id": run and run["run_id"], "env_steps": env_steps, "metrics": metrics}
 
 
+def run_checkpoints(folder: Path) -> list:
+    """(env steps, path) of each checkpoint in a run's folder, one per env-step count (an
+    update<N>.ckpt before a last.ckpt of the same step), in step order."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CheckpointError(f"--best-of {folder}: not a folder (give a run's checkpoint folder, its "
+                              "checkpoint_dir tag in MLflow)")
+    paths = sorted(folder.glob("update*.ckpt")) + sorted(folder.glob("last.ckpt"))
+    if not paths:
+        raise CheckpointError(f"--best-of {folder}: holds no update*.ckpt or last.ckpt")
+    by_step = {}
+    for p in paths:
+        by_step.setdefault(int(datamodule_state(read_checkpoint(p)).get("env_steps", 0)), p)
+    return sorted(by_step.items())
+
+
+def select_best(folder: Path, episodes: int | None, num_envs: int, max_steps: int,
+                log: bool = True, uri: str | None = None) -> dict:
+    """SAVN's model selection over a run's checkpoints (see the module docstring)."""
+    candidates, first = [], None
+    for env_steps, path in run_checkpoints(folder):
+        cfg, agent, ckpt = load_checkpoint(path)
+        if "val" not in eval_splits(cfg):
+            raise CheckpointError(f"--best-of {folder}: env.name={cfg.env.name} has no val split to select on "
+                                  "(navigation has); use --checkpoint")
+        n = episodes or final_episodes(cfg)
+        val = evaluate_splits(agent, cfg, n, num_envs, max_steps, SEED_OFFSET, splits=("val",))
+        candidates.append({"path": path, "env_steps": env_steps, "val": val})
+        first = first or (cfg, ckpt, n)
+        print(f"{path.name} ({env_steps} env steps): val success {val['eval/val/success']:.3f}, "
+              f"SPL {val['eval/val/spl']:.3f}", file=sys.stderr)
+    best = max(candidates, key=lambda c: (c["val"]["eval/val/success"], c["val"]["eval/val/spl"], c["env_steps"]))
+    cfg, agent, _ = load_checkpoint(best["path"])
+    test = evaluate_splits(agent, cfg, first[2], num_envs, max_steps, SEED_OFFSET, splits=("test",))
+    run, client = _client(first[1], first[0], uri)
+    rename = lambda metrics, prefix: {prefix + k[len("eval/"):]: v for k, v in metrics.items()}  # noqa: E731
+    chosen = {**rename(best["val"], "best/"), **rename(test, "best/")}
+    if log and run:
+        for c in candidates:
+            for key, value in rename(c["val"], "select/").items():
+                client.log_metric(run["run_id"], key, float(value), step=c["env_steps"])
+        for key, value in chosen.items():
+            client.log_metric(run["run_id"], key, float(value), step=best["env_steps"])
+        client.set_tag(run["run_id"], "best_checkpoint", str(best["path"].resolve()))
+        client.set_tag(run["run_id"], "best_env_steps", str(best["env_steps"]))
+    return {"run_id": run and run["run_id"], "best_checkpoint": str(best["path"]), "env_steps": best["env_steps"],
+            "episodes": first[2], "candidates": [{"checkpoint": str(c["path"]), "env_steps": c["env_steps"],
+                                                  "val_success": c["val"]["eval/val/success"],
+                                                  "val_spl": c["val"]["eval/val/spl"]} for c in candidates],
+            "metrics": chosen}
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m src.evaluate", description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", required=True, type=Path)
-    parser.add_argument("--episodes", type=int, default=100, help="episodes per split (default 100)")
-    parser.add_argument("--num-envs", type=int, default=32, help="parallel eval envs (default 32)")
-    parser.add_argument("--max-steps", type=int, default=50_000, help="safety bound on env steps per split")
+    parser = argparse.ArgumentParser(prog="python -m src.evaluate", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    what = parser.add_mutually_exclusive_group(required=True)
+    what.add_argument("--checkpoint", type=Path, help="one checkpoint to evaluate on its splits")
+    what.add_argument("--best-of", type=Path, metavar="CHECKPOINT_DIR",
+                      help="a run's checkpoint folder: pick the best on val, report it on test (navigation)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="episodes per split (default: the run's final evaluation size)")
+    parser.add_argument("--num-envs", type=int, default=32, help="parallel eval envs")
+    parser.add_argument("--max-steps", type=int, default=50_000,
+                        help="safety bound on env steps per split (fixed navigation lists are always played out)")
     parser.add_argument("--tracking-uri", default=None, help="override the checkpoint's MLflow store")
     parser.add_argument("--no-log", action="store_true", help="print only; log nothing to MLflow")
     args = parser.parse_args(argv)
     for name in ("episodes", "num_envs", "max_steps"):
-        if getattr(args, name) <= 0:
-            print(f"error: --{name.replace('_', '-')} must be > 0, got {getattr(args, name)}", file=sys.stderr)
+        value = getattr(args, name)
+        if value is not None and value <= 0:
+            print(f"error: --{name.replace('_', '-')} must be > 0, got {value}", file=sys.stderr)
             return 2
     try:
-        result = evaluate_checkpoint(args.checkpoint, args.episodes, args.num_envs, args.max_steps,
-                                     log=not args.no_log, uri=args.tracking_uri)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        if args.best_of is not None:
+            result = select_best(args.best_of, args.episodes, args.num_envs, args.max_steps,
+                                 log=not args.no_log, uri=args.tracking_uri)
+        else:
+            result = evaluate_checkpoint(args.checkpoint, args.episodes, args.num_envs, args.max_steps,
+                                         log=not args.no_log, uri=args.tracking_uri)
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     print(json.dumps(result, indent=2))
     return 0

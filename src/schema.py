@@ -59,17 +59,20 @@ class NavigationConfig:
     data_dir: str = "data/nav_scenes"  # relative paths resolve against the repository root
     generate: bool = True            # generate synthetic scenes (src/envs/nav_generator.py) when missing
     room_types: list = field(default_factory=lambda: list(NAV_ROOM_TYPES))
-    train_scenes: int = 20           # per room type: scenes 1-20 train, 21-25 val, 26-30 test (SAVN)
-    val_scenes: int = 5
+    train_scenes: int = 20           # per room type: scenes 1-20 train; then val and test alternate,
+    val_scenes: int = 5              # val first (SAVN's lists: val 21, 23, ..., 29, test 22, ..., 30)
     test_scenes: int = 5
     train_max_steps: int = 30
-    eval_max_steps: int = 100
+    eval_max_steps: int = 100        # the episode cap at evaluation, unless eval_max_steps_by_room names the room type
+    eval_max_steps_by_room: dict = field(default_factory=lambda: {"living_room": 200})  # SAVN's savn_val.py
+    eval_episodes_per_room: int = 250  # the fixed val/test lists (SAVN's test_val_split): per room type and split
+    episode_seed: int = 0            # draws those lists (src/envs/nav_episodes.py)
     step_reward: float = -0.01
     success_reward: float = 5.0      # paid, instead of step_reward, by a successful Done (SAVN)
     targets: dict = field(default_factory=lambda: {k: list(v) for k, v in NAV_TARGETS.items()})
     generator_seed: int = 0          # synthetic rooms, colours, extractor and embeddings
     feature_channels: int = 32       # synthetic feature maps C x 7 x 7 (512: the ResNet-18 shape)
-    max_shortest_path: int = 0       # start states only with shortest path L <= this (0: any L >= 1)
+    max_shortest_path: int = 0       # start states only with shortest path L <= this (0: any, as SAVN)
 
 
 @dataclass
@@ -97,6 +100,7 @@ class ModelConfig:
     rl2_inputs: bool = True          # feed previous action and reward to the LSTM
     channels: list = field(default_factory=lambda: [16, 32, 32])
     hidden_size: int = 256
+    dropout: float = 0.0             # navigation agent: dropout after both 1x1 convs (SAVN's --dropout_rate 0.25)
 
 
 @dataclass
@@ -155,7 +159,8 @@ class TrainerConfig:
 @dataclass
 class EvalConfig:
     every_n_updates: int = 50        # 0 disables evaluation during training
-    num_episodes: int = 64
+    num_episodes: int = 64           # per split (navigation: the first of the fixed val/test lists)
+    final_num_episodes: int = 0      # the final evaluation's; 0: num_episodes (navigation: the whole fixed lists)
     num_envs: int = 32
     max_steps: int = 20_000          # per evaluation, a safety bound on env steps
 
@@ -228,3 +233,14 @@ def steps_per_update(cfg: DictConfig) -> int:
 def updates_for(cfg: DictConfig) -> int:
     """Number of updates (Lightning epochs) that covers `trainer.total_steps` env steps (per worker)."""
     return max(1, -(-cfg.trainer.total_steps // steps_per_update(cfg)))
+
+
+def final_episodes(cfg: DictConfig) -> int:
+    """Episodes per split of the final evaluation (and of src.evaluate by default):
+    eval.final_num_episodes; when 0, the whole fixed val/test lists for navigation (room types x
+    env.navigation.eval_episodes_per_room), else eval.num_episodes."""
+    if cfg.eval.final_num_episodes:
+        return cfg.eval.final_num_episodes
+    if cfg.env.name == "navigation":
+        return len(cfg.env.navigation.room_types) * cfg.env.navigation.eval_episodes_per_room
+    return cfg.eval.num_episodes

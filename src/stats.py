@@ -169,3 +169,14 @@ def curve_band(curves: Sequence[tuple[Sequence[float], Sequence[float]]], grid=1
     boots = values[rng.integers(0, n, (reps, n))].mean(axis=1)  # (reps, grid)
     lo, hi = _percentiles(boots, alpha)
     return grid, values.mean(axis=0), lo, hi
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson's score interval for a binomial proportion (95% by default): sound at 0 and n
+    successes, where the normal approximation collapses to a point."""
+    if n <= 0:
+        raise ValueError("wilson_interval of no trials")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))

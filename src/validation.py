@@ -35,7 +35,7 @@ _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_
              "env.multiscene.num_scenes", "env.multiscene.test_num_scenes", "env.multiscene.num_clusters",
              "env.multiscene.horizon", "env.navigation.train_scenes", "env.navigation.val_scenes",
              "env.navigation.test_scenes", "env.navigation.train_max_steps", "env.navigation.eval_max_steps",
-             "env.navigation.feature_channels")
+             "env.navigation.feature_channels", "env.navigation.eval_episodes_per_room")
 
 # Bounds where the paper gives a range: N_b is chosen by GMM/AIC over 1..10 clusters (Fig. 7), 6 by default.
 _RANGES = {"model.num_basis": (1, 64, "the paper's N_b: a GMM/AIC choice over 1..10 clusters, 6 by default")}
@@ -94,6 +94,7 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"env.multiscene: need num_clusters <= min(16, num_scenes), horizon >= 2, "
                           f"obs_noise >= 0; got {m.num_clusters}, {m.num_scenes}, {m.horizon}, {m.obs_noise}")
     _validate_navigation(cfg.env.navigation)
+    _validate_eval(cfg)
     for key in ("env.start_level", "eval.every_n_updates", "diagnostics.figures_every_n_updates",
                 "diagnostics.true_values_every_n_updates"):
         if OmegaConf.select(cfg, key) < 0:
@@ -141,10 +142,37 @@ def _validate_navigation(nav) -> None:
         if room not in NAV_ROOM_TYPES or not classes:
             raise ConfigError(f"env.navigation.targets.{room}: keys are room types ({', '.join(NAV_ROOM_TYPES)}), "
                               "values non-empty lists of object classes")
+    for room, cap in nav.eval_max_steps_by_room.items():
+        if room not in NAV_ROOM_TYPES or not (isinstance(cap, int) and cap > 0):
+            raise ConfigError(f"env.navigation.eval_max_steps_by_room.{room}={cap!r}: keys are room types "
+                              f"({', '.join(NAV_ROOM_TYPES)}), values episode caps > 0")
+    if nav.episode_seed < 0:
+        raise ConfigError(f"env.navigation.episode_seed={nav.episode_seed} must be >= 0")
     if nav.max_shortest_path < 0:
         raise ConfigError(f"env.navigation.max_shortest_path={nav.max_shortest_path} must be >= 0 (0: no limit)")
     if not str(nav.data_dir).strip():
         raise ConfigError("env.navigation.data_dir must be a non-empty path")
+
+
+def _validate_eval(cfg: DictConfig) -> None:
+    """Evaluation sizes, and the navigation agent's dropout."""
+    e = cfg.eval
+    if e.final_num_episodes < 0:
+        raise ConfigError(f"eval.final_num_episodes={e.final_num_episodes} must be >= 0 (0: eval.num_episodes)")
+    if cfg.env.name == "navigation":
+        nav = cfg.env.navigation
+        fixed = len(nav.room_types) * nav.eval_episodes_per_room
+        for key in ("num_episodes", "final_num_episodes"):
+            if e[key] > fixed:
+                raise ConfigError(f"eval.{key}={e[key]} is more than the fixed val/test lists hold: "
+                                  f"{fixed} = {len(nav.room_types)} room types x env.navigation.eval_episodes_per_room="
+                                  f"{nav.eval_episodes_per_room}")
+    p = cfg.model.dropout
+    if not 0.0 <= p < 1.0:
+        raise ConfigError(f"model.dropout={p!r} must lie in [0, 1) (SAVN's navigation model: 0.25)")
+    if p and cfg.env.name != "navigation":
+        raise ConfigError(f"model.dropout={p!r}: only the navigation agent (SAVN's model) has dropout; "
+                          f"env.name={cfg.env.name} needs model.dropout=0")
 
 
 def _validate_run_limits(cfg: DictConfig) -> None:

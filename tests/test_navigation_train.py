@@ -17,10 +17,12 @@ SCENES = ["env.navigation.room_types=[kitchen]", "env.navigation.train_scenes=1"
           "env.navigation.test_scenes=1", "env.navigation.feature_channels=8"]
 TINY = ["algo.num_workers=4", "algo.num_steps=10", "trainer.total_steps=80", "model.num_basis=3",
         "model.hidden_size=32", "eval.every_n_updates=1", "eval.num_episodes=8", "eval.num_envs=4",
+        "env.navigation.eval_episodes_per_room=12",
         "eval.max_steps=400", "diagnostics.figures_every_n_updates=1", "diagnostics.kl_envs=4",
         "trainer.checkpoint_every_n_updates=1", "trainer.progress_bar=false", "trainer.torch_threads=1"]
 NAV_EVAL = {f"eval/{split}/{k}" for split in ("val", "test")
-            for k in ("spl", "success", "total_reward", "episodes", "episodes_L5")}
+            for k in ("spl", "success", "total_reward", "episodes", "episodes_L5", "success_ci_low", "success_ci_high",
+                      "spl_ci_low", "spl_ci_high", "total_reward_ci_low", "total_reward_ci_high")}
 EXPECTED = {"losses/policy", "losses/value", "losses/entropy", "losses/explained_variance", "charts/SPS",
             "charts/env_steps", "charts/episode_return", "charts/episode_success", "model/num_parameters",
             "diagnostics/kl_old_new", "diagnostics/advantage_variance", "diagnostics/value_error",
@@ -64,8 +66,10 @@ def test_dynamic_a2c_navigation_run_is_tracked(scene_dir, tmp_path, mlflow_uri):
         for key in ("spl", "success"):
             assert 0.0 <= metrics[f"eval/{split}/{key}"] <= 1.0
         assert metrics[f"eval/{split}/spl"] <= metrics[f"eval/{split}/success"]
-        # 8 episodes per evaluation (after update 0, then at the end): 4 envs x 2
-        assert [m.value for m in client.get_metric_history(run.info.run_id, f"eval/{split}/episodes")] == [8, 8]
+        # the first 8 of the fixed list after update 0 (eval.num_episodes), the whole list of 12 at the end
+        assert [m.value for m in client.get_metric_history(run.info.run_id, f"eval/{split}/episodes")] == [8, 12]
+        assert metrics[f"eval/{split}/success_ci_low"] <= metrics[f"eval/{split}/success"] \
+            <= metrics[f"eval/{split}/success_ci_high"]
     # the _L5 keys: logged exactly at the evaluations that had episodes with shortest path >= 5
     with_l5 = 0
     for split in ("val", "test"):

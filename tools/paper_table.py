@@ -8,8 +8,10 @@ eval/train_levels/episode_return, else the last training charts/episode_return, 
 mean with its 95% bootstrap CI over seeds, IQM, next to the paper's PPO and Dynamic PPO scores;
 P(dynamic > baseline) and P(dynamic > control) per game and aggregated over games (stratified
 bootstrap, Agarwal et al. 2021; src/stats.py). For the navigation runs, **Table 2**: per system
-(A3C, Dynamic A3C, ...) val and test SPL, success (both in %, as the paper) and total reward,
-mean and 95% CI over seeds, next to the paper's. Each table says its budget and how it differs
+(A3C, Dynamic A3C, ...) val and test SPL, success (both in %, as the paper) and total reward of
+each run's best-val checkpoint (best/*, `python -m src.evaluate --best-of`; else its final
+evaluation, marked), mean and 95% CI over seeds (one seed: its interval over episodes), next to
+the paper's. Each table says its budget and how it differs
 from the paper's setup (tools/paper_values.yaml holds the paper's numbers, cited to its tables).
 Outputs: <out>/table{1,2}.{md,csv,png} (default outputs/paper_table/<parent>), logged as artifacts
 of the sweep's parent run unless --no-log; the Markdown is printed. Refusals: one `error:` line, exit 2.
@@ -136,7 +138,11 @@ def system(tags: dict) -> str:
 
 
 def table2(runs: list, paper: dict, reps: int) -> dict:
-    by = {}
+    """Per system and split: SPL, success and reward of each run's model-selected checkpoint
+    (best/<split>/*, from `python -m src.evaluate --best-of`), else of its final evaluation
+    (eval/<split>/*, counted in `fallback`). Over seeds: mean and bootstrap CI; one seed: its own
+    95% interval over the episodes (the logged <key>_ci_low/high), marked `episodes`."""
+    by, fallback = {}, set()
     for r in runs:
         by.setdefault(system(r["tags"]), []).append(r)
     order = sorted(by, key=lambda s: (list(paper["scores"]).index(s) if s in paper["scores"] else 99, s))
@@ -145,24 +151,41 @@ def table2(runs: list, paper: dict, reps: int) -> dict:
         row = {"system": s, "paper": paper["scores"].get(s, {})}
         for split in SPLITS:
             for metric, scale in NAV:
-                key = f"eval/{split}/{metric}"
-                row[f"{split}/{metric}"] = ci_cell(np.array([r["metrics"][key] for r in by[s] if key in r["metrics"]]),
-                                                   reps, scale)
+                values, lows, highs = [], [], []
+                for r in by[s]:
+                    m = r["metrics"]
+                    key = f"best/{split}/{metric}" if f"best/{split}/{metric}" in m else f"eval/{split}/{metric}"
+                    if key not in m:
+                        continue
+                    if key.startswith("eval/"):
+                        fallback.add(r["run_id"])
+                    values.append(m[key])
+                    lows.append(m.get(f"{key}_ci_low"))
+                    highs.append(m.get(f"{key}_ci_high"))
+                cell = ci_cell(np.array(values), reps, scale)
+                if len(values) == 1 and lows[0] is not None and highs[0] is not None:
+                    cell.update(ci_low=lows[0] * scale, ci_high=highs[0] * scale, over="episodes")
+                row[f"{split}/{metric}"] = cell
         rows.append(row)
-    return {"rows": rows}
+    return {"rows": rows, "fallback": len(fallback)}
 
 
 def table2_markdown(t: dict, runs: list, paper: dict) -> str:
     head = [f"{split} {m}" for split in SPLITS for m, _ in NAV]
     lines = ["# Table 2: visual navigation", "",
-             f"**Ours:** {budget(runs)}, {len(runs)} runs; SPL and success in %, mean [95% bootstrap CI over "
-             f"seeds] (n seeds). **Paper:** {paper['setup']}. {paper['source']}.", "",
+             f"**Ours:** {budget(runs)}, {len(runs)} runs; SPL and success in %, each run's checkpoint with the best "
+             f"val success (src.evaluate --best-of), mean [95% bootstrap CI over seeds] (n seeds; with one seed, ‡: "
+             f"the run's 95% interval over its episodes). **Paper:** {paper['setup']}. {paper['source']}.", "",
              "| system | " + " | ".join(head) + " | paper SPL | paper success | paper reward |",
              "|---|" + "---|" * (len(head) + 3)]
     for row in t["rows"]:
-        ours = [f"{fmt(row[h.replace(' ', '/')])} (n={row[h.replace(' ', '/')]['n']})" for h in head]
+        cells = [row[h.replace(" ", "/")] for h in head]
+        ours = [f"{fmt(c)} (n={c['n']}{'‡' if c.get('over') == 'episodes' else ''})" for c in cells]
         lines.append(f"| {row['system']} | " + " | ".join(ours) + " | "
                      + " | ".join(str(row["paper"].get(m, "–")) for m, _ in NAV) + " |")
+    if t["fallback"]:
+        lines.append(f"\n† {t['fallback']} run(s) had no best/* metrics (no `src.evaluate --best-of`): their final "
+                     "evaluation (eval/<split>/*) is used.")
     return "\n".join(lines) + "\n"
 
 
@@ -175,7 +198,7 @@ def write_csv(path: Path, rows: list, key: str) -> None:
         for name, value in row["paper"].items():
             flat.append({key: row[key], "column": f"paper/{name}", "n": "", "mean": value})
     with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, [key, "column", "n", "mean", "ci_low", "ci_high", "iqm"], restval="")
+        w = csv.DictWriter(f, [key, "column", "n", "mean", "ci_low", "ci_high", "iqm", "over"], restval="")
         w.writeheader()
         w.writerows(flat)
 

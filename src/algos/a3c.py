@@ -27,7 +27,7 @@ from src.algos.losses import a2c_loss
 from src.algos.returns import gae
 from src.algos.shared_adam import SharedAdam
 from src.rollout.obs import assign_obs
-from src.rollout.storage import RolloutStorage
+from src.rollout.storage import RolloutStorage, replay_inputs
 
 
 class A3CModule(ActorCriticModule):
@@ -120,7 +120,8 @@ class WorkerRollouts:
         # (truncated backpropagation). One pass lets the LSTM weight gradients be one matmul
         # each (src/models/stepwise_lstm.py) instead of T outer products.
         batch = s.minibatch(torch.arange(1))
-        out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], batch.get("state"))
+        out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], batch.get("state"),
+                         **replay_inputs(batch))  # the dropout masks drawn while acting
         dist = Categorical(logits=out["logits"].float())
         terms = a2c_loss(dist.log_prob(batch["action"]), dist.entropy(), out["value"].float(),
                          batch["advantages"], batch["returns"], a.ent_coef, a.vf_coef)
@@ -132,7 +133,9 @@ class WorkerRollouts:
                 "segment": {"storage": s.to_arrays(), "next_value": next_value.numpy()}}
 
     def _update(self, loss: torch.Tensor) -> None:
-        """Backward, clip, and a Hogwild step of the shared optimizer with this worker's gradient."""
+        """Backward, clip to algo.max_grad_norm (A3C: 100, as SAVN's nonadaptivea3c_train.py; SAVN's
+        configs: inf, as its savn_train.py does not clip the meta-gradient), and a Hogwild step of
+        the shared optimizer with this worker's gradient."""
         from src.runtime.faults import NonFiniteError
 
         self.agent.zero_grad(set_to_none=True)
@@ -143,7 +146,9 @@ class WorkerRollouts:
                                  f"(loss {float(loss)}, gradient norm {float(norm)}) after optimizer step "
                                  f"{self.optimizer.steps}; the shared weights were not updated")
         for local, shared in zip(self.agent.parameters(), self.shared.parameters()):
-            shared.grad = local.grad
+            # A parameter the loss did not reach gets a zero gradient, not None (SAVN's
+            # transfer_gradient_*: zeros), so Adam still moves its moments and, with them, it.
+            shared.grad = local.grad if local.grad is not None else torch.zeros_like(shared)
         self.optimizer.step()
 
     def _storage(self, steps: list, outs: list, init_state, next_first) -> RolloutStorage:

@@ -27,6 +27,7 @@ from torchmetrics.functional import explained_variance
 from src.envs import env_spec
 from src.models.build import build_agent
 from src.rollout.rollout import Rollout
+from src.rollout.storage import replay_inputs
 from src.runtime.checkpoints import rng_state, set_rng_state
 from src.runtime.distributed import EpisodeMetrics, reseed_per_rank, world_size
 
@@ -122,7 +123,7 @@ class MinibatchModule(ActorCriticModule):
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
-                         batch.get("state"))
+                         batch.get("state"), **replay_inputs(batch))
         terms = self.loss(batch, out, Categorical(logits=out["logits"].float()))
         self.track_losses(terms, batch["action"].numel())
         return terms["loss"]

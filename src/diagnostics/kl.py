@@ -6,6 +6,7 @@ from torch.distributions import Categorical, kl_divergence
 
 from src.diagnostics.base import DiagnosticCallback
 from src.rollout.obs import map_obs
+from src.rollout.storage import replay_inputs
 
 
 def kl_old_new(old_logits: torch.Tensor, new_logits: torch.Tensor) -> torch.Tensor:
@@ -55,7 +56,7 @@ class KLCallback(DiagnosticCallback):
                 new_logits = _adapted_logits(agent.episode_policy(), batch)
             else:
                 new_logits = agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
-                                   batch.get("state"))["logits"]
+                                   batch.get("state"), **replay_inputs(batch))["logits"]
         return kl_old_new(s.extras["logits"][:, idx].to(device), new_logits)
 
 
@@ -63,11 +64,11 @@ def _adapted_logits(policy, batch: dict) -> torch.Tensor:
     """SAVN: the updated agent's logits along the stored episodes, with the inner steps it takes
     on them (the acting policy was adapted too, so comparing with theta_0 alone would mix the
     update with the adaptation)."""
-    state, logits = batch.get("state"), []
+    state, logits, replayed = batch.get("state"), [], replay_inputs(batch)
     for t in range(batch["first"].shape[0]):
         step = slice(t, t + 1)
         out = policy(map_obs(lambda x: x[step], batch["obs"]), batch["prev_action"][step], batch["prev_reward"][step],
-                     batch["first"][step], state)
+                     batch["first"][step], state, **{k: v[step] for k, v in replayed.items()})
         state = out["state"]
         logits.append(out["logits"])
     return torch.cat(logits)

@@ -2,7 +2,18 @@
 
 Each Metric sums over the episodes it is updated with and computes the mean over them; with no
 episodes its compute() is nan. `navigation_metrics` is nan-free: it reports the episode counts
-and leaves out the other keys of a group with no episodes.
+and leaves out the other keys of a group with no episodes; beside each mean it gives a 95%
+interval over the episodes (success: Wilson's binomial interval; SPL and reward: a percentile
+bootstrap of the mean, src.stats.mean_ci, seeded).
+
+Counting follows allenai/savn, whose numbers the paper's Table 2 sits beside: its `compute_spl`
+(runners/train_util.py) returns best / eps_len, where `best` is `len(nx.shortest_path(...))` in
+its offline controller, the number of *states* on a shortest path to a view of the target
+(actions + 1), and `eps_len` the agent's actions, the final Done included. Our episodes report
+L = the shortest path in actions (`shortest_path`) and P = the actions taken, Done included
+(`length`), so SPL = S * (L + 1) / P, and an agent that walks a shortest path and says Done scores
+exactly 1 (Anderson et al.'s definition). SAVN's `GreaterThan/5` bucket holds the episodes with
+best >= 5, i.e. L >= 4 actions: our `_L5` keys.
 """
 from __future__ import annotations
 
@@ -31,21 +42,24 @@ class _EpisodeMean(Metric):
 
 
 class SPL(_EpisodeMean):
-    """Success weighted by Path Length (Anderson et al. 2018): mean over episodes of
-    S_i * L_i / max(P_i, L_i).
-
-    Counting convention (SAVN's code, which the paper's numbers come from): L_i is the shortest
-    path in actions on the scene graph from the start state to any state from which an instance of
-    the target class is visible, without the final Done; P_i is the number of actions the agent
-    took, the final Done included. So an agent that walks a shortest path and then stops scores
-    L / (L + 1), not 1 (e.g. 0.5 for L = 1, 0.8 for L = 4). max(P, L, 1) guards L = P = 0.
+    """Success weighted by Path Length (Anderson et al. 2018), counted as SAVN's `compute_spl`:
+    mean over episodes of S_i * B_i / max(P_i, B_i), with B_i = L_i + 1 the states on a shortest
+    path (L_i its actions, from the start to any state that sees an instance of the target class)
+    and P_i the agent's actions, the final Done included. A success takes at least L_i moves and
+    the Done, so P_i >= B_i and the max (a guard only) never binds: walking a shortest path and
+    saying Done scores 1; two extra moves score (L + 1) / (L + 3).
     """
 
     def update(self, success: torch.Tensor, shortest_path: torch.Tensor, path_length: torch.Tensor) -> None:
-        s = torch.as_tensor(success, dtype=torch.float64)
-        L = torch.as_tensor(shortest_path, dtype=torch.float64)
-        P = torch.as_tensor(path_length, dtype=torch.float64)
-        self._add(s * L / torch.maximum(torch.maximum(P, L), torch.ones_like(L)))
+        self._add(spl_terms(success, shortest_path, path_length))
+
+
+def spl_terms(success, shortest_path, path_length) -> torch.Tensor:
+    """Each episode's S * B / max(P, B), B = L + 1 (see SPL), as float64."""
+    s = torch.as_tensor(success, dtype=torch.float64)
+    best = torch.as_tensor(shortest_path, dtype=torch.float64) + 1  # states on the path
+    P = torch.as_tensor(path_length, dtype=torch.float64)
+    return s * best / torch.maximum(P, best)
 
 
 class SuccessRate(_EpisodeMean):
@@ -62,24 +76,47 @@ class TotalReward(_EpisodeMean):
         self._add(torch.as_tensor(total_reward, dtype=torch.float64))
 
 
-def navigation_metrics(episodes: list, min_length: int = 5) -> dict:
-    """{"spl", "success", "total_reward", "episodes"} over all episodes and the same with suffix
-    _L{min_length} ("spl_L5", ...) over those with shortest_path >= min_length (SAVN's L >= 5).
-    Episode dicts need "success", "shortest_path", "length" (P) and "return". A group with no
+MIN_PATH_STATES = 5  # SAVN's GreaterThan/5 bucket: shortest paths of >= 5 states, i.e. L >= 4 actions
+
+
+def in_long_bucket(shortest_path: int, min_states: int = MIN_PATH_STATES) -> bool:
+    """Whether an episode of shortest path L (actions) falls in SAVN's GreaterThan/<min_states>."""
+    return shortest_path + 1 >= min_states
+
+
+def interval(name: str, values) -> tuple[float, float]:
+    """The 95% interval of the mean of per-episode `values`: Wilson's for success, else a
+    percentile bootstrap (2,000 resamples, seed 0)."""
+    from src.stats import mean_ci, wilson_interval
+
+    values = [float(v) for v in values]
+    if name == "success":
+        return wilson_interval(int(sum(values)), len(values))
+    return mean_ci(values)[1:]
+
+
+def navigation_metrics(episodes: list, min_states: int = MIN_PATH_STATES) -> dict:
+    """{"spl", "success", "total_reward", "episodes"} over all episodes, each mean with its 95%
+    interval (`<key>_ci_low`, `<key>_ci_high`), and the same with suffix _L{min_states} ("spl_L5",
+    ...) over SAVN's GreaterThan/{min_states} bucket: the episodes whose shortest path has at
+    least `min_states` states (L >= min_states - 1 actions). Episode dicts need "success",
+    "shortest_path" (L, actions), "length" (P, the Done included) and "return". A group with no
     episodes reports "episodes"/"episodes_L5" = 0 and omits its other keys (never nan)."""
     out = {}
-    groups = {"": episodes, f"_L{min_length}": [e for e in episodes if e["shortest_path"] >= min_length]}
+    groups = {"": episodes, f"_L{min_states}": [e for e in episodes if in_long_bucket(e["shortest_path"], min_states)]}
     for suffix, group in groups.items():
         out[f"episodes{suffix}"] = len(group)
         if not group:
             continue
         success = torch.tensor([bool(e["success"]) for e in group])
+        L, P = torch.tensor([e["shortest_path"] for e in group]), torch.tensor([e["length"] for e in group])
+        rewards = torch.tensor([float(e["return"]) for e in group], dtype=torch.float64)
         spl, rate, reward = SPL(), SuccessRate(), TotalReward()
-        spl.update(success, torch.tensor([e["shortest_path"] for e in group]),
-                   torch.tensor([e["length"] for e in group]))
+        spl.update(success, L, P)
         rate.update(success)
-        reward.update(torch.tensor([float(e["return"]) for e in group]))
-        out[f"spl{suffix}"] = float(spl.compute())
-        out[f"success{suffix}"] = float(rate.compute())
-        out[f"total_reward{suffix}"] = float(reward.compute())
+        reward.update(rewards)
+        per_episode = {"spl": (spl, spl_terms(success, L, P)), "success": (rate, success), "total_reward": (reward, rewards)}
+        for name, (metric, values) in per_episode.items():
+            out[f"{name}{suffix}"] = float(metric.compute())
+            out[f"{name}{suffix}_ci_low"], out[f"{name}{suffix}_ci_high"] = interval(name, values.tolist())
     return out

@@ -18,8 +18,10 @@ def build_agent(cfg: DictConfig):
             from src.models.savn import SAVNAgent
             s = cfg.algo.savn
             return SAVNAgent(*shape, critic=m.critic, num_basis=m.num_basis, hidden_size=m.hidden_size,
-                             adapt_every=s.adapt_every, gradient_limit=s.gradient_limit, inner_lr=s.inner_lr)
-        return NavigationAgent(*shape, critic=m.critic, num_basis=m.num_basis, hidden_size=m.hidden_size)
+                             dropout=m.dropout, adapt_every=s.adapt_every, gradient_limit=s.gradient_limit,
+                             inner_lr=s.inner_lr)
+        return NavigationAgent(*shape, critic=m.critic, num_basis=m.num_basis, hidden_size=m.hidden_size,
+                               dropout=m.dropout)
     agent = ActorCritic(spec.num_actions, spec.obs_shape, critic=m.critic, num_basis=m.num_basis,
                         recurrent=m.recurrent, rl2_inputs=m.rl2_inputs, channels=tuple(m.channels),
                         hidden_size=m.hidden_size)

@@ -28,17 +28,15 @@ LEARNED = "learned_loss."  # parameter-name prefix never adapted by an inner ste
 class LearnedLoss(nn.Module):
     """||TCN(H)||_2 of the rows H [k, F]: conv1d(k -> 10, kernel 2, dilation 1) and conv1d(10 -> 1,
     kernel 2, dilation 2), each causal (left-padded) and followed by leaky ReLU, as SAVN's TCN
-    (its blocks' unused second convolution is left out)."""
+    (its blocks' unused second convolution is left out). PyTorch's default initialisation: SAVN
+    builds its TCN after `apply(weights_init)` and never calls the TCN's own `init_weights`."""
 
     def __init__(self, window: int, row_size: int, channels=(10, 1), kernel_size: int = 2):
         super().__init__()
         self.window, self.kernel_size = window, kernel_size
         convs, inputs = [], window
         for i, out in enumerate(channels):
-            conv = nn.Conv1d(inputs, out, kernel_size, dilation=2 ** i)
-            nn.init.xavier_uniform_(conv.weight)  # SAVN's weights_init: U(+-sqrt(6 / (fan_in + fan_out)))
-            nn.init.zeros_(conv.bias)
-            convs.append(conv)
+            convs.append(nn.Conv1d(inputs, out, kernel_size, dilation=2 ** i))
             inputs = out
         self.convs = nn.ModuleList(convs)
 
@@ -138,7 +136,7 @@ class AdaptingPolicy:
         self.inner[b] += 1
         self.rows[b], self.cut[b] = [], True
 
-    def __call__(self, obs, prev_action, prev_reward, first, state) -> dict:
+    def __call__(self, obs, prev_action, prev_reward, first, state, dropout_masks=None) -> dict:
         B = first.shape[1]
         for b in range(B):
             if b >= len(self.params) or bool(first[0, b]):
@@ -165,7 +163,8 @@ class AdaptingPolicy:
         parts, order = [], []
         for idx, grad, env_state in runs:
             with torch.set_grad_enabled(grad):
-                out = self._forward(self.params[idx[0]], idx, B, obs, prev_action, prev_reward, first, env_state)
+                out = self._forward(self.params[idx[0]], idx, B, obs, prev_action, prev_reward, first, env_state,
+                                    dropout_masks)
                 if grad:
                     h, p = out["state"][0][0], out["state"][2][0]
                     for i, b in enumerate(idx):
@@ -184,15 +183,19 @@ class AdaptingPolicy:
             return tuple(s[:, b:b + 1].detach() for s in state)
         return self.own[b]
 
-    def _forward(self, params, idx, B, obs, prev_action, prev_reward, first, state) -> dict:
-        """The agent under `params` on the envs `idx`; `state` is theirs already when it has len(idx) envs."""
+    def _forward(self, params, idx, B, obs, prev_action, prev_reward, first, state, dropout_masks=None) -> dict:
+        """The agent under `params` on the envs `idx`; `state` is theirs already when it has len(idx)
+        envs. `dropout_masks` [1, B, ...]: a stored step's masks to replay (see NavigationAgent)."""
         if len(idx) < B:
             index = torch.tensor(idx)
             pick = lambda x: x.index_select(1, index.to(x.device))  # noqa: E731
             obs, prev_action, prev_reward, first = map_obs(pick, obs), pick(prev_action), pick(prev_reward), pick(first)
             if state[0].shape[1] != len(idx):
                 state = tuple(pick(s) for s in state)
-        return functional_call(self.agent, params, (obs, prev_action, prev_reward, first, state))
+            if dropout_masks is not None:
+                dropout_masks = pick(dropout_masks)
+        return functional_call(self.agent, params, (obs, prev_action, prev_reward, first, state),
+                               {"dropout_masks": dropout_masks})
 
 
 def _merge(parts: list, order: list) -> dict:

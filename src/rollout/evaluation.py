@@ -1,10 +1,14 @@
 """Policy evaluation on training levels and on unseen test levels (navigation: val and test scenes).
 
 Every eval env runs the same number of episodes (ceil(N / num_envs)); taking the first N
-episodes to finish instead would over-sample short episodes and bias the mean.
+episodes to finish instead would over-sample short episodes and bias the mean. Navigation's val
+and test splits play fixed episode lists instead (src/envs/nav_episodes.py, SAVN's protocol):
+the first N of the list, each env its own share, every one to its end, so two checkpoints or
+two systems are measured on the same episodes. The agent acts in eval mode (no dropout).
 Procgen and multiscene log eval/{train,test}_levels/{episode_return,...}; navigation logs
-eval/{val,test}/{spl,success,total_reward} and their _L5 variants (src.envs.nav_metrics.navigation_metrics),
-each episode capped at env.navigation.eval_max_steps by the env itself.
+eval/{val,test}/{spl,success,total_reward} with 95% intervals and their _L5 variants
+(src.envs.nav_metrics.navigation_metrics), each episode capped by the env itself
+(env.navigation.eval_max_steps, eval_max_steps_by_room).
 """
 from __future__ import annotations
 
@@ -16,6 +20,7 @@ import torch
 from omegaconf import DictConfig
 
 from src.envs import eval_splits, make_env
+from src.schema import final_episodes
 from src.rollout.runner import RecurrentRunner
 from src.runtime.progress import ticker
 
@@ -25,38 +30,63 @@ class EvaluationStopped(Exception):
 
 
 @torch.no_grad()
-def run_episodes(agent, env, episodes_per_env: int, max_steps: int, stop=None) -> list:
-    """The first `episodes_per_env` episodes each env of `env` finishes (the others are dropped).
-    `stop()` is asked before every step: when it is true (SIGINT/SIGTERM during a training run's
-    evaluation) EvaluationStopped is raised and nothing partial is returned. A self-adaptive agent
-    (SAVN) acts through its episode policy: it takes its inner steps on val/test scenes too, as
-    SAVN's savn_val.py does (with autograd switched on where it adapts), and leaves `agent` as it was."""
-    policy = agent.episode_policy() if hasattr(agent, "episode_policy") else agent
-    runner = RecurrentRunner(env, policy)
-    done_count = np.zeros(env.num_envs, dtype=np.int64)
-    episodes = []
-    for _ in range(max_steps):
-        if stop is not None and stop():
-            raise EvaluationStopped
-        res = runner.step(runner.act())
-        for ep in res.episodes:
-            if done_count[ep["env"]] < episodes_per_env:
-                episodes.append(ep)
-            done_count[ep["env"]] += 1
-        if (done_count >= episodes_per_env).all():
-            break
-    return episodes
+def run_episodes(agent, env, episodes_per_env, max_steps: int, stop=None) -> list:
+    """The first `episodes_per_env` episodes each env of `env` finishes (the others are dropped);
+    `episodes_per_env` is one count for every env or an array with each env's own (a fixed list's
+    quotas). `stop()` is asked before every step: when it is true (SIGINT/SIGTERM during a training
+    run's evaluation) EvaluationStopped is raised and nothing partial is returned. The agent acts in
+    eval mode (dropout off, as SAVN's `model.eval()` at validation) and is put back in its mode
+    afterwards. A self-adaptive agent (SAVN) acts through its episode policy: it takes its inner
+    steps on val/test scenes too, as SAVN's savn_val.py does (with autograd switched on where it
+    adapts), and leaves `agent` as it was."""
+    quota = np.broadcast_to(np.asarray(episodes_per_env, dtype=np.int64), (env.num_envs,))
+    training = agent.training
+    agent.eval()
+    try:
+        policy = agent.episode_policy() if hasattr(agent, "episode_policy") else agent
+        runner = RecurrentRunner(env, policy)
+        done_count = np.zeros(env.num_envs, dtype=np.int64)
+        episodes = []
+        for _ in range(max_steps):
+            if (done_count >= quota).all():
+                break
+            if stop is not None and stop():
+                raise EvaluationStopped
+            res = runner.step(runner.act())
+            for ep in res.episodes:
+                if done_count[ep["env"]] < quota[ep["env"]]:
+                    episodes.append(ep)
+                done_count[ep["env"]] += 1
+        return episodes
+    finally:
+        agent.train(training)
 
 
 def split_episodes(agent, cfg: DictConfig, split: str, num_episodes: int, num_envs: int,
-                   max_steps: int, seed_offset: int = 10_000, stop=None) -> list:
-    """The finished episodes of `num_episodes` (rounded up to a multiple of the env count) on a split."""
+                   max_steps: int, seed_offset: int = 10_000, stop=None, part: int = 0, parts: int = 1) -> list:
+    """The finished episodes of a split. On a family with fixed evaluation episodes (navigation's
+    val and test lists, src/envs/nav_episodes.py): the first `num_episodes` of the list, this
+    rank's `part` of `parts` (DDP) of them, every one of them played to its end (`max_steps` is
+    raised to what the longest share needs under the episode caps). Otherwise `num_episodes` per
+    part, rounded up to a whole number per env."""
+    if parts > 1 and not _fixed(cfg, split):
+        num_episodes = math.ceil(num_episodes / parts)
     num_envs = min(num_envs, num_episodes)
     env = make_env(cfg, split, num_envs=num_envs, seed_offset=seed_offset)
     try:
-        return run_episodes(agent, env, math.ceil(num_episodes / num_envs), max_steps, stop)
+        if getattr(env, "fixed", None) is not None:
+            quota = env.assign(num_episodes, part, parts)
+            max_steps = max(max_steps, int(quota.max()) * env.max_steps)
+        else:
+            quota = math.ceil(num_episodes / num_envs)
+        return run_episodes(agent, env, quota, max_steps, stop)
     finally:
         env.close()
+
+
+def _fixed(cfg: DictConfig, split: str) -> bool:
+    """Whether the split is played from a fixed episode list (navigation's val and test)."""
+    return cfg.env.name == "navigation" and split != "train"
 
 
 def episode_summary(episodes: list) -> dict:
@@ -86,11 +116,11 @@ def split_metrics(cfg: DictConfig, split: str, episodes: list) -> dict:
 
 
 def evaluate_splits(agent, cfg: DictConfig, num_episodes: int, num_envs: int, max_steps: int,
-                    seed_offset: int) -> dict:
+                    seed_offset: int, splits=None) -> dict:
     """eval/{train,test}_levels/* metrics: training levels, then unseen test levels;
-    navigation: eval/{val,test}/* from the val and test scenes."""
+    navigation: eval/{val,test}/* from the val and test scenes' fixed episodes. `splits`: only these."""
     metrics = {}
-    for split in eval_splits(cfg):
+    for split in splits or eval_splits(cfg):
         episodes = split_episodes(agent, cfg, split, num_episodes, num_envs, max_steps, seed_offset)
         metrics.update(split_metrics(cfg, split, episodes))
     return metrics
@@ -102,13 +132,16 @@ class EvaluationCallback(L.Callback):
     def __init__(self, cfg: DictConfig):
         self.cfg = cfg
 
-    def _evaluate(self, trainer, pl_module) -> None:
-        """Under DDP every rank runs its share of the episodes (its own envs and seeds) and rank
-        zero logs the pooled episodes: no rank idles in a collective while another evaluates.
-        A signal stops it at the next env step: nothing is logged, and it returns False. Each env
-        step also ticks the progress bar (an `evaluating` line every trainer.log_every_s)."""
+    def _evaluate(self, trainer, pl_module, final: bool = False) -> bool:
+        """Under DDP every rank runs its share of the episodes (its own envs and seeds; of a fixed
+        list, its own part) and rank zero logs the pooled episodes: no rank idles in a collective
+        while another evaluates. The final evaluation plays `final_episodes(cfg)` per split,
+        the periodic ones eval.num_episodes. A signal stops it at the next env step: nothing is
+        logged, and it returns False. Each env step also ticks the progress bar (an `evaluating`
+        line every trainer.log_every_s)."""
         e, world, rank = self.cfg.eval, trainer.world_size, trainer.global_rank
         tick = ticker(trainer, "evaluating")
+        count = final_episodes(self.cfg) if final else e.num_episodes
 
         def stop() -> bool:
             tick()
@@ -118,10 +151,10 @@ class EvaluationCallback(L.Callback):
         with trainer.profiler.profile("evaluation"):
             for split in eval_splits(self.cfg):
                 try:
-                    episodes[split] = split_episodes(pl_module.agent, self.cfg, split, math.ceil(e.num_episodes / world),
+                    episodes[split] = split_episodes(pl_module.agent, self.cfg, split, count,
                                                      math.ceil(e.num_envs / world), e.max_steps,
                                                      seed_offset=10_000 + trainer.current_epoch * world + rank,
-                                                     stop=stop)
+                                                     stop=stop, part=rank, parts=world)
                 except EvaluationStopped:
                     return False
         if world > 1:
@@ -146,6 +179,7 @@ class EvaluationCallback(L.Callback):
 
     def on_train_end(self, trainer, pl_module) -> None:
         """The final evaluation; a signal during it (or before it) ends the run KILLED, not FINISHED."""
-        if self.cfg.eval.every_n_updates and (trainer.received_sigterm or not self._evaluate(trainer, pl_module)):
+        if self.cfg.eval.every_n_updates and (trainer.received_sigterm or
+                                              not self._evaluate(trainer, pl_module, final=True)):
             from lightning.pytorch.utilities.exceptions import SIGTERMException
             raise SIGTERMException

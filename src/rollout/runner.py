@@ -67,7 +67,8 @@ class Carry:
 @dataclass
 class StepOutput:
     """One policy step of B envs. CPU tensors, but `state` (the next recurrent state, on the agent's
-    device); `extras` holds the critic's outputs besides the value (dynamic: alpha, mu)."""
+    device); `extras` holds the agent's other outputs: the critic's besides the value (dynamic:
+    alpha, mu), and the navigation agent's dropout masks (bool) in training mode."""
     action: torch.Tensor          # [B] long
     logprob: torch.Tensor         # [B] log pi(a | .)
     value: torch.Tensor           # [B] V_hat
@@ -96,7 +97,8 @@ def policy_step(agent, carry: Carry, action: Optional[torch.Tensor] = None,
         action = sample_actions(logits, generator)
     action = action.to(device)
     logprob = Categorical(logits=logits).log_prob(action)
-    extras = {k: v[0].float().cpu() for k, v in out.items() if k not in ("value", "logits", "state")}
+    extras = {k: v[0].cpu() if v.dtype == torch.bool else v[0].float().cpu()  # bool: dropout masks
+              for k, v in out.items() if k not in ("value", "logits", "state")}
     return StepOutput(action.cpu(), logprob.cpu(), out["value"][0].float().cpu(), logits.cpu(), out["state"], extras)
 
 

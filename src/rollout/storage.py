@@ -23,6 +23,7 @@ class RolloutStorage:
 
     SEQUENCE_KEYS = ("obs", "prev_action", "prev_reward", "first", "action", "logprob",
                      "value", "advantages", "returns")
+    REPLAYED = ("dropout_masks",)  # extras an agent takes back when it replays a stored step
     FIELDS = SEQUENCE_KEYS + ("reward", "raw_reward", "level_seed")  # the [T, B, ...] buffers
 
     def __init__(self, num_steps: int, num_envs: int, obs_shape, hidden_size: Optional[int] = None,
@@ -54,8 +55,10 @@ class RolloutStorage:
         self.extras[name][t] = value
 
     def minibatch(self, env_idx: torch.Tensor) -> dict:
-        """Whole sequences of the envs in `env_idx`, with their stored initial recurrent state."""
+        """Whole sequences of the envs in `env_idx`, with their stored initial recurrent state and
+        the extras a replay feeds back to the agent (REPLAYED; see `replay_inputs`)."""
         batch = {k: map_obs(lambda x: x[:, env_idx], getattr(self, k)) for k in self.SEQUENCE_KEYS}
+        batch.update({k: self.extras[k][:, env_idx] for k in self.REPLAYED if k in self.extras})
         if self.init_state is not None:
             batch["state"] = tuple(s[:, env_idx] for s in self.init_state)
         return batch
@@ -80,3 +83,9 @@ class RolloutStorage:
         s.next_first = torch.from_numpy(arrays["next_first"])
         s.init_state = None if arrays["init_state"] is None else tuple(torch.from_numpy(x) for x in arrays["init_state"])
         return s
+
+
+def replay_inputs(batch: dict) -> dict:
+    """The keyword arguments that make an agent's forward pass on a stored minibatch replay the
+    acting pass: the dropout masks it drew then (src/models/nav_agent.py), when there are any."""
+    return {k: batch[k] for k in RolloutStorage.REPLAYED if k in batch}

@@ -164,8 +164,9 @@ def test_a_failing_worker_stops_the_run_with_one_line_and_a_failed_run(tmp_path,
 
 def test_the_loss_replays_the_acting_steps_exactly(tmp_path, monkeypatch):
     """The worker acts without a graph and computes its loss from one forward pass over the
-    segment: that pass must see the acting steps' log-probs and values (on-policy), and its
-    gradient must reach the shared parameters through one shared-optimizer step."""
+    segment: that pass must see the acting steps' log-probs and values (on-policy), with SAVN's
+    dropout on (the replay reuses the masks drawn while acting), and its gradient must reach the
+    shared parameters through one shared-optimizer step."""
     import src.algos.a3c as a3c
 
     write_tiny_data_dir(tmp_path / "scenes")
@@ -201,6 +202,10 @@ def test_the_loss_replays_the_acting_steps_exactly(tmp_path, monkeypatch):
         assert any(not torch.equal(a, b) for a, b in zip(before, module.agent.parameters()))
         mid_episode += not bool(fields["first"][0, 0])
         assert report["optimizer_steps"] < 50, "no rollout started mid-episode"
+    assert worker.agent.training and worker.agent.dropout == 0.25
+    masks = torch.from_numpy(report["segment"]["storage"]["extras"]["dropout_masks"])
+    assert masks.dtype == torch.bool and masks.shape[1:] == (1, 2, 64, 2, 2)
+    assert 0.15 < 1 - masks.float().mean() < 0.35  # a quarter dropped
 
 
 def test_the_run_ends_at_the_first_update_that_reaches_the_budget(tmp_path, mlflow_uri):

@@ -155,7 +155,8 @@ def _a2c_batch(module, seed: int = 3) -> dict:
     return {"obs": obs, "prev_action": torch.zeros(T, B, dtype=torch.long), "prev_reward": torch.zeros(T, B),
             "first": first, "state": agent.initial_state(B), "action": torch.randint(0, 6, (T, B), generator=g),
             "logprob": torch.zeros(T, B), "value": torch.zeros(T, B),
-            "advantages": torch.randn(T, B, generator=g), "returns": torch.randn(T, B, generator=g)}
+            "advantages": torch.randn(T, B, generator=g), "returns": torch.randn(T, B, generator=g),
+            "dropout_masks": torch.rand(T, B, 2, 64, *agent.grid, generator=g) >= agent.dropout}  # as drawn while acting
 
 
 def test_a2c_training_step_equals_savns_loss_written_out(tmp_path):
@@ -169,7 +170,9 @@ def test_a2c_training_step_equals_savns_loss_written_out(tmp_path):
     got = _grads(module)
     module.agent.zero_grad()
     a = module.cfg.algo
-    out = module.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], batch["state"])
+    assert module.agent.training and module.agent.dropout == 0.25  # the replay takes the acting pass's masks
+    out = module.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], batch["state"],
+                       dropout_masks=batch["dropout_masks"])
     logp_all = torch.log_softmax(out["logits"].float(), -1)
     logp = logp_all.gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
     entropy = -(logp_all.exp() * logp_all).sum(-1)

@@ -35,6 +35,7 @@ def test_a_rollout_is_one_episode_whose_meta_update_trains_the_learned_loss(tmp_
     worker = SAVNRollouts(cfg, 0, module.agent, optimizer)
     learned = lambda: [p.detach().clone() for n, p in module.agent.named_parameters() if n.startswith("learned_loss.")]  # noqa: E731
     adapted = 0
+    shared_grads = lambda: [p.grad for n, p in module.agent.named_parameters() if n.startswith("learned_loss.")]  # noqa: E731
     for _ in range(12):
         before, others = learned(), [p.detach().clone() for p in module.agent.lstm.parameters()]
         report = worker.rollout_and_update()
@@ -48,8 +49,13 @@ def test_a_rollout_is_one_episode_whose_meta_update_trains_the_learned_loss(tmp_
         assert len(report["savn"]["learned_losses"]) == inner
         assert any(not torch.equal(a, b) for a, b in zip(others, module.agent.lstm.parameters()))
         moved = any(not torch.equal(a, b) for a, b in zip(before, learned()))
-        # the learned loss gets a gradient only through an inner step (the meta-gradient)
-        assert moved == (inner > 0), (inner, moved)
+        # the learned loss gets a gradient only through an inner step (the meta-gradient); without
+        # one it gets zeros, not None (SAVN's transfer_gradient_to_shared), so that Adam's moments
+        # keep moving it once an inner step has started them
+        grads = shared_grads()
+        assert all(g is not None for g in grads)
+        assert any(g.abs().sum() > 0 for g in grads) == (inner > 0), inner
+        assert moved == (inner > 0 or adapted > 0), (inner, moved, adapted)
         adapted += inner > 0
     assert adapted >= 2
 
@@ -104,3 +110,24 @@ def test_the_kl_diagnostic_replays_the_adapted_acting_policy(tmp_path):
     trainer = SimpleNamespace(precision_plugin=SimpleNamespace(forward_context=contextlib.nullcontext))
     kl = KLCallback._kl(trainer, SimpleNamespace(agent=module.agent, device=torch.device("cpu")), s, torch.arange(1))
     assert abs(float(kl)) < 1e-6  # the callback's own path replays the adaptation
+
+
+def test_the_meta_gradient_is_not_clipped_and_a3cs_gradient_is(tmp_path, monkeypatch):
+    """SAVN's savn_train.py steps Adam with the raw meta-gradient; its nonadaptivea3c_train.py clips
+    A3C's at 100. The configs say so, and the workers clip with what the config says."""
+    import src.algos.a3c as a3c
+    from src.algos.a3c import WorkerRollouts
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    used = []
+    clip = torch.nn.utils.clip_grad_norm_
+    monkeypatch.setattr(a3c.torch.nn.utils, "clip_grad_norm_",
+                        lambda params, max_norm, **kw: (used.append(max_norm), clip(params, max_norm, **kw))[1])
+    for config, work, expected in (("navigation_dynamic_savn.yaml", SAVNRollouts, float("inf")),
+                                   ("navigation_dynamic_a3c.yaml", WorkerRollouts, 100.0)):
+        cfg = load_config(config, _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400))
+        assert cfg.algo.max_grad_norm == expected
+        module = build_module(cfg)
+        used.clear()
+        work(cfg, 0, module.agent, module.configure_optimizers()).rollout_and_update()
+        assert used == [expected], config

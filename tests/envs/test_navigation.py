@@ -1,5 +1,6 @@
 """NavigationVecEnv on the hand-built scene (tests/nav_tiny.py): moves, success rule, rewards,
-episode ends and dicts, auto-reset, splits and config wiring."""
+episode ends and dicts, auto-reset and SAVN's training draws (horizon-0 starts, targets by
+instance, room types in turn), splits and config wiring."""
 import numpy as np
 import pytest
 
@@ -91,9 +92,8 @@ def test_done_with_the_target_visible_is_a_success_and_resets(data):
     for e in res.episodes:
         assert e["success"] is True and e["length"] == 3 and e["target"] == "Toaster"
         assert e["return"] == pytest.approx(5.0 - 0.02) and e["scene"] == "FloorPlan1" and e["level_seed"] == 1
-    # auto-reset: new episodes at starts with L >= 1 (never already seeing the target), t = 0
-    assert (env.t == 0).all() and (env.shortest >= 1).all()
-    assert not env.set.visible[env.state, env.target].any()
+    # auto-reset: new episodes at horizon-0 starts (SAVN's randomize_state), t = 0
+    assert (env.t == 0).all() and all(key_of(env, i).endswith("|0") for i in range(3))
 
 
 def test_done_without_the_target_ends_without_success(data):
@@ -135,10 +135,15 @@ def test_shortest_paths_are_bfs_distances_to_seeing_states(data):
     assert at(0.5, 0, 90, 30) == 0 and at(0, 0, 90, 0) == 2 and at(0.5, 0, 0, 0) == 2
     assert at(0.25, 0, 270, 30) == 5 and at(0.25, 0.25, 135, 0) == 2
     env = tiny_env(data, num_envs=16, seed=3)
-    for _ in range(200):  # many resets: each start's L is its BFS distance, always >= 1
+    starts = set()
+    for _ in range(200):  # many resets: each start's L is its BFS distance; starts are at horizon 0
         env.step(np.full(16, DONE))
         s = [STATES.index(key_of(env, i)) for i in range(16)]
-        assert (dist[s] == env.shortest).all() and (env.shortest >= 1).all()
+        assert (dist[s] == env.shortest).all()
+        starts.update(key_of(env, i) for i in range(16))
+    level = {k for k in STATES if k.endswith("|0")}
+    assert starts == level  # every horizon-0 state, the one already seeing the toaster (L = 0) included
+    assert at(0.5, 0, 90, 0) == 0 and ns.state_key(0.5, 0, 90, 0) in starts
 
 
 def test_episode_dicts_and_seeded_rng(data):
@@ -152,7 +157,7 @@ def test_episode_dicts_and_seeded_rng(data):
         assert (ra.obs["features"] == rb.obs["features"]).all() and ra.episodes == rb.episodes
         eps += ra.episodes
     assert eps and all(set(e) == keys for e in eps)
-    assert all(e["shortest_path"] >= 1 and 1 <= e["length"] <= 30 for e in eps)
+    assert all(e["shortest_path"] >= 0 and 1 <= e["length"] <= 30 for e in eps)
     assert ra.obs["target"].dtype == np.float32 and ra.obs["features"].dtype == np.float16
     assert (ra.obs["target"] == tiny_embeddings()["Toaster"]).all()
 
@@ -181,6 +186,7 @@ def test_config_splits_and_spec(data):
         env = make_env(cfg, split, num_envs=3)
         obs = env.observe()
         assert (obs.level_seed == number).all() and obs.first.all() and env.max_steps == steps
+        assert (env.fixed is None) == (split == "train")  # val and test play fixed lists
         assert obs.obs["features"].shape == (3, *FEATURE_SHAPE) and obs.obs["target"].shape == (3, 6)
     with pytest.raises(ValueError, match="train, val or test"):
         make_env(cfg, "bogus")
@@ -197,3 +203,61 @@ def test_config_splits_and_spec(data):
     ns.write_scene(data / "FloorPlan3", **odd, overwrite=True)
     with pytest.raises(ns.NavSceneError, match=r"FloorPlan3: feature_shape \[4, 2, 2\], but FloorPlan1 has"):
         env_spec(cfg)
+
+
+def test_targets_are_drawn_by_instance_and_room_types_in_turn(tmp_path):
+    """SAVN's draws: a class with three instances is the target three times as often as one with
+    one; each env plays the split's room types in its own shuffled order, one episode each."""
+    from nav_tiny import TOASTER, tiny_embeddings
+    data = tiny_scene_data()
+    data["visible"]["Toaster|+0.75|+0.50|+0.00"] = data["visible"][TOASTER]
+    data["visible"]["Toaster|+0.75|+0.20|+0.00"] = data["visible"][TOASTER]
+    kitchen = ns.load_scene(ns.write_scene(tmp_path / "FloorPlan1", **data))
+    bedroom = ns.load_scene(ns.write_scene(tmp_path / "FloorPlan301", **tiny_scene_data("FloorPlan301", "bedroom")))
+    ns.write_embeddings(tmp_path / ns.EMBEDDINGS_FILE, tiny_embeddings())
+    scenes = SceneSet.build([kitchen, bedroom], tmp_path / ns.EMBEDDINGS_FILE,
+                            {"kitchen": ["Toaster", "Fridge"], "bedroom": ["Fridge"]})
+    env = NavigationVecEnv(scenes, 8, seed=1)
+    played = [[] for _ in range(8)]
+    targets = []
+    for _ in range(300):
+        for i in range(8):
+            played[i].append(int(env.scene[i]))
+            if env.scene[i] == 0:
+                targets.append(env.set.classes[int(env.target[i])])
+        env.step(np.full(8, DONE))
+    for seq in played:  # kitchen, bedroom, kitchen, ... or bedroom, kitchen, ...
+        assert all(a != b for a, b in zip(seq, seq[1:])), seq
+    assert {seq[0] for seq in played} == {0, 1}  # the order is each env's own
+    share = targets.count("Toaster") / len(targets)
+    assert len(targets) == 1200 and abs(share - 0.75) < 0.05, share  # 3 of 4 instances; sd 0.0125
+
+
+def test_evaluation_caps_depend_on_the_room_type(tmp_path):
+    """SAVN's savn_val.py: 200 steps in living rooms, 100 elsewhere; 30 in training."""
+    from src.envs.navigation import episode_caps
+    cfg = load_config("navigation_a3c.yaml")
+    nav = cfg.env.navigation
+    rooms = ["kitchen", "living_room", "bedroom", "bathroom"]
+    assert episode_caps(nav, "val", rooms).tolist() == [100, 200, 100, 100]
+    assert episode_caps(nav, "test", rooms).tolist() == [100, 200, 100, 100]
+    assert episode_caps(nav, "train", rooms).tolist() == [30] * 4
+    living = ns.load_scene(ns.write_scene(tmp_path / "FloorPlan201", **tiny_scene_data("FloorPlan201", "living_room")))
+    ns.write_embeddings(tmp_path / ns.EMBEDDINGS_FILE, tiny_embeddings())
+    scenes = SceneSet.build([living], tmp_path / ns.EMBEDDINGS_FILE, {"living_room": ["Toaster"]})
+    env = NavigationVecEnv(scenes, 1, episode_caps(nav, "val", scenes.room_types))
+    lengths = []
+    while not lengths:
+        lengths = [e["length"] for e in env.step(np.array([LEFT])).episodes]
+    assert lengths == [200]
+
+
+def test_val_and_test_scenes_alternate_after_the_training_ones():
+    """SAVN's lists: val the odd scenes 21-29 of each room type, test the even 22-30."""
+    from src.envs.navigation import split_indices, split_scenes
+    nav = load_config("navigation_a3c.yaml").env.navigation
+    assert split_indices(nav, "train") == list(range(1, 21))
+    assert split_indices(nav, "val") == [21, 23, 25, 27, 29] and split_indices(nav, "test") == [22, 24, 26, 28, 30]
+    assert [f.name for f in split_scenes(nav, "val")][5:7] == ["FloorPlan221", "FloorPlan223"]  # living rooms
+    odd = load_config("navigation_a3c.yaml", ["env.navigation.val_scenes=2", "env.navigation.test_scenes=4"]).env.navigation
+    assert split_indices(odd, "val") == [21, 23] and split_indices(odd, "test") == [22, 24, 25, 26]

@@ -127,3 +127,73 @@ def test_parameter_counts_of_the_three_critics():
     # SAVN's size: 512 x 7 x 7 ResNet features, 300-d GloVe targets, LSTM 512
     full = NavigationAgent(6, (512, 7, 7), 300, critic="baseline", hidden_size=512).num_parameters()
     assert full == 32_832 + 19_264 + 70 + 8_896 + 4 * 512 * (3136 + 512) + 8 * 512 + 3_078 + 513
+
+
+def _glorot_bound(w: torch.Tensor) -> float:
+    receptive = w[0, 0].numel()
+    return (6.0 / (w.shape[1] * receptive + w.shape[0] * receptive)) ** 0.5
+
+
+@pytest.mark.parametrize("critic", ["baseline", "dynamic", "control"])
+@torch.no_grad()
+def test_initialisation_is_savns(critic):
+    """SAVN's BaseModel: Glorot-uniform Linear/Conv weights with zero biases (weights_init), conv1
+    times the ReLU gain, norm_col_init rows of norm 0.01 (actor) and 1.0 (every critic layer), the
+    LSTM cell's PyTorch default weights with zero biases."""
+    torch.manual_seed(0)
+    agent = NavigationAgent(A, (64, 7, 7), 300, critic=critic, num_basis=6, hidden_size=512)
+    gain = 2 ** 0.5
+    for name in ("target", "action", "pointwise", "image"):
+        layer = getattr(agent, name)
+        bound = _glorot_bound(layer.weight) * (gain if name == "image" else 1.0)
+        w = layer.weight.detach().abs()
+        assert w.max() <= bound and w.max() > 0.9 * bound, name  # uniform up to the bound:
+        assert w.mean().item() == pytest.approx(bound / 2, abs=5 * bound / (12 * w.numel()) ** 0.5), name  # mean b/2
+        assert torch.count_nonzero(layer.bias) == 0, name
+    torch.testing.assert_close(agent.actor.weight.norm(dim=1), torch.full((A,), 0.01))
+    critic_layers = [m for m in agent.critic.modules() if isinstance(m, torch.nn.Linear)]
+    assert len(critic_layers) == {"baseline": 1, "dynamic": 2, "control": 2}[critic]
+    for layer in critic_layers:
+        torch.testing.assert_close(layer.weight.norm(dim=1), torch.ones(layer.out_features))
+        assert torch.count_nonzero(layer.bias) == 0
+    assert torch.count_nonzero(agent.actor.bias) == 0
+    assert torch.count_nonzero(agent.lstm.bias_ih) == 0 and torch.count_nonzero(agent.lstm.bias_hh) == 0
+    lstm_bound = 512 ** -0.5  # nn.LSTMCell's own U(+-1/sqrt(hidden))
+    assert agent.lstm.weight_ih.abs().max() <= lstm_bound and agent.lstm.weight_ih.abs().max() > 0.99 * lstm_bound
+
+
+def test_the_learned_loss_keeps_pytorchs_default_initialisation():
+    """SAVN builds its TCN after apply(weights_init): Conv1d's defaults, U(+-1/sqrt(fan_in)) for
+    weights and biases alike (so the biases are not zero)."""
+    from src.models.savn import SAVNAgent
+
+    torch.manual_seed(0)
+    agent = SAVNAgent(A, (C, H, W), D, hidden_size=HID, adapt_every=6)
+    for conv in agent.learned_loss.convs:
+        bound = (conv.in_channels * conv.kernel_size[0]) ** -0.5
+        assert conv.weight.abs().max() <= bound and conv.bias.abs().max() <= bound
+        assert torch.count_nonzero(conv.bias) == conv.bias.numel()
+
+
+def test_dropout_draws_masks_in_training_and_replays_them():
+    """Training mode: a pass draws keep masks (about 1 - p kept) and returns them; a pass given
+    them reproduces its outputs exactly, one without them does not; eval mode uses none."""
+    torch.manual_seed(0)
+    agent = NavigationAgent(A, (C, H, W), D, critic="dynamic", num_basis=3, hidden_size=HID, dropout=0.25)
+    T, B = 6, 4
+    obs, first = random_obs(T, B), torch.zeros(T, B, dtype=torch.bool)
+    first[0] = True
+    acting = run(agent, obs, first, agent.initial_state(B))
+    masks = acting["dropout_masks"]
+    assert masks.shape == (T, B, 2, 64, H, W) and masks.dtype == torch.bool
+    assert abs(masks.float().mean().item() - 0.75) < 0.02
+    replay = agent(obs, torch.zeros(T, B, dtype=torch.long), torch.zeros(T, B), first, agent.initial_state(B),
+                   dropout_masks=masks)
+    for key in ("logits", "value", "alpha"):
+        torch.testing.assert_close(replay[key], acting[key], rtol=0, atol=0)
+    fresh = run(agent, obs, first, agent.initial_state(B))
+    assert not torch.allclose(fresh["logits"], acting["logits"], atol=1e-4)
+    agent.eval()
+    out = run(agent, obs, first, agent.initial_state(B))
+    assert "dropout_masks" not in out
+    torch.testing.assert_close(out["logits"], run(agent, obs, first, agent.initial_state(B))["logits"])

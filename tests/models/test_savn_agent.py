@@ -106,7 +106,8 @@ def _meta_objective(agent, steps, actions) -> torch.Tensor:
 
 
 def test_the_meta_gradient_matches_finite_differences_through_one_inner_step():
-    """Tolerance: central differences in float64 with eps 1e-6, relative error below 1e-5."""
+    """Tolerance: central differences in float64 with eps 1e-5 (at 1e-6 float64 roundoff alone
+    reaches 1e-5 of the smallest checked gradient; at 1e-5 all agree to 2e-7), relative error below 1e-5."""
     agent = tiny_agent(k=2, limit=1, lr=0.5, dtype=torch.float64)
     steps, actions = episode_inputs(4, torch.float64), [1, 4, 2, 5]
     agent.zero_grad()
@@ -114,7 +115,7 @@ def test_the_meta_gradient_matches_finite_differences_through_one_inner_step():
     params = dict(agent.named_parameters())
     checked = [("learned_loss.convs.0.weight", (3, 1, 0)), ("learned_loss.convs.1.bias", (0,)),
                ("lstm.weight_ih", (2, 5)), ("actor.weight", (1, 3)), ("image.bias", (4,)), ("critic.mu.weight", (1, 2))]
-    eps = 1e-6
+    eps = 1e-5
     for name, index in checked:
         p = params[name]
         saved, values = p[index].item(), []

@@ -211,7 +211,7 @@ def test_cli_writes_scenes_and_rejects_bad_arguments(tmp_path, capsys):
 
 
 def test_a_shortest_path_policy_solves_every_generated_episode(scenes, tmp_path):
-    """Greedy on the BFS distances, then Done: success 1, P = L + 1, SPL = mean L / (L + 1)."""
+    """Greedy on the BFS distances, then Done: success 1, P = L + 1, SPL 1 (SAVN's counting)."""
     from src.envs.navigation import NavigationVecEnv, SceneSet
     from src.envs.nav_metrics import navigation_metrics
 
@@ -233,5 +233,5 @@ def test_a_shortest_path_policy_solves_every_generated_episode(scenes, tmp_path)
     assert all(e["return"] == pytest.approx(5.0 - 0.01 * e["shortest_path"], abs=1e-4) for e in episodes)
     m = navigation_metrics(episodes)
     assert m["success"] == 1.0
-    assert m["spl"] == pytest.approx(np.mean([e["shortest_path"] / (e["shortest_path"] + 1) for e in episodes]))
+    assert m["spl"] == 1.0
     assert len({e["target"] for e in episodes}) >= 8 and len({e["scene"] for e in episodes}) == 4

@@ -12,6 +12,8 @@ from tools import paper_table
 RETURNS = {("coinrun", "baseline"): [5.0, 7.0], ("coinrun", "dynamic"): [8.0, 9.0, 10.0],
            ("coinrun", "control"): [6.0, 8.5], ("bigfish", "baseline"): [1.0, 2.0], ("bigfish", "dynamic"): [1.5, 0.5]}
 NAV = {"baseline": [(0.10, 0.30, 1.2), (0.20, 0.40, 1.4)], "dynamic": [(0.15, 0.35, 1.6), (0.25, 0.45, 1.8)]}
+# val = test + VAL_SHIFT, so a table that swapped the splits would show other numbers
+VAL_SHIFT = {"spl": 0.02, "success": 0.04, "total_reward": 0.3}
 
 
 def _sweep(uri, with_nav=False):
@@ -38,11 +40,20 @@ def _sweep(uri, with_nav=False):
     child({"env": "coinrun", "env_family": "procgen", "variant": "baseline", "algo": "ppo"},
           {"eval/train_levels/episode_return": 100.0}, status="FAILED")  # not counted
     if with_nav:
+        def split_metrics(prefix, spl, success, reward):
+            return {f"{prefix}/{s}/{k}": v + (VAL_SHIFT[k] if s == "val" else 0.0) for s in ("val", "test")
+                    for k, v in (("spl", spl), ("success", success), ("total_reward", reward))}
+
         for variant, rows in NAV.items():
             for spl, success, reward in rows:
+                # the baseline runs were never model-selected: their final evaluation stands in
+                prefix = "best" if variant == "dynamic" else "eval"
                 child({"env": "navigation", "env_family": "navigation", "variant": variant, "algo": "a3c"},
-                      {f"eval/{s}/{k}": v for s in ("val", "test")
-                       for k, v in (("spl", spl), ("success", success), ("total_reward", reward))})
+                      {**split_metrics(prefix, spl, success, reward), **split_metrics("eval", 0.9, 0.9, 9.0)}
+                      if prefix == "best" else split_metrics(prefix, spl, success, reward))
+        # one SAVN seed: its own interval over episodes
+        child({"env": "navigation", "env_family": "navigation", "variant": "baseline", "algo": "savn"},
+              {**split_metrics("best", 0.12, 0.32, 1.3), "best/test/success_ci_low": 0.29, "best/test/success_ci_high": 0.35})
     return client, parent
 
 
@@ -70,9 +81,15 @@ def test_table1_numbers_and_paper_values(tmp_path, mlflow_uri, capsys):
     assert any(r["column"] == "paper/dynamic" and r["mean"] == "18.2" for r in rows)
 
     md2 = (out / "table2.md").read_text()
-    dyn = next(line for line in md2.splitlines() if line.startswith("| Dynamic A3C |"))
-    assert "20.00" in dyn and "40.00" in dyn and "1.70" in dyn and dyn.rstrip().endswith("| 15.4 | 36.5 | 1.638 |")
-    assert "| A3C |" in md2 and "SPL and success in %" in md2
+    dyn = next(line for line in md2.splitlines() if line.startswith("| Dynamic A3C |")).split(" | ")
+    # val SPL, success, reward, then test SPL, success, reward: best/* (not the eval/* 90s), in %
+    assert [c.split(" [")[0] for c in dyn[1:7]] == ["22.00", "44.00", "2.00", "20.00", "40.00", "1.70"]
+    assert " | ".join(dyn).rstrip().endswith("| 15.4 | 36.5 | 1.638 |")
+    base = next(line for line in md2.splitlines() if line.startswith("| A3C |")).split(" | ")
+    assert [c.split(" [")[0] for c in base[1:7]] == ["17.00", "39.00", "1.60", "15.00", "35.00", "1.30"]
+    assert "† 2 run(s) had no best/* metrics" in md2 and "SPL and success in %" in md2
+    savn = next(line for line in md2.splitlines() if line.startswith("| SAVN |")).split(" | ")
+    assert savn[5] == "32.00 [29.00, 35.00] (n=1‡)" and savn[2].endswith("(n=1)")  # val success: no interval logged
     for f in ("table1.png", "table2.png"):
         assert (out / f).stat().st_size > 5000
     logged = {a.path for a in client.list_artifacts(parent, "paper_table")}
