@@ -162,7 +162,7 @@ def _validate_eval(cfg: DictConfig) -> None:
     if cfg.env.name == "navigation":
         nav = cfg.env.navigation
         fixed = len(nav.room_types) * nav.eval_episodes_per_room
-        for key in ("num_episodes", "final_num_episodes"):
+        for key in ("num_episodes", "final_num_episodes") if e.every_n_updates else ("final_num_episodes",):
             if e[key] > fixed:
                 raise ConfigError(f"eval.{key}={e[key]} is more than the fixed val/test lists hold: "
                                   f"{fixed} = {len(nav.room_types)} room types x env.navigation.eval_episodes_per_room="

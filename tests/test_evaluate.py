@@ -79,3 +79,65 @@ def test_cli_runs_as_a_module(trained):
                            "--no-log"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert '"eval/test_levels/episode_return"' in proc.stdout
+
+
+def test_best_of_refuses_a_family_without_a_val_split(trained, capsys):
+    tmp, result = trained
+    assert main(["--best-of", str(result["checkpoint_dir"]), "--no-log"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has no val split to select on" in err[0]
+    assert main(["--best-of", str(tmp / "nowhere"), "--no-log"]) == 2
+    assert "not a folder" in capsys.readouterr().err
+
+
+def test_best_of_picks_the_best_val_checkpoint_and_reports_it_on_test(tmp_path, mlflow_uri, monkeypatch):
+    """A 3-update navigation run with a checkpoint per update: each is evaluated on the same fixed
+    val episodes, the one with the best val success (then SPL, then the later) on test; the run
+    gets select/val/* per checkpoint and best/* at the chosen one's step. The val successes are
+    planted (update 1's best, update 0's and 2's tied below it on success, 2 ahead on SPL), the
+    test numbers are the real ones of the chosen checkpoint."""
+    import src.evaluate as evaluate
+    from nav_tiny import tiny_overrides, write_tiny_data_dir
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    cfg = load_config("navigation_a2c.yaml", [*tiny_overrides(tmp_path / "scenes"), "algo.num_workers=2",
+                                              "algo.num_steps=8", "trainer.total_steps=48", "model.hidden_size=16",
+                                              "eval.every_n_updates=0", "trainer.checkpoint_every_n_updates=1",
+                                              "trainer.progress_bar=false", "env.navigation.eval_episodes_per_room=10",
+                                              f"logger.tracking_uri={mlflow_uri}", f"output_dir={tmp_path}/out"])
+    result = train(cfg)
+    planted = {16: (0.2, 0.1), 32: (0.5, 0.0), 48: (0.2, 0.3)}  # env steps -> (val success, val SPL)
+    loaded, real_load, real_eval = [], evaluate.load_checkpoint, evaluate.evaluate_splits
+
+    def load(path):
+        out = real_load(path)
+        loaded.append(int(evaluate.datamodule_state(out[2])["env_steps"]))
+        return out
+
+    def splits(agent, cfg, *args, splits=None):
+        metrics = real_eval(agent, cfg, *args, splits=splits)
+        if splits == ("val",):
+            metrics["eval/val/success"], metrics["eval/val/spl"] = planted[loaded[-1]]
+        return metrics
+
+    monkeypatch.setattr(evaluate, "load_checkpoint", load)
+    monkeypatch.setattr(evaluate, "evaluate_splits", splits)
+    out = evaluate.select_best(result["checkpoint_dir"], None, 4, 1000, uri=mlflow_uri)
+    assert [c["env_steps"] for c in out["candidates"]] == [16, 32, 48] and out["episodes"] == 10  # last.ckpt once
+    assert out["env_steps"] == 32 and out["best_checkpoint"].endswith("update00001.ckpt")
+    assert out["metrics"]["best/val/success"] == 0.5 and out["metrics"]["best/val/episodes"] == 10
+    monkeypatch.undo()
+    again = evaluate_checkpoint(out["best_checkpoint"], 10, 4, 1000, log=False)["metrics"]  # the same episodes and seeds
+    assert out["metrics"]["best/test/episodes"] == 10
+    assert again["eval/test/spl"] == out["metrics"]["best/test/spl"]
+    assert again["eval/test/total_reward"] == out["metrics"]["best/test/total_reward"]
+    client = mlflow.MlflowClient(mlflow_uri)
+    run = client.get_run(result["run_id"])
+    assert run.data.tags["best_env_steps"] == "32" and run.data.tags["best_checkpoint"].endswith("update00001.ckpt")
+    assert [(m.step, m.value) for m in client.get_metric_history(result["run_id"], "select/val/success")] == \
+        [(16, 0.2), (32, 0.5), (48, 0.2)]
+    assert [m.step for m in client.get_metric_history(result["run_id"], "best/test/success")] == [32]
+    planted[48] = (0.5, 0.0)  # a tie on success and SPL: the later checkpoint
+    monkeypatch.setattr(evaluate, "load_checkpoint", load)
+    monkeypatch.setattr(evaluate, "evaluate_splits", splits)
+    assert evaluate.select_best(result["checkpoint_dir"], None, 4, 1000, log=False)["env_steps"] == 48

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from src.envs import eval_splits, make_env
+from src.envs import env_seed, eval_splits, make_env
 from src.schema import final_episodes
 from src.rollout.runner import RecurrentRunner
 from src.runtime.progress import ticker
@@ -30,7 +30,7 @@ class EvaluationStopped(Exception):
 
 
 @torch.no_grad()
-def run_episodes(agent, env, episodes_per_env, max_steps: int, stop=None) -> list:
+def run_episodes(agent, env, episodes_per_env, max_steps: int, stop=None, generator=None) -> list:
     """The first `episodes_per_env` episodes each env of `env` finishes (the others are dropped);
     `episodes_per_env` is one count for every env or an array with each env's own (a fixed list's
     quotas). `stop()` is asked before every step: when it is true (SIGINT/SIGTERM during a training
@@ -38,13 +38,14 @@ def run_episodes(agent, env, episodes_per_env, max_steps: int, stop=None) -> lis
     eval mode (dropout off, as SAVN's `model.eval()` at validation) and is put back in its mode
     afterwards. A self-adaptive agent (SAVN) acts through its episode policy: it takes its inner
     steps on val/test scenes too, as SAVN's savn_val.py does (with autograd switched on where it
-    adapts), and leaves `agent` as it was."""
+    adapts), and leaves `agent` as it was. `generator`: the actions' own random stream (else torch's
+    global one)."""
     quota = np.broadcast_to(np.asarray(episodes_per_env, dtype=np.int64), (env.num_envs,))
     training = agent.training
     agent.eval()
     try:
         policy = agent.episode_policy() if hasattr(agent, "episode_policy") else agent
-        runner = RecurrentRunner(env, policy)
+        runner = RecurrentRunner(env, policy, generator=generator)
         done_count = np.zeros(env.num_envs, dtype=np.int64)
         episodes = []
         for _ in range(max_steps):
@@ -68,7 +69,9 @@ def split_episodes(agent, cfg: DictConfig, split: str, num_episodes: int, num_en
     val and test lists, src/envs/nav_episodes.py): the first `num_episodes` of the list, this
     rank's `part` of `parts` (DDP) of them, every one of them played to its end (`max_steps` is
     raised to what the longest share needs under the episode caps). Otherwise `num_episodes` per
-    part, rounded up to a whole number per env."""
+    part, rounded up to a whole number per env. The actions are sampled from a generator seeded
+    like the envs (env_seed), so a checkpoint evaluated twice with the same seeds plays the same
+    episodes the same way, and evaluation draws nothing from the training's random stream."""
     if parts > 1 and not _fixed(cfg, split):
         num_episodes = math.ceil(num_episodes / parts)
     num_envs = min(num_envs, num_episodes)
@@ -79,7 +82,8 @@ def split_episodes(agent, cfg: DictConfig, split: str, num_episodes: int, num_en
             max_steps = max(max_steps, int(quota.max()) * env.max_steps)
         else:
             quota = math.ceil(num_episodes / num_envs)
-        return run_episodes(agent, env, quota, max_steps, stop)
+        generator = torch.Generator().manual_seed(env_seed(cfg, split, seed_offset))
+        return run_episodes(agent, env, quota, max_steps, stop, generator)
     finally:
         env.close()
 

@@ -78,10 +78,13 @@ class StepOutput:
 
 
 def sample_actions(logits: torch.Tensor, generator: Optional[torch.Generator] = None) -> torch.Tensor:
-    """a ~ softmax(logits): from torch's global RNG, or from `generator` (reproducible streams)."""
+    """a ~ softmax(logits): from torch's global RNG, or from `generator` (reproducible streams; the
+    probabilities go to the generator's device, so a CPU generator serves CUDA logits too and the
+    stream is the same on either)."""
     if generator is None:
         return Categorical(logits=logits).sample()
-    return torch.multinomial(torch.softmax(logits, -1), 1, generator=generator).squeeze(-1)
+    probs = torch.softmax(logits.float(), -1).to(generator.device)
+    return torch.multinomial(probs, 1, generator=generator).squeeze(-1).to(logits.device)
 
 
 def policy_step(agent, carry: Carry, action: Optional[torch.Tensor] = None,
