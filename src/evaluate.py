@@ -2,6 +2,7 @@
 
     python -m src.evaluate --checkpoint PATH [--episodes N] [--num-envs 32]
     python -m src.evaluate --best-of CHECKPOINT_DIR [--episodes N] [--num-envs 32]
+    python -m src.evaluate --untrained CONFIG [key=value ...]
 
 --checkpoint logs eval/train_levels/* and eval/test_levels/* (navigation checkpoints: eval/val/*
 and eval/test/*, SPL, success and total reward with 95% intervals and their _L5 variants, on the
@@ -14,6 +15,9 @@ and last.ckpt; one per env-step count) is evaluated on val, the one with the hig
 checkpoint at its env step, best/val/* and best/test/* at the chosen one's, and the tags
 best_checkpoint and best_env_steps; tools/paper_table.py reports Table 2 from best/*. Families
 without a val split (Procgen, multi-scene) are refused in one line.
+
+--untrained evaluates a config's initial weights (seeded by its `seed`) on the same splits and
+episodes, printing the metrics and logging nothing: the untrained reference row of a table.
 
 --episodes defaults to the run's final evaluation size (src.schema.final_episodes): for
 navigation, the whole fixed list of each split.
@@ -54,6 +58,20 @@ def evaluate_checkpoint(path: Path, episodes: int | None, num_envs: int, max_ste
             client.log_metric(run["run_id"], key, float(value), step=env_steps)
         client.set_tag(run["run_id"], "evaluated_checkpoint", str(Path(path).resolve()))
     return {"run_id": run and run["run_id"], "env_steps": env_steps, "metrics": metrics}
+
+
+def evaluate_untrained(config: str, overrides: list, episodes: int | None, num_envs: int, max_steps: int) -> dict:
+    """A config's initial agent (torch seeded with its `seed`) on its evaluation splits."""
+    import torch
+
+    from src.config import load_config
+    from src.models.build import build_agent
+
+    cfg = load_config(config, overrides)
+    torch.manual_seed(cfg.seed)
+    agent = build_agent(cfg)
+    return {"config": config, "seed": cfg.seed, "env_steps": 0,
+            "metrics": evaluate_splits(agent, cfg, episodes or final_episodes(cfg), num_envs, max_steps, SEED_OFFSET)}
 
 
 def run_checkpoints(folder: Path) -> list:
@@ -115,6 +133,8 @@ def main(argv=None) -> int:
     what.add_argument("--checkpoint", type=Path, help="one checkpoint to evaluate on its splits")
     what.add_argument("--best-of", type=Path, metavar="CHECKPOINT_DIR",
                       help="a run's checkpoint folder: pick the best on val, report it on test (navigation)")
+    what.add_argument("--untrained", metavar="CONFIG", help="a config's initial weights (logs nothing)")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides (with --untrained)")
     parser.add_argument("--episodes", type=int, default=None,
                         help="episodes per split (default: the run's final evaluation size)")
     parser.add_argument("--num-envs", type=int, default=32, help="parallel eval envs")
@@ -128,8 +148,13 @@ def main(argv=None) -> int:
         if value is not None and value <= 0:
             print(f"error: --{name.replace('_', '-')} must be > 0, got {value}", file=sys.stderr)
             return 2
+    if args.overrides and args.untrained is None:
+        print(f"error: config overrides ({args.overrides[0]} ...) go with --untrained only", file=sys.stderr)
+        return 2
     try:
-        if args.best_of is not None:
+        if args.untrained is not None:
+            result = evaluate_untrained(args.untrained, args.overrides, args.episodes, args.num_envs, args.max_steps)
+        elif args.best_of is not None:
             result = select_best(args.best_of, args.episodes, args.num_envs, args.max_steps,
                                  log=not args.no_log, uri=args.tracking_uri)
         else:

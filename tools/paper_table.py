@@ -1,6 +1,6 @@
 """The paper's tables from a sweep's runs in MLflow, next to the paper's own numbers.
 
-    python -m tools.paper_table --sweep PARENT_RUN_ID [--tracking-uri URI] [--out DIR] [--reps 2000] [--no-log]
+    python -m tools.paper_table --sweep PARENT_RUN_ID [--select-best] [--tracking-uri URI] [--out DIR] [--reps 2000] [--no-log]
 
 Reads the FINISHED children of a sweep (tools/sweep.py; the newest run of each cell) and writes,
 for the Procgen runs, **Table 1**: per game and variant the final train-level return (the last
@@ -9,8 +9,8 @@ mean with its 95% bootstrap CI over seeds, IQM, next to the paper's PPO and Dyna
 P(dynamic > baseline) and P(dynamic > control) per game and aggregated over games (stratified
 bootstrap, Agarwal et al. 2021; src/stats.py). For the navigation runs, **Table 2**: per system
 (A3C, Dynamic A3C, ...) val and test SPL, success (both in %, as the paper) and total reward of
-each run's best-val checkpoint (best/*, `python -m src.evaluate --best-of`; else its final
-evaluation, marked), mean and 95% CI over seeds (one seed: its interval over episodes), next to
+each run's best-val checkpoint (best/*, `python -m src.evaluate --best-of`, which --select-best
+runs first on every navigation run that lacks it; else its final evaluation, marked), mean and 95% CI over seeds (one seed: its interval over episodes), next to
 the paper's. Each table says its budget and how it differs
 from the paper's setup (tools/paper_values.yaml holds the paper's numbers, cited to its tables).
 Outputs: <out>/table{1,2}.{md,csv,png} (default outputs/paper_table/<parent>), logged as artifacts
@@ -45,7 +45,28 @@ def parse_args(argv):
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
     p.add_argument("--no-log", action="store_true", help="do not log the tables to the parent run")
+    p.add_argument("--select-best", action="store_true",
+                   help="first run `python -m src.evaluate --best-of` on each navigation run that has no best/* yet")
+    p.add_argument("--num-envs", type=int, default=20, help="eval envs of --select-best")
     return p.parse_args(argv)
+
+
+def select_missing(client, runs: list, num_envs: int) -> list:
+    """SAVN's model selection (src.evaluate.select_best) on every navigation run without best/*
+    metrics, logged to the run; the runs with their metrics read again."""
+    from src.evaluate import select_best
+
+    out = []
+    for r in runs:
+        if r["tags"].get("env_family") == "navigation" and not any(k.startswith("best/") for k in r["metrics"]):
+            folder = r["tags"].get("checkpoint_dir")
+            if not folder:
+                raise ConfigError(f"run {r['run_id']} has no checkpoint_dir tag to select a checkpoint from")
+            print(f"selecting the best val checkpoint of run {r['run_id']} ({system(r['tags'])})", file=sys.stderr)
+            select_best(Path(folder), None, num_envs, 50_000, uri=client.tracking_uri)
+            r = {**r, "metrics": client.get_run(r["run_id"]).data.metrics}
+        out.append(r)
+    return out
 
 
 def load_runs(client, parent: str) -> list:
@@ -237,6 +258,8 @@ def main(argv=None) -> int:
 
     client = open_client(args.tracking_uri)
     runs = load_runs(client, args.sweep)
+    if args.select_best:
+        runs = select_missing(client, runs, args.num_envs)
     paper = OmegaConf.to_container(OmegaConf.load(PAPER))
     out = args.out or Path("outputs/paper_table") / args.sweep
     files = []

@@ -105,3 +105,30 @@ def test_refusals_are_one_line(tmp_path, mlflow_uri, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: --sweep"), err
     assert not (tmp_path / "t").exists()
+
+
+def test_select_best_runs_on_the_navigation_runs_without_best_metrics(tmp_path, mlflow_uri, monkeypatch):
+    """--select-best calls src.evaluate.select_best on each navigation run that lacks best/* (with
+    its checkpoint_dir tag), then reads the run's metrics again; the others are left as they are."""
+    import src.evaluate
+
+    client, parent = _sweep(mlflow_uri, with_nav=True)
+    runs = paper_table.load_runs(client, parent)
+    lacking = [r["run_id"] for r in runs if r["tags"].get("env_family") == "navigation"
+               and not any(k.startswith("best/") for k in r["metrics"])]
+    assert len(lacking) == 2  # the two baseline A3C runs
+    for rid in lacking:
+        client.set_tag(rid, "checkpoint_dir", str(tmp_path / rid))
+    runs = paper_table.load_runs(client, parent)
+    called = []
+
+    def fake(folder, episodes, num_envs, max_steps, log=True, uri=None):
+        rid = folder.name
+        called.append(rid)
+        client.log_metric(rid, "best/test/success", 0.5, step=1)
+
+    monkeypatch.setattr(src.evaluate, "select_best", fake)
+    after = paper_table.select_missing(client, runs, 4)
+    assert sorted(called) == sorted(lacking)
+    assert all(r["metrics"]["best/test/success"] == 0.5 for r in after if r["run_id"] in lacking)
+    assert [r["run_id"] for r in after] == [r["run_id"] for r in runs]
