@@ -13,7 +13,7 @@ from typing import Any, Optional
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
 
-from src.runtime.precision import resolve_precision
+from src.runtime.precision import resolve_accelerator, resolve_precision
 from src.errors import ConfigError  # noqa: F401  (re-exported: raised by load_config and validate)
 from src.schema import *  # noqa: F401,F403  (the schema and its choices, re-exported for the callers)
 from src.schema import RunConfig
@@ -61,6 +61,7 @@ def load_config(name: Optional[str] = None, overrides: Optional[list] = None) ->
             raise ConfigError(_merge_message(exc, None)) from None
     cfg = merge_overrides(cfg, overrides)
     validate(cfg)
+    cfg.trainer.accelerator = resolve_accelerator(cfg.trainer.accelerator, cfg.algo.name)
     cfg.trainer.precision = resolve_precision(cfg.trainer.precision, cfg.trainer.accelerator)
     OmegaConf.set_readonly(cfg, True)
     return cfg

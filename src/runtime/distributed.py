@@ -170,8 +170,10 @@ class CollectiveFailure(RuntimeError):
 
 
 _LOST = "lost its connection to another rank (whose collective timed out first, or which died)"
-_FAILURE_MARKS = {"timed out": "timed out", "connection closed by peer": _LOST, "connection reset by peer": _LOST,
-                  "broken pipe": _LOST}
+# gloo says "timed out"; NCCL's blocking wait "... ran for N milliseconds before timing out" or
+# "Watchdog caught collective operation timeout"
+_FAILURE_MARKS = {"timed out": "timed out", "timing out": "timed out", "operation timeout": "timed out",
+                  "connection closed by peer": _LOST, "connection reset by peer": _LOST, "broken pipe": _LOST}
 
 
 def collective_failure(exc: BaseException, trainer, timeout_s: float) -> Optional[CollectiveFailure]:
@@ -192,10 +194,26 @@ def collective_failure(exc: BaseException, trainer, timeout_s: float) -> Optiona
                              "collectives in the same order, or a rank died")
 
 
-def ddp_strategy(timeout_s: float):
-    """Lightning's DDP strategy with a collective timeout (gloo and nccl; the default is 30 minutes)."""
+NCCL_ENV = {"TORCH_NCCL_BLOCKING_WAIT": "1"}
+
+
+def ddp_strategy(timeout_s: float, accelerator: str = "cpu"):
+    """Lightning's DDP strategy with a collective timeout (gloo and nccl; the default is 30 minutes).
+
+    On CUDA (nccl) a collective is asynchronous: a timed-out one is found by NCCL's watchdog thread,
+    which tears the process down (no exception, no FAILED run, no rank stopped), and a hang may only
+    surface at a later sync, in another phase. NCCL's blocking wait (TORCH_NCCL_BLOCKING_WAIT=1,
+    which takes precedence over its async error handling) makes every collective's wait block and
+    raise in the thread that called it, in its own phase, so the one-line CollectiveFailure path
+    (exit 4) holds on GPUs as on gloo. Set here, before the launcher starts the other ranks (they
+    inherit the environment) and before any process group exists; a value the user set is kept."""
+    import os
+
     from lightning.pytorch.strategies import DDPStrategy
 
+    if accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available()):
+        for key, value in NCCL_ENV.items():
+            os.environ.setdefault(key, value)
     return DDPStrategy(timeout=timedelta(seconds=timeout_s))
 
 

@@ -48,7 +48,7 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
     if t.progress_bar:
         callbacks.append(RunProgressBar.for_config(cfg, console))  # after evaluation: its lines follow it
     return L.Trainer(max_epochs=updates_for(cfg), accelerator=t.accelerator, devices=t.devices,
-                     num_nodes=t.num_nodes, strategy=ddp_strategy(t.collective_timeout_s) if parallel else "auto",
+                     num_nodes=t.num_nodes, strategy=ddp_strategy(t.collective_timeout_s, t.accelerator) if parallel else "auto",
                      precision=t.precision, profiler=PhaseProfiler(),
                      logger=logger if hasattr(logger, "experiment") else False, callbacks=callbacks,
                      # A3C's workers clip their own gradients (manual optimization)

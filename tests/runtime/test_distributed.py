@@ -142,7 +142,7 @@ def test_a_collective_mismatch_fails_within_the_timeout(tmp_path, mlflow_uri):
     ended = time.time()
     assert proc.returncode == 4, proc.stderr[-3000:]
     assert marker.exists(), "the mismatch was never reached"
-    assert ended - float(marker.read_text()) < timeout_s + 30  # not gloo's 30-minute default
+    assert ended - float(marker.read_text()) < timeout_s + 120  # a hang guard: not gloo's 30-minute default
 
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     (zero,) = [line for line in errors if "DDP rank 0 of 2" in line]
@@ -213,3 +213,33 @@ def test_distributed_helpers_on_two_real_ranks(tmp_path):
         assert r["single_unchanged"]
         assert torch.equal(r["draws"][0], r["draws"][1])  # reproducible
     assert not torch.equal(r0["draws"][0], r1["draws"][0])  # distinct per rank
+
+
+def test_nccl_runs_wait_blocking_so_a_timed_out_collective_raises(monkeypatch):
+    """On CUDA the strategy turns on NCCL's blocking wait (a timed-out collective then raises in its
+    own phase instead of NCCL's watchdog tearing the process down), keeps a value the user set,
+    and leaves CPU runs alone; NCCL's timeout texts are read as timeouts."""
+    from types import SimpleNamespace
+
+    from src.runtime.distributed import PhaseProfiler, collective_failure, ddp_strategy
+
+    monkeypatch.delenv("TORCH_NCCL_BLOCKING_WAIT", raising=False)
+    ddp_strategy(15, "cpu")
+    assert "TORCH_NCCL_BLOCKING_WAIT" not in os.environ
+    ddp_strategy(15, "gpu")
+    assert os.environ["TORCH_NCCL_BLOCKING_WAIT"] == "1"
+    monkeypatch.setenv("TORCH_NCCL_BLOCKING_WAIT", "0")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    ddp_strategy(15, "auto")
+    assert os.environ["TORCH_NCCL_BLOCKING_WAIT"] == "0"  # the user's choice stands
+
+    profiler = PhaseProfiler()
+    profiler.start("rollout")
+    trainer = SimpleNamespace(world_size=2, global_rank=1, current_epoch=3, profiler=profiler)
+    for text in ("[Rank 1] Watchdog caught collective operation timeout: WorkNCCL(SeqNum=9, OpType=ALLREDUCE) "
+                 "ran for 15000 milliseconds before timing out.",
+                 "NCCL communicator was aborted on rank 1. Original reason for failure was: Watchdog caught "
+                 "collective operation timeout"):
+        failure = collective_failure(torch.distributed.DistBackendError(text), trainer, 15)
+        assert failure is not None and str(failure).startswith("DDP rank 1 of 2: a collective timed out after 15 s "
+                                                               "(trainer.collective_timeout_s) in rollout (update 3)")

@@ -33,14 +33,40 @@ def test_auto_on_cpu_follows_amx_and_explicit_values_pass_through(tmp_path, monk
     assert load_config("multiscene_dynamic.yaml").trainer.precision == "32-true"  # set in its config
 
 
-def test_auto_on_cuda_asks_the_device(monkeypatch):
+def test_auto_on_cuda_asks_for_native_bf16(monkeypatch):
+    """A GPU that only emulates bf16 (V100, T4: torch counts emulation unless asked not to) gets
+    16-mixed; a native one bf16-mixed."""
     import torch
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    for supported, expected in ((True, "bf16-mixed"), (False, "32-true")):
-        monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, s=supported, **k: s)
+    for native, expected in ((True, "bf16-mixed"), (False, "16-mixed")):
+        def supported(including_emulation=True, native=native):
+            return True if including_emulation else native
+        monkeypatch.setattr(torch.cuda, "is_bf16_supported", supported)
         assert resolve_precision("auto", "gpu") == expected
         assert resolve_precision("auto", "auto") == expected
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_precision("auto", "gpu") == "32-true"  # refused later by the device preflight
+
+
+def test_asynchronous_algorithms_stay_on_the_cpu_of_a_cuda_host(monkeypatch):
+    """accelerator=auto on a CUDA host: A3C and SAVN resolve to the CPU (their workers share CPU
+    memory); PPO and A2C keep auto; an explicit gpu is refused for A3C in one line."""
+    import torch
+
+    from src.config import ConfigError
+    from src.runtime.precision import resolve_accelerator
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: True)
+    assert resolve_accelerator("auto", "a3c") == resolve_accelerator("auto", "savn") == "cpu"
+    assert resolve_accelerator("auto", "ppo") == "auto" and resolve_accelerator("gpu", "a2c") == "gpu"
+    cfg = load_config("navigation_dynamic_a3c.yaml", ["trainer.accelerator=auto", "trainer.precision=auto"])
+    assert cfg.trainer.accelerator == "cpu"
+    ppo = load_config("coinrun_dynamic.yaml", ["trainer.accelerator=auto"])
+    assert ppo.trainer.accelerator == "auto" and ppo.trainer.precision == "bf16-mixed"  # on the (patched) GPU
+    with pytest.raises(ConfigError, match=r"runs its workers on this machine's CPU.*accelerator='gpu'"):
+        load_config("navigation_dynamic_a3c.yaml", ["trainer.accelerator=gpu"])
 
 
 def test_a_bad_precision_names_the_allowed_values():
