@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from src.cores import usable_cores
+from src.machine import usable_cores
 from src.errors import ConfigError
 from src.sweep_cell import STOP_GRACE_S, CellJob
 

@@ -58,7 +58,7 @@ def _update_step(agent, mode: str, device: str, T: int, B: int):
     dtype = torch.bfloat16 if mode == "bf16" else torch.float32
 
     def step():
-        with torch.autocast(device_type=device, dtype=dtype, enabled=mode == "bf16"):
+        with torch.autocast(device_type=torch.device(device).type, dtype=dtype, enabled=mode == "bf16"):
             out = agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], state)
             dist = Categorical(logits=out["logits"].float())
             loss = -dist.log_prob(batch["action"]).mean() + ((out["value"].float() - batch["returns"]) ** 2).mean()
@@ -70,13 +70,22 @@ def _update_step(agent, mode: str, device: str, T: int, B: int):
     return step
 
 
+def synchronize(device: str) -> None:
+    """Wait for the device's queued work: CUDA kernels run asynchronously, so a clock read without
+    this times the launches, not the work."""
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
 def bench_update(cfg, mode: str, device: str, T: int, B: int, repeats: int) -> float:
     """Frames per second through one minibatch's forward, backward and Adam step."""
     step = _update_step(build_agent(cfg).to(device), mode, device, T, B)
     step()  # warm-up
+    synchronize(device)
     start = time.perf_counter()
     for _ in range(repeats):
         step()
+    synchronize(device)
     return T * B * repeats / (time.perf_counter() - start)
 
 
@@ -96,8 +105,10 @@ def bench_critic_overhead(cfg, device: str, T: int, B: int, rounds: int) -> dict
     times = {v: [] for v in VARIANTS}
     for _ in range(rounds):
         for variant, step in steps.items():
+            synchronize(device)
             start = time.perf_counter()
             step()
+            synchronize(device)
             times[variant].append(time.perf_counter() - start)
     median = {v: float(torch.tensor(t).median()) for v, t in times.items()}
     return {"seconds": times, "median_seconds": median,
@@ -112,11 +123,13 @@ def bench_rollout(cfg, mode: str, device: str, steps: int) -> dict:
     env = make_env(cfg, "train")
     B = env.num_envs
     runner = RecurrentRunner(env, agent)
+    synchronize(device)
     start = time.perf_counter()
     for _ in range(steps):
-        with torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=mode == "bf16"):
+        with torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16, enabled=mode == "bf16"):
             out = runner.act()
         runner.step(out)
+    synchronize(device)
     env_time = runner.env_seconds
     total = time.perf_counter() - start
     env.close()

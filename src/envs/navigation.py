@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig
 
-from src.cores import usable_cores
+from src.machine import usable_cores
 from src.envs import nav_scenes as ns
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv, state_repeat
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from src.cores import usable_cores
+from src.machine import usable_cores
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
 
 PROCGEN_SPEC = EnvSpec(num_actions=15, obs_shape=(64, 64, 3), supports_cloning=True)

@@ -57,6 +57,6 @@ class ImpalaCNN(nn.Module):
 
     def use_channels_last(self, enabled: bool = True) -> "ImpalaCNN":
         self._channels_last = enabled
-        if enabled:
-            self.stages.to(memory_format=torch.channels_last)
+        # both ways: a benchmark's NCHW mode on an agent built channels_last gets NCHW weights back
+        self.stages.to(memory_format=torch.channels_last if enabled else torch.contiguous_format)
         return self

@@ -32,6 +32,8 @@ from lightning.pytorch.profilers import Profiler
 from torch import nn
 from torchmetrics import MaxMetric, MeanMetric, MinMetric, SumMetric
 
+from src.machine import on_cuda
+
 
 def world_size(trainer) -> int:
     return 1 if trainer is None else int(trainer.world_size)
@@ -211,7 +213,7 @@ def ddp_strategy(timeout_s: float, accelerator: str = "cpu"):
 
     from lightning.pytorch.strategies import DDPStrategy
 
-    if accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available()):
+    if on_cuda(accelerator):
         for key, value in NCCL_ENV.items():
             os.environ.setdefault(key, value)
     return DDPStrategy(timeout=timedelta(seconds=timeout_s))

@@ -13,7 +13,7 @@ import time
 
 from omegaconf import DictConfig, OmegaConf
 
-from src.cores import usable_cores
+from src.machine import usable_cores
 from src.schema import ASYNCHRONOUS, rollout_envs, steps_per_update, updates_for
 
 WARMUP_STEPS = 8

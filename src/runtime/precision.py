@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from src.machine import on_cuda
+
 CPUINFO = Path("/proc/cpuinfo")
 
 
@@ -43,8 +45,7 @@ def resolve_precision(precision: str, accelerator: str) -> str:
         return precision
     import torch  # here, so that loading a config does not import torch
 
-    on_cuda = accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available())
-    if on_cuda:
+    if on_cuda(accelerator):
         if not torch.cuda.is_available():
             return "32-true"
         return "bf16-mixed" if torch.cuda.is_bf16_supported(including_emulation=False) else "16-mixed"

@@ -12,6 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 from src.config import updates_for
 from src.schema import ASYNCHRONOUS
 from src.errors import ConfigError
+from src.machine import on_cuda
 
 
 def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks=(), console=None):
@@ -103,6 +104,19 @@ def config_callbacks(cfg: DictConfig) -> list:
     return callbacks
 
 
+def configure_cuda(accelerator: str) -> bool:
+    """On a CUDA run: cuDNN's autotuner (the batch shapes repeat: the rollout's, the minibatch's,
+    evaluation's) and TF32 matmuls for the fp32 parts (the LSTM and the heads). Nothing on the CPU,
+    so CPU runs stay bit-identical. Returns whether it applied."""
+    if not on_cuda(accelerator):
+        return False
+    import torch
+
+    torch.backends.cudnn.benchmark = True
+    torch.set_float32_matmul_precision("high")
+    return True
+
+
 def prepare_run(cfg: DictConfig, uri: str):
     """(module, datamodule, config callbacks) of `cfg`, set up alike for a fresh and a resumed run:
     the machine checks (preflight), torch's thread count, the seeds, then the objects."""
@@ -114,6 +128,7 @@ def prepare_run(cfg: DictConfig, uri: str):
 
     if cfg.trainer.torch_threads:
         torch.set_num_threads(cfg.trainer.torch_threads)
+    configure_cuda(cfg.trainer.accelerator)
     L.seed_everything(cfg.seed, workers=True, verbose=False)  # a resume's checkpoint RNG states win later
     module = build_module(cfg)
     return module, module.make_datamodule(), config_callbacks(cfg)

@@ -53,3 +53,21 @@ def test_a_bad_config_callback_is_one_line_before_any_run(tmp_path, mlflow_uri, 
     message = str(info.value)
     assert message.startswith("trainer.callbacks[0]") and fragment in message and "\n" not in message
     assert count_runs(mlflow_uri) == 0 and not (tmp_path / "out").exists()
+
+
+def test_cuda_runs_turn_on_cudnn_autotuning_and_tf32_and_cpu_runs_do_not(monkeypatch):
+    import torch
+
+    from src.runtime.trainer import configure_cuda
+
+    set_to = []
+    monkeypatch.setattr(torch, "set_float32_matmul_precision", lambda p: set_to.append(p))
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", False)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert configure_cuda("cpu") is False and configure_cuda("auto") is False
+    assert set_to == [] and torch.backends.cudnn.benchmark is False
+    assert configure_cuda("gpu") is True
+    assert set_to == ["high"] and torch.backends.cudnn.benchmark is True
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", False)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert configure_cuda("auto") is True and torch.backends.cudnn.benchmark is True

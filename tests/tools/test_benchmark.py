@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from src.config import load_config
 from tools.loop_benchmark import LOOP_TARGETS, check_targets, summarize
@@ -123,3 +124,35 @@ def test_the_timer_puts_planted_delays_in_their_own_parts(tmp_path, monkeypatch)
         assert {k: update[k] for k in planted} == pytest.approx(planted, abs=1e-9), update
         assert update["wall"] == pytest.approx(sum(planted.values()), abs=1e-9)
         assert update["env_steps"] == 4 * T
+
+
+def test_cuda_work_is_waited_for_before_the_clock_is_read(monkeypatch):
+    """CUDA kernels run asynchronously: the timers synchronize the device before each clock read
+    (patched here: torch.cuda.synchronize counts its calls; a CPU device never calls it)."""
+    import tools.benchmark as bench
+
+    calls = []
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda *a: calls.append("sync"))
+    bench.synchronize("cpu")
+    assert calls == []
+    bench.synchronize("cuda")
+    bench.synchronize("cuda:1")
+    assert calls == ["sync", "sync"]
+    events = []
+    clock = bench.time.perf_counter
+    monkeypatch.setattr(bench, "synchronize", lambda device: events.append("sync"))
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: (events.append("clock"), clock())[1])
+    cfg = load_config("coinrun_baseline.yaml", ["model.recurrent=false"])
+    bench.bench_update(cfg, "fp32", "cpu", 4, 2, 2)
+    assert events == ["sync", "clock", "sync", "clock"]
+
+
+def test_the_nchw_mode_runs_nchw_weights():
+    """An agent built channels_last (the default) and switched off runs contiguous (NCHW) weights."""
+    from src.models.build import build_agent
+
+    agent = build_agent(load_config("coinrun_baseline.yaml"))
+    convs = [m.weight for m in agent.trunk.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert convs and all(w.is_contiguous(memory_format=torch.channels_last) and not w.is_contiguous() for w in convs)
+    agent.trunk.use_channels_last(False)
+    assert all(m.weight.is_contiguous() for m in agent.trunk.modules() if isinstance(m, torch.nn.Conv2d))
