@@ -44,6 +44,8 @@ class ActorCriticModule(L.LightningModule, ABC):
         self._steps_at_start = None
         # episode means (return, length, and the env family's own fields), synced across ranks
         self.episode_metrics = EpisodeMetrics(fields=env_spec(self.cfg).episode_fields)
+        # (torchmetrics' NaN check syncs with the device every minibatch, but its nan_strategy="disable"
+        # drops the weights in torchmetrics 1.9, so the check stays)
         self.loss_means = nn.ModuleDict({k: MeanMetric() for k in self.LOSS_TERMS})
 
     @abstractmethod
@@ -124,6 +126,7 @@ class MinibatchModule(ActorCriticModule):
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
                          batch.get("state"), **replay_inputs(batch))
-        terms = self.loss(batch, out, Categorical(logits=out["logits"].float()))
+        # no argument validation: it syncs with the device, and the NaN guard checks the update
+        terms = self.loss(batch, out, Categorical(logits=out["logits"].float(), validate_args=False))
         self.track_losses(terms, batch["action"].numel())
         return terms["loss"]

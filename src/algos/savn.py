@@ -72,7 +72,7 @@ class SAVNRollouts(WorkerRollouts):
             steps.append({"obs": c.obs, "first": c.first, "prev_action": c.prev_action,
                           "prev_reward": c.prev_reward, "level_seed": c.level_seed})
             out = runner.act()
-            dist = Categorical(logits=out.logits)
+            dist = Categorical(logits=out.logits, validate_args=False)
             logprob.append(out.logprob)
             entropy.append(dist.entropy())
             value.append(out.value)

@@ -60,7 +60,9 @@ class ActorCritic(nn.Module):
             extra = torch.cat([F.one_hot(prev_action.long(), self.num_actions).float(),
                                prev_reward.float().unsqueeze(-1)], dim=-1)
             feats = torch.cat([feats, extra * keep.unsqueeze(-1)], dim=-1)
-        starts = [0] + [t for t in torch.nonzero(first[1:].any(dim=1)).flatten().add(1).tolist()]
+        # segment bounds from the host (nonzero().tolist() on a device tensor waits for the device);
+        # one step (the rollout's) is one segment
+        starts = [0] if T == 1 else [0] + torch.nonzero(first[1:].any(dim=1).cpu()).flatten().add(1).tolist()
         bounds = starts + [T]
         h, c = state
         outputs = []

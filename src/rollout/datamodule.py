@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader, IterableDataset
 from src.algos.returns import RewardNormalizer, gae
 from src.config import ConfigError, rollout_envs
 from src.envs import env_spec, make_env
-from src.rollout.obs import assign_obs
+from src.rollout.obs import assign_obs, map_obs
 from src.rollout.rollout import Rollout, Segment
 from src.rollout.runner import Carry, RecurrentRunner
 from src.rollout.storage import RolloutStorage
@@ -88,8 +88,14 @@ class RolloutDataModule(L.LightningDataModule):
     # ---- rollout ---------------------------------------------------------------------------
     @torch.no_grad()
     def collect(self, agent) -> Rollout:
-        """Fill the storage with `num_steps` steps of every env with `agent`, then compute GAE."""
-        cfg, s, runner = self.cfg, self.storage, self.runner
+        """Fill the storage with `num_steps` steps of every env with `agent`, then compute GAE. The
+        storage lives on the agent's device (moved there on the first rollout), so that the
+        update's minibatches are gathered there rather than on the host and copied over; on a GPU
+        the policy reads each step's observation from the storage slot it was copied to once."""
+        cfg, runner = self.cfg, self.runner
+        device = next(agent.parameters()).device
+        self.storage = s = self.storage.to(device)
+        on_device = device.type != "cpu"
         runner.agent = agent
         context = self.trainer.precision_plugin.forward_context() if self.trainer is not None \
             else torch.autocast("cpu", enabled=False)
@@ -97,7 +103,7 @@ class RolloutDataModule(L.LightningDataModule):
         tick = ticker(self.trainer, "rollout")  # the progress lines go on during a long rollout
         episodes = []
         if s.init_state is not None:
-            s.init_state = tuple(x.detach().float().cpu().clone() for x in runner.carry.state)
+            s.init_state = tuple(x.detach().float().to(device, copy=True) for x in runner.carry.state)
         with context:
             for t in range(s.num_steps):
                 self._check_stop()
@@ -106,7 +112,7 @@ class RolloutDataModule(L.LightningDataModule):
                 assign_obs(s.obs, t, c.obs)
                 s.first[t], s.level_seed[t] = c.first, c.level_seed
                 s.prev_action[t], s.prev_reward[t] = c.prev_action, c.prev_reward
-                out = runner.act()
+                out = runner.act(obs=map_obs(lambda x: x[t], s.obs) if on_device else None)
                 s.action[t], s.logprob[t], s.value[t] = out.action, out.logprob, out.value
                 s.store_extra("logits", t, out.logits)  # pi_old, for KL(old || new)
                 for name, value in out.extras.items():  # the critic's: alpha, mu
@@ -118,8 +124,8 @@ class RolloutDataModule(L.LightningDataModule):
                 episodes.extend(res.episodes)
             # Bootstrap V(o_T); the LSTM state it produces is discarded: o_T is step 0 next time.
             next_value = runner.bootstrap().value
-        s.next_first = runner.carry.first.clone()
-        advantages, returns = gae(s.reward, s.value, s.first, next_value, s.next_first,
+        s.next_first = runner.carry.first.to(device, copy=True)
+        advantages, returns = gae(s.reward, s.value, s.first, next_value.to(device), s.next_first,
                                   cfg.algo.gamma, cfg.algo.gae_lambda)
         s.advantages.copy_(advantages)  # into the preallocated storage
         s.returns.copy_(returns)

@@ -13,10 +13,18 @@ class Segment:
     """T x B consecutive transitions of B env lanes: `storage` (with its GAE advantages and returns
     and the critic's extras: logits, alpha, mu), `next_value` = V_hat of the observation after its
     last step, and `lanes` [B], the lane (env or worker) each column continues. A lane's segments
-    follow each other in time, so per-lane state (e.g. an episode's contribution) carries over."""
-    storage: RolloutStorage
+    follow each other in time, so per-lane state (e.g. an episode's contribution) carries over.
+    The storage the learner fills may live on its GPU; `storage` is always on the CPU (a copy
+    made once, when a reader first asks), where the diagnostics read it."""
+    source: RolloutStorage
     next_value: torch.Tensor
     lanes: torch.Tensor
+
+    @property
+    def storage(self) -> RolloutStorage:
+        if self.source.device.type != "cpu":
+            self.source = self.source.to("cpu")  # one copy per update, for the readers; the learner keeps its own
+        return self.source
 
     @property
     def num_steps(self) -> int:

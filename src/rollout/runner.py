@@ -82,27 +82,49 @@ def sample_actions(logits: torch.Tensor, generator: Optional[torch.Generator] = 
     probabilities go to the generator's device, so a CPU generator serves CUDA logits too and the
     stream is the same on either)."""
     if generator is None:
-        return Categorical(logits=logits).sample()
+        return Categorical(logits=logits, validate_args=False).sample()
     probs = torch.softmax(logits.float(), -1).to(generator.device)
     return torch.multinomial(probs, 1, generator=generator).squeeze(-1).to(logits.device)
 
 
 def policy_step(agent, carry: Carry, action: Optional[torch.Tensor] = None,
-                generator: Optional[torch.Generator] = None) -> StepOutput:
+                generator: Optional[torch.Generator] = None, obs=None) -> StepOutput:
     """The agent's output for one step of `carry` (a length-1 sequence on the agent's device), and
-    an action sampled from it unless `action` is given. The carry itself is not changed."""
+    an action sampled from it unless `action` is given. The carry itself is not changed. `obs`:
+    the carry's observation already on the agent's device (a rollout storage slot), not copied again."""
     device = next(agent.parameters()).device
     to = lambda x: x.unsqueeze(0).to(device)  # noqa: E731
     state = None if carry.state is None else tuple(s.to(device) for s in carry.state)
-    out = agent(map_obs(to, carry.obs), to(carry.prev_action), to(carry.prev_reward.float()), to(carry.first), state)
+    obs = map_obs(to, carry.obs if obs is None else obs)
+    out = agent(obs, to(carry.prev_action), to(carry.prev_reward.float()), to(carry.first), state)
     logits = out["logits"][0].float()
     if action is None:
         action = sample_actions(logits, generator)
     action = action.to(device)
-    logprob = Categorical(logits=logits).log_prob(action)
-    extras = {k: v[0].cpu() if v.dtype == torch.bool else v[0].float().cpu()  # bool: dropout masks
-              for k, v in out.items() if k not in ("value", "logits", "state")}
-    return StepOutput(action.cpu(), logprob.cpu(), out["value"][0].float().cpu(), logits.cpu(), out["state"], extras)
+    logprob = Categorical(logits=logits, validate_args=False).log_prob(action)
+    host = to_host({"action": action, "logprob": logprob, "value": out["value"][0].float(), "logits": logits,
+                    **{k: v[0] if v.dtype == torch.bool else v[0].float()  # bool: dropout masks
+                       for k, v in out.items() if k not in ("value", "logits", "state")}})
+    return StepOutput(host.pop("action"), host.pop("logprob"), host.pop("value"), host.pop("logits"), out["state"], host)
+
+
+def to_host(tensors: dict, pack: bool | None = None) -> dict:
+    """A step's [B, ...] outputs on the CPU. From a device, with one device-to-host copy (`pack`):
+    each flattened to [B, n] float32, concatenated, copied once and split back, long and bool
+    restored exactly (actions and masks are small integers). On the CPU they are returned as
+    they are (no copy at all)."""
+    first = next(iter(tensors.values()))
+    if not (first.device.type != "cpu" if pack is None else pack):
+        return dict(tensors)
+    B = first.shape[0]
+    flat = [t.reshape(B, -1).float() for t in tensors.values()]
+    host = torch.cat(flat, 1).cpu()
+    out, i = {}, 0
+    for (name, t), f in zip(tensors.items(), flat):
+        part = host[:, i:i + f.shape[1]].reshape(t.shape)
+        i += f.shape[1]
+        out[name] = part if t.dtype == torch.float32 else part.to(t.dtype)
+    return out
 
 
 class RecurrentRunner:
@@ -119,9 +141,9 @@ class RecurrentRunner:
         self.carry = carry
         self.env_seconds = 0.0
 
-    def act(self, action: Optional[torch.Tensor] = None, active=None) -> StepOutput:
+    def act(self, action: Optional[torch.Tensor] = None, active=None, obs=None) -> StepOutput:
         carry = self.carry if active is None else self.carry.select(active)
-        return policy_step(self.agent, carry, action, self.generator)
+        return policy_step(self.agent, carry, action, self.generator, obs)
 
     def bootstrap(self) -> StepOutput:
         """The policy's output on the current carry with no action sampled (no RNG drawn): V_hat of

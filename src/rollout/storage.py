@@ -10,7 +10,8 @@ from src.rollout.obs import allocate_obs, map_obs
 
 
 class RolloutStorage:
-    """One rollout of `num_steps` x `num_envs` transitions plus each env's recurrent state at t=0.
+    """One rollout of `num_steps` x `num_envs` transitions plus each env's recurrent state at t=0,
+    on the CPU (`to(device)` moves it: the learner's device).
 
     Step t holds the observation o_t, its `first` flag, the RL^2 inputs (a_{t-1}, r_{t-1}),
     the action a_t taken from it, log pi(a_t|.), V_hat(o_t), the reward r_t (normalized; raw
@@ -30,6 +31,7 @@ class RolloutStorage:
                  obs_dtype="uint8", initial_state: Optional[tuple] = None):
         T, B = num_steps, num_envs
         self.num_steps, self.num_envs = T, B
+        self.device = torch.device("cpu")
         self.obs = allocate_obs((T, B), obs_shape, obs_dtype)
         self.first = torch.zeros((T, B), dtype=torch.bool)
         self.prev_action = torch.zeros((T, B), dtype=torch.long)
@@ -51,12 +53,29 @@ class RolloutStorage:
 
     def store_extra(self, name: str, t: int, value: torch.Tensor) -> None:
         if name not in self.extras:
-            self.extras[name] = torch.zeros((self.num_steps, *value.shape), dtype=value.dtype)
+            self.extras[name] = torch.zeros((self.num_steps, *value.shape), dtype=value.dtype, device=self.device)
         self.extras[name][t] = value
+
+    def to(self, device) -> "RolloutStorage":
+        """This storage on `device` (itself when it is there already; else a copy of every buffer):
+        the learner keeps its rollout where it learns, so that minibatches are gathered there."""
+        device = torch.device(device)
+        if device == self.device:
+            return self
+        move = lambda x: x.to(device)  # noqa: E731
+        s = RolloutStorage.__new__(RolloutStorage)
+        s.num_steps, s.num_envs, s.device = self.num_steps, self.num_envs, device
+        for k in (*self.FIELDS, "next_first"):
+            setattr(s, k, map_obs(move, getattr(self, k)))
+        s.init_state = None if self.init_state is None else tuple(move(x) for x in self.init_state)
+        s.extras = {k: move(v) for k, v in self.extras.items()}
+        return s
 
     def minibatch(self, env_idx: torch.Tensor) -> dict:
         """Whole sequences of the envs in `env_idx`, with their stored initial recurrent state and
-        the extras a replay feeds back to the agent (REPLAYED; see `replay_inputs`)."""
+        the extras a replay feeds back to the agent (REPLAYED; see `replay_inputs`), gathered on
+        the storage's device."""
+        env_idx = env_idx.to(self.device)
         batch = {k: map_obs(lambda x: x[:, env_idx], getattr(self, k)) for k in self.SEQUENCE_KEYS}
         batch.update({k: self.extras[k][:, env_idx] for k in self.REPLAYED if k in self.extras})
         if self.init_state is not None:
@@ -77,6 +96,7 @@ class RolloutStorage:
         action = fields["action"]
         s = cls.__new__(cls)
         s.num_steps, s.num_envs = action.shape
+        s.device = torch.device("cpu")
         for k, v in fields.items():
             setattr(s, k, map_obs(torch.from_numpy, v))
         s.extras = {k: torch.from_numpy(v) for k, v in arrays["extras"].items()}

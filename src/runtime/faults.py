@@ -6,8 +6,11 @@
   checkpoint and the MLflow history always agree. A second SIGINT interrupts at once.
 * `FaultCallback` writes `last.ckpt` before the first update (later ModelCheckpoint rewrites it
   after every update), so an interrupted or failed run always has a resume point, and stops
-  training with `NonFiniteError` on a non-finite loss or gradient, before the optimizer step, so
-  no poisoned weights are ever saved.
+  training with `NonFiniteError` on a non-finite loss or gradient. It records each minibatch's
+  finiteness on the device (no host-device sync per minibatch) and decides once per update,
+  after its last minibatch, before any end-of-update hook (diagnostics, logging, the update's
+  checkpoint), and before any checkpoint is written: a poisoned update is never logged or saved,
+  and the message names the first non-finite minibatch.
 """
 from __future__ import annotations
 
@@ -82,6 +85,7 @@ class FaultCallback(L.Callback):
         self.saved_env_steps = 0   # env steps in the newest checkpoint written (the resume point)
         self.exception: BaseException | None = None
         self._batch_idx: int | None = None
+        self._events: list = []  # this update's (kind, minibatch, value on the device), checked at its end
 
     @property
     def last_checkpoint(self) -> Path | None:
@@ -102,8 +106,10 @@ class FaultCallback(L.Callback):
     def on_train_epoch_start(self, trainer, pl_module) -> None:
         self.update = trainer.current_epoch
         self.steps_at_update_start = trainer.datamodule.env_steps
+        self._events = []
 
     def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict) -> None:
+        self._check(trainer, collective=False)  # never save weights after a non-finite step
         self.saved_env_steps = trainer.datamodule.env_steps
 
     def _fail(self, trainer, what: str, batch_idx: int | None = None) -> None:
@@ -119,12 +125,7 @@ class FaultCallback(L.Callback):
         self._batch_idx = batch_idx
 
     def on_before_backward(self, trainer, pl_module, loss: torch.Tensor) -> None:
-        finite = bool(torch.isfinite(loss.detach()).all())
-        # Under DDP every rank must stop together, or the others would wait forever in the
-        # gradient all-reduce: the decision is an all-reduce of the ranks' flags.
-        if not trainer.strategy.reduce_boolean_decision(finite, all=True):
-            what = f"loss ({loss.detach().float().item()})" if not finite else "loss on another DDP rank"
-            self._fail(trainer, what, self._batch_idx)
+        self._events.append(("loss", self._batch_idx, loss.detach().float().reshape(-1)[:1]))
 
     def on_before_optimizer_step(self, trainer, pl_module, optimizer) -> None:
         scaler = getattr(trainer.precision_plugin, "scaler", None)
@@ -133,9 +134,31 @@ class FaultCallback(L.Callback):
         grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
         if grads:
             norms = torch.stack([torch.linalg.vector_norm(g.detach().float()) for g in grads])
-            norm = torch.linalg.vector_norm(norms)
-            if not torch.isfinite(norm):
-                self._fail(trainer, f"gradient (norm {norm.item()})", self._batch_idx)
+            self._events.append(("gradient", self._batch_idx, torch.linalg.vector_norm(norms).reshape(1)))
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if batch_idx + 1 == trainer.num_training_batches:  # the update's last minibatch
+            self._check(trainer)
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        self._check(trainer)  # an update cut short (a signal) has not been checked yet
+
+    def _check(self, trainer, collective: bool = True) -> None:
+        """One host-device sync for the update's recorded losses and gradient norms; under DDP
+        (`collective`) every rank decides together, or the others would wait in the next
+        all-reduce. Raises NonFiniteError naming the first non-finite one."""
+        events, self._events = self._events, []
+        if not events:  # every rank runs the same minibatches: none has anything to decide
+            return
+        finite = bool(torch.isfinite(torch.cat([v for _, _, v in events])).all())
+        agreed = trainer.strategy.reduce_boolean_decision(finite, all=True) if collective else finite
+        if agreed:
+            return
+        for kind, batch_idx, value in events:
+            if not torch.isfinite(value).all():
+                what = f"loss ({value.item()})" if kind == "loss" else f"gradient (norm {value.item()})"
+                self._fail(trainer, what, batch_idx)
+        self._fail(trainer, "loss or gradient on another DDP rank", None)
 
     def on_exception(self, trainer, pl_module, exception: BaseException) -> None:
         self.exception = exception

@@ -197,3 +197,25 @@ def test_the_iterable_collects_once_and_yields_every_env_once_per_epoch(monkeypa
             assert torch.equal(mb["action"], dm.storage.action[:, idx])
             assert torch.equal(mb["state"][0], dm.storage.init_state[0][:, idx])
     assert len({tuple(o) for o in orders}) > 1  # reshuffled between epochs
+
+
+def test_a_steps_outputs_reach_the_host_in_one_copy(monkeypatch):
+    """From a device, a policy step's outputs (action, log-prob, value, logits, the critic's
+    extras, dropout masks) go to the host in one copy and come back exact; on the CPU nothing is
+    copied at all (the same tensors)."""
+    from src.rollout.runner import to_host
+
+    g = torch.Generator().manual_seed(0)
+    B = 5
+    parts = {"action": torch.randint(0, 15, (B,), generator=g), "logprob": torch.randn(B, generator=g),
+             "value": torch.randn(B, generator=g), "logits": torch.randn(B, 15, generator=g),
+             "alpha": torch.softmax(torch.randn(B, 6, generator=g), -1),
+             "dropout_masks": torch.rand(B, 2, 64, 2, 2, generator=g) > 0.25}
+    assert all(to_host(parts)[k] is v for k, v in parts.items())  # the CPU: no copy
+    copies = []
+    cpu = torch.Tensor.cpu
+    monkeypatch.setattr(torch.Tensor, "cpu", lambda self, *a, **k: (copies.append(self.shape), cpu(self, *a, **k))[1])
+    host = to_host(parts, pack=True)
+    assert len(copies) == 1 and copies[0] == (B, 1 + 1 + 1 + 15 + 6 + 512)
+    for k, v in parts.items():
+        assert host[k].dtype == v.dtype and host[k].shape == v.shape and torch.equal(host[k], v), k

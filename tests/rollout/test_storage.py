@@ -79,3 +79,28 @@ def test_store_extra_allocates_by_name():
         s.store_extra("alpha", t, torch.full((B, 3), float(t)))
     assert s.extras["alpha"].shape == (T, B, 3)
     assert torch.equal(s.extras["alpha"][:, 0, 0], torch.arange(T).float())
+
+
+def test_the_storage_moves_to_the_learners_device_whole():
+    """`to(device)`: every buffer, extra and the initial state on that device, same shapes and
+    dtypes; minibatches are gathered there. (The meta device stands in for a GPU: it keeps
+    shapes and dtypes and holds no data.) On its own device the storage is returned as it is."""
+    import torch
+
+    s = RolloutStorage(5, 3, {"features": (2, 2, 2), "target": (4,)}, obs_dtype={"features": "float16", "target": "float32"},
+                       initial_state=(torch.zeros(1, 3, 6), torch.zeros(1, 3, 6), torch.zeros(1, 3, 2)))
+    s.store_extra("dropout_masks", 0, torch.ones(3, 2, 4, 1, 1, dtype=torch.bool))
+    s.store_extra("alpha", 0, torch.ones(3, 6))
+    assert s.to("cpu") is s and s.device.type == "cpu"
+    m = s.to("meta")
+    assert m is not s and m.device.type == "meta" and s.obs["features"].device.type == "cpu"  # a copy
+    for name in (*RolloutStorage.FIELDS, "next_first"):
+        for mine, theirs in ((getattr(m, name), getattr(s, name)),) if name != "obs" else \
+                ((m.obs[k], s.obs[k]) for k in s.obs):
+            assert mine.device.type == "meta" and mine.shape == theirs.shape and mine.dtype == theirs.dtype, name
+    assert all(x.device.type == "meta" for x in (*m.init_state, *m.extras.values()))
+    m.store_extra("mu", 0, torch.ones(3, 6, device="meta"))
+    assert m.extras["mu"].device.type == "meta"
+    batch = m.minibatch(torch.tensor([2, 0]))
+    assert batch["obs"]["features"].device.type == "meta" and batch["obs"]["features"].shape == (5, 2, 2, 2, 2)
+    assert batch["dropout_masks"].shape == (5, 2, 2, 4, 1, 1) and batch["state"][2].shape == (1, 2, 2)

@@ -132,7 +132,10 @@ def test_a_collective_mismatch_fails_within_the_timeout(tmp_path, mlflow_uri):
     """Rank zero alone enters an extra collective after update 1 (tests/helpers/ddp_mismatch.py):
     the run ends within trainer.collective_timeout_s with a one-line error naming the rank and the
     phase, exit 4, the MLflow run FAILED, and no rank process left running."""
-    timeout_s, marker = 15, tmp_path / "mismatch_at"
+    # the collective timeout must cover the ranks' legitimate skew on a loaded machine too (rank 1
+    # starts seconds after rank zero; a 15 s timeout fired before the planted mismatch with 14
+    # processes on 2 cores), so it is no shorter than this
+    timeout_s, marker = 40, tmp_path / "mismatch_at"
     cmd = [sys.executable, str(ROOT / "tests" / "helpers" / "ddp_mismatch.py"), str(marker),
            "--config", "bossfight_dynamic.yaml", "trainer.devices=2", f"trainer.collective_timeout_s={timeout_s}",
            f"env.num_envs={ENVS}", f"algo.num_steps={STEPS}", "algo.num_minibatches=2", "algo.update_epochs=1",
