@@ -13,7 +13,7 @@ import time
 
 from omegaconf import DictConfig, OmegaConf
 
-from src.machine import usable_cores
+from src.machine import on_cuda, usable_cores
 from src.schema import ASYNCHRONOUS, rollout_envs, steps_per_update, updates_for
 
 WARMUP_STEPS = 8
@@ -41,21 +41,35 @@ def _scenes_missing(cfg: DictConfig) -> bool:
     return not (data_dir(cfg.env.navigation) / "embeddings.hdf5").exists()
 
 
-def warmup(cfg: DictConfig) -> dict:
+def warmup_device(cfg: DictConfig) -> str | None:
+    """Where the warm-up runs: the run's device ("cuda" for a GPU run on a machine with CUDA,
+    else "cpu"); None for a GPU run on a machine without CUDA (a CPU warm-up would mislead)."""
+    import torch
+
+    if not on_cuda(cfg.trainer.accelerator):
+        return "cpu"
+    return "cuda" if torch.cuda.is_available() else None
+
+
+def warmup(cfg: DictConfig, device: str = "cpu") -> dict:
     """Seconds per env step of the policy in the run's env batch, and of one minibatch's forward and
-    backward per time step."""
+    backward per time step, on `device` (the device's queue drained before each clock read)."""
     import torch
 
     from src.envs import env_spec, make_env
     from src.models.build import build_agent
-    from src.rollout.obs import allocate_obs
+    from src.rollout.obs import allocate_obs, map_obs
     from src.rollout.runner import RecurrentRunner
+
+    def sync():
+        if device != "cpu":
+            torch.cuda.synchronize()
 
     if cfg.trainer.torch_threads:
         torch.set_num_threads(cfg.trainer.torch_threads)
     a3c = cfg.algo.name in ASYNCHRONOUS
     envs = 1 if a3c else rollout_envs(cfg)
-    agent = build_agent(cfg)
+    agent = build_agent(cfg).to(device)
     env = make_env(cfg, "train", num_envs=envs)
     if cfg.algo.name == "savn":
         try:
@@ -66,27 +80,31 @@ def warmup(cfg: DictConfig) -> dict:
         runner = RecurrentRunner(env, agent)
         with torch.no_grad():
             runner.step(runner.act())  # first step: lazy init, not timed
+            sync()
             start = time.perf_counter()
             for _ in range(WARMUP_STEPS):
                 runner.step(runner.act())
+            sync()
             step_s = (time.perf_counter() - start) / WARMUP_STEPS
     finally:
         env.close()
     batch = envs if a3c else max(1, envs // cfg.algo.num_minibatches)
     T = min(WARMUP_STEPS, cfg.algo.num_steps)
     spec = env_spec(cfg)
-    obs = allocate_obs((T, batch), spec.obs_shape, spec.obs_dtype)
-    zeros = torch.zeros((T, batch))
-    bf16 = cfg.trainer.precision == "bf16-mixed"
+    obs = map_obs(lambda x: x.to(device), allocate_obs((T, batch), spec.obs_shape, spec.obs_dtype))
+    zeros = torch.zeros((T, batch), device=device)
+    half = {"bf16-mixed": torch.bfloat16, "16-mixed": torch.float16}.get(cfg.trainer.precision)
 
     def forward_backward():
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = agent(obs, zeros.long(), zeros, zeros.bool(), agent.initial_state(batch))
+        with torch.autocast(device, dtype=half or torch.bfloat16, enabled=half is not None):
+            out = agent(obs, zeros.long(), zeros, zeros.bool(), agent.initial_state(batch, device))
         (out["logits"].float().sum() + out["value"].float().sum()).backward()
 
     forward_backward()  # first pass: lazy init, not timed
+    sync()
     start = time.perf_counter()
     forward_backward()
+    sync()
     fb_s = (time.perf_counter() - start) / T
     return {"step_s": step_s, "fb_s": fb_s}
 
@@ -166,6 +184,12 @@ def _report(cfg: DictConfig, work: DictConfig, note: str) -> str:
     lines += [f"  {name}: {n:,}" for name, n in parameter_parts(agent).items()]
     lines += ["", "# memory (per machine)", memory.describe(est), "", "# schedule"]
     lines += [f"  {k}: {v}" for k, v in schedule(cfg).items()]
-    lines += ["", f"# time (estimate from a warm-up of {WARMUP_STEPS} env steps and one forward/backward; "
-              f"evaluation and diagnostics not included){note}", "  " + time_estimate(cfg, warmup(work))]
+    device = warmup_device(work)
+    if device is None:
+        lines += ["", "# time: no estimate: the run is for a CUDA device and this machine has none "
+                      "(a CPU warm-up would not tell the GPU's speed)"]
+    else:
+        lines += ["", f"# time (estimate from a warm-up of {WARMUP_STEPS} env steps and one forward/backward on "
+                  f"{device}; evaluation and diagnostics not included){note}",
+                  "  " + time_estimate(cfg, warmup(work, device))]
     return "\n".join(lines) + "\n"

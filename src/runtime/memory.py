@@ -10,9 +10,14 @@ The parts (bytes):
 * activations: one minibatch's forward and backward, every layer's outputs counted per sample
   on the meta device, x2 (kept for backward, and their gradients): an estimate.
 
-DDP ranks on one machine (`trainer.devices` on CPU) each hold their own. `check(cfg)` compares the
-total with the machine's available RAM (MemAvailable) and raises a one-line ConfigError naming the
-part and the settings that dominate.
+DDP ranks on one machine (`trainer.devices`) each hold their own. `check(cfg)` compares the total
+with the machine's available RAM (MemAvailable) and raises a one-line ConfigError naming the part
+and the settings that dominate. On a GPU run (`trainer.accelerator` gpu, cuda, or auto on a CUDA
+host) each rank's device holds its model, activations and rollout storage (the storage lives on
+the learner's device) plus the CUDA context and cuDNN's workspace, checked against the free
+memory of every device the ranks use; the host holds, per rank, the process and the CPU copy of
+the rollout the diagnostics read. A GPU run is sized on the meta device only: nothing is built
+or run on the CPU for it (but the small navigation model), and nothing is compiled.
 """
 from __future__ import annotations
 
@@ -20,6 +25,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from src.errors import ConfigError
+from src.machine import on_cuda
 from src.schema import ASYNCHRONOUS, rollout_envs
 
 GB = 1e9
@@ -33,18 +39,27 @@ def _obs_bytes(spec) -> int:
     return sum(int(np.prod(s)) * np.dtype(dtypes[k]).itemsize for k, s in shapes.items())
 
 
+def _uncompiled(cfg: DictConfig) -> DictConfig:
+    """The config with trainer.compile off: sizing an agent must not compile it."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.merge(cfg, {"trainer": {"compile": False}}) if cfg.trainer.compile else cfg
+
+
 def meta_agent(cfg: DictConfig):
+    """The run's agent on PyTorch's meta device (shapes only, no memory), never compiled."""
     import torch
 
     from src.models.build import build_agent
 
     with torch.device("meta"):
-        return build_agent(cfg)
+        return build_agent(_uncompiled(cfg))
 
 
 def _activation_elems(cfg: DictConfig, spec, params: int) -> int:
     """Per sample: the sum of every layer's outputs in one forward step of a real batch-1 agent;
-    an agent over 1 GB is not built, and only its conv trunk is traced on the meta device."""
+    an agent over 1 GB, or one for a GPU run, is not built: its conv trunk alone is traced on the
+    meta device (the navigation model, which has none, is small enough to run). Never compiled."""
     import torch
 
     from src.models.build import build_agent
@@ -53,11 +68,11 @@ def _activation_elems(cfg: DictConfig, spec, params: int) -> int:
     total = []
     hook = lambda m, i, o: total.append(sum(t.numel() for t in (o if isinstance(o, tuple) else (o,))  # noqa: E731
                                             if torch.is_tensor(t)))
-    if 4 * params > GB:
-        agent = meta_agent(cfg)
+    agent = meta_agent(cfg)
+    if hasattr(agent, "trunk") and (4 * params > GB or on_cuda(cfg.trainer.accelerator)):
         run = lambda: agent.trunk(torch.zeros((1, *spec.obs_shape), dtype=torch.uint8, device="meta"))  # noqa: E731
-    else:
-        agent = build_agent(cfg)
+    else:  # a small agent, or the navigation model (no conv trunk to trace; 30 MB, a millisecond on the CPU)
+        agent = build_agent(_uncompiled(cfg))
         zeros = torch.zeros((1, 1))
         run = lambda: agent(allocate_obs((1, 1), spec.obs_shape, spec.obs_dtype), zeros.long(), zeros,  # noqa: E731
                             zeros.bool(), agent.initial_state(1))
@@ -72,6 +87,10 @@ def _activation_elems(cfg: DictConfig, spec, params: int) -> int:
 
 
 WORKER_PROCESS_BYTES = int(0.35e9)  # an A3C worker's RSS above its parent's (330 MiB), measured on the default scenes
+# Per CUDA device, besides the tensors: the CUDA context (300-600 MB with torch's kernels) and
+# cuDNN's workspace (its autotuner may pick algorithms with workspaces of hundreds of MB).
+CUDA_CONTEXT_BYTES, CUDNN_WORKSPACE_BYTES = int(0.6e9), int(0.5e9)
+GPU_RANK_HOST_BYTES = int(2.0e9)  # a rank process on the host with torch's CUDA libraries loaded
 
 
 def estimate(cfg: DictConfig) -> dict:
@@ -80,17 +99,22 @@ def estimate(cfg: DictConfig) -> dict:
 
     spec = env_spec(cfg)
     T, B = cfg.algo.num_steps, rollout_envs(cfg)
-    ranks = cfg.trainer.devices if cfg.trainer.accelerator in ("cpu", "auto") else 1
+    ranks = cfg.trainer.devices  # the local ranks: one process (and on a GPU run one device) each
     agent = meta_agent(cfg)
     params = sum(p.numel() for p in agent.parameters())
     hidden = getattr(agent, "hidden_size", cfg.model.hidden_size)
     per_step = _obs_bytes(spec) + 4 * STEP_SCALARS + 4 * spec.num_actions
-    extras = 2 * 4 * cfg.model.num_basis if cfg.model.critic == "dynamic" else 0
-    storage = T * B * (per_step + extras) + B * 4 * 3 * hidden
+    critic = 2 * 4 * cfg.model.num_basis if cfg.model.critic == "dynamic" else 0
+    masks = 0
+    if cfg.env.name == "navigation" and cfg.model.dropout:  # the dropout keep masks, bool [2, 64, H, W] a step
+        masks = 2 * 64 * int(np.prod(spec.obs_shape["features"][1:]))
+    storage = T * B * (per_step + critic + masks) + B * 4 * 3 * hidden
     asynchronous = cfg.algo.name in ASYNCHRONOUS
     envs = "algo.num_workers" if cfg.algo.name == "a2c" or asynchronous else "env.num_envs"
-    dominant = (f"model.num_basis={cfg.model.num_basis} x {T} steps x {B} envs" if extras > per_step
-                else f"{envs}={B} x algo.num_steps={T} x {_obs_bytes(spec):,} bytes an observation")
+    dominant = max(((per_step, f"{envs}={B} x algo.num_steps={T} x {_obs_bytes(spec):,} bytes an observation"),
+                    (critic, f"model.num_basis={cfg.model.num_basis} x {T} steps x {B} envs"),
+                    (masks, f"model.dropout={cfg.model.dropout}: {masks:,} bytes of masks a step x algo.num_steps={T} "
+                            f"x {envs}={B}")), key=lambda kv: kv[0])[1]
     # A worker: its local agent and its gradient. SAVN's also keeps, until the meta-update, each
     # inner step's graph: its fast weights, its graph-carrying gradient and per-step weight-gradient
     # terms, about 2k parameter copies per inner step (calibrated: a SAVN worker on the default
@@ -114,8 +138,15 @@ def estimate(cfg: DictConfig) -> dict:
     if asynchronous:  # each worker is a process of its own: interpreter, torch and its env
         parts["worker processes"] = (cfg.algo.num_workers * WORKER_PROCESS_BYTES,
                                      f"algo.num_workers={cfg.algo.num_workers} x {WORKER_PROCESS_BYTES / GB:.2f} GB")
-    return {"parts": parts,
-            "parameters": params, "ranks": ranks}
+    gpu = on_cuda(cfg.trainer.accelerator)
+    if gpu:  # per device: the tensors above for one rank, and the CUDA context and cuDNN workspace
+        parts["CUDA context and cuDNN workspace"] = (ranks * (CUDA_CONTEXT_BYTES + CUDNN_WORKSPACE_BYTES),
+                                                     f"{(CUDA_CONTEXT_BYTES + CUDNN_WORKSPACE_BYTES) / GB:.1f} GB "
+                                                     "per device")
+    return {"parts": parts, "parameters": params, "ranks": ranks, "gpu": gpu,
+            "host": {"rank processes": (ranks * GPU_RANK_HOST_BYTES, f"{GPU_RANK_HOST_BYTES / GB:.1f} GB per rank"),
+                     "rollout copies": (ranks * storage, "the CPU copy of each rank's rollout for the diagnostics")}
+            if gpu else None}
 
 
 def available_bytes() -> int | None:
@@ -139,26 +170,37 @@ def _refuse(parts: dict, available: int, where: str, ranks: int) -> None:
                           f"{where} in all and {available / GB:.1f} GB is available")
 
 
-def check(cfg: DictConfig, available: int | None = None) -> dict:
-    """Raise a one-line ConfigError when the estimate does not fit: everything in RAM on CPU; on a
-    GPU the rollout storage in RAM, the model and activations in the first GPU's free memory."""
+def check(cfg: DictConfig, available: int | None = None, gpu_free: list | None = None) -> dict:
+    """Raise a one-line ConfigError when the estimate does not fit: on the CPU everything in RAM; on
+    a GPU run one rank's share of the parts in the least free memory of the devices the ranks use
+    (`gpu_free`: bytes per device, else torch.cuda.mem_get_info), and the rank processes and the
+    rollouts' CPU copies in RAM."""
     est = estimate(cfg)
     available = available_bytes() if available is None else available
     parts = est["parts"]
-    on_gpu = cfg.trainer.accelerator in ("gpu", "cuda")
-    if on_gpu:
-        import torch
+    if est["gpu"]:
+        if gpu_free is None:
+            import torch
 
-        if torch.cuda.is_available():
-            free, _ = torch.cuda.mem_get_info(0)
-            _refuse({k: v for k, v in parts.items() if k != "rollout storage"}, free, "GPU memory", 1)
-        parts = {"rollout storage": parts["rollout storage"]}
+            count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+            gpu_free = [torch.cuda.mem_get_info(i)[0] for i in range(min(count, cfg.trainer.devices))]
+        if gpu_free:
+            ranks = est["ranks"]
+            per_device = {k: (b / ranks, why) for k, (b, why) in parts.items()}
+            _refuse(per_device, min(gpu_free), "GPU memory on each device", 1)
+        parts = est["host"]
     if available is not None:
         _refuse(parts, available, "RAM", est["ranks"])
     return est
 
 
 def describe(est: dict) -> str:
-    rows = [f"  {part}: {b / GB:.3f} GB ({why})" for part, (b, why) in est["parts"].items()]
-    total = sum(b for b, _ in est["parts"].values())
-    return "\n".join(rows + [f"  total: {total / GB:.3f} GB" + (f" ({est['ranks']} ranks)" if est["ranks"] > 1 else "")])
+    def rows(parts: dict, where: str) -> list:
+        total = sum(b for b, _ in parts.values())
+        ranks = f" ({est['ranks']} ranks)" if est["ranks"] > 1 else ""
+        return [f"  {part}: {b / GB:.3f} GB ({why})" for part, (b, why) in parts.items()] + \
+            [f"  total{where}: {total / GB:.3f} GB{ranks}"]
+
+    if not est.get("host"):
+        return "\n".join(rows(est["parts"], ""))
+    return "\n".join(rows(est["parts"], " on the GPUs") + rows(est["host"], " in RAM"))

@@ -83,3 +83,28 @@ def test_dry_run_takes_a_config_not_a_checkpoint(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "src.train", "--resume", "x.ckpt", "--dry-run"], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "--dry-run takes --config, not --resume" in proc.stderr
+
+
+def test_a_gpu_run_warms_up_on_its_device_or_not_at_all(monkeypatch):
+    """A GPU run's dry run times its warm-up on CUDA; on a machine without CUDA it gives no time
+    estimate rather than a CPU one; CPU runs warm up on the CPU."""
+    import torch
+
+    from src.runtime.dry_run import warmup_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert warmup_device(load_config("coinrun_dynamic.yaml")) == "cpu"
+    assert warmup_device(load_config("coinrun_dynamic.yaml", ["trainer.accelerator=gpu"])) is None
+    assert warmup_device(load_config("coinrun_dynamic.yaml", ["trainer.accelerator=auto"])) == "cpu"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: True)
+    assert warmup_device(load_config("coinrun_dynamic.yaml", ["trainer.accelerator=auto"])) == "cuda"
+    assert warmup_device(load_config("navigation_dynamic_a3c.yaml", ["trainer.accelerator=auto"])) == "cpu"  # A3C: CPU
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a machine without CUDA")
+def test_the_dry_run_of_a_gpu_run_on_this_cpu_machine_says_it_cannot_time_it(tmp_path):
+    proc = _dry(tmp_path, "multiscene_dynamic.yaml", "trainer.accelerator=gpu")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "# time: no estimate: the run is for a CUDA device and this machine has none" in proc.stdout
+    assert "total on the GPUs" in proc.stdout and "CUDA context and cuDNN workspace" in proc.stdout

@@ -30,6 +30,10 @@ def test_storage_and_parameters_match_what_a_run_allocates(name):
     if cfg.model.critic == "dynamic":
         for k in ("alpha", "mu"):
             s.store_extra(k, 0, torch.zeros(B, cfg.model.num_basis))
+    if cfg.model.dropout:  # the navigation agent's keep masks, as a training-mode pass returns them
+        obs = {k: v[:1] for k, v in s.obs.items()}
+        masks = agent(obs, s.prev_action[:1], s.prev_reward[:1], s.first[:1], agent.initial_state(B))["dropout_masks"]
+        s.store_extra("dropout_masks", 0, masks[0])
     tensors = [getattr(s, k) for k in RolloutStorage.FIELDS] + list(s.extras.values()) + list(s.init_state)
     flat = [x for t in tensors for x in (t.values() if isinstance(t, dict) else [t])]
     real = sum(x.numel() * x.element_size() for x in flat)
@@ -78,3 +82,49 @@ def test_the_cli_refuses_a_run_that_cannot_fit(tmp_path, override, says):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and says in lines[0], lines
     assert not (tmp_path / "store").exists() and not (tmp_path / "out").exists()
+
+
+def test_a_gpu_run_is_sized_per_device_on_the_meta_device_and_refused_in_one_line(monkeypatch):
+    """accelerator=auto on a (patched) CUDA host is a GPU run: the model, activations and rollout
+    storage of one rank plus the CUDA context and cuDNN workspace must fit each device's free memory
+    (mem_get_info, patched), the rank processes and the rollouts' CPU copies the RAM; nothing is
+    built or run on the CPU for it (build_agent only under the meta device)."""
+    import torch
+
+    import src.models.build as build
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: True)
+    free = {0: 40 * 10**9, 1: 30 * 10**9}
+    monkeypatch.setattr(torch.cuda, "mem_get_info", lambda i=0: (free[i], 80 * 10**9))
+    real_build, devices = build.build_agent, []
+
+    def recording(cfg):
+        devices.append(torch.empty(0).device.type)  # the default device the agent is built on
+        return real_build(cfg)
+
+    monkeypatch.setattr(build, "build_agent", recording)
+    cfg = load_config("coinrun_dynamic.yaml", ["trainer.accelerator=auto", "trainer.devices=2"])
+    est = memory.check(cfg, available=10**12)
+    assert devices and set(devices) == {"meta"}
+    assert est["gpu"] and est["ranks"] == 2
+    context = memory.CUDA_CONTEXT_BYTES + memory.CUDNN_WORKSPACE_BYTES
+    assert est["parts"]["CUDA context and cuDNN workspace"][0] == 2 * context
+    assert est["host"]["rank processes"][0] == 2 * memory.GPU_RANK_HOST_BYTES
+    assert est["host"]["rollout copies"][0] == est["parts"]["rollout storage"][0]
+    per_device = sum(b for b, _ in est["parts"].values()) / 2
+    free[1] = int(per_device) - 1  # the second device is short
+    with pytest.raises(ConfigError) as info:
+        memory.check(cfg, available=10**12)
+    msg = str(info.value)
+    assert "\n" not in msg and "GPU memory on each device" in msg and msg.endswith(f"{free[1] / 1e9:.1f} GB is available")
+    host = sum(b for b, _ in est["host"].values())
+    with pytest.raises(ConfigError, match=r"of RAM in all .* is available$"):
+        memory.check(cfg, available=int(host) - 1, gpu_free=[10**12])
+    assert "total on the GPUs" in memory.describe(est) and "total in RAM" in memory.describe(est)
+    from src.models.impala import ImpalaCNN
+
+    monkeypatch.setattr(ImpalaCNN, "compile", lambda self, *a, **k: pytest.fail("the preflight compiled the trunk"))
+    memory.check(load_config("coinrun_dynamic.yaml", ["trainer.accelerator=gpu", "trainer.compile=true"]),
+                 available=10**12, gpu_free=[10**12])
