@@ -28,7 +28,7 @@ def test_ppo_beats_the_untrained_agent_on_the_multiscene_benchmark(tmp_path):
     assert trained > untrained + MARGIN, (trained, untrained)
 
 
-NAV_MARGIN = 0.15  # training success: the untrained agent ~0.08, A3C 0.3-0.45 after 30-40k env steps (README)
+NAV_MARGIN = 0.15  # training success above the untrained agent's, measured in the test on the same settings
 
 
 @pytest.mark.slow

@@ -227,3 +227,29 @@ def test_navigation_clones_give_exact_q_for_the_done_action(tmp_path):
     assert est["q_se"][:, ns.DONE].abs().max() == 0
     assert visible.any() and not visible.all()  # both kinds of state were sampled
     assert torch.isfinite(est["v"]).all() and (est["pi"].sum(-1) - 1).abs().max() < 1e-6
+
+
+def test_seeded_sampling_draws_on_the_generators_device(monkeypatch):
+    """The true values sample from CPU generators; on CUDA the logits are on the GPU, and
+    torch.multinomial refuses a generator of another device. The probabilities are moved to the
+    generator's device first (watched here through the multinomial call), the action comes back
+    to the logits' device, and the stream is the CPU's."""
+    from src.rollout.runner import sample_actions
+
+    seen = []
+    multinomial = torch.multinomial
+
+    def watched(probs, n, generator=None):
+        seen.append((probs.device, generator.device))
+        return multinomial(probs, n, generator=generator)
+
+    monkeypatch.setattr(torch, "multinomial", watched)
+    logits = torch.randn(64, 15, generator=torch.Generator().manual_seed(3))
+    a = sample_actions(logits, torch.Generator().manual_seed(0))
+    b = multinomial(torch.softmax(logits, -1), 1, generator=torch.Generator().manual_seed(0)).squeeze(-1)
+    assert seen == [(torch.device("cpu"), torch.device("cpu"))] and torch.equal(a, b) and a.device == logits.device
+    moved = []
+    to = torch.Tensor.to
+    monkeypatch.setattr(torch.Tensor, "to", lambda self, *args, **kw: (moved.append(args[:1]), to(self, *args, **kw))[1])
+    sample_actions(logits, torch.Generator().manual_seed(0))
+    assert moved[0] == (torch.device("cpu"),)  # to the generator's device, before multinomial
