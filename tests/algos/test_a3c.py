@@ -253,3 +253,87 @@ def test_a_worker_killed_while_paused_neither_hangs_the_pool_nor_leaves_a_proces
         closer.join(timeout=30)
         assert not closer.is_alive(), "closing the pool hung"
     assert not any(p.is_alive() for p in pool.procs)
+
+
+def _hand_update(ref, ref_opt, report, carry, cfg):
+    """One worker update written out from the reported segment: SAVN's returns (gamma, tau = 1:
+    R_t = r_t + gamma R_{t+1}, from V_hat of the observation after the segment where it was cut,
+    computed here from the worker's carry, 0 where the episode ended), its loss (sums over the
+    segment), the clip, one torch Adam step."""
+    a = cfg.algo
+    seg = report["segment"]["storage"]
+    f = {k: torch.from_numpy(v) if not isinstance(v, dict) else {n: torch.from_numpy(x) for n, x in v.items()}
+         for k, v in seg["fields"].items()}
+    T = f["reward"].shape[0]
+    ended = bool(carry.first.all())
+    with torch.no_grad():
+        one = lambda x: x.unsqueeze(0)  # noqa: E731
+        boot = ref({k: one(v) for k, v in carry.obs.items()}, one(carry.prev_action), one(carry.prev_reward),
+                   one(carry.first), carry.state)["value"]
+    R = 0.0 if ended else float(boot[0, 0])
+    returns = torch.zeros(T)
+    for t in reversed(range(T)):
+        R = float(f["reward"][t, 0]) + a.gamma * R
+        returns[t] = R
+    advantages = returns - f["value"][:, 0]
+    state = tuple(torch.from_numpy(x) for x in seg["init_state"])
+    out = ref(f["obs"], f["prev_action"], f["prev_reward"], f["first"], state)
+    logp_all = torch.log_softmax(out["logits"][:, 0], -1)
+    logp = logp_all.gather(-1, f["action"][:, 0:1]).squeeze(-1)
+    entropy = -(logp_all.exp() * logp_all).sum(-1)
+    loss = (-(logp * advantages).sum() + a.vf_coef * (0.5 * (returns - out["value"][:, 0]) ** 2).sum()
+            - a.ent_coef * entropy.sum())
+    ref_opt.zero_grad()
+    loss.backward()
+    grads = [p.grad for p in ref.parameters()]
+    norm = torch.sqrt(sum((g ** 2).sum() for g in grads))
+    scale = min(1.0, a.max_grad_norm / (float(norm) + 1e-6))
+    for g in grads:
+        g.mul_(scale)
+    ref_opt.step()
+    return {"returns": returns, "advantages": advantages, "ended": ended, "norm": float(norm), "scale": scale}
+
+
+def test_a_worker_update_equals_a_hand_computation(tmp_path):
+    """Three updates of one worker against their hand computation on a copy of the shared agent
+    with its own torch.optim.Adam(lr, eps=1e-3, amsgrad=True): returns, advantages (one segment
+    cut mid-episode, so its bootstrap value counts), the loss coefficients, the clip (set low
+    here so that it binds) and the optimizer must all agree for the shared weights to match; the
+    reported returns and advantages are checked too. Dropout off, so that the bootstrap value is
+    recomputed exactly (the replay of the dropout masks has its own test above). The settings of
+    navigation_a3c.yaml are read back from the built objects."""
+    import copy
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    base = load_config("navigation_a3c.yaml")
+    opt = build_module(load_config("navigation_a3c.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400))) \
+        .configure_optimizers()
+    group = opt.param_groups[0]
+    assert (group["lr"], group["eps"], group["amsgrad"], group["betas"]) == (1e-4, 1e-3, True, (0.9, 0.999))
+    assert (base.algo.gamma, base.algo.gae_lambda, base.algo.ent_coef, base.algo.vf_coef, base.algo.max_grad_norm) == \
+        (0.99, 1.0, 0.01, 0.5, 100.0)
+    for seed in range(8):  # a seed whose three rollouts include one cut mid-episode
+        cfg = load_config("navigation_dynamic_a3c.yaml", [*_overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400),
+                                                          "algo.num_steps=4", "algo.max_grad_norm=0.05", f"seed={seed}",
+                                                          "model.dropout=0"])  # a deterministic bootstrap value
+        module = build_module(cfg)
+        shared_opt = module.configure_optimizers()
+        ref = copy.deepcopy(module.agent)
+        ref_opt = torch.optim.Adam(ref.parameters(), lr=cfg.algo.lr, eps=1e-3, amsgrad=True)
+        worker = WorkerRollouts(cfg, 0, module.agent, shared_opt)
+        hands = []
+        for _ in range(3):
+            report = worker.rollout_and_update()
+            hands.append(_hand_update(ref, ref_opt, report, worker.runner.carry, cfg))
+            stored = report["segment"]["storage"]["fields"]
+            torch.testing.assert_close(torch.from_numpy(stored["returns"][:, 0]), hands[-1]["returns"], rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(torch.from_numpy(stored["advantages"][:, 0]), hands[-1]["advantages"],
+                                       rtol=1e-5, atol=1e-6)
+            for name, (mine, theirs) in zip([n for n, _ in ref.named_parameters()],
+                                            zip(module.agent.parameters(), ref.parameters())):
+                torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-7, msg=name)
+        if any(not h["ended"] for h in hands):
+            break
+    assert any(not h["ended"] for h in hands), "no segment was cut mid-episode"
+    assert all(h["scale"] < 1.0 for h in hands)  # the clip bound
+    assert shared_opt.steps == 3
