@@ -131,3 +131,80 @@ def test_the_meta_gradient_is_not_clipped_and_a3cs_gradient_is(tmp_path, monkeyp
         used.clear()
         work(cfg, 0, module.agent, module.configure_optimizers()).rollout_and_update()
         assert used == [expected], config
+
+
+def _replayed_meta_gradient(agent, theta0: dict, report: dict, cfg, names: list) -> dict:
+    """SAVN's meta-gradient of one stored episode, written out: the agent under theta_j
+    (functional_call) with the acting dropout masks, an SGD step on the learned loss of the last k
+    rows [h_t, pi_t] before steps k, 2k, ... (up to the gradient limit, with create_graph), A3C's
+    loss on hand returns (the episode ended: R_T = 0) and the gradient with respect to theta_0."""
+    from torch.func import functional_call
+
+    a, s = cfg.algo, cfg.algo.savn
+    seg = report["segment"]["storage"]
+    f = {k: torch.from_numpy(v) if not isinstance(v, dict) else {n: torch.from_numpy(x) for n, x in v.items()}
+         for k, v in seg["fields"].items()}
+    masks = torch.from_numpy(seg["extras"]["dropout_masks"])
+    T = f["reward"].shape[0]
+    adapted = [n for n in theta0 if not n.startswith("learned_loss.")]
+    params, state, rows, inner = dict(theta0), tuple(torch.from_numpy(x) for x in seg["init_state"]), [], 0
+    logps, entropies, values = [], [], []
+    for t in range(T):
+        if len(rows) >= s.adapt_every and inner < s.gradient_limit:
+            loss = agent.learned_loss(torch.stack(rows[-s.adapt_every:]))
+            grads = torch.autograd.grad(loss, [params[n] for n in adapted], create_graph=True, allow_unused=True)
+            params = {**params, **{n: params[n] - s.inner_lr * g for n, g in zip(adapted, grads) if g is not None}}
+            rows, inner = [], inner + 1
+        step = slice(t, t + 1)
+        obs = {k: v[step] for k, v in f["obs"].items()}
+        out = functional_call(agent, params, (obs, f["prev_action"][step], f["prev_reward"][step], f["first"][step],
+                                              state), {"dropout_masks": masks[step]})
+        state = out["state"]
+        rows.append(torch.cat([state[0][0, 0], state[2][0, 0]]))
+        logp_all = torch.log_softmax(out["logits"][0, 0], -1)
+        logps.append(logp_all[f["action"][t, 0]])
+        entropies.append(-(logp_all.exp() * logp_all).sum())
+        values.append(out["value"][0, 0])
+    R, returns = 0.0, []
+    for t in reversed(range(T)):
+        R = float(f["reward"][t, 0]) + a.gamma * R
+        returns.insert(0, R)
+    returns, values = torch.tensor(returns), torch.stack(values)
+    advantages = returns - values.detach()
+    loss = (-(torch.stack(logps) * advantages).sum() + a.vf_coef * (0.5 * (returns - values) ** 2).sum()
+            - a.ent_coef * torch.stack(entropies).sum())
+    grads = torch.autograd.grad(loss, [theta0[n] for n in names], allow_unused=True)
+    return {"grads": dict(zip(names, grads)), "inner": inner, "returns": returns}
+
+
+def test_the_meta_gradient_equals_an_independent_replay_of_the_episode(tmp_path):
+    """The gradient the SAVN worker hands to the shared learned loss and critic equals the one of
+    an independent replay of its stored episode (fast weights, inner steps, dropout masks) with
+    hand returns, in an episode that took inner steps; a detached value term or a first-order inner
+    step would change it."""
+    import copy
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    cfg = load_config("navigation_dynamic_savn.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400))
+    assert cfg.model.dropout == 0.25 and cfg.algo.max_grad_norm == float("inf")
+    module = build_module(cfg)
+    worker = SAVNRollouts(cfg, 0, module.agent, module.configure_optimizers())
+    ref = copy.deepcopy(module.agent)
+    names = [n for n, _ in module.agent.named_parameters() if n.startswith(("learned_loss.", "critic."))]
+    for _ in range(30):  # an episode long enough for an inner step
+        ref.load_state_dict(module.agent.state_dict())
+        theta0 = dict(ref.named_parameters())
+        report = worker.rollout_and_update()
+        if report["savn"]["inner_steps"] > 0:
+            break
+    assert report["savn"]["inner_steps"] > 0, "no episode reached an inner step"
+    hand = _replayed_meta_gradient(ref, theta0, report, cfg, names)
+    assert hand["inner"] == report["savn"]["inner_steps"]
+    torch.testing.assert_close(torch.from_numpy(report["segment"]["storage"]["fields"]["returns"][:, 0]),
+                               hand["returns"], rtol=1e-5, atol=1e-6)
+    shared = dict(module.agent.named_parameters())
+    for name in names:
+        want = hand["grads"][name]
+        want = torch.zeros_like(shared[name]) if want is None else want
+        torch.testing.assert_close(shared[name].grad, want, rtol=1e-4, atol=1e-7, msg=name)
+    assert any(hand["grads"][n].abs().sum() > 0 for n in names if n.startswith("learned_loss."))

@@ -210,3 +210,48 @@ def test_a_batch_of_envs_adapts_each_env_as_if_it_ran_alone():
             torch.testing.assert_close(outs[t]["value"][:, b], single_outs[b][t]["value"][:, 0], rtol=1e-5, atol=1e-6)
     # env 0: inner steps before steps 3, 5 and 7 (limit 3); env 1 restarts at step 3, then before 5 and 7 once more
     assert policy.inner_steps == sum(p.inner_steps for p in singles) == 3 + 1 + 2
+
+
+def _plain_steps(agent, params, steps, state):
+    """`agent` under `params` (functional_call), one step at a time from `state`: outputs, state."""
+    from torch.func import functional_call
+
+    outs = []
+    for obs, prev_action, prev_reward, first in steps:
+        out = functional_call(agent, params, (obs, prev_action, prev_reward, first, state))
+        state = out["state"]
+        outs.append(out)
+    return outs, state
+
+
+def test_two_episodes_adapt_once_each_and_the_second_starts_from_theta0():
+    """k = 2, a limit of 1, two episodes in one env (4 steps, then 3): the evaluation policy's
+    outputs equal a hand computation: steps 0-1 under theta_0, one SGD step on the learned loss of
+    their rows [h, pi], steps 2-3 under theta_1 = theta_0 - lr grad (no second step: the limit);
+    episode 2 starts again from theta_0 and the zero state, and adapts after its own first 2 steps."""
+    agent = tiny_agent(k=2, limit=1, lr=0.5, dtype=torch.float64)
+    steps = episode_inputs(7, torch.float64, seed=5)
+    obs, prev_action, prev_reward, _ = steps[4]
+    steps[4] = (obs, prev_action, prev_reward, torch.tensor([[True]]))  # episode 2 starts at step 4
+    with torch.no_grad():
+        outs = run(agent.episode_policy(meta=False), steps, torch.float64)
+
+    theta0 = dict(agent.named_parameters())
+    names = [n for n in theta0 if not n.startswith(LEARNED)]
+    expected = []
+    for episode in (steps[:4], steps[4:]):
+        state = tuple(s.to(torch.float64) for s in agent.initial_state(1))
+        first, state_after = _plain_steps(agent, theta0, episode[:2], state)
+        rows = torch.stack([torch.cat([o["state"][0][0, 0], o["state"][2][0, 0]]) for o in first])
+        loss = agent.learned_loss(rows)
+        grads = torch.autograd.grad(loss, [theta0[n] for n in names], allow_unused=True)
+        theta1 = {**theta0, **{n: theta0[n] - 0.5 * g for n, g in zip(names, grads) if g is not None}}
+        later, _ = _plain_steps(agent, theta1, episode[2:], state_after)
+        expected += first + later
+    for t, (got, want) in enumerate(zip(outs, expected)):
+        for key in ("logits", "value"):
+            torch.testing.assert_close(got[key], want[key].detach(), rtol=1e-9, atol=1e-12, msg=f"step {t} {key}")
+    plain = agent(*steps[4][:3], steps[4][3], tuple(s.to(torch.float64) for s in agent.initial_state(1)))
+    torch.testing.assert_close(outs[4]["logits"], plain["logits"].detach(), rtol=0, atol=0)  # theta_0 again
+    assert not torch.allclose(outs[2]["logits"], _plain_steps(agent, theta0, steps[:3], tuple(
+        s.to(torch.float64) for s in agent.initial_state(1)))[0][2]["logits"])  # theta_1 differs from theta_0
