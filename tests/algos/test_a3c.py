@@ -337,3 +337,54 @@ def test_a_worker_update_equals_a_hand_computation(tmp_path):
     assert any(not h["ended"] for h in hands), "no segment was cut mid-episode"
     assert all(h["scale"] < 1.0 for h in hands)  # the clip bound
     assert shared_opt.steps == 3
+
+
+def test_worker_seeds_give_each_rank_its_own_levels_and_a_rank_the_same_ones_again(tmp_path):
+    """Worker i's env is seeded with offset i: ranks 0 and 1 draw different episodes, rank 0
+    built twice the same ones."""
+    write_tiny_data_dir(tmp_path / "scenes")
+    cfg = load_config("navigation_dynamic_a3c.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400))
+    module = build_module(cfg)
+    opt = module.configure_optimizers()
+
+    def draws(rank: int) -> list:
+        env = WorkerRollouts(cfg, rank, module.agent, opt).env
+        out = []
+        for _ in range(20):
+            out.append((int(env.scene[0]), int(env.state[0]), int(env.target[0])))
+            env.step(torch.full((1,), 5).numpy())  # Done: the next episode
+        return out
+
+    zero, one, again = draws(0), draws(1), draws(0)
+    assert zero == again and zero != one
+
+
+def test_the_shared_optimizer_state_and_the_step_count_survive_a_checkpoint(tmp_path):
+    """What a resume restores, without a run: SharedAdam's moments and step count after a worker
+    update load back into a new SharedAdam and stay in shared memory; the workers' DataModule
+    keeps its env-step count; a state without it is refused."""
+    from src.algos.shared_adam import SharedAdam
+    from src.config import ConfigError
+    from src.rollout.workers import WorkerDataModule
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    cfg = load_config("navigation_dynamic_a3c.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400))
+    module = build_module(cfg)
+    opt = module.configure_optimizers()
+    WorkerRollouts(cfg, 0, module.agent, opt).rollout_and_update()
+    saved = opt.state_dict()
+    fresh = SharedAdam(module.agent.parameters(), lr=cfg.algo.lr, eps=cfg.algo.adam_eps, amsgrad=True)
+    assert fresh.steps == 0
+    fresh.load_state_dict(saved)
+    assert fresh.steps == opt.steps == 1
+    for p in module.agent.parameters():
+        a, b = fresh.state[p], opt.state[p]
+        for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
+            assert torch.equal(a[key], b[key]) and a[key].is_shared(), key
+    dm = WorkerDataModule(cfg, module, WorkerRollouts)
+    dm.env_steps = 1234
+    again = WorkerDataModule(cfg, module, WorkerRollouts)
+    again.load_state_dict(dm.state_dict())
+    assert again.env_steps == 1234
+    with pytest.raises(ConfigError, match="lacks 'env_steps'"):
+        again.load_state_dict({})

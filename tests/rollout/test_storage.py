@@ -104,3 +104,32 @@ def test_the_storage_moves_to_the_learners_device_whole():
     batch = m.minibatch(torch.tensor([2, 0]))
     assert batch["obs"]["features"].device.type == "meta" and batch["obs"]["features"].shape == (5, 2, 2, 2, 2)
     assert batch["dropout_masks"].shape == (5, 2, 2, 4, 1, 1) and batch["state"][2].shape == (1, 2, 2)
+
+
+def test_a_segment_survives_the_trip_between_processes_field_by_field():
+    """A3C's workers report their segments as numpy arrays (to_arrays); from_arrays gives back
+    every buffer, extra, the next_first flags and the initial state, with their dtypes."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    s = RolloutStorage(4, 1, {"features": (2, 2, 2), "target": (3,)}, obs_dtype={"features": "float16", "target": "float32"},
+                       initial_state=(torch.randn(1, 1, 5, generator=g), torch.randn(1, 1, 5, generator=g),
+                                      torch.softmax(torch.randn(1, 1, 6, generator=g), -1)))
+    for name in RolloutStorage.FIELDS:
+        buf = getattr(s, name)
+        for x in (buf.values() if isinstance(buf, dict) else [buf]):
+            x.copy_((torch.rand(x.shape, generator=g) * 6).to(x.dtype))
+    s.store_extra("logits", 0, torch.randn(1, 6, generator=g))
+    s.store_extra("dropout_masks", 2, torch.rand(1, 2, 4, 1, 1, generator=g) > 0.5)
+    s.next_first = torch.tensor([True])
+    back = RolloutStorage.from_arrays(s.to_arrays())
+    assert (back.num_steps, back.num_envs) == (4, 1) and back.device.type == "cpu"
+    for name in RolloutStorage.FIELDS:
+        mine, theirs = getattr(back, name), getattr(s, name)
+        pairs = [(mine[k], theirs[k]) for k in theirs] if isinstance(theirs, dict) else [(mine, theirs)]
+        for m, t in pairs:
+            assert m.dtype == t.dtype and torch.equal(m, t), name
+    assert set(back.extras) == {"logits", "dropout_masks"} and back.extras["dropout_masks"].dtype == torch.bool
+    assert all(torch.equal(back.extras[k], s.extras[k]) for k in s.extras)
+    assert torch.equal(back.next_first, s.next_first)
+    assert all(torch.equal(a, b) for a, b in zip(back.init_state, s.init_state)) and len(back.init_state) == 3

@@ -23,9 +23,13 @@ def test_the_amx_flag_is_read_from_cpuinfo(tmp_path):
 
 @pytest.mark.parametrize("cpuinfo, expected", [(AMX, "bf16-mixed"), (NO_AMX, "32-true")])
 def test_auto_on_cpu_follows_amx_and_explicit_values_pass_through(tmp_path, monkeypatch, cpuinfo, expected):
+    import torch
+
     (tmp_path / "cpuinfo").write_text(cpuinfo)
     monkeypatch.setattr(precision, "CPUINFO", tmp_path / "cpuinfo")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert resolve_precision("auto", "cpu") == expected
+    assert resolve_precision("auto", "auto") == expected  # accelerator auto without CUDA: the CPU's rule
     for explicit in ("32-true", "bf16-mixed", "16-mixed"):
         assert resolve_precision(explicit, "cpu") == explicit
     assert load_config("coinrun_dynamic.yaml").trainer.precision == expected  # the default is auto

@@ -404,3 +404,40 @@ def test_a_real_run_writes_lines_in_its_rollouts_and_evaluations(tmp_path, mlflo
         [("256", "75.0"), ("256", "100.0"), ("256", "100.0")]  # two minibatches, then the update's metrics
     assert [s[2] for s in shown].count("0s") == 1 and shown[-1][2] == "0s"
     assert {s for s, kind in zip(shown[second:], kinds[second:]) if kind == "evaluating"} == {("256", "100.0", "-")}
+
+
+def test_a3c_progress_counts_env_steps_when_lightning_sees_no_length(tmp_path):
+    """A3C's report stream has no length (num_training_batches is inf): the percentage is env
+    steps / total, and the ETA follows it (elapsed x left / done)."""
+    out = io.StringIO()
+    bar, trainer, clock = _bar(tmp_path, out, total=1000, every=60.0, max_epochs=10,
+                               num_training_batches=float("inf"), current_epoch=0)
+    bar.on_train_start(trainer, None)
+    for i, steps in enumerate((100, 250, 400)):
+        clock.now += 60
+        trainer.datamodule.env_steps = steps
+        bar.on_train_batch_end(trainer, None, None, None, i)
+    lines = out.getvalue().splitlines()
+    shown = [re.search(r"\| step (\d+)/1000 \((\S+)%\) \| (\S+) SPS \| ETA (\S+) ", line).groups() for line in lines]
+    assert shown == [("0", "0.0", "-", "-"), ("100", "10.0", "1.7", "9m00s"), ("250", "25.0", "2.1", "6m00s"),
+                     ("400", "40.0", "2.2", "4m30s")]
+
+
+def test_a_tiny_a3c_run_writes_its_train_lines(tmp_path, mlflow_uri, capsys):
+    """Two real A3C workers, the bar on with a line at every report: train lines with the env
+    steps growing to the budget, and the run's last line."""
+    from nav_tiny import tiny_overrides as nav_overrides, write_tiny_data_dir
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    assert main(["--config", "navigation_dynamic_a3c.yaml", *nav_overrides(tmp_path / "scenes"), "algo.num_workers=2",
+                 "algo.num_steps=5", "trainer.total_steps=40", "model.hidden_size=16", "eval.every_n_updates=0",
+                 "trainer.progress_bar=true", "trainer.log_every_s=1e-6", "trainer.torch_threads=1",
+                 "diagnostics.figures_every_n_updates=0", f"logger.tracking_uri={mlflow_uri}",
+                 f"output_dir={tmp_path}/out"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    train = [line for line in lines if line.startswith("train ")]
+    steps = [int(re.search(r"\| step (\d+)/40 ", line).group(1)) for line in train]
+    assert len(train) >= 4 and steps == sorted(steps) and steps[-1] >= 40
+    pct = [float(re.search(r"\((\S+)%\)", line).group(1)) for line in train]
+    assert pct[-1] == 100.0 and all(p == min(100.0, round(100 * s / 40, 1)) for p, s in zip(pct, steps))
+    assert lines[-1].startswith("run ") and "finished" in lines[-1]

@@ -66,6 +66,7 @@ class Probe(L.Callback):
         self.normalizer = trainer.datamodule.normalizer.state_dict()
         self.weights = {k: v.detach().clone() for k, v in pl_module.agent.state_dict().items()}
         self.adam_state = [{k: v.clone() for k, v in s.items()} for s in trainer.optimizers[0].state.values()]
+        self.precision = (pl_module.cfg.trainer.precision, type(trainer.precision_plugin).__name__)
 
 
 @pytest.fixture(scope="module")
@@ -108,9 +109,15 @@ def test_sigterm_in_any_phase_leaves_checkpoint_and_history_in_step(tmp_path, ml
     assert signal.getsignal(signal.SIGTERM) is SIGTERM_AT_START
 
 
-def test_resume_continues_the_same_run_without_gap_or_duplicate(interrupted):
+def test_resume_continues_the_same_run_without_gap_or_duplicate(interrupted, tmp_path, monkeypatch):
     tmp, uri, stop = interrupted
     ckpt = torch.load(stop.checkpoint, weights_only=True)
+    # a machine that would resolve trainer.precision=auto the other way: the resume keeps the run's
+    saved_precision = ckpt["hyper_parameters"]["cfg"]["trainer"]["precision"]
+    import src.runtime.precision as precision
+    (tmp_path / "cpuinfo").write_text("flags\t\t: fpu avx512f" + (" amx_bf16" if saved_precision == "32-true" else "") + "\n")
+    monkeypatch.setattr(precision, "CPUINFO", tmp_path / "cpuinfo")
+    assert precision.resolve_precision("auto", "cpu") != saved_precision
     probe = Probe()
     result = resume(str(stop.checkpoint), overrides=[f"trainer.total_steps={4 * STEPS_PER_UPDATE}"],
                     callbacks=[probe])
@@ -132,6 +139,8 @@ def test_resume_continues_the_same_run_without_gap_or_duplicate(interrupted):
     client = mlflow.MlflowClient(uri)
     run = client.get_run(stop.run_id)
     assert run.info.status == "FINISHED" and run.data.tags["resumes"] == "1"
+    assert probe.precision[0] == saved_precision == run.data.params["trainer.precision"]
+    assert probe.precision[1] == ("MixedPrecision" if saved_precision == "bf16-mixed" else "Precision")
     for key in ("losses/policy", "losses/value", "charts/env_steps", "charts/SPS"):
         assert [m.step for m in client.get_metric_history(stop.run_id, key)] == [128, 256, 384, 512], key
     assert sorted(p.name for p in stop.checkpoint.parent.glob("*.ckpt")) == \
