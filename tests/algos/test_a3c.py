@@ -372,7 +372,12 @@ def test_the_shared_optimizer_state_and_the_step_count_survive_a_checkpoint(tmp_
     module = build_module(cfg)
     opt = module.configure_optimizers()
     WorkerRollouts(cfg, 0, module.agent, opt).rollout_and_update()
-    saved = opt.state_dict()
+    import io
+
+    buffer = io.BytesIO()
+    torch.save(opt.state_dict(), buffer)  # as a checkpoint holds it: plain tensors, not shared ones
+    buffer.seek(0)
+    saved = torch.load(buffer, weights_only=True)
     fresh = SharedAdam(module.agent.parameters(), lr=cfg.algo.lr, eps=cfg.algo.adam_eps, amsgrad=True)
     assert fresh.steps == 0
     fresh.load_state_dict(saved)

@@ -128,3 +128,66 @@ def test_a_gpu_run_is_sized_per_device_on_the_meta_device_and_refused_in_one_lin
     monkeypatch.setattr(ImpalaCNN, "compile", lambda self, *a, **k: pytest.fail("the preflight compiled the trunk"))
     memory.check(load_config("coinrun_dynamic.yaml", ["trainer.accelerator=gpu", "trainer.compile=true"]),
                  available=10**12, gpu_free=[10**12])
+
+
+def _saved_bytes(fn) -> int:
+    """Bytes of the distinct storages autograd saves for backward while `fn` runs."""
+    seen = {}
+
+    def pack(t):
+        storage = t.untyped_storage()
+        seen[storage.data_ptr()] = max(seen.get(storage.data_ptr(), 0), storage.nbytes())
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        fn()
+    return sum(seen.values())
+
+
+@pytest.mark.parametrize("name, extra", [
+    ("multiscene_dynamic.yaml", []),
+    ("coinrun_dynamic.yaml", ["env.num_envs=8", "algo.num_steps=64", "algo.num_minibatches=2", "trainer.precision=32-true"])])
+def test_the_activation_estimate_is_within_3x_of_what_autograd_saves(name, extra):
+    """One real minibatch through the module's training step: the bytes autograd saves for its
+    backward against the preflight's activation estimate (which counts them twice: kept, and their
+    gradients); within a factor of 3 either way."""
+    from src.algos import build_module
+    from src.rollout.datamodule import RolloutDataModule
+
+    cfg = load_config(name, extra)
+    est = memory.estimate(cfg)["parts"]["activations (estimate)"][0]
+    module = build_module(cfg)
+    dm = RolloutDataModule(cfg, module)
+    dm.setup()
+    dm.collect(module.agent)
+    batch = dm.storage.minibatch(next(iter(module.minibatch_schedule(dm.storage.num_envs))))
+    measured = _saved_bytes(lambda: module.training_step(batch, 0))
+    assert measured / 3 <= est <= 3 * measured, (est, measured)
+
+
+def test_savns_inner_step_copies_are_within_3x_of_a_measured_peak(tmp_path):
+    """What SAVN's worker adds to A3C's (its inner steps' fast weights and graphs, counted as
+    2 k parameter copies per inner step), against the peak-RSS growth of a real SAVN update
+    with 4 inner steps minus an A3C update's, each in a fresh process (tests/helpers/peak_rss.py).
+    Autograd's saved tensors alone would miss most of it: the second-order backward's
+    temporaries are not saved tensors."""
+    import json
+
+    from nav_tiny import write_tiny_data_dir
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    runs = {}
+    for algo in ("a3c", "savn"):
+        proc = subprocess.run([sys.executable, str(ROOT / "tests" / "helpers" / "peak_rss.py"), algo,
+                               str(tmp_path / "scenes")], cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        runs[algo] = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert runs["savn"]["inner_steps"] == 4 and runs["savn"]["steps"] == runs["a3c"]["steps"] == 30
+    from nav_tiny import tiny_overrides
+
+    one = [*tiny_overrides(tmp_path / "scenes"), "algo.num_workers=1", "env.num_envs=1"]
+    models = {a: memory.estimate(load_config(f"navigation_dynamic_{a}.yaml", one))["parts"]["model"][0]
+              for a in ("a3c", "savn")}
+    estimate = models["savn"] - models["a3c"]  # one worker's extra copies (and the learned loss's 151 parameters)
+    measured = runs["savn"]["growth"] - runs["a3c"]["growth"]
+    assert measured / 3 <= estimate <= 3 * measured, (estimate, measured, runs)
