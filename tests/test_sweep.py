@@ -149,3 +149,91 @@ def test_bad_arguments_create_nothing(tmp_path, mlflow_uri, capsys, monkeypatch)
         assert len(err) == 1 and err[0].startswith("error: "), (bad, err)
     assert not (tmp_path / "sweep").exists()
     assert _children(mlflow_uri) == {}
+
+
+def test_cells_sharing_a_machine_split_its_cores_exactly(monkeypatch):
+    """--jobs N on a machine of C usable cores: each cell gets C // N torch and env threads (at
+    least 1), unless its own overrides set them; one job at a time sets nothing."""
+    cell = sweep.Cell("multiscene_baseline.yaml", ("seed=0",))
+    mine = sweep.Cell("multiscene_baseline.yaml", ("trainer.torch_threads=3",))
+    for cores, jobs, each in ((8, 3, 2), (2, 2, 1), (1, 4, 1), (16, 4, 4)):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid, n=cores: set(range(n)))
+        assert sweep._thread_overrides(cell, jobs) == [f"trainer.torch_threads={each}", f"env.num_threads={each}"]
+        assert sweep._thread_overrides(mine, jobs) == [f"env.num_threads={each}"]
+        assert sweep._thread_overrides(cell, 1) == []
+
+
+def _cell_spec(tmp_path, uri, *overrides):
+    """A one-cell spec as src.sweep builds it: a parent run, the cell's fresh arguments (tiny
+    bossfight updates, tagged as cell 0 of that parent), its log and pid files."""
+    from tiny import tiny_overrides
+
+    client = mlflow.MlflowClient(uri)
+    exp = client.create_experiment("bossfight")
+    parent = client.create_run(exp, run_name="sweep", tags={"kind": "sweep"}).info.run_id
+    fresh = ["--config", "bossfight_dynamic.yaml", *tiny_overrides(tmp_path, uri, 3), *overrides,
+             f"logger.tags.mlflow.parentRunId={parent}", "logger.tags.sweep_cell=0"]
+    return client, {"index": 0, "describe": "cell 0", "fresh": fresh, "uri": uri, "exp_id": exp, "parent": parent,
+                    "log": str(tmp_path / "cell0.log"), "pid": str(tmp_path / "cell0.pid")}
+
+
+def test_a_killed_cell_with_a_truncated_checkpoint_is_rerun_from_scratch(tmp_path, mlflow_uri, capsys, monkeypatch):
+    """The cell's newest run left a truncated last.ckpt: the rerun starts the cell fresh (not with
+    --resume) and says why on stderr."""
+    from src.sweep_cell import CellJob
+
+    client, spec = _cell_spec(tmp_path, mlflow_uri)
+    run = client.create_run(spec["exp_id"], tags={"mlflow.parentRunId": spec["parent"], "sweep_cell": "0",
+                                                  "checkpoint_dir": str(tmp_path / "ck")}).info.run_id
+    client.set_terminated(run, "KILLED")
+    (tmp_path / "ck").mkdir()
+    (tmp_path / "ck" / "last.ckpt").write_bytes(b"PK\x03\x04 truncated")
+    started = []
+
+    class Done:
+        pid = 1
+
+        def wait(self):
+            return 0
+
+        def poll(self):
+            return 0
+
+    monkeypatch.setattr(subprocess, "Popen", lambda argv, **kw: (started.append(argv), Done())[1])
+    result = CellJob()(spec)
+    assert result["resumed"] is False and started[0][3:] == spec["fresh"]
+    err = capsys.readouterr().err
+    assert "cell 0: not resumable (checkpoint" in err and "cannot be read" in err and "rerunning it from scratch" in err
+
+
+@pytest.mark.timeout(600)
+def test_slurms_time_limit_signal_stops_the_cell_and_its_resubmission_resumes_it(tmp_path, mlflow_uri):
+    """CellJob.checkpoint (submitit's hook for SLURM's time-limit signal): the running training
+    gets SIGTERM and exits 143 with its checkpoint; the returned resubmission of the same cell
+    resumes that checkpoint in the same MLflow run and finishes it."""
+    import threading
+
+    from src.sweep_cell import CellJob
+
+    client, spec = _cell_spec(tmp_path, mlflow_uri, "trainer.total_steps=1280")  # 10 tiny updates
+    job, requeued = CellJob(), []
+
+    def time_limit():  # submitit calls the hook from its signal handler; here a thread plays SLURM
+        deadline = time.monotonic() + 240  # a hang guard
+        while not list(tmp_path.glob("out/**/update00001.ckpt")) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        requeued.append(job.checkpoint(spec))
+
+    watcher = threading.Thread(target=time_limit)
+    watcher.start()
+    out = job(spec)  # the job runs in the main thread (it installs signal handlers)
+    watcher.join(timeout=300)
+    again = requeued[0]
+    assert out["exit_code"] == 143 and out["resumed"] is False, Path(spec["log"]).read_text()[-2000:]
+    (first,) = client.search_runs([spec["exp_id"]], "tags.sweep_cell = '0'")
+    assert first.info.status == "KILLED"
+    result = again.function(*again.args, **again.kwargs)  # what SLURM runs after the requeue
+    assert result["exit_code"] == 0 and result["resumed"] is True
+    (run,) = client.search_runs([spec["exp_id"]], "tags.sweep_cell = '0'")
+    assert run.info.run_id == first.info.run_id and run.info.status == "FINISHED"
+    assert int(run.data.metrics["charts/env_steps"]) == 1280
