@@ -108,3 +108,19 @@ def test_the_dry_run_of_a_gpu_run_on_this_cpu_machine_says_it_cannot_time_it(tmp
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "# time: no estimate: the run is for a CUDA device and this machine has none" in proc.stdout
     assert "total on the GPUs" in proc.stdout and "CUDA context and cuDNN workspace" in proc.stdout
+
+
+def test_the_dry_run_of_savn_times_its_warm_up_with_an_inner_step(tmp_path):
+    """navigation_savn.yaml's dry run runs SAVN's own warm-up (autograd on, an inner step, the
+    second-order backward) and exits 0 with a time estimate."""
+    import sys as _sys
+
+    _sys.path.insert(0, str(ROOT / "tests"))
+    from nav_tiny import tiny_overrides, write_tiny_data_dir
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    proc = _dry(tmp_path, "navigation_savn.yaml", *tiny_overrides(tmp_path / "scenes"), "algo.savn.adapt_every=3")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert re.search(r"\n  ~[0-9.]+ (s|min|h|days): [0-9]+ env steps/s \([0-9]+ workers at a time, [0-9.]+ s a segment "
+                     r"of 30 steps\)", proc.stdout), proc.stdout[-1500:]
+    assert "name: savn" in proc.stdout
