@@ -55,6 +55,20 @@ class ImpalaCNN(nn.Module):
 
     _channels_last = False
 
+    def compile(self, *args, **kwargs) -> None:
+        """torch.compile in place (state_dict keys unchanged), with the frame batch marked dynamic:
+        one graph serves the rollout's, the minibatch's and evaluation's batch sizes. Unmarked,
+        the 64 frames of a rollout step would be duck-sized with the 64-pixel image (one graph with
+        batch == height), and the next batch size would compile again."""
+        super().compile(*args, **kwargs)
+        compiled = self._compiled_call_impl
+
+        def call(obs, *rest, **kw):
+            torch._dynamo.maybe_mark_dynamic(obs, 0)
+            return compiled(obs, *rest, **kw)
+
+        self._compiled_call_impl = call
+
     def use_channels_last(self, enabled: bool = True) -> "ImpalaCNN":
         self._channels_last = enabled
         # both ways: a benchmark's NCHW mode on an agent built channels_last gets NCHW weights back

@@ -18,6 +18,31 @@ def test_compile_keeps_checkpoint_keys_and_marks_only_the_trunk():
     assert compiled.lstm._compiled_call_impl is None
 
 
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_one_compiled_graph_serves_the_rollout_minibatch_and_evaluation_batches(channels_last):
+    """CoinRun's frame batches: 64 per rollout step (as many as the image has rows, which dynamo
+    would duck-size into one static graph), 2,048 per minibatch, 32 per evaluation step. A
+    graph-counting backend stands in for inductor: dynamo's guards, and so its recompiles, are the
+    same."""
+    from src.models.impala import ImpalaCNN
+
+    graphs = []
+
+    def backend(gm, example_inputs):
+        graphs.append(gm)
+        return gm.forward
+
+    torch._dynamo.reset()
+    trunk = ImpalaCNN((64, 64, 3), (4, 4, 4)).use_channels_last(channels_last)
+    eager = [trunk(torch.full((2, 64, 64, 3), 7, dtype=torch.uint8))]
+    trunk.compile(backend=backend)
+    for batch in (64, 2048, 32, 64, 100):
+        obs = torch.randint(0, 256, (batch, 64, 64, 3), dtype=torch.uint8)
+        assert trunk(obs).shape == (batch, 256)
+    assert len(graphs) == 1
+    torch.testing.assert_close(trunk(torch.full((2, 64, 64, 3), 7, dtype=torch.uint8)), eager[0])
+
+
 @pytest.mark.slow  # inductor compiles C++ kernels: about a minute on 2 cores
 def test_compiled_trunk_matches_eager():
     torch.manual_seed(0)
