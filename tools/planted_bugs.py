@@ -90,7 +90,7 @@ BUGS = [
   "        self.agent.load_state_dict(self.shared.state_dict())  # sync with the shared weights", "        pass",
   "tests/algos/test_a3c.py::test_the_loss_replays_the_acting_steps_exactly"),
  ("15 the loss replay starts from a zero state instead of the rollout's", "src/algos/a3c.py",
-  'batch["first"], batch.get("state"))\n        dist', 'batch["first"], None)\n        dist',
+  'batch["first"], batch.get("state"),\n', 'batch["first"], None,\n',
   "tests/algos/test_a3c.py::test_the_loss_replays_the_acting_steps_exactly"),
  ("15 LSTM input-weight gradient dropped", "src/models/stepwise_lstm.py",
   "        return g.t() @ x, None", "        return torch.zeros_like(g.t() @ x), None",
