@@ -65,7 +65,7 @@ def validate(cfg: DictConfig) -> None:
     if cfg.algo.name == "savn":
         _validate_savn(cfg)
     envs = rollout_envs(cfg)
-    if envs % cfg.algo.num_minibatches:
+    if cfg.algo.name not in ASYNCHRONOUS and envs % cfg.algo.num_minibatches:  # A3C's workers take no minibatches
         divisors = [d for d in range(1, envs + 1) if envs % d == 0][:12]
         batch = "algo.num_workers" if cfg.algo.name == "a2c" else "env.num_envs"
         raise ConfigError(f"{batch}={envs} must be divisible by "

@@ -98,6 +98,11 @@ def test_num_envs_must_divide_into_minibatches():
         load_config("coinrun_dynamic.yaml", ["env.num_envs=12"])
     assert load_config("coinrun_dynamic.yaml",
                        ["env.num_envs=12", "algo.num_minibatches=4"]).env.num_envs == 12
+    with pytest.raises(ConfigError, match="algo.num_workers=6 must be divisible by algo.num_minibatches=4"):
+        load_config("navigation_a2c.yaml", ["algo.num_workers=6", "algo.num_minibatches=4"])
+    # A3C's and SAVN's workers take no minibatches: any worker count
+    for config in ("navigation_a3c.yaml", "navigation_savn.yaml"):
+        assert load_config(config, ["algo.num_workers=5", "algo.num_minibatches=4"]).algo.num_workers == 5
 
 
 def test_missing_config_name():

@@ -17,8 +17,6 @@ optimization: the workers optimize); it logs, evaluates and checkpoints like any
 """
 from __future__ import annotations
 
-import time
-
 import torch
 from torch.distributions import Categorical
 
@@ -93,7 +91,7 @@ class WorkerRollouts:
         self.agent.load_state_dict(self.shared.state_dict())  # sync with the shared weights
         c = runner.carry
         init_state = None if c.state is None else tuple(x.clone() for x in c.state)
-        start, env_start = time.perf_counter(), runner.env_seconds
+        env_start = runner.env_seconds
         steps, outs, episodes = [], [], []
         with torch.no_grad():  # acting; the loss below replays the segment in one forward pass
             for _ in range(a.num_steps):
@@ -129,7 +127,6 @@ class WorkerRollouts:
         return {"worker": self.rank, "env_steps": len(steps), "episodes": episodes,
                 "losses": {k: float(terms[k].detach()) for k in A3CModule.LOSS_TERMS},
                 "optimizer_steps": self.optimizer.steps, "env_seconds": runner.env_seconds - env_start,
-                "seconds": time.perf_counter() - start,
                 "segment": {"storage": s.to_arrays(), "next_value": next_value.numpy()}}
 
     def _update(self, loss: torch.Tensor) -> None:

@@ -18,8 +18,6 @@ savn/learned_loss (mean over the update's inner steps).
 """
 from __future__ import annotations
 
-import time
-
 import torch
 from torch.distributions import Categorical
 from torchmetrics import MeanMetric
@@ -64,8 +62,8 @@ class SAVNRollouts(WorkerRollouts):
             raise RuntimeError("a SAVN rollout must start at an episode's start")
         policy = self.agent.episode_policy(meta=True)
         runner.agent = policy
-        start, env_start = time.perf_counter(), runner.env_seconds
-        steps, outs, episodes, logprob, entropy, value = [], [], [], [], [], []
+        env_start = runner.env_seconds
+        steps, outs, logprob, entropy, value = [], [], [], [], []
         init_state = tuple(x.clone() for x in runner.carry.state)
         for _ in range(a.num_steps):  # >= train_max_steps (validated): the episode ends within it
             c = runner.carry
@@ -79,12 +77,12 @@ class SAVNRollouts(WorkerRollouts):
             res = runner.step(out)
             outs.append(out)
             steps[-1]["reward"] = runner.carry.prev_reward
-            episodes += [{**e, "env": self.rank} for e in res.episodes]
             if bool(runner.carry.first.all()):
                 break
         next_first = runner.carry.first.clone()
         if not bool(next_first.all()):
             raise RuntimeError(f"a SAVN episode ran past algo.num_steps={a.num_steps} steps without ending")
+        episodes = [{**e, "env": self.rank} for e in res.episodes]  # the one episode, which just ended
         # The next episode starts from a fresh state; drop this one's graph.
         runner.carry.state = tuple(s.detach() for s in runner.carry.state)
         with torch.no_grad():
@@ -98,6 +96,5 @@ class SAVNRollouts(WorkerRollouts):
         return {"worker": self.rank, "env_steps": len(steps), "episodes": episodes,
                 "losses": {k: float(terms[k].detach()) for k in A3CModule.LOSS_TERMS},
                 "optimizer_steps": self.optimizer.steps, "env_seconds": runner.env_seconds - env_start,
-                "seconds": time.perf_counter() - start,
                 "savn": {"inner_steps": policy.inner_steps, "learned_losses": policy.learned_losses},
                 "segment": {"storage": s.to_arrays(), "next_value": torch.zeros(1).numpy()}}

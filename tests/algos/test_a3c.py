@@ -393,3 +393,60 @@ def test_the_shared_optimizer_state_and_the_step_count_survive_a_checkpoint(tmp_
     assert again.env_steps == 1234
     with pytest.raises(ConfigError, match="lacks 'env_steps'"):
         again.load_state_dict({})
+
+
+@pytest.mark.parametrize("kind", ["a3c", "savn", "a3c_rl2", "a3c_feedforward"])
+def test_a_workers_report_holds_what_the_learner_reads(tmp_path, monkeypatch, kind):
+    """The report's fields that WorkerDataModule and the module read: the worker's rank on every
+    finished episode, its loss terms as computed, the shared optimizer's step count, its env
+    seconds (summed over the reports: the runner's own) and the bootstrap value (one per lane; 0
+    after an episode's end); the loss on the acting steps' log-probs and values. Rank 1, so that
+    a missing rank is not mistaken for env 0. Also A3C on the multi-scene benchmark: an LSTM agent
+    with RL^2 inputs (previous action and reward, which the navigation agent does not take) and
+    a feed-forward agent, whose runner carries no state."""
+    import src.algos.a3c as a3c
+    import src.algos.savn as savn
+    from src.algos.a3c import A3CModule
+    from src.algos.savn import SAVNRollouts
+
+    seen = {}
+
+    def spy(*args):
+        terms = a3c_loss(*args)
+        seen.update({k: float(terms[k].detach()) for k in A3CModule.LOSS_TERMS})
+        seen["inputs"] = [x.detach() for x in args[:3:2]]  # log-probs, values
+        return terms
+
+    a3c_loss = a3c.a2c_loss
+    monkeypatch.setattr(a3c, "a2c_loss", spy)
+    monkeypatch.setattr(savn, "a2c_loss", spy)
+    if kind.startswith("a3c_"):
+        cfg = load_config("multiscene_dynamic.yaml", ["algo.name=a3c", f"model.recurrent={kind == 'a3c_rl2'}",
+                                                      "algo.num_workers=2", "algo.num_steps=5", "model.hidden_size=32"])
+    else:
+        write_tiny_data_dir(tmp_path / "scenes")
+        cfg = load_config(f"navigation_dynamic_{kind}.yaml",
+                          _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400, algo=kind))
+    module = build_module(cfg)
+    optimizer = module.configure_optimizers()
+    worker = (SAVNRollouts if kind == "savn" else WorkerRollouts)(cfg, 1, module.agent, optimizer)
+    env_seconds, reports = worker.runner.env_seconds, []
+    while len(reports) < 3 or not any(r["episodes"] for r in reports):
+        seen.clear()
+        report = worker.rollout_and_update()
+        reports.append(report)
+        assert report["worker"] == 1 and report["optimizer_steps"] == len(reports) == optimizer.steps
+        logprob, value = seen.pop("inputs")
+        fields = report["segment"]["storage"]["fields"]
+        torch.testing.assert_close(logprob, torch.from_numpy(fields["logprob"]), rtol=0, atol=1e-5)
+        torch.testing.assert_close(value, torch.from_numpy(fields["value"]), rtol=0, atol=1e-5)
+        assert report["losses"] == seen and set(seen) == set(A3CModule.LOSS_TERMS)
+        assert [e["env"] for e in report["episodes"]] == [1] * len(report["episodes"])
+        next_value, ended = report["segment"]["next_value"], bool(report["segment"]["storage"]["next_first"].all())
+        assert next_value.shape == (1,) and (not ended or next_value[0] == 0.0)
+        assert bool(report["episodes"]) == ended and report["env_seconds"] > 0
+        assert len(reports) < 40, "no episode ended"
+    assert sum(r["env_seconds"] for r in reports) == pytest.approx(worker.runner.env_seconds - env_seconds, rel=1e-9)
+    assert (worker.runner.carry.state is None) == (kind == "a3c_feedforward")
+    if kind == "a3c_rl2":
+        assert worker.agent.rl2_inputs

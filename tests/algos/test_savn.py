@@ -208,3 +208,48 @@ def test_the_meta_gradient_equals_an_independent_replay_of_the_episode(tmp_path)
         want = torch.zeros_like(shared[name]) if want is None else want
         torch.testing.assert_close(shared[name].grad, want, rtol=1e-4, atol=1e-7, msg=name)
     assert any(hand["grads"][n].abs().sum() > 0 for n in names if n.startswith("learned_loss."))
+
+
+def test_a_savn_rollout_refuses_to_start_mid_episode_or_to_outrun_algo_num_steps(tmp_path):
+    """The meta-update spans one whole episode: a rollout that would start inside one, or end
+    before its episode does (num_steps below the episode's length, which the config's validation
+    rules out), stops with a RuntimeError that says which."""
+    from omegaconf import OmegaConf
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    cfg = load_config("navigation_savn.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400))
+    module = build_module(cfg)
+    worker = SAVNRollouts(cfg, 0, module.agent, module.configure_optimizers())
+    worker.runner.carry.first[:] = False
+    with pytest.raises(RuntimeError, match="^a SAVN rollout must start at an episode's start$"):
+        worker.rollout_and_update()
+    short = OmegaConf.merge(cfg, {"algo": {"num_steps": 1}})  # past validation, as a bug would be
+    worker = SAVNRollouts(short, 0, module.agent, module.configure_optimizers())
+    with pytest.raises(RuntimeError, match=r"^a SAVN episode ran past algo.num_steps=1 steps without ending$"):
+        for _ in range(20):  # until an episode outlasts its first step
+            worker.rollout_and_update()
+
+
+def test_the_module_logs_the_mean_inner_steps_and_learned_loss_of_each_update(tmp_path, monkeypatch):
+    """savn/inner_steps is the mean over the update's episodes, savn/learned_loss the mean over
+    all of its inner steps (not over episodes); both start again at the next update, and an
+    update without an inner step logs no learned loss."""
+    from src.algos.a3c import A3CModule
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    module = build_module(load_config("navigation_savn.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400)))
+    passed = []
+    monkeypatch.setattr(A3CModule, "training_step", lambda self, report, batch_idx: passed.append(batch_idx))
+    monkeypatch.setattr(A3CModule, "on_train_epoch_end", lambda self: None)
+    logged = {}
+    monkeypatch.setattr(module, "log", lambda name, value, **kw: logged.__setitem__(name, float(value)))
+    updates = [[(2, [0.5, 1.5]), (1, [4.0]), (0, [])], [(0, [])]]
+    for reports in updates:
+        logged.clear()
+        for i, (inner, losses) in enumerate(reports):
+            module.training_step({"savn": {"inner_steps": inner, "learned_losses": losses}}, i)
+        module.on_train_epoch_end()
+        if reports is updates[0]:
+            assert logged == {"savn/inner_steps": 1.0, "savn/learned_loss": 2.0}
+    assert logged == {"savn/inner_steps": 0.0}
+    assert passed == [0, 1, 2, 0]  # A3C's step still counts each report
