@@ -140,7 +140,7 @@ class WorkerRollouts:
         norm = torch.nn.utils.clip_grad_norm_(self.agent.parameters(), self.cfg.algo.max_grad_norm)
         if not (torch.isfinite(loss) and torch.isfinite(norm)):
             raise NonFiniteError(f"non-finite {'loss' if not torch.isfinite(loss) else 'gradient'} "
-                                 f"(loss {float(loss)}, gradient norm {float(norm)}) after optimizer step "
+                                 f"(loss {float(loss.detach())}, gradient norm {float(norm)}) after optimizer step "
                                  f"{self.optimizer.steps}; the shared weights were not updated")
         for local, shared in zip(self.agent.parameters(), self.shared.parameters()):
             # A parameter the loss did not reach gets a zero gradient, not None (SAVN's

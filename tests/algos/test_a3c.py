@@ -438,6 +438,8 @@ def test_a_workers_report_holds_what_the_learner_reads(tmp_path, monkeypatch, ki
         assert report["worker"] == 1 and report["optimizer_steps"] == len(reports) == optimizer.steps
         logprob, value = seen.pop("inputs")
         fields = report["segment"]["storage"]["fields"]
+        obs, dtype = fields["obs"], worker.env.spec.obs_dtype  # the env's own (real scenes' features are not integers)
+        assert ({k: str(v.dtype) for k, v in obs.items()} if isinstance(obs, dict) else str(obs.dtype)) == dtype
         torch.testing.assert_close(logprob, torch.from_numpy(fields["logprob"]), rtol=0, atol=1e-5)
         torch.testing.assert_close(value, torch.from_numpy(fields["value"]), rtol=0, atol=1e-5)
         assert report["losses"] == seen and set(seen) == set(A3CModule.LOSS_TERMS)
@@ -450,3 +452,25 @@ def test_a_workers_report_holds_what_the_learner_reads(tmp_path, monkeypatch, ki
     assert (worker.runner.carry.state is None) == (kind == "a3c_feedforward")
     if kind == "a3c_rl2":
         assert worker.agent.rl2_inputs
+
+
+def test_a_non_finite_loss_or_gradient_stops_the_worker_before_the_shared_step(tmp_path):
+    """A worker whose loss or gradient is not finite raises NonFiniteError saying which, with the
+    loss, the gradient norm and the shared step count, and leaves the shared weights and the
+    optimizer untouched (the pool turns it into the run's one-line failure)."""
+    from src.runtime.faults import NonFiniteError
+
+    write_tiny_data_dir(tmp_path / "scenes")
+    cfg = load_config("navigation_dynamic_a3c.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400))
+    module = build_module(cfg)
+    optimizer = module.configure_optimizers()
+    worker = WorkerRollouts(cfg, 0, module.agent, optimizer)
+    before = [p.detach().clone() for p in module.agent.parameters()]
+    weight = next(worker.agent.parameters())
+    with pytest.raises(NonFiniteError, match=r"^non-finite loss \(loss nan, gradient norm nan\) after optimizer step 0; "
+                                             r"the shared weights were not updated$"):
+        worker._update(weight.sum() * float("nan"))
+    with pytest.raises(NonFiniteError, match=r"^non-finite gradient \(loss 0.0, gradient norm nan\) after optimizer step 0;"):
+        worker._update(torch.sqrt((weight * 0).sum()))  # a finite value with an infinite derivative
+    assert optimizer.steps == 0
+    assert all(torch.equal(a, b) for a, b in zip(before, module.agent.parameters()))
