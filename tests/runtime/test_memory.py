@@ -1,5 +1,6 @@
 """The memory preflight (src/runtime/memory.py): its estimate against what a run really allocates,
 and the CLI's refusals (one line, exit 2, no MLflow run, no outputs)."""
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -69,6 +70,44 @@ def test_check_names_the_dominant_part_and_setting():
     assert msg.startswith(f"{part} needs ")
 
 
+def _rows(parts: dict, where: str, ranks: int) -> list:
+    total = sum(b for b, _ in parts.values())
+    return [f"  {part}: {b / 1e9:.3f} GB ({why})" for part, (b, why) in parts.items()] + \
+        [f"  total{where}: {total / 1e9:.3f} GB" + (f" ({ranks} ranks)" if ranks > 1 else "")]
+
+
+@pytest.mark.parametrize("devices", [1, 2])
+def test_a_run_that_fits_exactly_passes_and_the_refusal_says_part_setting_total_and_what_is_free(devices):
+    """One byte short is refused, the exact fit is not; the line names the largest part, its
+    setting, the ranks (DDP on the CPU: every rank in one machine's RAM), the total and the RAM
+    available; --dry-run's table lists every part and the total."""
+    cfg = load_config("multiscene_dynamic.yaml", ["model.num_basis=64", f"trainer.devices={devices}"])
+    est = memory.estimate(cfg)
+    total = sum(b for b, _ in est["parts"].values())
+    memory.check(cfg, available=math.ceil(total))
+    with pytest.raises(ConfigError) as info:
+        memory.check(cfg, available=math.ceil(total) - 1)
+    part, (size, why) = max(est["parts"].items(), key=lambda kv: kv[1][0])
+    per = ", 2 ranks" if devices == 2 else ""
+    assert str(info.value) == (f"{part} needs {size / 1e9:.1f} GB ({why}{per}); the run needs {total / 1e9:.1f} GB of "
+                               f"RAM in all and {(math.ceil(total) - 1) / 1e9:.1f} GB is available")
+    assert memory.describe(est).split("\n") == _rows(est["parts"], "", devices)
+
+
+def test_a_gpu_run_on_a_machine_without_cuda_checks_the_ram_only(monkeypatch):
+    """No CUDA here (patched, with a device count that a check ignoring it would use): no device is
+    asked for its free memory, and the host's share is still checked."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setattr(torch.cuda, "mem_get_info", lambda i=0: pytest.fail("asked a device for its free memory"))
+    cfg = load_config("coinrun_dynamic.yaml", ["trainer.accelerator=gpu"])
+    est = memory.check(cfg, available=10**12)
+    assert est["gpu"] and est["host"]
+    host = sum(b for b, _ in est["host"].values())
+    with pytest.raises(ConfigError, match=r"of RAM in all and .* is available$"):
+        memory.check(cfg, available=math.ceil(host) - 1)
+
+
 @pytest.mark.parametrize("override, says", [
     ("env.num_envs=100000", "env.num_envs=100000"),
     ("model.num_basis=1000000", "model.num_basis=1000000 must lie in 1..64"),
@@ -114,15 +153,18 @@ def test_a_gpu_run_is_sized_per_device_on_the_meta_device_and_refused_in_one_lin
     assert est["host"]["rank processes"][0] == 2 * memory.GPU_RANK_HOST_BYTES
     assert est["host"]["rollout copies"][0] == est["parts"]["rollout storage"][0]
     per_device = sum(b for b, _ in est["parts"].values()) / 2
-    free[1] = int(per_device) - 1  # the second device is short
+    free[1] = math.ceil(per_device)  # one rank's share fits exactly
+    memory.check(cfg, available=10**12)
+    free[1] -= 1  # the second device is short
     with pytest.raises(ConfigError) as info:
         memory.check(cfg, available=10**12)
-    msg = str(info.value)
-    assert "\n" not in msg and "GPU memory on each device" in msg and msg.endswith(f"{free[1] / 1e9:.1f} GB is available")
+    part, (size, why) = max(est["parts"].items(), key=lambda kv: kv[1][0])
+    assert str(info.value) == (f"{part} needs {size / 2 / 1e9:.1f} GB ({why}); the run needs {per_device / 1e9:.1f} GB "
+                               f"of GPU memory on each device in all and {free[1] / 1e9:.1f} GB is available")
     host = sum(b for b, _ in est["host"].values())
     with pytest.raises(ConfigError, match=r"of RAM in all .* is available$"):
         memory.check(cfg, available=int(host) - 1, gpu_free=[10**12])
-    assert "total on the GPUs" in memory.describe(est) and "total in RAM" in memory.describe(est)
+    assert memory.describe(est).split("\n") == _rows(est["parts"], " on the GPUs", 2) + _rows(est["host"], " in RAM", 2)
     from src.models.impala import ImpalaCNN
 
     monkeypatch.setattr(ImpalaCNN, "compile", lambda self, *a, **k: pytest.fail("the preflight compiled the trunk"))
