@@ -163,8 +163,8 @@ BUGS = [
   "torch.nn.utils.clip_grad_norm_(self.agent.parameters(), self.cfg.algo.max_grad_norm)",
   "torch.nn.utils.clip_grad_norm_(self.agent.parameters(), float(\"inf\"))", "tests/algos/test_a3c.py::test_a_worker_update_equals_a_hand_computation"),
  ("28 SharedAdam without AMSGrad", "src/algos/shared_adam.py",
-  "super().__init__(params, lr=lr, eps=eps, amsgrad=amsgrad, betas=betas, fused=True)",
-  "super().__init__(params, lr=lr, eps=eps, amsgrad=False, betas=betas, fused=True)", "tests/algos/test_a3c.py::test_a_worker_update_equals_a_hand_computation"),
+  "super().__init__(params, lr=lr, eps=eps, amsgrad=amsgrad, betas=(0.9, 0.999), fused=True)",
+  "super().__init__(params, lr=lr, eps=eps, amsgrad=False, betas=(0.9, 0.999), fused=True)", "tests/algos/test_a3c.py::test_a_worker_update_equals_a_hand_computation"),
  ("28 SAVN: a new episode in the same env keeps the adapted weights", "src/models/savn.py",
   "self.params[b], self.rows[b], self.inner[b], self.cut[b], self.own[b] = self.theta0, [], 0, True, None",
   "self.params[b], self.rows[b], self.inner[b], self.cut[b], self.own[b] = self.params[b], [], 0, True, None",
@@ -210,8 +210,8 @@ BUGS = [
   "return [f\"{key}={max(1, cores // jobs)}\"", "return [f\"{key}={max(1, cores)}\"",
   "tests/test_sweep.py::test_cells_sharing_a_machine_split_its_cores_exactly"),
  ("28 SharedAdam with torch's default eps", "src/algos/shared_adam.py",
-  "super().__init__(params, lr=lr, eps=eps, amsgrad=amsgrad, betas=betas, fused=True)",
-  "super().__init__(params, lr=lr, eps=1e-8, amsgrad=amsgrad, betas=betas, fused=True)", "tests/algos/test_a3c.py::test_a_worker_update_equals_a_hand_computation"),
+  "super().__init__(params, lr=lr, eps=eps, amsgrad=amsgrad, betas=(0.9, 0.999), fused=True)",
+  "super().__init__(params, lr=lr, eps=1e-8, amsgrad=amsgrad, betas=(0.9, 0.999), fused=True)", "tests/algos/test_a3c.py::test_a_worker_update_equals_a_hand_computation"),
 ]
 
 

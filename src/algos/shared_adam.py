@@ -10,18 +10,19 @@ import torch
 
 
 class SharedAdam(torch.optim.Adam):
-    def __init__(self, params, lr: float, eps: float, amsgrad: bool = False, betas=(0.9, 0.999)):
+    def __init__(self, params, lr: float, eps: float, amsgrad: bool):
         # fused: one pass over each parameter, in place on the shared tensors (on this CPU 16 ms
-        # per step of the 7.5M-parameter navigation agent, against 100 ms for the per-tensor loop)
-        super().__init__(params, lr=lr, eps=eps, amsgrad=amsgrad, betas=betas, fused=True)
+        # per step of the 7.5M-parameter navigation agent, against 100 ms for the per-tensor loop);
+        # betas as SAVN's (torch's defaults)
+        super().__init__(params, lr=lr, eps=eps, amsgrad=amsgrad, betas=(0.9, 0.999), fused=True)
         for group in self.param_groups:
             for p in group["params"]:
                 state = self.state[p]
-                state["step"] = torch.zeros((), dtype=torch.float32)
-                state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-                state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                state["step"] = torch.zeros((), dtype=torch.float32)  # fused Adam's float step count
+                state["exp_avg"] = torch.zeros_like(p)
+                state["exp_avg_sq"] = torch.zeros_like(p)
                 if amsgrad:
-                    state["max_exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                    state["max_exp_avg_sq"] = torch.zeros_like(p)
         self.share_memory()
 
     def share_memory(self) -> "SharedAdam":
