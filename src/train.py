@@ -245,7 +245,11 @@ def _main(argv=None, callbacks=()) -> int:
         if args.dry_run:
             from src.runtime.dry_run import report
 
-            print(report(load_config(args.config, args.overrides)), end="")
+            text, refused = report(load_config(args.config, args.overrides))
+            print(text, end="")
+            if refused:
+                print(f"error: {refused}", file=sys.stderr)
+                return 2
             return 0
         if args.resume is None:
             cfg = load_config(args.config, args.overrides)

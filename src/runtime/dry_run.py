@@ -1,7 +1,8 @@
 """`python -m src.train --config X --dry-run`: what a run would do, with nothing written.
 
 It prints the resolved config, the parameters per part of the agent, the memory estimate
-(src/runtime/memory.py), the number of updates, evaluations and checkpoints, and a time estimate
+(src/runtime/memory.py) with the preflight's verdict (a run that would be refused exits 2, as
+the run would, with the same line), the number of updates, evaluations and checkpoints, and a time estimate
 from a short timed warm-up: a few real env steps of the policy (the rollout) and one forward and
 backward pass over a few steps of a minibatch, scaled to the run's sizes. No MLflow run, no
 outputs folder, no checkpoint; navigation scenes that are not there yet are generated into a
@@ -157,8 +158,9 @@ def _duration(s: float) -> str:
     return f"{s / 86400:.1f} days"
 
 
-def report(cfg: DictConfig) -> str:
-    """The dry run's text. Navigation scenes that are missing (the first real run would generate
+def report(cfg: DictConfig) -> tuple[str, str | None]:
+    """The dry run's text, and the memory preflight's refusal (None when the run fits): the line the
+    real run would stop with. Navigation scenes that are missing (the first real run would generate
     them) are generated into a temporary folder for the estimates, and removed."""
     if not _scenes_missing(cfg):
         return _report(cfg, cfg, "")
@@ -174,22 +176,31 @@ def report(cfg: DictConfig) -> str:
                                   f"generates them into {cfg.env.navigation.data_dir})")
 
 
-def _report(cfg: DictConfig, work: DictConfig, note: str) -> str:
+def _report(cfg: DictConfig, work: DictConfig, note: str) -> tuple[str, str | None]:
+    from src.errors import ConfigError
     from src.runtime import memory
 
     est = memory.estimate(work)
     agent = memory.meta_agent(work)
+    try:
+        memory.check(work)  # the real run's preflight, with this machine's free memory
+        refused = None
+    except ConfigError as exc:
+        refused = str(exc)
     lines = ["# resolved config", OmegaConf.to_yaml(cfg, resolve=True).rstrip(), "",
              f"# parameters: {est['parameters']:,}"]
     lines += [f"  {name}: {n:,}" for name, n in parameter_parts(agent).items()]
-    lines += ["", "# memory (per machine)", memory.describe(est), "", "# schedule"]
+    lines += ["", "# memory (per machine)", memory.describe(est),
+              f"  verdict: {'refused: ' + refused if refused else 'fits in the memory free now'}", "", "# schedule"]
     lines += [f"  {k}: {v}" for k, v in schedule(cfg).items()]
     device = warmup_device(work)
-    if device is None:
+    if refused:  # a warm-up at the run's sizes could itself exhaust the memory
+        lines += ["", "# time: no estimate: the run would be refused before it starts (memory, above)"]
+    elif device is None:
         lines += ["", "# time: no estimate: the run is for a CUDA device and this machine has none "
                       "(a CPU warm-up would not tell the GPU's speed)"]
     else:
         lines += ["", f"# time (estimate from a warm-up of {WARMUP_STEPS} env steps and one forward/backward on "
                   f"{device}; evaluation and diagnostics not included){note}",
                   "  " + time_estimate(cfg, warmup(work, device))]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n", refused

@@ -1,4 +1,5 @@
 """`python -m src.train --dry-run`: the report's numbers against the real objects, and nothing written."""
+import math
 import os
 import re
 import subprocess
@@ -8,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from src.config import load_config
+from src.errors import ConfigError
 from src.models.build import build_agent
 from src.runtime.dry_run import parameter_parts, schedule, time_estimate
 from src.schema import updates_for
@@ -40,6 +42,32 @@ def test_dry_run_reports_and_writes_nothing(tmp_path):
     assert re.search(r"rollout storage: [0-9.]+ GB", out) and "total:" in out
     assert re.search(r"\n  ~[0-9.]+ (s|min|h|days): 98 updates x \([0-9.]+ s rollout \+ [0-9.]+ s update\)", out), out
     assert "model:\n  critic: dynamic" in out and "seed: 0" in out  # the resolved config
+    assert "\n  verdict: fits in the memory free now\n" in out
+    assert not (tmp_path / "store").exists() and not (tmp_path / "out").exists()
+
+
+def test_the_dry_run_of_a_run_the_preflight_would_refuse_exits_2_with_the_runs_line(tmp_path):
+    """The dry run gives the preflight's verdict with the machine's free memory: a SAVN run with 20
+    workers (about 37 GB) is refused here as the run itself would be, with the same one line on
+    stderr and exit 2, without a warm-up at the run's sizes; nothing is written."""
+    from src.runtime import memory
+
+    extra = ["algo.num_workers=20"]
+    cfg = load_config("navigation_dynamic_savn.yaml", extra)
+    total = sum(b for b, _ in memory.estimate(cfg)["parts"].values())
+    free = memory.available_bytes()
+    if free is None or free > total:  # the machine's free memory decides; the test is for one where it cannot fit
+        extra = [f"algo.num_workers={20 * math.ceil(2 * (free or 0) / total)}"]
+        cfg = load_config("navigation_dynamic_savn.yaml", extra)
+    with pytest.raises(ConfigError) as real:
+        memory.check(cfg)
+    proc = _dry(tmp_path, "navigation_dynamic_savn.yaml", *extra)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    line = str(real.value).rsplit(" in all and ", 1)[0] + " in all and "  # the free memory moves between the two
+    (error,) = proc.stderr.strip().splitlines()
+    assert re.fullmatch(re.escape(f"error: {line}") + r"[0-9.]+ GB is available", error), error
+    assert re.search(re.escape(f"\n  verdict: refused: {line}") + r"[0-9.]+ GB is available\n", proc.stdout)
+    assert "# time: no estimate: the run would be refused before it starts (memory, above)" in proc.stdout
     assert not (tmp_path / "store").exists() and not (tmp_path / "out").exists()
 
 
