@@ -42,6 +42,13 @@ class MultiSceneConfig:
     cluster_std: float = 0.015       # background reward std inside a cluster
     goal_reward: float = 0.5         # per step on the cluster's goal cell
     design_seed: int = 0             # fixes the scenes (not the run seed)
+    # How hard the scene is to infer, and whether the policy depends on it (docs/multiscene.md):
+    cue: str = "start"               # when the image names the episode's cluster: start (t = 0), always,
+                                     # delayed (t = cue_delay only), none (rewards alone tell the scene)
+    cue_delay: int = 0               # cue: delayed: the step that shows it, 0..horizon-1
+    cue_noise: float = 0.0           # probability an episode's cue names a uniformly drawn cluster instead
+    reward_noise: float = 0.0        # std of zero-mean Gaussian noise on every reward (V unchanged)
+    goal_layout: str = "per_cluster"  # per_cluster: a goal cell per cluster; shared: one for all (only V differs)
 
 
 NAV_ROOM_TYPES = ("kitchen", "living_room", "bedroom", "bathroom")

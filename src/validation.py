@@ -23,6 +23,8 @@ _CHOICES = {
     "algo.name": tuple(ALGORITHMS),
     "trainer.accelerator": ("cpu", "gpu", "cuda", "auto"),
     "trainer.precision": ("auto", "32-true", "bf16-mixed", "16-mixed"),
+    "env.multiscene.cue": ("start", "always", "delayed", "none"),
+    "env.multiscene.goal_layout": ("per_cluster", "shared"),
 }
 _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_size",
              "algo.num_steps", "algo.update_epochs", "algo.num_minibatches", "algo.lr",
@@ -93,6 +95,12 @@ def validate(cfg: DictConfig) -> None:
     if not (m.num_clusters <= 16 and m.num_clusters <= m.num_scenes and m.horizon >= 2 and m.obs_noise >= 0):
         raise ConfigError(f"env.multiscene: need num_clusters <= min(16, num_scenes), horizon >= 2, "
                           f"obs_noise >= 0; got {m.num_clusters}, {m.num_scenes}, {m.horizon}, {m.obs_noise}")
+    if not 0 <= m.cue_delay < m.horizon:
+        raise ConfigError(f"env.multiscene.cue_delay={m.cue_delay} must lie in 0..horizon-1={m.horizon - 1}")
+    if not 0.0 <= m.cue_noise <= 1.0:
+        raise ConfigError(f"env.multiscene.cue_noise={m.cue_noise!r} must lie in [0, 1] (a probability)")
+    if not m.reward_noise >= 0.0:
+        raise ConfigError(f"env.multiscene.reward_noise={m.reward_noise!r} must be >= 0 (a standard deviation)")
     _validate_navigation(cfg.env.navigation)
     _validate_eval(cfg)
     for key in ("env.start_level", "eval.every_n_updates", "diagnostics.figures_every_n_updates",

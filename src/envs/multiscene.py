@@ -11,6 +11,13 @@ candidate goal cells (all drawn alike), a time bar, and, at t=0 only, a cue nami
 After t=0 the image is a function of (position, t) alone, identical for every scene; the cue
 (remembered by the LSTM) and the rewards (RL^2 inputs) identify V(s, M) from the trajectory.
 
+Knobs (docs/multiscene.md; the defaults are the setting above): `cue` shows the cue at the start,
+always, only at t = cue_delay, or never; `cue_noise` makes an episode's cue name a uniformly drawn
+cluster with that probability; `reward_noise` adds zero-mean Gaussian noise to every reward (so
+that one reward does not give the scene away); `goal_layout: shared` puts every cluster's goal on
+one cell, so that only the background reward (the value, not the policy) depends on the scene.
+None of them changes the expected reward of a (scene, cell), so `scene_values_exact` stays exact.
+
 Train split: scenes [0, num_scenes); test split: [num_scenes, num_scenes + test_num_scenes),
 same cluster structure (fixed by `design_seed`, not by the run seed). `level_seed` is the scene.
 State cloning: `get_state` / `set_state` (positions, scenes, timesteps, current obs, episode
@@ -34,7 +41,8 @@ MULTISCENE_SPEC = EnvSpec(num_actions=len(MOVES), obs_shape=(IMG, IMG, 3), suppo
 
 def spec(cfg) -> EnvSpec:
     return MULTISCENE_SPEC
-STATE_KEYS = ("pos", "scene", "t", "obs")
+STATE_KEYS = ("pos", "scene", "t", "obs", "cue")
+CUES = ("start", "always", "delayed", "none")
 
 
 def scene_table(num_total: int, num_clusters: int, cluster_gap: float, cluster_std: float,
@@ -67,10 +75,15 @@ class MultiSceneVecEnv(VecEnv):
     def __init__(self, num_envs: int, scenes: tuple[int, int], num_clusters: int = 3,
                  horizon: int = 16, obs_noise: float = 0.1, cluster_gap: float = 0.1,
                  cluster_std: float = 0.015, goal_reward: float = 0.5, design_seed: int = 0,
-                 seed: int = 0):
+                 seed: int = 0, cue: str = "start", cue_delay: int = 0, cue_noise: float = 0.0,
+                 reward_noise: float = 0.0, goal_layout: str = "per_cluster"):
+        if cue not in CUES or goal_layout not in ("per_cluster", "shared"):
+            raise ValueError(f"cue={cue!r} (one of {CUES}), goal_layout={goal_layout!r} (per_cluster, shared)")
         self.num_envs, self.scenes = num_envs, (int(scenes[0]), int(scenes[1]))
         self.num_clusters, self.horizon, self.obs_noise = num_clusters, horizon, obs_noise
         self.goal_reward = goal_reward
+        self.cue_mode, self.cue_delay, self.cue_noise, self.reward_noise = cue, cue_delay, cue_noise, reward_noise
+        self.goals = goal_of(np.arange(num_clusters) if goal_layout == "per_cluster" else np.zeros(num_clusters, int))
         self.cluster, self.background = scene_table(self.scenes[1], num_clusters, cluster_gap,
                                                     cluster_std, design_seed)
         self.rng = np.random.default_rng(seed)
@@ -79,8 +92,9 @@ class MultiSceneVecEnv(VecEnv):
         self.pos = np.full((num_envs, 2), CENTER, dtype=np.int64)
         self.t = np.zeros(num_envs, dtype=np.int64)
         self.scene = self._draw_scenes(num_envs)
+        self.cue = self._draw_cues(self.scene)
         self.first = np.ones(num_envs, dtype=bool)
-        self.obs = self.render(self.pos, self.t, self.scene)
+        self.obs = self.render(self.pos, self.t, self.scene, cue=self.cue)
 
     @classmethod
     def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int):
@@ -88,15 +102,26 @@ class MultiSceneVecEnv(VecEnv):
         lo = 0 if split == "train" else m.num_scenes
         hi = m.num_scenes if split == "train" else m.num_scenes + m.test_num_scenes
         return cls(num_envs, (lo, hi), m.num_clusters, m.horizon, m.obs_noise,
-                   m.cluster_gap, m.cluster_std, m.goal_reward, m.design_seed, seed=seed)
+                   m.cluster_gap, m.cluster_std, m.goal_reward, m.design_seed, seed=seed, cue=m.cue,
+                   cue_delay=m.cue_delay, cue_noise=m.cue_noise, reward_noise=m.reward_noise,
+                   goal_layout=m.goal_layout)
 
     # ---- dynamics --------------------------------------------------------------------------
     def _draw_scenes(self, n: int) -> np.ndarray:
         return self.rng.integers(self.scenes[0], self.scenes[1], n)
 
+    def _draw_cues(self, scenes: np.ndarray) -> np.ndarray:
+        """The cluster each new episode's cue names: its own, or with probability cue_noise a
+        uniformly drawn one (no draw at cue_noise 0, so the default setting's stream is unchanged)."""
+        cue = self.cluster[scenes]
+        if self.cue_noise > 0:
+            wrong = self.rng.random(len(scenes)) < self.cue_noise
+            cue = np.where(wrong, self.rng.integers(0, self.num_clusters, len(scenes)), cue)
+        return cue
+
     def reward(self, scene: np.ndarray, pos: np.ndarray) -> np.ndarray:
         """r(s_t, a_t, s_{t+1}) of arriving at `pos` in `scene`: background + goal bonus."""
-        on_goal = (pos == goal_of(self.cluster[scene])).all(-1)
+        on_goal = (pos == self.goals[self.cluster[scene]]).all(-1)
         return self.background[scene] + self.goal_reward * on_goal
 
     def observe(self) -> StepResult:
@@ -106,37 +131,50 @@ class MultiSceneVecEnv(VecEnv):
     def step(self, actions: np.ndarray) -> StepResult:
         played = self.scene.copy()
         self.pos = np.clip(self.pos + MOVES[np.asarray(actions, dtype=np.int64)], 0, GRID - 1)
-        reward = self.reward(self.scene, self.pos).astype(np.float32)
+        reward = self.reward(self.scene, self.pos)
+        if self.reward_noise > 0:
+            reward = reward + self.reward_noise * self.rng.standard_normal(len(reward))
+        reward = reward.astype(np.float32)
         self.t = self.t + 1
         done = self.t >= self.horizon
         if done.any():
             self.pos[done], self.t[done] = CENTER, 0
             self.scene[done] = self._draw_scenes(int(done.sum()))
+            self.cue[done] = self._draw_cues(self.scene[done])
         self.first = done
-        self.obs = self.render(self.pos, self.t, self.scene)
+        self.obs = self.render(self.pos, self.t, self.scene, cue=self.cue)
         episodes = self._tracker.update(reward, done, played)
         return StepResult(self.obs.copy(), reward, done.copy(), self.scene.copy(), episodes)
 
     # ---- observation -----------------------------------------------------------------------
     def _static_image(self) -> np.ndarray:
         img = np.zeros((IMG, IMG, 3), dtype=np.float32)
-        for r, c in goal_of(np.arange(min(self.num_clusters, len(GOAL_CELLS)))):
+        for r, c in np.unique(self.goals, axis=0):
             img[OFFSET + CELL * r:OFFSET + CELL * (r + 1), OFFSET + CELL * c:OFFSET + CELL * (c + 1), 1] = 96
         return img
 
-    def render(self, pos: np.ndarray, t: np.ndarray, scene: np.ndarray, noise: bool = True) -> np.ndarray:
-        """[B, 16, 16, 3] uint8; depends on the scene only through the t=0 cluster cue."""
+    def cue_shown(self, t: np.ndarray) -> np.ndarray:
+        """Which of the steps t show the cue."""
+        t = np.asarray(t)
+        return {"start": t == 0, "always": np.ones(t.shape, bool), "delayed": t == self.cue_delay,
+                "none": np.zeros(t.shape, bool)}[self.cue_mode]
+
+    def render(self, pos: np.ndarray, t: np.ndarray, scene: np.ndarray, noise: bool = True,
+               cue: np.ndarray | None = None) -> np.ndarray:
+        """[B, 16, 16, 3] uint8; depends on the scene only through the cluster cue (`cue`: the
+        cluster it names, by default the scene's own), at the steps `cue_shown` picks."""
         B = len(t)
+        named = self.cluster[scene] if cue is None else np.asarray(cue)
         img = np.repeat(self._base[None], B, axis=0)
         b = np.arange(B)[:, None, None]
         rows = OFFSET + CELL * pos[:, 0, None, None] + np.arange(CELL)[None, :, None]
         cols = OFFSET + CELL * pos[:, 1, None, None] + np.arange(CELL)[None, None, :]
         img[b, rows, cols] = 255.0
         img[:, IMG - 1, :, 2] = np.where(np.arange(IMG)[None] < (IMG * t[:, None]) // self.horizon, 255.0, 0.0)
-        cue = t == 0
+        cue = self.cue_shown(t)
         if cue.any():
             width = IMG // self.num_clusters
-            k = self.cluster[scene[cue]]
+            k = named[cue]
             lit = (np.arange(IMG)[None] >= width * k[:, None]) & (np.arange(IMG)[None] < width * (k[:, None] + 1))
             img[np.flatnonzero(cue)[:, None], 0, np.arange(IMG)[None], 0] = np.where(lit, 255.0, 0.0)
             img[cue, 1] = img[cue, 0]
@@ -154,10 +192,12 @@ class MultiSceneVecEnv(VecEnv):
         return state
 
     def set_state(self, state: dict) -> None:
-        """Load a state batch of this env's size; optional keys (first, episode_return,
-        episode_length, rng) default to first = (t == 0), a fresh episode count, this env's RNG."""
+        """Load a state batch of this env's size; optional keys (cue, first, episode_return,
+        episode_length, rng) default to the scenes' own clusters, first = (t == 0), a fresh episode
+        count, this env's RNG."""
         if len(state["t"]) != self.num_envs:
             raise ValueError(f"state has {len(state['t'])} envs, this env {self.num_envs}")
+        state = {"cue": self.cluster[np.asarray(state["scene"])], **state}
         for k in STATE_KEYS:
             setattr(self, k, np.array(state[k], copy=True))
         self.first = np.array(state["first"], copy=True) if "first" in state else self.t == 0

@@ -125,3 +125,105 @@ def test_config_accepts_multiscene_and_still_checks_procgen_games():
         load_config("multiscene_dynamic.yaml", ["env.multiscene.num_clusters=17"])
     with pytest.raises(ConfigError, match="env.multiscene.bogus"):
         load_config("multiscene_dynamic.yaml", ["env.multiscene.bogus=1"])
+
+
+# ---- the regime knobs (docs/multiscene.md) ---------------------------------------------------------
+
+def _knob_env(num_envs: int, scenes=(0, 64), **knobs) -> MultiSceneVecEnv:
+    m = CFG.env.multiscene
+    return MultiSceneVecEnv(num_envs, scenes, m.num_clusters, m.horizon, 0.0, m.cluster_gap, m.cluster_std,
+                            m.goal_reward, seed=5, **knobs)
+
+
+def _named_cluster(img: np.ndarray, num_clusters: int):
+    """The cluster the cue band in row 0 names, or None where the row is dark."""
+    lit = np.flatnonzero(img[0, :, 0] == 255)
+    return None if not len(lit) else int(lit[0] // (16 // num_clusters))
+
+
+@pytest.mark.parametrize("cue, delay, shown", [("start", 0, {0}), ("always", 0, set(range(16))),
+                                                ("delayed", 3, {3}), ("none", 0, set())])
+def test_the_cue_names_the_episodes_cluster_at_the_steps_its_mode_picks(cue, delay, shown):
+    env = _knob_env(12, cue=cue, cue_delay=delay)
+    obs = env.observe().obs
+    for t in range(16):
+        named = [_named_cluster(img, env.num_clusters) for img in obs]
+        if t in shown:
+            assert named == env.cluster[env.scene].tolist()
+        else:
+            assert named == [None] * 12
+        obs = env.step(np.zeros(12, dtype=np.int64)).obs
+    assert [_named_cluster(img, env.num_clusters) is not None for img in obs] == [0 in shown] * 12  # the next episode
+
+
+def test_a_noisy_cue_names_a_uniform_cluster_with_its_probability_and_is_kept_for_the_episode():
+    K = CFG.env.multiscene.num_clusters
+    for p in (0.0, 0.6):
+        env = _knob_env(4000, cue="always", cue_noise=p)
+        own = env.cluster[env.scene]
+        named = np.array([_named_cluster(img, K) for img in env.observe().obs])
+        assert (named == env.cue).all()
+        wrong = (named != own).mean()  # a uniform draw names the own cluster 1/K of the time
+        assert abs(wrong - p * (K - 1) / K) < 4 * np.sqrt(p * (1 - p) / 4000) + 1e-9
+        later = np.array([_named_cluster(img, K) for img in env.step(np.zeros(4000, dtype=np.int64)).obs])
+        assert (later == named).all()  # one draw per episode, not per step
+
+
+@pytest.mark.parametrize("knobs", [{}, {"reward_noise": 0.3}, {"goal_layout": "shared"},
+                                   {"cue": "none", "cue_noise": 0.5}, {"cue": "delayed", "cue_delay": 5}])
+def test_true_values_stay_exact_under_every_knob(knobs):
+    """The uniform policy's mean discounted return from s_0 of a scene, over 4,000 episodes, agrees
+    with scene_values_exact within 4 standard errors: the knobs change what the agent sees, or add
+    zero-mean noise, but not the expected reward of a (scene, cell)."""
+    gamma, n = CFG.algo.gamma, 4000
+    for scene in (0, 1, 5):
+        env = _knob_env(n, scenes=(scene, scene + 1), **knobs)
+        rng, ret, discount = np.random.default_rng(scene), np.zeros(n), 1.0
+        for _ in range(env.horizon):
+            ret += discount * env.step(rng.integers(0, 4, n)).reward
+            discount *= gamma
+        exact = env.scene_values_exact(scene, gamma)[0, CENTER, CENTER]
+        assert abs(ret.mean() - exact) < 4 * ret.std() / np.sqrt(n), (knobs, scene, ret.mean(), exact)
+
+
+def test_reward_noise_is_zero_mean_with_its_std_and_a_shared_goal_is_one_cell_for_every_cluster():
+    env = _knob_env(5000, reward_noise=0.2)
+    res = env.step(np.zeros(5000, dtype=np.int64))
+    noise = res.reward - env.reward(env.scene, env.pos)  # pos after the step; no episode ended
+    assert abs(noise.mean()) < 0.02 and abs(noise.std() - 0.2) < 0.01
+    shared = _knob_env(1, goal_layout="shared")
+    assert (shared.goals == shared.goals[0]).all()
+    per_cluster = _knob_env(1)
+    assert len(np.unique(per_cluster.goals, axis=0)) == per_cluster.num_clusters
+    goal = shared.goals[0][None]
+    assert np.allclose([shared.reward(np.array([s]), goal)[0] - shared.background[s] for s in range(6)], shared.goal_reward)
+    lit = shared._static_image()[..., 1] > 0
+    assert lit.sum() == 4  # one 2x2 goal cell drawn
+
+
+def test_a_cloned_state_keeps_the_episodes_cue():
+    env = _knob_env(3, cue="delayed", cue_delay=4, cue_noise=1.0)
+    env.step(np.zeros(3, dtype=np.int64))
+    state = env.get_state()
+    other = _knob_env(3, cue="delayed", cue_delay=4, cue_noise=1.0)
+    other.set_state(state)
+    assert (other.cue == env.cue).all() and (tile_state(state, 2)["cue"] == np.repeat(env.cue, 2)).all()
+    for _ in range(4):
+        a, b = env.step(np.ones(3, dtype=np.int64)), other.step(np.ones(3, dtype=np.int64))
+        assert (a.obs == b.obs).all()
+    fresh = _knob_env(2, cue_noise=1.0)
+    fresh.set_state({k: state[k][:2] for k in ("pos", "scene", "t", "obs")})  # no cue given: the scenes' own
+    assert (fresh.cue == fresh.cluster[state["scene"][:2]]).all()
+
+
+@pytest.mark.parametrize("override, says", [
+    ("env.multiscene.cue=sometimes", "env.multiscene.cue='sometimes' is not allowed; choose one of: start, always, delayed, none"),
+    ("env.multiscene.cue_delay=16", "env.multiscene.cue_delay=16 must lie in 0..horizon-1=15"),
+    ("env.multiscene.cue_noise=1.5", "env.multiscene.cue_noise=1.5 must lie in [0, 1]"),
+    ("env.multiscene.reward_noise=-0.1", "env.multiscene.reward_noise=-0.1 must be >= 0"),
+    ("env.multiscene.goal_layout=mixed", "env.multiscene.goal_layout='mixed' is not allowed; choose one of: per_cluster, shared"),
+])
+def test_bad_knob_values_are_refused_in_one_line(override, says):
+    with pytest.raises(ConfigError) as info:
+        load_config("multiscene_dynamic.yaml", [override])
+    assert says in str(info.value) and "\n" not in str(info.value)
