@@ -1,0 +1,284 @@
+"""When does the dynamic critic help? A resumable regime-map sweep on the multi-scene benchmark.
+
+    python -m tools.regime_map [--settings default,no_cue,...] [--critics baseline,dynamic]
+        [--seeds 10] [--steps 40960] [--launcher local --jobs 2 | --launcher slurm ...]
+        [--name NAME] [--tracking-uri URI] [--out DIR] [--docs DIR] [overrides key=value ...]
+    ... --init | --cell INDEX | --collect     as tools/variance_saturation.py
+    ... --list                                the fixed grid, one setting a line
+
+The grid (SETTINGS below) is fixed before any run: each setting is a set of overrides of the
+multi-scene knobs (docs/multiscene.md) on configs/multiscene_<critic>.yaml. A cell is (setting,
+critic, seed), index = position in [(g, c, s) for g in settings for c in critics for s in seeds];
+the run is `python -m src.train --config multiscene_<critic>.yaml <setting's overrides> seed=S
+trainer.total_steps=X [overrides]` on the sweep engine (src/sweep.py: one MLflow parent, nested
+children, finished cells skipped, killed ones resumed from their checkpoint, local jobs or a SLURM
+array). Per run, from its MLflow history, what the paper claims the dynamic critic changes:
+  return_auc       charts/episode_return averaged over training (the area under the curve)
+  return_final     eval/train_levels/episode_return of the final evaluation
+  pred_error_auc   variance/prediction_error = E[(V - V_hat)^2] averaged over its measurements
+  pred_error_final its final measurement
+  adv_var          diagnostics/advantage_variance = E[psi^2], averaged over the updates
+  kl               diagnostics/kl_old_new, the mean KL between successive policies
+Per setting, for each measure: the paired difference (critic - baseline, paired by seed) with a
+95% bootstrap interval (src/stats.py), P(critic > baseline) over (run, run) pairs, and the power
+statement: the smallest paired difference the seeds could detect (two-sided 5%, power 80%:
+2.80 x sd / sqrt(n)), next to the paper's return effect (CoinRun +18.2%, CaveFlyer +32.3%, in %
+of the baseline's mean). Outputs: <out>/regime_map.{json,md,png}, logged to the parent run and
+copied to --docs (default docs/regime_map). Exit 0 when every cell finished, 1 when some failed
+or are missing, 2 on bad arguments.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from src import sweep
+from src.config import ConfigError
+from tools.cli import ArgumentParser, add_launcher_arguments, launcher_options, one_line_errors
+
+KIND = "regime_map"
+# name -> (overrides, what it varies); fixed before the grid is run (issue 29: report every cell)
+SETTINGS = {
+    "default": ((), "the default setting: 3 clusters, gap 0.1, spread 0.015, cue at t=0, 64 scenes"),
+    "clusters_2": (("env.multiscene.num_clusters=2",), "2 clusters"),
+    "clusters_8": (("env.multiscene.num_clusters=8",), "8 clusters"),
+    "wide_gap": (("env.multiscene.cluster_gap=0.3",), "clusters 3x further apart"),
+    "spread": (("env.multiscene.cluster_std=0.05",), "the spread inside a cluster half the gap"),
+    "no_cue": (("env.multiscene.cue=none",), "no cue: the rewards alone tell the scene"),
+    "delayed_cue": (("env.multiscene.cue=delayed", "env.multiscene.cue_delay=4"), "the cue at t=4 only"),
+    "noisy": (("env.multiscene.cue_noise=0.5", "env.multiscene.reward_noise=0.1"),
+              "half the cues name a random cluster, noisy rewards"),
+    "shared_goal": (("env.multiscene.goal_layout=shared",), "one goal for every cluster: only V depends on the scene"),
+    "small_net": (("model.hidden_size=32",), "LSTM and heads of 32 units"),
+    "scenes_16": (("env.multiscene.num_scenes=16",), "16 training scenes"),
+    "scenes_512": (("env.multiscene.num_scenes=512",), "512 training scenes"),
+}
+CRITICS = ("baseline", "dynamic", "control")
+MEASURES = {  # name: (metric, how the history is reduced, higher is better for the paper's claim)
+    "return_auc": ("charts/episode_return", "mean", True),
+    "return_final": ("eval/train_levels/episode_return", "last", True),
+    "pred_error_auc": ("variance/prediction_error", "mean", False),
+    "pred_error_final": ("variance/prediction_error", "last", False),
+    "adv_var": ("diagnostics/advantage_variance", "mean", False),
+    "kl": ("diagnostics/kl_old_new", "mean", False),
+}
+PAPER_RETURN_EFFECT = {"CoinRun": 0.182, "CaveFlyer": 0.323}
+Z_POWER = 1.959964 + 0.841621  # two-sided 5% test, 80% power
+
+
+def parse_args(argv):
+    p = ArgumentParser(description=__doc__.split("\n")[0], prog="python -m tools.regime_map")
+    p.add_argument("--settings", default=",".join(SETTINGS), help="comma-separated names from --list")
+    p.add_argument("--critics", default="baseline,dynamic", help="baseline first, then those compared with it")
+    p.add_argument("--seeds", type=int, default=10, help="seeds 0..S-1 per setting and critic")
+    p.add_argument("--steps", type=int, default=40960, help="trainer.total_steps of every run")
+    p.add_argument("--name", default=None, help="parent run name (default regime_map)")
+    p.add_argument("--tracking-uri", default=None, help="MLflow store (default: the config's)")
+    p.add_argument("--out", type=Path, default=None, help="default outputs/regime_map/<sweep_key>")
+    p.add_argument("--docs", type=Path, default=Path("docs/regime_map"), help="where the figure and table are copied")
+    add_launcher_arguments(p)
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--list", action="store_true", help="print the grid and exit")
+    mode.add_argument("--init", action="store_true", help="create the parent run and exit")
+    mode.add_argument("--cell", type=int, default=None, help="run only this cell index")
+    mode.add_argument("--collect", action="store_true", help="only collect, plot and log")
+    p.add_argument("overrides", nargs="*", help="key=value overrides for every run")
+    args = p.parse_args(argv)
+    args.setting_names = [s for s in args.settings.split(",") if s]
+    unknown = [s for s in args.setting_names if s not in SETTINGS]
+    if unknown or not args.setting_names or len(set(args.setting_names)) != len(args.setting_names):
+        raise ConfigError(f"--settings {args.settings!r}: distinct names from {', '.join(SETTINGS)}")
+    args.critic_names = [c for c in args.critics.split(",") if c]
+    if (len(args.critic_names) < 2 or args.critic_names[0] != "baseline" or len(set(args.critic_names)) !=
+            len(args.critic_names) or not set(args.critic_names) <= set(CRITICS)):
+        raise ConfigError(f"--critics {args.critics!r}: baseline first, then distinct ones of dynamic, control")
+    for name in ("steps", "seeds", "jobs"):
+        if getattr(args, name) <= 0:
+            raise ConfigError(f"--{name} must be > 0, got {getattr(args, name)}")
+    args.cells = [(g, c, s) for g in args.setting_names for c in args.critic_names for s in range(args.seeds)]
+    if args.cell is not None and not 0 <= args.cell < len(args.cells):
+        raise ConfigError(f"--cell {args.cell}: this sweep has cells 0..{len(args.cells) - 1}")
+    return args
+
+
+def definition(args) -> "sweep.Sweep":
+    """The sweep: one cell per (setting, critic, seed), in the multi-scene experiment; nothing is
+    created (the engine validates every cell's config before it starts any)."""
+    from src.config import load_config
+    from src.runtime.tracking import experiment_name, tracking_uri
+
+    cfg = load_config("multiscene_baseline.yaml", list(args.overrides))
+    cells = [sweep.Cell(f"multiscene_{critic}.yaml",
+                        (*SETTINGS[g][0], f"seed={seed}", f"trainer.total_steps={args.steps}", *args.overrides),
+                        (("setting", g), ("critic", critic), ("seed", seed)))
+             for g, critic, seed in args.cells]
+    key = hashlib.sha1(json.dumps([args.setting_names, args.critic_names, args.seeds, args.steps,
+                                   sorted(args.overrides)]).encode()).hexdigest()[:16]
+    params = {"settings": ",".join(args.setting_names), "critics": ",".join(args.critic_names), "seeds": args.seeds,
+              "steps": args.steps, "overrides": " ".join(args.overrides)}
+    return sweep.Sweep(KIND, args.name or "regime_map", experiment_name(cfg), args.tracking_uri or tracking_uri(cfg),
+                       cells, out=args.out or Path("outputs/regime_map") / key, params=params, key=key)
+
+
+def run_measures(client, run) -> dict:
+    """The MEASURES of one finished run (None where the run logged no such metric)."""
+    out = {}
+    for name, (metric, how, _) in MEASURES.items():
+        values = [m.value for m in sorted(client.get_metric_history(run.info.run_id, metric), key=lambda m: m.step)]
+        values = [v for v in values if np.isfinite(v)]
+        out[name] = None if not values else float(np.mean(values) if how == "mean" else values[-1])
+    return out
+
+
+def compare(base: dict, other: dict, reps: int = 2000) -> dict:
+    """Per measure, `other` - `base` paired by seed ({seed: value}): mean, 95% bootstrap interval,
+    P(other > base) over all (run, run) pairs, and the smallest detectable paired difference."""
+    from src import stats
+
+    seeds = sorted(s for s in base if s in other and base[s] is not None and other[s] is not None)
+    if not seeds:
+        return {"pairs": 0}
+    b, o = np.array([base[s] for s in seeds]), np.array([other[s] for s in seeds])
+    d = o - b
+    mean, lo, hi = stats.mean_ci(d, reps=reps)
+    sd = float(d.std(ddof=1)) if len(d) > 1 else float("nan")
+    return {"pairs": len(seeds), "diff": mean, "ci_low": lo, "ci_high": hi, "base_mean": float(b.mean()),
+            "p_greater": stats.probability_of_improvement(o, b), "detectable": Z_POWER * sd / np.sqrt(len(d))}
+
+
+def collect(args, tracker, parent: str) -> dict:
+    done = tracker.children(parent, "FINISHED")
+    runs = []
+    for i, (g, critic, seed) in enumerate(args.cells):
+        run = done[i][0] if i in done else None
+        runs.append({"cell": i, "setting": g, "critic": critic, "seed": seed, "run_id": run and run.info.run_id,
+                     **({k: None for k in MEASURES} if run is None else run_measures(tracker.client, run))})
+    settings = []
+    for g in args.setting_names:
+        by = {c: {r["seed"]: r for r in runs if r["setting"] == g and r["critic"] == c} for c in args.critic_names}
+        row = {"setting": g, "what": SETTINGS[g][1], "overrides": list(SETTINGS[g][0]), "vs_baseline": {}}
+        for c in args.critic_names[1:]:
+            row["vs_baseline"][c] = {m: compare({s: r[m] for s, r in by["baseline"].items()},
+                                                {s: r[m] for s, r in by[c].items()}) for m in MEASURES}
+        settings.append(row)
+    return {"parent_run_id": parent, "steps": args.steps, "seeds": args.seeds, "critics": args.critic_names,
+            "runs": runs, "settings": settings, "paper_return_effect": PAPER_RETURN_EFFECT}
+
+
+def _fmt(c: dict) -> str:
+    if not c.get("pairs"):
+        return "n/a"
+    return f"{c['diff']:+.3g} [{c['ci_low']:+.3g}, {c['ci_high']:+.3g}]"
+
+
+def markdown(result: dict, failures: list) -> str:
+    critics = result["critics"][1:]
+    head = "| setting | critic | pairs | " + " | ".join(MEASURES) + " | P(critic > baseline), return AUC | detectable return AUC difference |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for row in result["settings"]:
+        for c in critics:
+            cmp = row["vs_baseline"][c]
+            auc = cmp["return_auc"]
+            p = f"{auc['p_greater']:.2f}" if auc.get("pairs") else "n/a"
+            det = (f"{auc['detectable']:.3g} ({100 * auc['detectable'] / abs(auc['base_mean']):.0f}% of baseline)"
+                   if auc.get("pairs", 0) > 1 and auc["base_mean"] else "n/a")
+            cols = [row["setting"], c, str(auc.get("pairs", 0)), *(_fmt(cmp[m]) for m in MEASURES), p, det]
+            lines.append("| " + " | ".join(cols) + " |")
+    lines += ["", "Differences are critic - baseline, paired by seed (mean and 95% bootstrap interval). The paper's "
+              "return effects: " + ", ".join(f"{k} {100 * v:+.1f}%" for k, v in PAPER_RETURN_EFFECT.items()) + ".",
+              "", "| setting | what it varies | overrides |", "|---|---|---|"]
+    lines += [f"| {r['setting']} | {r['what']} | {' '.join(r['overrides']) or '(none)'} |" for r in result["settings"]]
+    for f in failures:
+        lines.append(f"\nfailed: cell {f['cell']} exit {f['exit_code']}, log {f['log']}")
+    return "\n".join(lines) + "\n"
+
+
+def plot(result: dict, path: Path) -> None:
+    """Small multiples: one panel per measure, the paired difference in % of the baseline's mean
+    per setting (95% interval), one colour per compared critic."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [r["setting"] for r in result["settings"]]
+    fig, axes = plt.subplots(1, len(MEASURES), figsize=(3 * len(MEASURES), 0.35 * len(names) + 1.6), sharey=True)
+    for ax, m in zip(axes, MEASURES):
+        for k, c in enumerate(result["critics"][1:]):
+            for i, row in enumerate(result["settings"]):
+                cmp = row["vs_baseline"][c][m]
+                if not cmp.get("pairs") or not cmp["base_mean"]:
+                    continue
+                scale = 100 / abs(cmp["base_mean"])
+                y = i + 0.2 * k
+                ax.errorbar(cmp["diff"] * scale, y, xerr=[[(cmp["diff"] - cmp["ci_low"]) * scale],
+                                                          [(cmp["ci_high"] - cmp["diff"]) * scale]],
+                            fmt="o", ms=3, capsize=2, color=f"C{k}", label=c if i == 0 else None)
+        ax.axvline(0, color="gray", lw=0.8)
+        ax.set_title(m + (" (higher: better)" if MEASURES[m][2] else " (lower: better)"), fontsize=8)
+        ax.set_xlabel("% of baseline", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].set_yticks(range(len(names)), names, fontsize=8)
+    axes[0].invert_yaxis()
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"critic - baseline, paired by seed ({result['seeds']} seeds, {result['steps']} env steps a run)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def finish(args, tracker, parent: str, out: Path, failures: list, status: str | None = None) -> int:
+    result = collect(args, tracker, parent)
+    result["failures"] = failures
+    out.mkdir(parents=True, exist_ok=True)
+    files = [out / "regime_map.json", out / "regime_map.md", out / "regime_map.png"]
+    files[0].write_text(json.dumps(result, indent=2))
+    md = markdown(result, failures)
+    files[1].write_text(md)
+    plot(result, files[2])
+    args.docs.mkdir(parents=True, exist_ok=True)
+    for f in files:
+        tracker.client.log_artifact(parent, str(f))
+        shutil.copy(f, args.docs / f.name)
+    missing = tracker.finish(parent, status)
+    print(md, end="")
+    print(f"parent run {parent}: {len(args.cells) - len(missing)}/{len(args.cells)} cells finished"
+          + (f"; missing {missing}" if missing else ""), file=sys.stderr)
+    return 1 if missing else 0
+
+
+@one_line_errors
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.list:
+        for name, (overrides, what) in SETTINGS.items():
+            print(f"{name}: {what} ({' '.join(overrides) or 'no overrides'})")
+        return 0
+    definition_ = definition(args)
+    if args.init or args.collect or args.cell is not None:
+        tracker, parent = sweep.open_sweep(definition_, create=args.init)
+        if parent is None:
+            raise ConfigError(f"no sweep parent run with sweep_key={definition_.key} in {definition_.uri}; "
+                              "run with --init first")
+        if args.init:
+            print(parent)
+            return 0
+        if args.collect:
+            return finish(args, tracker, parent, definition_.out, [])
+    done = sweep.run(definition_, args.launcher, args.jobs, launcher_options(args), only=args.cell)
+    failures = [r for r in done["results"] if r["exit_code"] != 0]
+    if args.cell is not None:
+        return 1 if failures else 0
+    if args.launcher == "slurm":
+        return 0
+    code = finish(args, done["tracker"], done["parent"], definition_.out, failures,
+                  "KILLED" if done["signal"] else None)
+    return 128 + done["signal"] if done["signal"] else code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
