@@ -212,6 +212,12 @@ BUGS = [
  ("28 SharedAdam with torch's default eps", "src/algos/shared_adam.py",
   "super().__init__(params, lr=lr, eps=eps, amsgrad=amsgrad, betas=(0.9, 0.999), fused=True)",
   "super().__init__(params, lr=lr, eps=1e-8, amsgrad=amsgrad, betas=(0.9, 0.999), fused=True)", "tests/algos/test_a3c.py::test_a_worker_update_equals_a_hand_computation"),
+ ("28 workers: pause returns when the first worker is idle, not every one", "src/rollout/workers.py",
+  "        while len(idle) < len(self.procs):\n", "        while not idle:\n",
+  "tests/algos/test_a3c.py::test_two_workers_update_one_shared_parameter_set_and_optimizer"),
+ ("28 workers: a dead worker noticed only when no other worker reports", "src/rollout/workers.py",
+  "        if now - self._checked > POLL_S:\n", "        if False:\n",
+  "tests/algos/test_a3c.py::test_a_worker_killed_while_paused_neither_hangs_the_pool_nor_leaves_a_process"),
 ]
 
 

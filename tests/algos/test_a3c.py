@@ -224,6 +224,7 @@ def test_the_run_ends_at_the_first_update_that_reaches_the_budget(tmp_path, mlfl
     assert count_runs(mlflow_uri) == 1
 
 
+@pytest.mark.timeout(120)  # a hang guard: a death left unnoticed loops on the live worker's reports
 def test_a_worker_killed_while_paused_neither_hangs_the_pool_nor_leaves_a_process(tmp_path):
     """A worker SIGKILLed while it idles (as the OOM killer did to a SAVN worker) is reported, and
     closing the pool returns at once. With multiprocessing Events it did not: the dead waiter
