@@ -350,14 +350,14 @@ def test_worker_seeds_give_each_rank_its_own_levels_and_a_rank_the_same_ones_aga
 
     def draws(rank: int) -> list:
         env = WorkerRollouts(cfg, rank, module.agent, opt).env
-        out = []
+        out = [torch.initial_seed()]  # the worker's own action-sampling stream
         for _ in range(20):
             out.append((int(env.scene[0]), int(env.state[0]), int(env.target[0])))
             env.step(torch.full((1,), 5).numpy())  # Done: the next episode
         return out
 
     zero, one, again = draws(0), draws(1), draws(0)
-    assert zero == again and zero != one
+    assert zero == again and zero != one and zero[0] != one[0]
 
 
 def test_the_shared_optimizer_state_and_the_step_count_survive_a_checkpoint(tmp_path):

@@ -239,17 +239,24 @@ def test_the_module_logs_the_mean_inner_steps_and_learned_loss_of_each_update(tm
     write_tiny_data_dir(tmp_path / "scenes")
     module = build_module(load_config("navigation_savn.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400)))
     passed = []
-    monkeypatch.setattr(A3CModule, "training_step", lambda self, report, batch_idx: passed.append(batch_idx))
+    monkeypatch.setattr(A3CModule, "training_step", lambda self, report, batch_idx: passed.append((report, batch_idx)))
     monkeypatch.setattr(A3CModule, "on_train_epoch_end", lambda self: None)
     logged = {}
-    monkeypatch.setattr(module, "log", lambda name, value, **kw: logged.__setitem__(name, float(value)))
+
+    def log(name, value, **kw):
+        assert kw == {"on_step": False, "on_epoch": True}  # one value per update
+        logged[name] = float(value)
+
+    monkeypatch.setattr(module, "log", log)
     updates = [[(2, [0.5, 1.5]), (1, [4.0]), (0, [])], [(0, [])]]
+    sent = []
     for reports in updates:
         logged.clear()
         for i, (inner, losses) in enumerate(reports):
-            module.training_step({"savn": {"inner_steps": inner, "learned_losses": losses}}, i)
+            sent.append(({"savn": {"inner_steps": inner, "learned_losses": losses}}, i))
+            module.training_step(*sent[-1])
         module.on_train_epoch_end()
         if reports is updates[0]:
             assert logged == {"savn/inner_steps": 1.0, "savn/learned_loss": 2.0}
     assert logged == {"savn/inner_steps": 0.0}
-    assert passed == [0, 1, 2, 0]  # A3C's step still counts each report
+    assert [(id(r), i) for r, i in passed] == [(id(r), i) for r, i in sent]  # A3C's step still takes each report
