@@ -29,8 +29,9 @@ from src.machine import on_cuda
 from src.schema import ASYNCHRONOUS, rollout_envs
 
 GB = 1e9
-STEP_SCALARS = 11   # first, prev_action, prev_reward, action, logprob, value, reward, raw_reward,
-                    # level_seed, advantages, returns (int64 ones counted as 8 bytes below)
+# RolloutStorage's scalars a step: prev_reward, logprob, value, reward, raw_reward, advantages and
+# returns (float32), prev_action, action and level_seed (int64), first (bool)
+STEP_SCALAR_BYTES = 7 * 4 + 3 * 8 + 1
 
 
 def _obs_bytes(spec) -> int:
@@ -103,7 +104,7 @@ def estimate(cfg: DictConfig) -> dict:
     agent = meta_agent(cfg)
     params = sum(p.numel() for p in agent.parameters())
     hidden = getattr(agent, "hidden_size", cfg.model.hidden_size)
-    per_step = _obs_bytes(spec) + 4 * STEP_SCALARS + 4 * spec.num_actions
+    per_step = _obs_bytes(spec) + STEP_SCALAR_BYTES + 4 * spec.num_actions  # + the logits
     critic = 2 * 4 * cfg.model.num_basis if cfg.model.critic == "dynamic" else 0
     masks = 0
     if cfg.env.name == "navigation" and cfg.model.dropout:  # the dropout keep masks, bool [2, 64, H, W] a step

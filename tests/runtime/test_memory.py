@@ -35,11 +35,13 @@ def test_storage_and_parameters_match_what_a_run_allocates(name):
         obs = {k: v[:1] for k, v in s.obs.items()}
         masks = agent(obs, s.prev_action[:1], s.prev_reward[:1], s.first[:1], agent.initial_state(B))["dropout_masks"]
         s.store_extra("dropout_masks", 0, masks[0])
-    tensors = [getattr(s, k) for k in RolloutStorage.FIELDS] + list(s.extras.values()) + list(s.init_state)
+    tensors = [getattr(s, k) for k in RolloutStorage.FIELDS] + list(s.extras.values())
     flat = [x for t in tensors for x in (t.values() if isinstance(t, dict) else [t])]
-    real = sum(x.numel() * x.element_size() for x in flat)
+    steps = sum(x.numel() * x.element_size() for x in flat)
+    state = sum(x.numel() * x.element_size() for x in s.init_state)
     storage, why = est["parts"]["rollout storage"]
-    assert abs(storage - real) <= B * 4 * 512, (storage, real)  # the state term allows for a third state tensor
+    allowance = B * 4 * 3 * getattr(agent, "hidden_size", cfg.model.hidden_size)  # up to three state tensors
+    assert storage - allowance == steps and state <= allowance, (storage, steps, state)  # every step buffer, exactly
     assert f"algo.num_steps={T}" in why
     model, _ = est["parts"]["model"]
     assert model == 4 * 4 * agent.num_parameters()  # params, grads, Adam's two moments (fp32)
