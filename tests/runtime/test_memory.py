@@ -42,7 +42,7 @@ def test_storage_and_parameters_match_what_a_run_allocates(name):
     storage, why = est["parts"]["rollout storage"]
     allowance = B * 4 * 3 * getattr(agent, "hidden_size", cfg.model.hidden_size)  # up to three state tensors
     assert storage - allowance == steps and state <= allowance, (storage, steps, state)  # every step buffer, exactly
-    assert f"algo.num_steps={T}" in why
+    assert f"algo.num_steps={T}" in why and f"{'algo.num_workers' if cfg.algo.name == 'a2c' else 'env.num_envs'}={B}" in why
     model, _ = est["parts"]["model"]
     assert model == 4 * 4 * agent.num_parameters()  # params, grads, Adam's two moments (fp32)
 
@@ -108,6 +108,9 @@ def test_a_gpu_run_on_a_machine_without_cuda_checks_the_ram_only(monkeypatch):
     host = sum(b for b, _ in est["host"].values())
     with pytest.raises(ConfigError, match=r"of RAM in all and .* is available$"):
         memory.check(cfg, available=math.ceil(host) - 1)
+    monkeypatch.setattr(memory, "available_bytes", lambda: math.ceil(host) - 1)  # what the run itself asks
+    with pytest.raises(ConfigError, match=r"of RAM in all and .* is available$"):
+        memory.check(cfg)
 
 
 @pytest.mark.parametrize("override, says", [
