@@ -223,7 +223,7 @@ def plot(result: dict, path: Path) -> None:
         ax.set_xlabel("% of baseline", fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].set_yticks(range(len(names)), names, fontsize=8)
-    axes[0].invert_yaxis()
+    axes[0].set_ylim(len(names) - 0.5, -0.5)  # the first setting on top, none on the frame
     axes[0].legend(fontsize=7)
     fig.suptitle(f"critic - baseline, paired by seed ({result['seeds']} seeds, {result['steps']} env steps a run)", fontsize=9)
     fig.tight_layout()
