@@ -3,6 +3,7 @@ state, a Lightning run stopped by SIGTERM and resumed, a failing worker, and no 
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -80,9 +81,11 @@ def test_two_workers_update_one_shared_parameter_set_and_optimizer(tmp_path):
             assert time.monotonic() < deadline, "both workers did not report four updates"
             reports.append(pool.get())
         reports += pool.pause()
-        # paused: the shared weights hold still, and they moved away from the initial ones
+        # paused: every worker has acknowledged (nothing more comes), the shared weights hold
+        # still, and they moved away from the initial ones
         frozen = [p.detach().clone() for p in module.agent.parameters()]
-        time.sleep(1.0)
+        with pytest.raises(queue.Empty):
+            pool.reports.get(timeout=1.0)
         assert all(torch.equal(a, b) for a, b in zip(frozen, module.agent.parameters()))
         assert any(not torch.equal(a, b) for a, b in zip(before, frozen))
         by_worker = {w: [r["optimizer_steps"] for r in reports if r["worker"] == w] for w in (0, 1)}
@@ -357,7 +360,7 @@ def test_worker_seeds_give_each_rank_its_own_levels_and_a_rank_the_same_ones_aga
         return out
 
     zero, one, again = draws(0), draws(1), draws(0)
-    assert zero == again and zero != one and zero[0] != one[0]
+    assert zero == again and zero[1:] != one[1:] and zero[0] != one[0]  # the levels and the sampling both differ
 
 
 def test_the_shared_optimizer_state_and_the_step_count_survive_a_checkpoint(tmp_path):
