@@ -59,3 +59,30 @@ def launcher_options(args) -> dict:
 
 
 SLURM_ONLY = ("partition", "gpus_per_task", "cpus_per_task", "mem", "time", "account", "qos", "setup")
+
+
+def run_sweep_modes(args, definition, finish) -> int:
+    """A sweep tool's modes on src/sweep.py: --init (the parent run only), --collect (no training),
+    --cell (one cell here), else the whole sweep. `finish(args, tracker, parent, out, failures,
+    status)` collects, writes and logs the outputs and returns the exit code."""
+    from src import sweep
+
+    if args.init or args.collect or args.cell is not None:
+        tracker, parent = sweep.open_sweep(definition, create=args.init)
+        if parent is None:
+            raise ConfigError(f"no sweep parent run with sweep_key={definition.key} in {definition.uri}; "
+                              "run with --init first")
+        if args.init:
+            print(parent)
+            return 0
+        if args.collect:
+            return finish(args, tracker, parent, definition.out, [])
+    done = sweep.run(definition, args.launcher, args.jobs, launcher_options(args), only=args.cell)
+    failures = [r for r in done["results"] if r["exit_code"] != 0]
+    if args.cell is not None:
+        return 1 if failures else 0
+    if args.launcher == "slurm":
+        return 0
+    code = finish(args, done["tracker"], done["parent"], definition.out, failures,
+                  "KILLED" if done["signal"] else None)
+    return 128 + done["signal"] if done["signal"] else code

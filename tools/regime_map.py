@@ -39,7 +39,7 @@ import numpy as np
 
 from src import sweep
 from src.config import ConfigError
-from tools.cli import ArgumentParser, add_launcher_arguments, launcher_options, one_line_errors
+from tools.cli import ArgumentParser, add_launcher_arguments, one_line_errors, run_sweep_modes
 
 KIND = "regime_map"
 # name -> (overrides, what it varies); fixed before the grid is run (issue 29: report every cell)
@@ -258,26 +258,7 @@ def main(argv=None) -> int:
         for name, (overrides, what) in SETTINGS.items():
             print(f"{name}: {what} ({' '.join(overrides) or 'no overrides'})")
         return 0
-    definition_ = definition(args)
-    if args.init or args.collect or args.cell is not None:
-        tracker, parent = sweep.open_sweep(definition_, create=args.init)
-        if parent is None:
-            raise ConfigError(f"no sweep parent run with sweep_key={definition_.key} in {definition_.uri}; "
-                              "run with --init first")
-        if args.init:
-            print(parent)
-            return 0
-        if args.collect:
-            return finish(args, tracker, parent, definition_.out, [])
-    done = sweep.run(definition_, args.launcher, args.jobs, launcher_options(args), only=args.cell)
-    failures = [r for r in done["results"] if r["exit_code"] != 0]
-    if args.cell is not None:
-        return 1 if failures else 0
-    if args.launcher == "slurm":
-        return 0
-    code = finish(args, done["tracker"], done["parent"], definition_.out, failures,
-                  "KILLED" if done["signal"] else None)
-    return 128 + done["signal"] if done["signal"] else code
+    return run_sweep_modes(args, definition(args), finish)
 
 
 if __name__ == "__main__":

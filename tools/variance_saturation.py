@@ -35,7 +35,7 @@ import numpy as np
 
 from src.config import ConfigError
 from src import sweep
-from tools.cli import ArgumentParser, add_launcher_arguments, launcher_options, one_line_errors
+from tools.cli import ArgumentParser, add_launcher_arguments, one_line_errors, run_sweep_modes
 
 METRIC = "diagnostics/advantage_variance"
 KIND = "variance_saturation"
@@ -180,30 +180,7 @@ def finish(args, tracker, parent: str, out: Path, failures: list, status: str | 
 @one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
-    definition_ = definition(args)
-    if args.init or args.collect:
-        tracker, parent = sweep.open_sweep(definition_, create=args.init)
-        if parent is None:
-            raise ConfigError(f"no sweep parent run with sweep_key={definition_.key} in {definition_.uri}; "
-                              "run with --init first")
-        if args.init:
-            print(parent)
-            return 0
-        return finish(args, tracker, parent, definition_.out, [])
-    if args.cell is not None:
-        tracker, parent = sweep.open_sweep(definition_, create=False)
-        if parent is None:
-            raise ConfigError(f"no sweep parent run with sweep_key={definition_.key} in {definition_.uri}; "
-                              "run with --init first")
-    done = sweep.run(definition_, args.launcher, args.jobs, launcher_options(args), only=args.cell)
-    failures = [r for r in done["results"] if r["exit_code"] != 0]
-    if args.cell is not None:
-        return 1 if failures else 0
-    if args.launcher == "slurm":
-        return 0
-    code = finish(args, done["tracker"], done["parent"], definition_.out, failures,
-                  "KILLED" if done["signal"] else None)
-    return 128 + done["signal"] if done["signal"] else code
+    return run_sweep_modes(args, definition(args), finish)
 
 
 if __name__ == "__main__":
