@@ -5,6 +5,7 @@
         [--name NAME] [--tracking-uri URI] [--out DIR] [--docs DIR] [overrides key=value ...]
     ... --init | --cell INDEX | --collect     as tools/variance_saturation.py
     ... --list                                the fixed grid, one setting a line
+    ... --collect --previous docs/regime_map/regime_map.json   also count runs measured in another store
 
 The grid (SETTINGS below) is fixed before any run: each setting is a set of overrides of the
 multi-scene knobs (docs/multiscene.md) on configs/multiscene_<critic>.yaml. A cell is (setting,
@@ -24,7 +25,9 @@ Per setting, for each measure: the paired difference (critic - baseline, paired 
 statement: the smallest paired difference the seeds could detect (two-sided 5%, power 80%:
 2.80 x sd / sqrt(n)), next to the paper's return effect (CoinRun +18.2%, CaveFlyer +32.3%, in %
 of the baseline's mean). Outputs: <out>/regime_map.{json,md,png}, logged to the parent run and
-copied to --docs (default docs/regime_map). Exit 0 when every cell finished, 1 when some failed
+copied to --docs (default docs/regime_map). Each run records the parent run (store) it was measured in:
+--previous takes an earlier regime_map.json of the same sweep key (another machine's store) for the
+cells this store has not finished. Exit 0 when every cell finished, 1 when some failed
 or are missing, 2 on bad arguments.
 """
 from __future__ import annotations
@@ -81,6 +84,9 @@ def parse_args(argv):
     p.add_argument("--tracking-uri", default=None, help="MLflow store (default: the config's)")
     p.add_argument("--out", type=Path, default=None, help="default outputs/regime_map/<sweep_key>")
     p.add_argument("--docs", type=Path, default=Path("docs/regime_map"), help="where the figure and table are copied")
+    p.add_argument("--previous", type=Path, default=None,
+                   help="a regime_map.json of this sweep (same key) written from another store: its runs fill "
+                        "the cells this store has not finished, each marked with the parent run it came from")
     add_launcher_arguments(p)
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--list", action="store_true", help="print the grid and exit")
@@ -151,12 +157,42 @@ def compare(base: dict, other: dict, reps: int = 2000) -> dict:
             "p_greater": stats.probability_of_improvement(o, b), "detectable": Z_POWER * sd / np.sqrt(len(d))}
 
 
-def collect(args, tracker, parent: str) -> dict:
+def previous_runs(path: Path | None, key: str, cells: list) -> dict:
+    """{cell: record} from an earlier collect's regime_map.json of the same sweep key (another store,
+    e.g. another machine's): the finished runs it records, each with the parent run it was measured in."""
+    if path is None:
+        return {}
+    try:
+        data = json.loads(path.read_text())
+        runs, their_key, their_parent = list(data["runs"]), data.get("key"), data["parent_run_id"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"--previous {path}: not a readable regime_map.json ({e})") from None
+    if their_key != key:
+        raise ConfigError(f"--previous {path}: sweep key {their_key}, this sweep's is {key} "
+                          "(same --settings, --critics, --seeds, --steps and overrides needed)")
+    out = {}
+    for r in runs:
+        i = r.get("cell")
+        if not r.get("run_id"):
+            continue
+        if not (isinstance(i, int) and 0 <= i < len(cells)) or (r["setting"], r["critic"], r["seed"]) != cells[i]:
+            raise ConfigError(f"--previous {path}: run {r.get('run_id')} does not match cell {i} of this sweep")
+        out[i] = {**r, "parent_run_id": r.get("parent_run_id") or their_parent}
+    return out
+
+
+def collect(args, tracker, parent: str, key: str) -> dict:
     done = tracker.children(parent, "FINISHED")
+    earlier = previous_runs(args.previous, key, args.cells)
     runs = []
     for i, (g, critic, seed) in enumerate(args.cells):
         run = done[i][0] if i in done else None
+        if run is None and i in earlier:
+            runs.append(earlier[i])
+            continue
         runs.append({"cell": i, "setting": g, "critic": critic, "seed": seed, "run_id": run and run.info.run_id,
+                     "parent_run_id": run and parent,
+                     "wall_s": run and run.info.end_time and (run.info.end_time - run.info.start_time) / 1000,
                      **({k: None for k in MEASURES} if run is None else run_measures(tracker.client, run))})
     settings = []
     for g in args.setting_names:
@@ -166,7 +202,7 @@ def collect(args, tracker, parent: str) -> dict:
             row["vs_baseline"][c] = {m: compare({s: r[m] for s, r in by["baseline"].items()},
                                                 {s: r[m] for s, r in by[c].items()}) for m in MEASURES}
         settings.append(row)
-    return {"parent_run_id": parent, "steps": args.steps, "seeds": args.seeds, "critics": args.critic_names,
+    return {"parent_run_id": parent, "key": key, "steps": args.steps, "seeds": args.seeds, "critics": args.critic_names,
             "runs": runs, "settings": settings, "paper_return_effect": PAPER_RETURN_EFFECT}
 
 
@@ -193,6 +229,12 @@ def markdown(result: dict, failures: list) -> str:
               "return effects: " + ", ".join(f"{k} {100 * v:+.1f}%" for k, v in PAPER_RETURN_EFFECT.items()) + ".",
               "", "| setting | what it varies | overrides |", "|---|---|---|"]
     lines += [f"| {r['setting']} | {r['what']} | {' '.join(r['overrides']) or '(none)'} |" for r in result["settings"]]
+    sources = {}
+    for r in result["runs"]:
+        if r.get("run_id"):
+            sources[r["parent_run_id"]] = sources.get(r["parent_run_id"], 0) + 1
+    lines += ["", f"Runs finished: {sum(sources.values())} of {len(result['runs'])}; by the parent run (store) "
+              "they were measured in: " + (", ".join(f"{p} {n}" for p, n in sources.items()) or "none") + "."]
     for f in failures:
         lines.append(f"\nfailed: cell {f['cell']} exit {f['exit_code']}, log {f['log']}")
     return "\n".join(lines) + "\n"
@@ -232,7 +274,7 @@ def plot(result: dict, path: Path) -> None:
 
 
 def finish(args, tracker, parent: str, out: Path, failures: list, status: str | None = None) -> int:
-    result = collect(args, tracker, parent)
+    result = collect(args, tracker, parent, tracker.client.get_run(parent).data.tags["sweep_key"])
     result["failures"] = failures
     out.mkdir(parents=True, exist_ok=True)
     files = [out / "regime_map.json", out / "regime_map.md", out / "regime_map.png"]

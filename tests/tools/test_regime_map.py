@@ -39,8 +39,9 @@ def test_measures_and_the_paired_comparison_against_a_hand_computation(tmp_path)
     value of its metric; the comparison pairs by seed (a seed missing on one side drops out)."""
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     args = rm.parse_args(["--settings", "default", "--seeds", "4", "--tracking-uri", uri])
-    d = rm.definition(args)
-    tracker, parent = sweep.open_sweep(d)
+    definition = rm.definition(args)
+    key = definition.key
+    tracker, parent = sweep.open_sweep(definition)
     client = tracker.client
     rng = np.random.default_rng(0)
     truth = {}
@@ -56,7 +57,8 @@ def test_measures_and_the_paired_comparison_against_a_hand_computation(tmp_path)
         client.set_terminated(rid, "FINISHED")
         truth[(critic, seed)] = {name: (hist[metric].mean() if how == "mean" else hist[metric][-1])
                                  for name, (metric, how, _) in rm.MEASURES.items()}
-    result = rm.collect(args, tracker, parent)
+    result = rm.collect(args, tracker, parent, key)
+    assert result["key"] == key and all(r["parent_run_id"] == parent for r in result["runs"] if r["run_id"])
     got = {(r["critic"], r["seed"]): r for r in result["runs"] if r["run_id"]}
     assert set(got) == set(truth)
     for k, want in truth.items():
@@ -70,8 +72,29 @@ def test_measures_and_the_paired_comparison_against_a_hand_computation(tmp_path)
     assert np.isclose(cmp["p_greater"], np.mean([(a > b) + 0.5 * (a == b) for a in dyn for b in base]))
     md = rm.markdown(result, [])
     assert "| default | dynamic | 3 | " in md and f"{cmp['p_greater']:.2f}" in md
+    assert f"Runs finished: 7 of 8; by the parent run (store) they were measured in: {parent} 7." in md
     rm.plot(result, tmp_path / "map.png")
     assert (tmp_path / "map.png").stat().st_size > 10_000
+
+    # --previous: an earlier store's record fills the cell this store has not finished, and only that one
+    missing = next(i for i, c in enumerate(args.cells) if c == ("default", "dynamic", 3))
+    earlier = {"parent_run_id": "elsewhere", "key": key, "runs": [
+        {"cell": missing, "setting": "default", "critic": "dynamic", "seed": 3, "run_id": "r3",
+         **{m: 100.0 for m in rm.MEASURES}},
+        {"cell": 0, "setting": "default", "critic": "baseline", "seed": 0, "run_id": "r0", **{m: -100.0 for m in rm.MEASURES}}]}
+    (tmp_path / "prev.json").write_text(json.dumps(earlier))
+    args.previous = tmp_path / "prev.json"
+    merged = rm.collect(args, tracker, parent, key)
+    assert merged["runs"][missing]["run_id"] == "r3" and merged["runs"][missing]["parent_run_id"] == "elsewhere"
+    assert merged["runs"][0]["run_id"] != "r0" and np.isclose(merged["runs"][0]["kl"], truth[("baseline", 0)]["kl"])
+    assert merged["settings"][0]["vs_baseline"]["dynamic"]["return_auc"]["pairs"] == 4
+    assert f"{parent} 7, elsewhere 1." in rm.markdown(merged, [])
+    for change, says in [({"key": "0" * 16}, "sweep key 0000000000000000"),
+                         ({"runs": [{**earlier["runs"][0], "seed": 2}]}, "does not match cell"),
+                         ({"runs": None}, "not a readable")]:
+        (tmp_path / "prev.json").write_text(json.dumps({**earlier, **change}))
+        with pytest.raises(ConfigError, match=says):
+            rm.collect(args, tracker, parent, key)
 
 
 @pytest.mark.slow  # ~2 min: four real tiny training runs
