@@ -24,13 +24,13 @@ navigation, the whole fixed list of each split.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
 import mlflow
 
+from src.cli import ArgumentParser
 from src.config import ConfigError
 from src.envs import eval_splits
 from src.rollout.evaluation import evaluate_splits
@@ -127,8 +127,7 @@ def select_best(folder: Path, episodes: int | None, num_envs: int, max_steps: in
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m src.evaluate", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = ArgumentParser("python -m src.evaluate", description=__doc__.splitlines()[0])
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--checkpoint", type=Path, help="one checkpoint to evaluate on its splits")
     what.add_argument("--best-of", type=Path, metavar="CHECKPOINT_DIR",
@@ -151,6 +150,9 @@ def main(argv=None) -> int:
     if args.overrides and args.untrained is None:
         print(f"error: config overrides ({args.overrides[0]} ...) go with --untrained only", file=sys.stderr)
         return 2
+    from src.runtime.quiet import quiet_third_party
+
+    quiet_third_party()
     try:
         if args.untrained is not None:
             result = evaluate_untrained(args.untrained, args.overrides, args.episodes, args.num_envs, args.max_steps)

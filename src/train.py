@@ -1,4 +1,4 @@
-"""Train an agent (PPO; A2C for navigation): `python -m src.train --config coinrun_dynamic.yaml [key=value ...]`.
+"""Train an agent (PPO on Procgen and multi-scene; A3C, SAVN or A2C on navigation): `python -m src.train --config coinrun_dynamic.yaml [key=value ...]`.
 
 Resume an interrupted run in the same MLflow run, at the same env step:
 `python -m src.train --resume PATH` (a checkpoint) or `--resume last --config NAME` (the newest
@@ -13,7 +13,6 @@ imported only once the config is valid, so a bad command line fails in a fractio
 """
 from __future__ import annotations
 
-import argparse
 import os
 import signal
 import sys
@@ -22,6 +21,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
+from src.cli import ArgumentParser
 from src.config import ConfigError, load_config
 
 # Rank zero creates the MLflow run; the ranks that Lightning's DDP launcher starts inherit its id.
@@ -134,6 +134,9 @@ def _raise_stop_or_failure(exc: BaseException, logger, guard, faults) -> None:
 
 def train(cfg: DictConfig, callbacks=()) -> dict:
     """Train one run; returns its MLflow run id, checkpoint folder and last logged metrics."""
+    from src.runtime.quiet import quiet_third_party
+
+    quiet_third_party()
     from src.runtime.tracking import TrackingError, experiment_name, log_config, make_logger, tracking_uri
 
     from src.runtime.trainer import prepare_run
@@ -179,8 +182,10 @@ def train(cfg: DictConfig, callbacks=()) -> dict:
 def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -> dict:
     """Continue the run of checkpoint `target` (or 'last': the newest of `config`'s runs) in the
     same MLflow run at the same env step; model, optimizer, reward normalizer and RNG restored."""
+    from src.runtime.quiet import quiet_third_party
     from src.runtime.resume import plan_resume
 
+    quiet_third_party()
     plan = plan_resume(target, config, overrides)  # every check; nothing created yet
 
     from lightning.pytorch.utilities.rank_zero import rank_zero_only
@@ -203,19 +208,37 @@ def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -
                     ckpt_path=str(plan.checkpoint))
 
 
+def _epilog() -> str:
+    """The config families in configs/ and where runs go, for --help."""
+    from src.config import CONFIG_DIR
+    from src.runtime.tracking import DEFAULT_TRACKING_URI
+
+    names = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml") if not p.stem.endswith("base"))
+    games = sorted({n.rsplit("_", 1)[0] for n in names if n.endswith(("_baseline", "_dynamic", "_control"))}
+                   - {"multiscene", "navigation"})
+    nav = [n for n in names if n.startswith("navigation_")]
+    return (f"configs (configs/): <game>_{{baseline,dynamic,control}} for the Procgen games {', '.join(games)}; "
+            f"multiscene_{{baseline,dynamic,control}}; {', '.join(nav)}. Runs are tracked in the MLflow store "
+            f"logger.tracking_uri (default $MLFLOW_TRACKING_URI, else {DEFAULT_TRACKING_URI}), checkpoints under "
+            "output_dir (default outputs/).")
+
+
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m src.train", description=__doc__.splitlines()[0])
+    parser = ArgumentParser("python -m src.train", description=__doc__.splitlines()[0], epilog=_epilog())
     parser.add_argument("--config", help="a file in configs/ (e.g. coinrun_dynamic.yaml) or a path")
     parser.add_argument("--resume", metavar="PATH|last",
                         help="continue a run from a checkpoint, or 'last' with --config: its newest run's")
-    parser.add_argument("--dry-run", action="store_true", help="print the resolved config, parameters, memory, "
-                        "schedule and a time estimate; write nothing")
+    parser.add_argument("--dry-run", action="store_true", help="print the config sections the run uses, parameters, "
+                        "memory verdict, schedule and a time estimate; write nothing")
+    parser.add_argument("--verbose", action="store_true", help="with --dry-run: the whole resolved config")
     parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. trainer.total_steps=20000")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # overrides before or after the flags
     if args.config is None and args.resume is None:
         parser.error("one of --config or --resume is required")
     if args.dry_run and args.resume is not None:
         parser.error("--dry-run takes --config, not --resume")
+    if args.verbose and not args.dry_run:
+        parser.error("--verbose goes with --dry-run")
     return args
 
 
@@ -245,7 +268,7 @@ def _main(argv=None, callbacks=()) -> int:
         if args.dry_run:
             from src.runtime.dry_run import report
 
-            text, refused = report(load_config(args.config, args.overrides))
+            text, refused = report(load_config(args.config, args.overrides), verbose=args.verbose)
             print(text, end="")
             if refused:
                 print(f"error: {refused}", file=sys.stderr)

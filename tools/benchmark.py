@@ -137,14 +137,14 @@ def bench_rollout(cfg, mode: str, device: str, steps: int) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = ArgumentParser(description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog="python -m tools.benchmark", description=__doc__.splitlines()[0])
     parser.add_argument("--config", help="benchmark the training loop of this config (e.g. coinrun_baseline.yaml)")
     parser.add_argument("--variants", default="baseline,dynamic,control", help="critics to run, comma-separated")
     parser.add_argument("--updates", type=int, default=2, help="PPO iterations per variant; the first is a warm-up")
     parser.add_argument("--micro", action="store_true", help="the hot-path micro benchmarks (the default without --config)")
     parser.add_argument("--quick", action="store_true", help="fewer repeats, for a smoke check")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--modes", default="fp32,channels_last,bf16")
+    parser.add_argument("--device", default="cpu", help="torch device of the micro benchmarks (cpu, cuda)")
+    parser.add_argument("--modes", default="fp32,channels_last,bf16", help="IMPALA-CNN modes to time, comma-separated")
     parser.add_argument("--critic-rounds", type=int, default=0,
                         help="with --micro: interleaved rounds of the critic-overhead update benchmark")
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON here")

@@ -1,19 +1,14 @@
-"""What every tool's command line shares (`python -m tools.NAME`): usage errors and the project's
-ConfigError as one `error:` line with exit code 2, instead of argparse's usage block or a traceback."""
+"""What every tool's command line shares (`python -m tools.NAME`): src/cli.py's parser (defaults in
+--help, one-line usage errors), the project's ConfigError as one `error:` line with exit code 2
+instead of a traceback, and the sweep launcher's options."""
 from __future__ import annotations
 
 import argparse
 import functools
 import sys
 
+from src.cli import ArgumentParser  # noqa: F401  (the tools' parser)
 from src.errors import ConfigError
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse, with a usage error printed as one line (argparse prints the usage and the error)."""
-
-    def error(self, message: str):
-        self.exit(2, f"error: {self.prog}: {message} (--help lists the options)\n")
 
 
 def one_line_errors(main):
@@ -34,16 +29,17 @@ def one_line_errors(main):
 def add_launcher_arguments(p: argparse.ArgumentParser) -> None:
     """The sweep launcher's options (src/sweep.py, submitit): local processes or a SLURM job array."""
     g = p.add_argument_group("launcher (submitit)")
-    g.add_argument("--launcher", choices=("local", "slurm"), default="local")
+    g.add_argument("--launcher", choices=("local", "slurm"), default="local",
+                   help="local: processes on this machine; slurm: a submitit job array")
     g.add_argument("--jobs", type=int, default=1, help="cells at a time (slurm: the array's parallelism)")
     g.add_argument("--partition", default=None, help="slurm partition")
-    g.add_argument("--gpus-per-task", type=int, default=None)
-    g.add_argument("--cpus-per-task", type=int, default=None)
+    g.add_argument("--gpus-per-task", type=int, default=None, help="slurm GPUs per cell (default: submitit's)")
+    g.add_argument("--cpus-per-task", type=int, default=None, help="slurm CPUs per cell (default: submitit's)")
     g.add_argument("--mem", default=None, help="slurm --mem, e.g. 32G")
     g.add_argument("--time", type=int, default=None, help="slurm time limit per cell in minutes "
                    "(a cell that reaches it is checkpointed and requeued)")
-    g.add_argument("--account", default=None)
-    g.add_argument("--qos", default=None)
+    g.add_argument("--account", default=None, help="slurm account to charge")
+    g.add_argument("--qos", default=None, help="slurm quality of service")
     g.add_argument("--setup", action="append", default=None,
                    help="a shell line run before each cell on the node, e.g. 'source .venv/bin/activate'; repeatable")
 

@@ -40,12 +40,12 @@ class Refusal(ConfigError):
 
 
 def parse_args(argv):
-    p = ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="python -m tools.compare_runs", description=__doc__.split("\n")[0])
     p.add_argument("--experiment", action="append", required=True, help="experiment (game); repeatable")
     p.add_argument("--tag", action="append", default=[], help="only runs with tag key=value; repeatable")
     p.add_argument("--tracking-uri", default=None, help="default: $MLFLOW_TRACKING_URI or sqlite:///mlruns/mlflow.db")
     p.add_argument("--out", default=None, help="output folder (default outputs/compare/<experiments>)")
-    p.add_argument("--min-seeds", type=int, default=3)
+    p.add_argument("--min-seeds", type=int, default=3, help="variants with fewer finished seeds are listed, not compared")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
     p.add_argument("--no-log", action="store_true", help="do not log a comparison run to MLflow")
     return p.parse_args(argv)

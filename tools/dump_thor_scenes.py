@@ -154,11 +154,12 @@ class _Snapshot:
 
 
 def parse_args(argv):
-    p = ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="python -m tools.dump_thor_scenes", description=__doc__.split("\n")[0])
     p.add_argument("--out", required=True, help="data dir (env.navigation.data_dir)")
     p.add_argument("--scenes", nargs="+", default=None, help="FloorPlan names (default: all of --room-types)")
-    p.add_argument("--room-types", nargs="+", default=list(NAV_ROOM_TYPES), choices=NAV_ROOM_TYPES)
-    p.add_argument("--scenes-per-split", type=int, nargs=3, default=[20, 5, 5], metavar=("TRAIN", "VAL", "TEST"))
+    p.add_argument("--room-types", nargs="+", default=list(NAV_ROOM_TYPES), choices=NAV_ROOM_TYPES, help="room types to dump")
+    p.add_argument("--scenes-per-split", type=int, nargs=3, default=[20, 5, 5], metavar=("TRAIN", "VAL", "TEST"),
+                   help="scenes per room type in each split (SAVN: 20 5 5)")
     p.add_argument("--embeddings", default=None, help="HDF5 map class -> vector (e.g. GloVe 300-d) to copy in")
     p.add_argument("--start-timeout", type=int, default=120, help="seconds to wait for the simulator")
     p.add_argument("--batch", type=int, default=64, help="frames per ResNet-18 batch")

@@ -58,22 +58,23 @@ EXPERIMENT = "analysis"
 
 
 def parse_args(argv):
-    p = ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--checkpoint", required=True, type=Path)
+    p = ArgumentParser(prog="python -m tools.estimate_true_values", description=__doc__.split("\n")[0])
+    p.add_argument("--checkpoint", required=True, type=Path, help="the trained run's checkpoint (.ckpt)")
     p.add_argument("--levels", type=int, default=50, help="N levels (default 50)")
     p.add_argument("--states", type=int, default=1000, help="K sampled states (default 1000)")
-    p.add_argument("--method", choices=("finetune", "rollout", "both"), default="finetune")
+    p.add_argument("--method", choices=("finetune", "rollout", "both"), default="finetune",
+                   help="finetune a critic per level (the paper's), Monte Carlo rollouts, or both")
     p.add_argument("--rollouts", type=int, default=4, help="MC rollouts per (state, first action)")
-    p.add_argument("--finetune-envs", type=int, default=16)
+    p.add_argument("--finetune-envs", type=int, default=16, help="envs collecting each level's finetuning data")
     p.add_argument("--finetune-steps", type=int, default=256, help="steps per env of each level's data")
     p.add_argument("--epochs", type=int, default=30, help="passes over each level's data")
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr", type=float, default=1e-3, help="finetuning learning rate")
     p.add_argument("--max-start-step", type=int, default=200, help="Procgen: t* < this")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="level and state sampling seed")
     p.add_argument("--out", type=Path, default=None, help="default outputs/true_values/<run>_<method>.npz")
     p.add_argument("--force", action="store_true", help="overwrite --out")
     p.add_argument("--tracking-uri", default=None, help="default: the checkpoint's store")
-    p.add_argument("--no-log", action="store_true")
+    p.add_argument("--no-log", action="store_true", help="write the npz only; log nothing to MLflow")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: tiny batches contend)")
     args = p.parse_args(argv)
     for name in ("threads", "levels", "states", "rollouts", "finetune_envs", "finetune_steps", "epochs", "max_start_step"):

@@ -183,13 +183,14 @@ def table(results: dict) -> str:
 
 
 def main(argv=None) -> int:
-    p = ArgumentParser(description="one variant of the training-loop benchmark (internal)")
-    p.add_argument("--worker", action="store_true")
-    p.add_argument("--config", required=True)
-    p.add_argument("--variant", required=True)
-    p.add_argument("--updates", type=int, required=True)
-    p.add_argument("--record", type=Path, required=True)
-    p.add_argument("overrides", nargs="*")
+    p = ArgumentParser(prog="python -m tools.loop_benchmark",
+                       description="one variant of the training-loop benchmark (internal)")
+    p.add_argument("--worker", action="store_true", help="run one variant here (tools.benchmark starts these)")
+    p.add_argument("--config", required=True, help="config to time")
+    p.add_argument("--variant", required=True, help="critic: baseline, dynamic or control")
+    p.add_argument("--updates", type=int, required=True, help="PPO iterations; the first is a warm-up")
+    p.add_argument("--record", type=Path, required=True, help="JSON file the timings are written to")
+    p.add_argument("overrides", nargs="*", help="key=value config overrides")
     args = p.parse_args(argv)
     worker(args.config, args.variant, args.overrides, args.updates, args.record)
     return 0

@@ -23,11 +23,11 @@ from tools.cli import ArgumentParser, one_line_errors
 
 
 def parse_args(argv):
-    p = ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="python -m tools.make_nav_scenes", description=__doc__.split("\n")[0])
     p.add_argument("--out", required=True, help="data dir to write (env.navigation.data_dir)")
     p.add_argument("--scenes-per-split", type=int, nargs=3, default=[20, 5, 5], metavar=("TRAIN", "VAL", "TEST"),
                    help="scenes per room type in each split (SAVN: 20 5 5)")
-    p.add_argument("--room-types", nargs="+", default=list(NAV_ROOM_TYPES), choices=NAV_ROOM_TYPES)
+    p.add_argument("--room-types", nargs="+", default=list(NAV_ROOM_TYPES), choices=NAV_ROOM_TYPES, help="room types to generate")
     p.add_argument("--feature-channels", type=int, default=32, help="C of the C x 7 x 7 feature maps")
     p.add_argument("--seed", type=int, default=0, help="generator seed (rooms, colours, extractor, embeddings)")
     p.add_argument("--workers", type=int, default=2, help="parallel processes")

@@ -49,11 +49,11 @@ MAX_COMPONENTS = 10
 
 
 def parse_args(argv):
-    p = ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="python -m tools.multiscene_table", description=__doc__.split("\n")[0])
     p.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1 per variant")
     p.add_argument("--total-steps", type=int, default=None, help="env steps per run (default: the config's)")
     p.add_argument("--tracking-uri", default=None, help="default: $MLFLOW_TRACKING_URI or sqlite:///mlruns/mlflow.db")
-    p.add_argument("--out", default="outputs/multiscene")
+    p.add_argument("--out", default="outputs/multiscene", help="folder of the table, figure and JSON")
     p.add_argument("--quick", action="store_true", help="tiny budget, for tests")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
     return p.parse_args(argv)

@@ -39,10 +39,10 @@ SPLITS = ("val", "test")
 
 
 def parse_args(argv):
-    p = ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="python -m tools.paper_table", description=__doc__.split("\n")[0])
     p.add_argument("--sweep", required=True, help="the sweep's parent run id (tools/sweep.py prints it)")
     p.add_argument("--tracking-uri", default=None, help="default: $MLFLOW_TRACKING_URI or sqlite:///mlruns/mlflow.db")
-    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--out", type=Path, default=None, help="output folder (default outputs/paper_table/<sweep>)")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
     p.add_argument("--no-log", action="store_true", help="do not log the tables to the parent run")
     p.add_argument("--select-best", action="store_true",

@@ -28,11 +28,11 @@ METRICS = {"return_train": "eval/train_levels/episode_return", "return_test": "e
 
 
 def parse_args(argv):
-    p = ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--config", default="multiscene_dynamic.yaml")
-    p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--tracking-uri", default=None)
-    p.add_argument("--out", default="outputs/precision_check")
+    p = ArgumentParser(prog="python -m tools.precision_check", description=__doc__.split("\n")[0])
+    p.add_argument("--config", default="multiscene_dynamic.yaml", help="config trained at each precision")
+    p.add_argument("--seeds", type=int, default=3, help="seeds 0..S-1 per precision")
+    p.add_argument("--tracking-uri", default=None, help="MLflow store (default: $MLFLOW_TRACKING_URI or sqlite:///mlruns/mlflow.db)")
+    p.add_argument("--out", default="outputs/precision_check", help="folder of the comparison JSON and table")
     p.add_argument("overrides", nargs="*", help="key=value overrides for every run")
     args = p.parse_args(argv)
     if args.seeds < 2:

@@ -75,7 +75,7 @@ Z_POWER = 1.959964 + 0.841621  # two-sided 5% test, 80% power
 
 
 def parse_args(argv):
-    p = ArgumentParser(description=__doc__.split("\n")[0], prog="python -m tools.regime_map")
+    p = ArgumentParser(prog="python -m tools.regime_map", description=__doc__.split("\n")[0])
     p.add_argument("--settings", default=",".join(SETTINGS), help="comma-separated names from --list")
     p.add_argument("--critics", default="baseline,dynamic", help="baseline first, then those compared with it")
     p.add_argument("--seeds", type=int, default=10, help="seeds 0..S-1 per setting and critic")

@@ -39,7 +39,7 @@ def _names(text: str, flag: str) -> list:
 
 
 def parse_args(argv):
-    p = ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="python -m tools.sweep", description=__doc__.split("\n")[0])
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--games", help=f"comma-separated Procgen games of Table 1: {','.join(GAMES)}")
     what.add_argument("--configs", help="comma-separated config names (e.g. the navigation systems)")
@@ -48,7 +48,7 @@ def parse_args(argv):
     p.add_argument("--steps", type=int, required=True, help="trainer.total_steps of every cell")
     p.add_argument("--experiment", default="sweeps", help="MLflow experiment of the parent and its children")
     p.add_argument("--name", default=None, help="the parent run's name")
-    p.add_argument("--tracking-uri", default=None)
+    p.add_argument("--tracking-uri", default=None, help="MLflow store (default: the configs')")
     p.add_argument("--out", type=Path, default=None, help="logs and submitit folders (default outputs/sweep/<key>)")
     p.add_argument("--collect", action="store_true", help="only report the cells and finish the parent")
     add_launcher_arguments(p)

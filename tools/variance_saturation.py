@@ -42,14 +42,14 @@ KIND = "variance_saturation"
 
 
 def parse_args(argv):
-    p = ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--config", required=True)
+    p = ArgumentParser(prog="python -m tools.variance_saturation", description=__doc__.split("\n")[0])
+    p.add_argument("--config", required=True, help="config of every cell, e.g. coinrun_dynamic.yaml")
     p.add_argument("--levels", required=True, help="comma-separated level counts, e.g. 10,50,100")
     p.add_argument("--steps", type=int, required=True, help="trainer.total_steps of every cell")
     p.add_argument("--seeds", type=int, default=1, help="seeds 0..S-1 per level count")
     p.add_argument("--levels-key", default="env.num_levels", help="multiscene: env.multiscene.num_scenes")
     p.add_argument("--name", default=None, help="parent run name (default variance_saturation_<config>)")
-    p.add_argument("--tracking-uri", default=None)
+    p.add_argument("--tracking-uri", default=None, help="MLflow store (default: the config's)")
     p.add_argument("--out", type=Path, default=None, help="default outputs/variance_saturation/<sweep_key>")
     add_launcher_arguments(p)
     mode = p.add_mutually_exclusive_group()

@@ -33,7 +33,7 @@ class EvaluationStopped(Exception):
 def run_episodes(agent, env, episodes_per_env, max_steps: int, stop=None, generator=None) -> list:
     """The first `episodes_per_env` episodes each env of `env` finishes (the others are dropped);
     `episodes_per_env` is one count for every env or an array with each env's own (a fixed list's
-    quotas). `stop()` is asked before every step: when it is true (SIGINT/SIGTERM during a training
+    quotas). `stop(episodes done)` is asked before every step: when it is true (SIGINT/SIGTERM during a training
     run's evaluation) EvaluationStopped is raised and nothing partial is returned. The agent acts in
     eval mode (dropout off, as SAVN's `model.eval()` at validation) and is put back in its mode
     afterwards. A self-adaptive agent (SAVN) acts through its episode policy: it takes its inner
@@ -51,7 +51,7 @@ def run_episodes(agent, env, episodes_per_env, max_steps: int, stop=None, genera
         for _ in range(max_steps):
             if (done_count >= quota).all():
                 break
-            if stop is not None and stop():
+            if stop is not None and stop(len(episodes)):
                 raise EvaluationStopped
             res = runner.step(runner.act())
             for ep in res.episodes:
@@ -86,6 +86,16 @@ def split_episodes(agent, cfg: DictConfig, split: str, num_episodes: int, num_en
         return run_episodes(agent, env, quota, max_steps, stop, generator)
     finally:
         env.close()
+
+
+def played(cfg: DictConfig, split: str, num_episodes: int, num_envs: int, parts: int = 1) -> int:
+    """How many episodes `split_episodes` returns on one of `parts` ranks: a fixed list's share, else
+    a whole number per env (`num_episodes` rounded up to a multiple of the envs)."""
+    if _fixed(cfg, split):
+        return len(range(0, num_episodes)[::parts]) if parts > 1 else num_episodes
+    share = math.ceil(num_episodes / parts) if parts > 1 else num_episodes
+    envs = min(num_envs, share)
+    return math.ceil(share / envs) * envs
 
 
 def _fixed(cfg: DictConfig, split: str) -> bool:
@@ -147,11 +157,12 @@ class EvaluationCallback(L.Callback):
         tick = ticker(trainer, "evaluating")
         count = final_episodes(self.cfg) if final else e.num_episodes
 
-        def stop() -> bool:
-            tick()
+        episodes, split = {}, None
+
+        def stop(done: int) -> bool:
+            tick(f"{split} {done}/{played(self.cfg, split, count, math.ceil(e.num_envs / world), world)} episodes")
             return trainer.received_sigterm
 
-        episodes = {}
         with trainer.profiler.profile("evaluation"):
             for split in eval_splits(self.cfg):
                 try:

@@ -1,15 +1,22 @@
 """`python -m src.train --config X --dry-run`: what a run would do, with nothing written.
 
-It prints the resolved config, the parameters per part of the agent, the memory estimate
-(src/runtime/memory.py) with the preflight's verdict (a run that would be refused exits 2, as
-the run would, with the same line), the number of updates, evaluations and checkpoints, and a time estimate
-from a short timed warm-up: a few real env steps of the policy (the rollout) and one forward and
-backward pass over a few steps of a minibatch, scaled to the run's sizes. No MLflow run, no
-outputs folder, no checkpoint; navigation scenes that are not there yet are generated into a
-temporary folder for the estimates and removed.
+It prints the config sections the run uses (all of it with --verbose), the parameters per part of
+the agent, the memory estimate (src/runtime/memory.py) with the preflight's verdict (a run that
+would be refused exits 2, as the run would, with the same line), the number of updates,
+evaluations and checkpoints, and a time estimate from a short timed warm-up with the run's own
+thread settings: a few real env steps of the policy (the rollout), the median of three forward and
+backward passes over a few steps of a minibatch, and a checkpoint's serialisation, scaled to the
+run's sizes; evaluation is bounded by its episode caps. When the machine is busy (load average
+against its cores) the estimate says it is an upper bound. No MLflow run, no outputs folder, no
+checkpoint; navigation scenes that are not there yet are generated into a temporary folder for the
+estimates and removed.
 """
 from __future__ import annotations
 
+import io
+import math
+import os
+import statistics
 import time
 
 from omegaconf import DictConfig, OmegaConf
@@ -18,6 +25,32 @@ from src.machine import on_cuda, usable_cores
 from src.schema import ASYNCHRONOUS, rollout_envs, steps_per_update, updates_for
 
 WARMUP_STEPS = 8
+FB_REPEATS = 3
+PROCGEN_EPISODE_CAP = 1000  # Procgen ends every episode at 1000 steps at the latest
+BUSY_LOAD = 0.5              # load average per usable core above which the machine counts as busy
+
+
+def used_config(cfg: DictConfig) -> DictConfig:
+    """The sections of the resolved config the run reads: the env family's own subsection only
+    (env.multiscene, env.navigation) and algo.savn only for SAVN."""
+    out = OmegaConf.to_container(cfg, resolve=True)
+    for family in ("multiscene", "navigation"):
+        if cfg.env.name != family:
+            out["env"].pop(family, None)
+    if cfg.algo.name != "savn":
+        out["algo"].pop("savn", None)
+    return OmegaConf.create(out)
+
+
+def eval_episode_cap(cfg: DictConfig) -> int:
+    """The longest an evaluation episode can be: the multi-scene horizon, navigation's evaluation
+    caps, Procgen's timeout."""
+    if cfg.env.name == "multiscene":
+        return cfg.env.multiscene.horizon
+    if cfg.env.name == "navigation":
+        nav = cfg.env.navigation
+        return max([nav.eval_max_steps, *dict(nav.eval_max_steps_by_room).values()])
+    return PROCGEN_EPISODE_CAP
 
 
 def parameter_parts(agent) -> dict:
@@ -102,12 +135,24 @@ def warmup(cfg: DictConfig, device: str = "cpu") -> dict:
         (out["logits"].float().sum() + out["value"].float().sum()).backward()
 
     forward_backward()  # first pass: lazy init, not timed
-    sync()
+    times = []
+    for _ in range(FB_REPEATS):
+        sync()
+        start = time.perf_counter()
+        forward_backward()
+        sync()
+        times.append((time.perf_counter() - start) / T)
+    return {"step_s": step_s, "fb_s": statistics.median(times), "envs": envs, "ckpt_s": checkpoint_seconds(agent)}
+
+
+def checkpoint_seconds(agent) -> float:
+    """Seconds to serialise the weights and Adam's two moments (a checkpoint's bulk), in memory."""
+    import torch
+
+    state = {k: v.detach().cpu() for k, v in agent.state_dict().items()}
     start = time.perf_counter()
-    forward_backward()
-    sync()
-    fb_s = (time.perf_counter() - start) / T
-    return {"step_s": step_s, "fb_s": fb_s}
+    torch.save({"weights": state, "exp_avg": state, "exp_avg_sq": state}, io.BytesIO())
+    return time.perf_counter() - start
 
 
 def _savn_warmup(agent, env) -> dict:
@@ -129,23 +174,58 @@ def _savn_warmup(agent, env) -> dict:
         start = time.perf_counter()
         torch.stack([o.logits.sum() + o.value.sum() for o in outs]).sum().backward()
         fb_s = (time.perf_counter() - start) / WARMUP_STEPS
-    return {"step_s": step_s, "fb_s": fb_s}
+    return {"step_s": step_s, "fb_s": fb_s, "envs": 1, "ckpt_s": checkpoint_seconds(agent)}
+
+
+def eval_seconds(cfg: DictConfig, w: dict) -> tuple[float, str]:
+    """At most how long evaluation takes: every evaluation's splits played until each env has its
+    episodes, every episode at its cap (or eval.max_steps batched steps), at the warm-up's speed per env."""
+    every = cfg.eval.every_n_updates
+    if not every:
+        return 0.0, "no evaluation"
+    from src.envs import eval_splits
+    from src.schema import final_episodes
+
+    def one(episodes: int) -> float:
+        envs = min(cfg.eval.num_envs, episodes)
+        steps = min(cfg.eval.max_steps, math.ceil(episodes / envs) * eval_episode_cap(cfg))
+        return len(eval_splits(cfg)) * steps * w["step_s"] * envs / w["envs"]
+
+    periodic = (updates_for(cfg) - 1) // every
+    total = periodic * one(cfg.eval.num_episodes) + one(final_episodes(cfg))
+    return total, (f"{periodic} x {cfg.eval.num_episodes} + 1 x {final_episodes(cfg)} episodes a split, "
+                   f"each at most {eval_episode_cap(cfg)} steps")
 
 
 def time_estimate(cfg: DictConfig, w: dict) -> str:
+    """Training (rollouts and updates, or A3C's parallel segments), checkpoints, and evaluation's bound."""
     T, upd = cfg.algo.num_steps, updates_for(cfg)
+    ckpt = (upd + upd // cfg.trainer.checkpoint_every_n_updates) * w["ckpt_s"]  # last.ckpt and update<N>.ckpt
     if cfg.algo.name in ASYNCHRONOUS:
         segment = T * (w["step_s"] + w["fb_s"])
         parallel = min(cfg.algo.num_workers, usable_cores())
         sps = parallel * T / segment
-        total = cfg.trainer.total_steps / sps
+        train = cfg.trainer.total_steps / sps
         what = f"{sps:.0f} env steps/s ({parallel} workers at a time, {segment:.2f} s a segment of {T} steps)"
     else:
         rollout = T * w["step_s"]
         update = cfg.algo.update_epochs * cfg.algo.num_minibatches * T * w["fb_s"]
-        total = upd * (rollout + update)
+        train = upd * (rollout + update)
         what = f"{upd} updates x ({rollout:.1f} s rollout + {update:.1f} s update)"
-    return f"~{_duration(total)}: {what}"
+    ev, ev_what = eval_seconds(cfg, w)
+    return (f"~{_duration(train + ckpt)} training and checkpoints, up to {_duration(ev)} evaluation\n"
+            f"  training: {what}\n  checkpoints: {_duration(ckpt)} ({w['ckpt_s'] * 1000:.0f} ms each)\n"
+            f"  evaluation: at most {_duration(ev)} ({ev_what})")
+
+
+def busy_note() -> str:
+    """A line when other work loads the machine (the warm-up then runs slow: an upper bound)."""
+    cores = usable_cores()
+    load = os.getloadavg()[0]
+    if load <= BUSY_LOAD * cores:
+        return ""
+    return (f"\n  machine busy: load average {load:.1f} on {cores} usable cores before the warm-up, so this "
+            "is an upper bound (the run is faster once the other work stops)")
 
 
 def _duration(s: float) -> str:
@@ -158,12 +238,15 @@ def _duration(s: float) -> str:
     return f"{s / 86400:.1f} days"
 
 
-def report(cfg: DictConfig) -> tuple[str, str | None]:
+def report(cfg: DictConfig, verbose: bool = False) -> tuple[str, str | None]:
     """The dry run's text, and the memory preflight's refusal (None when the run fits): the line the
     real run would stop with. Navigation scenes that are missing (the first real run would generate
     them) are generated into a temporary folder for the estimates, and removed."""
+    from src.runtime.quiet import quiet_third_party
+
+    quiet_third_party()
     if not _scenes_missing(cfg):
-        return _report(cfg, cfg, "")
+        return _report(cfg, cfg, "", verbose)
     import tempfile
 
     with tempfile.TemporaryDirectory(prefix="dve_dry_run_scenes_") as tmp:
@@ -173,10 +256,10 @@ def report(cfg: DictConfig) -> tuple[str, str | None]:
         OmegaConf.set_readonly(work, False)
         work = merge_overrides(work, [f"env.navigation.data_dir={tmp}"])
         return _report(cfg, work, f" (on scenes generated into a temporary folder, now removed; the first run "
-                                  f"generates them into {cfg.env.navigation.data_dir})")
+                                  f"generates them into {cfg.env.navigation.data_dir})", verbose)
 
 
-def _report(cfg: DictConfig, work: DictConfig, note: str) -> tuple[str, str | None]:
+def _report(cfg: DictConfig, work: DictConfig, note: str, verbose: bool) -> tuple[str, str | None]:
     from src.errors import ConfigError
     from src.runtime import memory
 
@@ -187,7 +270,9 @@ def _report(cfg: DictConfig, work: DictConfig, note: str) -> tuple[str, str | No
         refused = None
     except ConfigError as exc:
         refused = str(exc)
-    lines = ["# resolved config", OmegaConf.to_yaml(cfg, resolve=True).rstrip(), "",
+    shown = OmegaConf.to_yaml(cfg, resolve=True) if verbose else OmegaConf.to_yaml(used_config(cfg))
+    lines = ["# resolved config" + ("" if verbose else " (the sections this run uses; --verbose: all)"),
+             shown.rstrip(), "",
              f"# parameters: {est['parameters']:,}"]
     lines += [f"  {name}: {n:,}" for name, n in parameter_parts(agent).items()]
     lines += ["", "# memory (per machine)", memory.describe(est),
@@ -200,7 +285,9 @@ def _report(cfg: DictConfig, work: DictConfig, note: str) -> tuple[str, str | No
         lines += ["", "# time: no estimate: the run is for a CUDA device and this machine has none "
                       "(a CPU warm-up would not tell the GPU's speed)"]
     else:
-        lines += ["", f"# time (estimate from a warm-up of {WARMUP_STEPS} env steps and one forward/backward on "
-                  f"{device}; evaluation and diagnostics not included){note}",
-                  "  " + time_estimate(cfg, warmup(work, device))]
+        busy = busy_note()
+        threads = cfg.trainer.torch_threads or "torch's default"
+        lines += ["", f"# time (estimate from a warm-up on {device}, {threads} torch threads: {WARMUP_STEPS} env "
+                  f"steps, {FB_REPEATS} forward/backward passes, a checkpoint; diagnostics not included){note}",
+                  "  " + time_estimate(cfg, warmup(work, device)) + busy]
     return "\n".join(lines) + "\n", refused

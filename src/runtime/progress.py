@@ -17,12 +17,15 @@
   / minibatches per update) / updates, i.e. `(epoch + (batch_idx + 1) / trainer.num_training_batches)
   / trainer.max_epochs`; its rollout counts as no progress. A3C (no fixed number of reports per
   update) counts env steps: steps / `trainer.total_steps`. At update boundaries both read the same
-  (when `trainer.total_steps` is a whole number of updates). On a terminal the bar is drawn over env
-  steps; its ETA is this one.
+  (when `trainer.total_steps` is a whole number of updates). On a terminal the bar is drawn over
+  this same progress, with the env steps beside it; its ETA is this one.
   ETA = elapsed * (1 - progress) / (progress - progress at this session's start), over wall time
   (rollouts, evaluation and diagnostics included); `-` before any progress, and once training is
   done but the run is not (the final evaluation's `evaluating` lines), `0s` on the run's last line
-  only: while work is left, a remaining time that rounds to 0 s reads `<1s` (`eta_text`).
+  only: while work is left, a remaining time that rounds to 0 s reads `<1s` (`eta_text`). While
+  the progress stands still (a rollout, an evaluation) the ETA counts down from its value at the
+  last move, so it never rises while nothing moves. An evaluation's lines and the bar also say how
+  many of the split's episodes are done (`evaluating 1m00s | test_levels 37/64 episodes | ...`).
   SPS counts env steps. So the last update of a two-update run reads `step 32768/32768 (75.0%)`
   halfway through its optimisation, never 100% and `ETA 0s` before it ends.
 * `RunConsole`: those plain lines, echoed to stdout and appended to `<run folder>/train.log`,
@@ -79,7 +82,7 @@ PERIODIC = ("train", "rollout", "evaluating")  # kinds of the periodic lines (on
 DRAW_EVERY_S = 0.5  # on a terminal, `tick()` redraws the bar at most this often
 
 
-def _nothing() -> None:
+def _nothing(detail=None) -> None:
     pass
 
 
@@ -89,7 +92,7 @@ def ticker(trainer, kind: str):
     no trainer, a DDP rank other than zero)."""
     bar = getattr(trainer, "progress_bar_callback", None) if trainer is not None else None
     if isinstance(bar, RunProgressBar) and bar.is_enabled:
-        return lambda: bar.tick(kind)
+        return lambda detail=None: bar.tick(kind, detail)
     return _nothing
 
 
@@ -158,6 +161,8 @@ class RunProgressBar(TQDMProgressBar):
         self.terminal = False
         self._start_time = self._start_steps = self._last_line = None
         self._start_progress, self._last_draw = 0.0, float("-inf")
+        self._eta_at = None  # (progress, clock) when the progress last moved
+        self._detail = None  # what the current phase has done, e.g. "test_levels 37/64 episodes"
         self._update = None  # the current update (Lightning epoch) and its minibatches done
         self._batches = 0
         self._finished = False
@@ -193,17 +198,26 @@ class RunProgressBar(TQDMProgressBar):
         sps = done / elapsed if elapsed > 0 and done > 0 else None
         fraction = self.progress(steps)
         gained = fraction - self._start_progress
-        eta = elapsed * (1 - fraction) / gained if elapsed > 0 and gained > 0 else None
+        moved = self._note_progress(fraction, now) - self._start_time  # when the progress reached `fraction`
+        # the ETA at that moment, counted down since: it never rises while the progress stands still
+        eta = max(0.0, moved * (1 - fraction) / gained - (elapsed - moved)) if moved > 0 and gained > 0 else None
         if self._finished:
             eta = 0.0
         elif fraction >= 1:
             eta = None
         return sps, eta
 
+    def _note_progress(self, fraction: float, now: float) -> float:
+        """The clock when the progress reached `fraction` (now, the first time it is seen)."""
+        if self._eta_at is None or self._eta_at[0] != fraction:
+            self._eta_at = (fraction, now)
+        return self._eta_at[1]
+
     def line(self, kind: str, steps: int, now: float) -> str:
         """e.g. 'train 7m02s | step 16384/32768 (50.0%) | 38.8 SPS | ETA 7m02s | return 5.20 | ...'."""
         sps, eta = self.rates(steps, now)
-        parts = [f"{kind} {duration(now - self._start_time)}", f"step {steps}/{self.total} ({100 * self.progress(steps):.1f}%)",
+        parts = [f"{kind} {duration(now - self._start_time)}", *([self._detail] if self._detail else []),
+                 f"step {steps}/{self.total} ({100 * self.progress(steps):.1f}%)",
                  f"{_number(sps, '.1f')} SPS", f"ETA {eta_text(eta, self._finished)}"]
         for label, key in (*TRAIN_FIELDS[self.family], *EVAL_FIELDS[self.family]):
             parts.append(f"{label} {_number(self._metric(key))}")
@@ -213,7 +227,9 @@ class RunProgressBar(TQDMProgressBar):
 
     def postfix(self, steps: int, now: float) -> dict:
         sps, eta = self.rates(steps, now)
-        shown = {"SPS": _number(sps, ".1f"), "ETA": eta_text(eta, self._finished)}
+        shown = {"step": f"{steps}/{self.total}", "SPS": _number(sps, ".1f"), "ETA": eta_text(eta, self._finished)}
+        if self._detail:
+            shown["now"] = self._detail
         for label, key in (*TRAIN_FIELDS[self.family], *EVAL_FIELDS[self.family]):
             shown[label] = _number(self._metric(key))
         return shown
@@ -237,25 +253,29 @@ class RunProgressBar(TQDMProgressBar):
     def _draw(self, now: float) -> None:
         if self.terminal and self._train_progress_bar is not None:
             self._last_draw = now
-            bar = self.train_progress_bar
-            bar.n = self._steps()
-            bar.set_postfix(self.postfix(bar.n, now), refresh=True)
+            bar, steps = self.train_progress_bar, self._steps()
+            bar.n = round(self.progress(steps) * self.total)  # the lines' progress figure, not the env steps
+            bar.set_postfix(self.postfix(steps, now), refresh=True)
 
     def _tick(self, line: str | None = None) -> None:
         """From a training hook: move the bar; then the line `line` ("eval", "done"), or a periodic
         `train` one when `log_every_s` has passed since the last line."""
         now = self.clock()
+        self._detail = None  # a training hook: the phase with a detail (an evaluation) is over
+        if self._trainer is not None:
+            self._note_progress(self.progress(self._steps()), now)
         self._draw(now)
         if line is not None or now - self._last_line >= self.every:
             self._write(line or "train", now)
 
-    def tick(self, kind: str = "train") -> None:
+    def tick(self, kind: str = "train", detail: str | None = None) -> None:
         """From a phase without training hooks, at each env step (see `ticker`): a periodic line of
         kind `kind` when `log_every_s` has passed since the last line; on a terminal, the bar redrawn
         at most every DRAW_EVERY_S. Otherwise a clock read and two comparisons. Before the run
         starts, after it ends and when the bar is disabled: nothing."""
         if self._start_time is None or self._finished:
             return
+        self._detail = detail
         now = self.clock()
         if now - self._last_line >= self.every:
             self._draw(now)
@@ -286,9 +306,9 @@ class RunProgressBar(TQDMProgressBar):
             self._listeners.remove(self._logged)
 
     def init_train_tqdm(self) -> Tqdm:
-        return Tqdm(desc="env steps", total=self.total, initial=self._start_steps, disable=self.is_disabled,
-                    leave=True, dynamic_ncols=True, file=self.console.stream, smoothing=0,
-                    bar_format="{desc} {n}/{total} {percentage:3.0f}%|{bar}| {elapsed}{postfix}")
+        return Tqdm(desc="progress", total=self.total, initial=round(self._start_progress * self.total),
+                    disable=self.is_disabled, leave=True, dynamic_ncols=True, file=self.console.stream, smoothing=0,
+                    bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed}{postfix}")
 
     def on_train_start(self, trainer, pl_module) -> None:
         if self.is_disabled:

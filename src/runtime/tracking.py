@@ -135,9 +135,19 @@ def make_logger(cfg: DictConfig, run_id: str | None = None, uri: str | None = No
 
     uri = uri or tracking_uri(cfg)
     prepare_store(uri)
-    run_name = cfg.logger.run_name or f"{cfg.env.game}_{cfg.model.critic}_s{cfg.seed}"
+    run_name = cfg.logger.run_name or default_run_name(cfg)
     return RunLogger(experiment_name=experiment_name(cfg), run_name=run_name, tracking_uri=uri,
                      tags=run_tags(cfg), artifact_location=artifact_location(cfg, uri), run_id=run_id)
+
+
+def default_run_name(cfg: DictConfig, now: float | None = None) -> str:
+    """<game>_<critic>[_<algo> on navigation]_s<seed>_<MMDD-HHMMSS>: the critic and seed readable in
+    MLflow's runs list, and two runs of one config told apart by their start time."""
+    import time
+
+    algo = f"_{cfg.algo.name}" if cfg.env.name == "navigation" else ""
+    stamp = time.strftime("%m%d-%H%M%S", time.localtime(now))
+    return f"{cfg.env.game}_{cfg.model.critic}{algo}_s{cfg.seed}_{stamp}"
 
 
 def log_config(logger: "MLFlowLogger", cfg: DictConfig) -> None:

@@ -11,7 +11,7 @@ import pytest
 from src.config import load_config
 from src.errors import ConfigError
 from src.models.build import build_agent
-from src.runtime.dry_run import parameter_parts, schedule, time_estimate
+from src.runtime.dry_run import busy_note, eval_seconds, parameter_parts, schedule, time_estimate, used_config
 from src.schema import updates_for
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -40,8 +40,13 @@ def test_dry_run_reports_and_writes_nothing(tmp_path):
     assert "  evaluations: 10" in out  # after updates 10, 20, ..., 90, and the final one
     assert "3 x update<N>.ckpt (every 25)" in out and schedule(cfg)["evaluations"] == 10
     assert re.search(r"rollout storage: [0-9.]+ GB", out) and "total:" in out
-    assert re.search(r"\n  ~[0-9.]+ (s|min|h|days): 98 updates x \([0-9.]+ s rollout \+ [0-9.]+ s update\)", out), out
-    assert "model:\n  critic: dynamic" in out and "seed: 0" in out  # the resolved config
+    assert re.search(r"\n  ~[0-9.]+ (s|min|h|days) training and checkpoints, up to [0-9.]+ (s|min|h|days) evaluation\n"
+                     r"  training: 98 updates x \([0-9.]+ s rollout \+ [0-9.]+ s update\)\n"
+                     r"  checkpoints: [0-9.]+ (s|min|h|days) \([0-9]+ ms each\)\n"
+                     r"  evaluation: at most [0-9.]+ (s|min|h|days) \(9 x 64 \+ 1 x 64 episodes a split, each at most 16 "
+                     r"steps\)", out), out
+    assert "model:\n  critic: dynamic" in out and "seed: 0" in out  # the resolved config: the sections it uses
+    assert "  multiscene:\n" in out and "  navigation:\n" not in out and "  savn:\n" not in out
     assert "\n  verdict: fits in the memory free now\n" in out
     assert not (tmp_path / "store").exists() and not (tmp_path / "out").exists()
 
@@ -76,7 +81,7 @@ def test_dry_run_of_a3c_without_scenes_leaves_no_scenes_behind(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "on scenes generated into a temporary folder, now removed" in proc.stdout
     # the worker count depends on this machine's cores: test_a3c_estimate_takes_the_usable_cores checks it
-    assert re.search(r"\n  ~[0-9.]+ (s|min|h|days): [0-9]+ env steps/s \([0-9]+ workers at a time", proc.stdout), proc.stdout
+    assert re.search(r"\n  training: [0-9]+ env steps/s \([0-9]+ workers at a time", proc.stdout), proc.stdout
     assert "x 12 copies" in proc.stdout  # 4 workers' local copies and gradients, the shared model and Adam
     assert f"data_dir: {tmp_path}/scenes" in proc.stdout
     assert not (tmp_path / "scenes").exists() and not (tmp_path / "store").exists() and not (tmp_path / "out").exists()
@@ -88,29 +93,73 @@ def test_a3c_estimate_takes_the_usable_cores(monkeypatch, cores):
     at 10 x (step + forward/backward) s a segment, so env steps/s = parallel x 10 / segment."""
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cores)))
     monkeypatch.setattr(os, "cpu_count", lambda: cores)
-    cfg = load_config("navigation_small.yaml", ["trainer.total_steps=100000"])
-    text = time_estimate(cfg, {"step_s": 0.004, "fb_s": 0.006})
+    cfg = load_config("navigation_small.yaml", ["trainer.total_steps=100000", "eval.every_n_updates=0"])
+    text = time_estimate(cfg, {"step_s": 0.004, "fb_s": 0.006, "envs": 1, "ckpt_s": 0.0})
     parallel = min(4, cores)
     sps = parallel * 10 / (10 * 0.01)  # 40, 80 or 160 env steps/s
-    assert text == f"~{100000 / sps / 60:.0f} min: {sps:.0f} env steps/s ({parallel} workers at a time, 0.10 s a " \
-                   f"segment of 10 steps)"
+    assert text.splitlines()[:2] == [f"~{100000 / sps / 60:.0f} min training and checkpoints, up to 0 s evaluation",
+                                      f"  training: {sps:.0f} env steps/s ({parallel} workers at a time, 0.10 s a "
+                                      "segment of 10 steps)"]
 
 
 def test_ppo_estimate_does_not_depend_on_the_cores(monkeypatch):
     """The synchronous estimate is updates x (rollout + update) from the warm-up's timings alone."""
     cfg = load_config("multiscene_dynamic.yaml", ["trainer.total_steps=100000"])
     texts = set()
+    w = {"step_s": 0.01, "fb_s": 0.002, "envs": cfg.env.num_envs, "ckpt_s": 0.0}
     for cores in (1, 2, 8):
         monkeypatch.setattr(os, "sched_getaffinity", lambda pid, n=cores: set(range(n)))
-        texts.add(time_estimate(cfg, {"step_s": 0.01, "fb_s": 0.002}))
+        texts.add(time_estimate(cfg, w).splitlines()[1])
     rollout, update = 32 * 0.01, cfg.algo.update_epochs * cfg.algo.num_minibatches * 32 * 0.002
-    assert texts == {f"~{98 * (rollout + update):.0f} s: 98 updates x ({rollout:.1f} s rollout + {update:.1f} s update)"}
+    assert texts == {f"  training: 98 updates x ({rollout:.1f} s rollout + {update:.1f} s update)"}
+
+
+def test_evaluation_and_checkpoints_in_the_estimate_against_a_hand_computation():
+    """Evaluation's bound: each evaluation plays every split until each of its envs has its share of
+    the episodes, every episode at its cap, at the warm-up's time per env step; checkpoints: last.ckpt
+    after every update plus the periodic ones, at the warm-up's serialisation time."""
+    cfg = load_config("multiscene_dynamic.yaml", ["trainer.total_steps=100000", "eval.every_n_updates=10",
+                                                  "eval.num_episodes=40", "eval.final_num_episodes=100",
+                                                  "eval.num_envs=32", "trainer.checkpoint_every_n_updates=25"])
+    w = {"step_s": 0.064, "fb_s": 0.0, "envs": 32, "ckpt_s": 0.4}  # 2 ms per env step
+    per_step = 0.064 / 32
+    periodic = 2 * 16 * 2 * 32 * per_step   # 2 splits x 16 steps x ceil(40 / 32) = 2 episodes an env, 32 envs
+    final = 2 * 16 * 4 * 32 * per_step      # ceil(100 / 32) = 4 episodes an env
+    total, what = eval_seconds(cfg, w)
+    assert math.isclose(total, 9 * periodic + final) and what.startswith("9 x 40 + 1 x 100 episodes a split")
+    capped = load_config("multiscene_dynamic.yaml", ["trainer.total_steps=100000", "eval.max_steps=20",
+                                                     "eval.every_n_updates=10"])
+    assert math.isclose(eval_seconds(capped, w)[0], 10 * 2 * 20 * 32 * per_step)  # eval.max_steps batched steps
+    assert eval_seconds(load_config("multiscene_dynamic.yaml", ["eval.every_n_updates=0"]), w) == (0.0, "no evaluation")
+    text = time_estimate(cfg, w)
+    assert "  checkpoints: 40 s (400 ms each)" in text  # 98 x last.ckpt + 3 x update<N>.ckpt, at 0.4 s
+
+
+def test_a_busy_machine_makes_the_estimate_an_upper_bound(monkeypatch):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.7, 1.0, 1.0))
+    assert "load average 1.7 on 2 usable cores" in busy_note() and "upper bound" in busy_note()
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.9, 1.0, 1.0))
+    assert busy_note() == ""
+
+
+def test_the_dry_run_shows_the_config_sections_the_run_uses():
+    coinrun = used_config(load_config("coinrun_dynamic.yaml"))
+    assert "multiscene" not in coinrun.env and "navigation" not in coinrun.env and "savn" not in coinrun.algo
+    assert coinrun.model.critic == "dynamic" and coinrun.env.game == "coinrun"
+    savn = used_config(load_config("navigation_dynamic_savn.yaml"))
+    assert "navigation" in savn.env and "savn" in savn.algo and "multiscene" not in savn.env
 
 
 def test_dry_run_takes_a_config_not_a_checkpoint(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "src.train", "--resume", "x.ckpt", "--dry-run"], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "--dry-run takes --config, not --resume" in proc.stderr
+    assert proc.returncode == 2 and proc.stderr == ("error: python -m src.train: --dry-run takes --config, not --resume "
+                                                    "(--help lists the options)\n")
+    verbose = _dry(tmp_path, "coinrun_dynamic.yaml", "--verbose", "env.num_envs=8", "algo.num_steps=8",
+                   "trainer.torch_threads=1")
+    assert verbose.returncode == 0, verbose.stderr[-2000:]
+    assert "# resolved config\n" in verbose.stdout and "  navigation:\n" in verbose.stdout
 
 
 def test_a_gpu_run_warms_up_on_its_device_or_not_at_all(monkeypatch):
@@ -149,6 +198,6 @@ def test_the_dry_run_of_savn_times_its_warm_up_with_an_inner_step(tmp_path):
     write_tiny_data_dir(tmp_path / "scenes")
     proc = _dry(tmp_path, "navigation_savn.yaml", *tiny_overrides(tmp_path / "scenes"), "algo.savn.adapt_every=3")
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert re.search(r"\n  ~[0-9.]+ (s|min|h|days): [0-9]+ env steps/s \([0-9]+ workers at a time, [0-9.]+ s a segment "
+    assert re.search(r"\n  training: [0-9]+ env steps/s \([0-9]+ workers at a time, [0-9.]+ s a segment "
                      r"of 30 steps\)", proc.stdout), proc.stdout[-1500:]
     assert "name: savn" in proc.stdout

@@ -26,7 +26,7 @@ from src.train import main
 from tiny import CONFIG, STEPS_PER_UPDATE, tiny_overrides
 
 ROOT = Path(__file__).resolve().parents[2]
-LINE = re.compile(r"(train|rollout|evaluating|eval|done) \S+ \| step \d+/\d+ \(\d+\.\d%\) \| \S+ SPS \| ETA \S+ \| return \S+ \| "
+LINE = re.compile(r"(train|rollout|evaluating|eval|done) \S+ \| (?:\S+ \d+/\d+ episodes \| )?step \d+/\d+ \(\d+\.\d%\) \| \S+ SPS \| ETA \S+ \| return \S+ \| "
                   r"test return \S+ \| loss policy \S+ value \S+ entropy \S+")
 
 
@@ -148,9 +148,12 @@ def test_ticks_write_lines_through_a_long_rollout_and_an_evaluation(tmp_path, mo
                         "loss policy - value - entropy -")
     # 3 of the update's 4 minibatches: 3/8 of the run in 180 s, 5/8 left: 300 s
     assert lines[3].startswith("train 3m00s | step 150/300 (37.5%) | 0.8 SPS | ETA 5m00s | ")
-    assert lines[4].startswith("evaluating 4m00s | step 150/300 (50.0%) | 0.6 SPS | ETA 4m00s | return - | test return - |")
+    # the update's last minibatch at 190 s: half the run, ETA 190 s, counted down while it evaluates;
+    # at 240 s the test split (from 230 s) has 2 of its 8 env steps done and no episode yet
+    assert lines[4].startswith("evaluating 4m00s | test 0/4 episodes | step 150/300 (50.0%) | 0.6 SPS | ETA 2m20s | "
+                               "return - | test return - |")
     # the coded env's test episodes return 1.5 (env 0) and 5.0 (env 1), two each
-    assert lines[5].startswith("eval 4m30s | step 150/300 (50.0%) | 0.6 SPS | ETA 4m30s | return 2.00 | test return 3.25 |")
+    assert lines[5].startswith("eval 4m30s | step 150/300 (50.0%) | 0.6 SPS | ETA 1m50s | return 2.00 | test return 3.25 |")
     assert (tmp_path / "train.log").read_text() == out.getvalue()
 
 
@@ -190,7 +193,7 @@ def test_the_last_update_neither_reads_100_percent_nor_eta_0s_before_its_optimis
                      ("train", "150", "25.0", "15m00s"),
                      ("train", "150", "37.5", "11m07s"),
                      ("train", "150", "50.0", "8m20s"),
-                     ("rollout", "150", "50.0", "9m20s"),  # t=560: the rollout adds no progress
+                     ("rollout", "150", "50.0", "7m20s"),  # t=560: no progress, the ETA counts down
                      ("train", "300", "62.5", "7m00s"),    # 700 s for 5/8: 3/8 left in 420 s
                      ("train", "300", "75.0", "4m27s"),
                      ("train", "300", "87.5", "2m09s"),
@@ -305,8 +308,9 @@ def test_navigation_lines_show_success_and_spl(tmp_path):
 
 
 def test_the_terminal_bar_covers_the_run_from_a_resumed_step(tmp_path):
-    """A run resumed at env step 1000 of 4000: one bar over env steps that starts at 1000 (not 0),
-    periodic lines only in train.log, an evaluation's line above the bar."""
+    """A run resumed at env step 1000 of 4000: one bar over the run's progress (here env steps) that
+    starts at 1000 (not 0), periodic lines only in train.log, an evaluation's line above the bar,
+    and the ETA counting down through the evaluation."""
     term = Terminal()
     bar, trainer, clock = _bar(tmp_path, term, steps=1000, total=4000)
     bar.on_train_start(trainer, None)
@@ -316,7 +320,7 @@ def test_the_terminal_bar_covers_the_run_from_a_resumed_step(tmp_path):
     clock.now += 100
     _update(trainer, 2000, 3.0)
     assert tqdm_bar.n == 2000 and bar.train_progress_bar is tqdm_bar
-    assert "env steps 2000/4000  50%" in term.getvalue() and "SPS=10.0, ETA=3m20s, return=3.00" in term.getvalue()
+    assert "progress  50%" in term.getvalue() and "step=2000/4000, SPS=10.0, ETA=3m20s, return=3.00" in term.getvalue()
     clock.now += 100  # an evaluation of 100 s
     trainer.logger.log_metrics({"eval/test_levels/episode_return": 2.0}, 2000)
     _update(trainer, 2000, 3.0)
@@ -325,7 +329,7 @@ def test_the_terminal_bar_covers_the_run_from_a_resumed_step(tmp_path):
                                                         ["train 1m40s", " step 2000/4000 (50.0%)"],
                                                         ["eval 3m20s", " step 2000/4000 (50.0%)"]]
     assert "train 0s" not in term.getvalue() and logged[2] + "\n" in term.getvalue()
-    assert term.getvalue().endswith("SPS=5.0, ETA=6m40s, return=3.00, test return=2.00")  # the bar, redrawn
+    assert term.getvalue().endswith("SPS=5.0, ETA=1m40s, return=3.00, test return=2.00")  # the bar, redrawn
 
 
 def test_only_rank_zero_draws(tmp_path):
@@ -441,3 +445,18 @@ def test_a_tiny_a3c_run_writes_its_train_lines(tmp_path, mlflow_uri, capsys):
     pct = [float(re.search(r"\((\S+)%\)", line).group(1)) for line in train]
     assert pct[-1] == 100.0 and all(p == min(100.0, round(100 * s / 40, 1)) for p, s in zip(pct, steps))
     assert lines[-1].startswith("run ") and "finished" in lines[-1]
+
+
+def test_the_bar_and_the_lines_show_one_progress_figure(tmp_path):
+    """PPO: the last update's rollout has collected all 300 env steps, but 1 of its 4 minibatches
+    is done: the bar stands at 5/8 of the run, as the lines do, with the env steps beside it."""
+    term = Terminal()
+    bar, trainer, clock = _bar(tmp_path, term, total=300, max_epochs=2, num_training_batches=4, current_epoch=1)
+    bar.on_train_start(trainer, None)
+    bar.on_train_epoch_start(trainer, None)
+    trainer.datamodule.env_steps = 300
+    clock.now += 100
+    bar.on_train_batch_end(trainer, None, None, None, 0)
+    assert bar.train_progress_bar.n == round(300 * 5 / 8)
+    assert "progress  63%" in term.getvalue() and "step=300/300" in term.getvalue()  # 188 of 300
+    assert bar.line("train", 300, clock.now).startswith("train 1m40s | step 300/300 (62.5%) | ")

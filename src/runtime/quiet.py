@@ -1,0 +1,43 @@
+"""Known third-party noise on a run's terminal, silenced at its source (issue 32): logger levels and
+warning filters for the lines that say nothing about this run, never a hidden stderr. A real
+warning or error from these libraries still shows.
+
+  Lightning   INFO lines: "GPU available ...", "TPU available ...", the LitLogger tip,
+              "`Trainer.fit` stopped: `max_epochs=N` reached." (inside the bar's line),
+              "`weights_only` was not set ..." when a checkpoint is read
+  Lightning   its MLflow logger's "Experiment with name X not found. Creating it." (a WARNING)
+  MLflow      INFO lines of the sqlite store's migrations ("Creating initial MLflow database tables")
+  torch       the FutureWarning "`isinstance(treespec, LeafSpec)` is deprecated" that Lightning's
+              pytree helper triggers
+  Gym         the four-line "unmaintained" notice printed on import (procgen imports gym 0.26)
+"""
+from __future__ import annotations
+
+import logging
+import warnings
+
+INFO_LOGGERS = ("lightning.pytorch", "lightning.fabric", "mlflow", "alembic")
+WARNING_MESSAGES = (r"`isinstance\(treespec, LeafSpec\)` is deprecated",)
+
+
+def quiet_third_party() -> None:
+    """Idempotent; call before the libraries print (Lightning and MLflow set their own levels when
+    imported, so they are imported here first)."""
+    import lightning.pytorch  # noqa: F401
+    import mlflow  # noqa: F401
+
+    for name in INFO_LOGGERS:
+        logging.getLogger(name).setLevel(logging.WARNING)
+    logging.getLogger("lightning.pytorch.loggers.mlflow").setLevel(logging.ERROR)
+    for message in WARNING_MESSAGES:
+        warnings.filterwarnings("ignore", message=message)
+    quiet_gym_notice()
+
+
+def quiet_gym_notice() -> None:
+    """gym prints gym_notices' entry for its version at import: drop the entries before it looks."""
+    try:
+        import gym_notices.notices as notices
+    except ImportError:
+        return
+    notices.notices.clear()
