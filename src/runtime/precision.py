@@ -1,7 +1,7 @@
 """`trainer.precision: auto`: bf16 autocast of the conv trunk only where the hardware makes it
 faster; and `trainer.accelerator: auto` for the asynchronous algorithms, which run on the CPU.
 
-With AMX-BF16, bf16-mixed updates are 1.7x as fast as fp32 (README, Speed), but without AMX
+With AMX-BF16, bf16-mixed updates are 1.7x as fast as fp32 (docs/speed.md), but without AMX
 the CPU emulates bf16 convolutions: a tiny CoinRun run took 30.0 s in bf16-mixed against 10.3 s
 in 32-true on an AVX-512 Xeon without AMX. GPUs before compute capability 8 (V100, T4) emulate
 bf16 too. So `auto` picks bf16-mixed on a CUDA device with native bf16 and on a CPU with

@@ -10,10 +10,12 @@ warning or error from these libraries still shows.
   torch       the FutureWarning "`isinstance(treespec, LeafSpec)` is deprecated" that Lightning's
               pytree helper triggers
   Gym         the four-line "unmaintained" notice printed on import (procgen imports gym 0.26)
+  MLflow      the "Downloading artifacts" bar of a tool that reads artifacts back
 """
 from __future__ import annotations
 
 import logging
+import os
 import warnings
 
 INFO_LOGGERS = ("lightning.pytorch", "lightning.fabric", "mlflow", "alembic")
@@ -29,6 +31,7 @@ def quiet_third_party() -> None:
     for name in INFO_LOGGERS:
         logging.getLogger(name).setLevel(logging.WARNING)
     logging.getLogger("lightning.pytorch.loggers.mlflow").setLevel(logging.ERROR)
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     for message in WARNING_MESSAGES:
         warnings.filterwarnings("ignore", message=message)
     quiet_gym_notice()

@@ -11,7 +11,7 @@ from src.models.build import build_agent
 from src.rollout.evaluation import evaluate_agent
 from src.train import train
 
-MARGIN = 2.0  # test-scene return: untrained agents score 0.2-0.4, trained ones 5-7 (README)
+MARGIN = 2.0  # test-scene return: untrained agents score 0.2-0.4, trained ones 5-7 (docs/multiscene.md)
 
 
 @pytest.mark.slow

@@ -114,7 +114,7 @@ def test_two_rank_cpu_run_with_default_settings(tmp_path, mlflow_uri, launcher):
 
 @pytest.mark.slow  # ~70 s; the default-settings run above covers the same launcher and settings
 def test_the_readme_ddp_command_finishes(tmp_path, mlflow_uri):
-    """The README's multi-worker command on a CPU (accelerator cpu, 2 ranks), shortened by overrides."""
+    """docs/speed.md's multi-worker command on a CPU (accelerator cpu, 2 ranks), shortened by overrides."""
     cmd = [sys.executable, "-m", "src.train", "--config", "coinrun_dynamic.yaml",
            "trainer.accelerator=cpu", "trainer.devices=2",
            "trainer.total_steps=512", "env.num_envs=8", "algo.num_steps=32", "eval.num_episodes=4", "eval.num_envs=2",
