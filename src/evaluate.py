@@ -1,12 +1,16 @@
 """Evaluate a checkpoint, or pick a run's best checkpoint on val and report it on test.
 
     python -m src.evaluate --checkpoint PATH [--episodes N] [--num-envs 32]
+    python -m src.evaluate --run-id ID [--tracking-uri URI] [--episodes N]
     python -m src.evaluate --best-of CHECKPOINT_DIR [--episodes N] [--num-envs 32]
     python -m src.evaluate --untrained CONFIG [key=value ...]
 
 --checkpoint logs eval/train_levels/* and eval/test_levels/* (navigation checkpoints: eval/val/*
 and eval/test/*, SPL, success and total reward with 95% intervals and their _L5 variants, on the
 val and test scenes' fixed episodes) to the checkpoint's own MLflow run, at its env-step count.
+
+--run-id evaluates a run's last.ckpt, found through MLflow (the run's `checkpoint_dir` tag, in
+--tracking-uri or the default store), and logs to that run as --checkpoint does.
 
 --best-of is SAVN's model selection (allenai/savn evaluates its checkpoints on val and reports
 test for the one with the best val success): every checkpoint of a run's folder (update*.ckpt
@@ -58,6 +62,28 @@ def evaluate_checkpoint(path: Path, episodes: int | None, num_envs: int, max_ste
             client.log_metric(run["run_id"], key, float(value), step=env_steps)
         client.set_tag(run["run_id"], "evaluated_checkpoint", str(Path(path).resolve()))
     return {"run_id": run and run["run_id"], "env_steps": env_steps, "metrics": metrics}
+
+
+def run_checkpoint(run_id: str, uri: str | None = None) -> Path:
+    """A run's last.ckpt, from its MLflow `checkpoint_dir` tag; a ConfigError names what is missing."""
+    import mlflow
+
+    from src.runtime.tracking import tracking_uri
+
+    uri = uri or tracking_uri()
+    try:
+        run = mlflow.MlflowClient(uri).get_run(run_id)
+    except Exception:
+        raise ConfigError(f"--run-id {run_id}: no such run in the MLflow store {uri} (--tracking-uri picks another)") \
+            from None
+    folder = run.data.tags.get("checkpoint_dir")
+    if folder is None:
+        raise ConfigError(f"--run-id {run_id} ({run.info.run_name}): the run has no checkpoint_dir tag (not a "
+                          "src.train run); evaluate a file with --checkpoint PATH")
+    path = Path(folder) / "last.ckpt"
+    if not path.exists():
+        raise ConfigError(f"--run-id {run_id} ({run.info.run_name}): no checkpoint at {path}")
+    return path
 
 
 def evaluate_untrained(config: str, overrides: list, episodes: int | None, num_envs: int, max_steps: int) -> dict:
@@ -130,6 +156,7 @@ def main(argv=None) -> int:
     parser = ArgumentParser("python -m src.evaluate", description=__doc__.splitlines()[0])
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--checkpoint", type=Path, help="one checkpoint to evaluate on its splits")
+    what.add_argument("--run-id", help="a run's last checkpoint, found through MLflow (in --tracking-uri)")
     what.add_argument("--best-of", type=Path, metavar="CHECKPOINT_DIR",
                       help="a run's checkpoint folder: pick the best on val, report it on test (navigation)")
     what.add_argument("--untrained", metavar="CONFIG", help="a config's initial weights (logs nothing)")
@@ -139,7 +166,9 @@ def main(argv=None) -> int:
     parser.add_argument("--num-envs", type=int, default=32, help="parallel eval envs")
     parser.add_argument("--max-steps", type=int, default=50_000,
                         help="safety bound on env steps per split (fixed navigation lists are always played out)")
-    parser.add_argument("--tracking-uri", default=None, help="override the checkpoint's MLflow store")
+    parser.add_argument("--tracking-uri", default=None,
+                        help="the MLflow store of --run-id, or where to log instead of the checkpoint's own "
+                             "(default: the checkpoint's; for --run-id $MLFLOW_TRACKING_URI or sqlite:///mlruns/mlflow.db)")
     parser.add_argument("--no-log", action="store_true", help="print only; log nothing to MLflow")
     args = parser.parse_args(argv)
     for name in ("episodes", "num_envs", "max_steps"):
@@ -160,7 +189,8 @@ def main(argv=None) -> int:
             result = select_best(args.best_of, args.episodes, args.num_envs, args.max_steps,
                                  log=not args.no_log, uri=args.tracking_uri)
         else:
-            result = evaluate_checkpoint(args.checkpoint, args.episodes, args.num_envs, args.max_steps,
+            path = args.checkpoint if args.run_id is None else run_checkpoint(args.run_id, args.tracking_uri)
+            result = evaluate_checkpoint(path, args.episodes, args.num_envs, args.max_steps,
                                          log=not args.no_log, uri=args.tracking_uri)
     except (ConfigError, ValueError) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)

@@ -141,3 +141,20 @@ def test_best_of_picks_the_best_val_checkpoint_and_reports_it_on_test(tmp_path, 
     monkeypatch.setattr(evaluate, "load_checkpoint", load)
     monkeypatch.setattr(evaluate, "evaluate_splits", splits)
     assert evaluate.select_best(result["checkpoint_dir"], None, 4, 1000, log=False)["env_steps"] == 48
+
+
+def test_run_id_finds_the_runs_last_checkpoint_through_mlflow(trained, capsys):
+    tmp, result = trained
+    uri = f"sqlite:///{tmp}/mlflow.db"
+    assert main(["--run-id", result["run_id"], "--tracking-uri", uri, "--episodes", "2", "--num-envs", "2"]) == 0
+    client = mlflow.MlflowClient(uri)
+    assert [h.step for h in client.get_metric_history(result["run_id"], "eval/test_levels/episodes")][-1] == 128
+    assert client.get_run(result["run_id"]).data.tags["evaluated_checkpoint"] == \
+        str((result["checkpoint_dir"] / "last.ckpt").resolve())
+    capsys.readouterr()
+    assert main(["--run-id", "0" * 32, "--tracking-uri", uri]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == f"error: --run-id {'0' * 32}: no such run in the MLflow store {uri} (--tracking-uri picks another)"
+    other = client.create_run(client.get_run(result["run_id"]).info.experiment_id, run_name="not_a_training_run")
+    assert main(["--run-id", other.info.run_id, "--tracking-uri", uri]) == 2
+    assert "the run has no checkpoint_dir tag" in capsys.readouterr().err
