@@ -156,3 +156,8 @@ def test_the_cli_terminal_has_no_third_party_noise_and_the_run_a_unique_name(tmp
     (run,) = mlflow.MlflowClient(uri).search_runs([mlflow.MlflowClient(uri).get_experiment_by_name("bossfight")
                                                    .experiment_id])
     assert re.fullmatch(r"bossfight_dynamic_s2_\d{4}-\d{6}", run.info.run_name), run.info.run_name
+    import json  # the experiment's headline runs view (src/runtime/mlflow_view.py)
+
+    view = json.loads(mlflow.MlflowClient(uri).get_experiment(run.info.experiment_id).tags["mlflow.sharedViewState.headline"])
+    assert "tags.`variant`" in view["selectedColumns"] and "metrics.`eval/test_levels/episode_return`" in \
+        view["selectedColumns"] and view["groupBy"]["groupByKeys"] == [{"mode": "tag", "groupByData": "variant"}]

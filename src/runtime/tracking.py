@@ -151,9 +151,13 @@ def default_run_name(cfg: DictConfig, now: float | None = None) -> str:
 
 
 def log_config(logger: "MLFlowLogger", cfg: DictConfig) -> None:
-    """Params are the whole resolved config; the YAML itself is kept as an artifact."""
+    """Params are the whole resolved config; the YAML itself is kept as an artifact; the experiment
+    gets its headline runs view (src/runtime/mlflow_view.py)."""
+    from src.runtime.mlflow_view import write_headline_view
+
     logger.log_hyperparams(flat_params(cfg))
     logger.experiment.log_text(logger.run_id, OmegaConf.to_yaml(cfg, resolve=True), "config.yaml")
+    write_headline_view(logger.experiment, logger.experiment_id, cfg.env.name)
 
 
 @contextmanager
