@@ -129,35 +129,3 @@ def test_tracking_uri_precedence_config_then_environment_then_the_sqlite_default
     assert tracking_uri(cfg) == "http://tracking.example:5000"
     assert tracking_uri(load_config("coinrun_dynamic.yaml", ["logger.tracking_uri=sqlite:///x.db"])) == "sqlite:///x.db"
 
-
-NOISE = ("Gym has been unmaintained", "GPU available", "TPU available", "Tip:", "LeafSpec", "weights_only",
-         "Trainer.fit", "Creating initial MLflow", "Updating database tables", "not found. Creating it")
-
-
-def test_the_cli_terminal_has_no_third_party_noise_and_the_run_a_unique_name(tmp_path):
-    """A real `python -m src.train` on Procgen into a new sqlite store (MLflow migrates it, gym is
-    imported, a checkpoint is read back at the end): stderr holds none of the known third-party
-    lines, stdout only the run's own; the run is named after game, critic, seed and start time."""
-    import re
-    import subprocess
-    import sys
-
-    root = Path(__file__).resolve().parents[1]
-    uri = f"sqlite:///{tmp_path}/store/mlflow.db"
-    proc = subprocess.run([sys.executable, "-m", "src.train", "--config", "bossfight_dynamic.yaml", *TINY[:-1],
-                           "seed=2", f"logger.tracking_uri={uri}", f"output_dir={tmp_path}/out"],
-                          cwd=root, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert not [n for n in NOISE if n in proc.stderr + proc.stdout], proc.stderr
-    assert proc.stderr == "", proc.stderr
-    lines = proc.stdout.splitlines()
-    assert all(re.match(r"(train|rollout|evaluating|eval|done) ", line) for line in lines[:-1]), lines
-    assert lines[-1].startswith("run ") and " finished after 256 env steps" in lines[-1]
-    (run,) = mlflow.MlflowClient(uri).search_runs([mlflow.MlflowClient(uri).get_experiment_by_name("bossfight")
-                                                   .experiment_id])
-    assert re.fullmatch(r"bossfight_dynamic_s2_\d{4}-\d{6}", run.info.run_name), run.info.run_name
-    import json  # the experiment's headline runs view (src/runtime/mlflow_view.py)
-
-    view = json.loads(mlflow.MlflowClient(uri).get_experiment(run.info.experiment_id).tags["mlflow.sharedViewState.headline"])
-    assert "tags.`variant`" in view["selectedColumns"] and "metrics.`eval/test_levels/episode_return`" in \
-        view["selectedColumns"] and view["groupBy"]["groupByKeys"] == [{"mode": "tag", "groupByData": "variant"}]

@@ -6,6 +6,7 @@ to a file) equals the train.log artifact; a line in every phase."""
 from __future__ import annotations
 
 import io
+import json
 import re
 import subprocess
 import sys
@@ -356,9 +357,16 @@ def _artifact(client, run_id: str, path: str, folder: Path) -> str:
     return Path(client.download_artifacts(run_id, path, str(folder))).read_text()
 
 
+NOISE = ("Gym has been unmaintained", "GPU available", "TPU available", "Tip:", "LeafSpec", "weights_only",
+         "Trainer.fit", "Creating initial MLflow", "Updating database tables", "not found. Creating it")
+
+
 def test_run_log_off_a_terminal_equals_train_log_and_a_resume_starts_at_its_step(tmp_path, mlflow_uri, capsys):
     """`python -m src.train ... > run.log`: plain lines only, the same text as the run's train.log
-    artifact; `--resume` then starts its lines at the checkpoint's env step and appends to it."""
+    artifact; `--resume` then starts its lines at the checkpoint's env step and appends to it. The
+    terminal holds none of the known third-party lines (src/runtime/quiet.py: Procgen imports gym,
+    a checkpoint is read back at the end), stderr nothing at all; the run is named after game,
+    critic, seed and start time, and its experiment has the headline runs view."""
     overrides = tiny_overrides(tmp_path, mlflow_uri, 2, "trainer.progress_bar=true", "trainer.log_every_s=3600", "eval.every_n_updates=1",
                                "eval.num_episodes=4", "eval.num_envs=4", "eval.max_steps=64")
     with open(tmp_path / "run.log", "w") as stdout:
@@ -367,6 +375,7 @@ def test_run_log_off_a_terminal_equals_train_log_and_a_resume_starts_at_its_step
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = (tmp_path / "run.log").read_text()
     lines = text.splitlines()
+    assert not [n for n in NOISE if n in proc.stderr + text] and proc.stderr == "", proc.stderr
     assert "\r" not in text and "\x1b" not in text
     assert [line.split(" ")[0] for line in lines] == ["train", "eval", "eval", "run"], lines
     assert all(LINE.fullmatch(line) for line in lines[:-1]), lines
@@ -375,6 +384,10 @@ def test_run_log_off_a_terminal_equals_train_log_and_a_resume_starts_at_its_step
     client = mlflow.MlflowClient(mlflow_uri)
     (run,) = client.search_runs([client.get_experiment_by_name("bossfight").experiment_id])
     assert _artifact(client, run.info.run_id, "train.log", tmp_path / "a") == text
+    assert re.fullmatch(r"bossfight_dynamic_s0_\d{4}-\d{6}", run.info.run_name), run.info.run_name
+    view = json.loads(client.get_experiment(run.info.experiment_id).tags["mlflow.sharedViewState.headline"])
+    assert "tags.`variant`" in view["selectedColumns"] and "metrics.`eval/test_levels/episode_return`" in \
+        view["selectedColumns"] and view["groupBy"]["groupByKeys"] == [{"mode": "tag", "groupByData": "variant"}]
 
     last = Path(run.data.tags["checkpoint_dir"]) / "last.ckpt"
     capsys.readouterr()
