@@ -7,7 +7,8 @@ evaluations and checkpoints, and a time estimate from a short timed warm-up with
 thread settings: a few real env steps of the policy (the rollout), the median of three forward and
 backward passes over a few steps of a minibatch, and a checkpoint's serialisation, scaled to the
 run's sizes; evaluation is bounded by its episode caps. When the machine is busy (load average
-against its cores) the estimate says it is an upper bound. No MLflow run, no outputs folder, no
+against its cores) it says so, and when the run has more torch threads than idle cores it says the
+run can take several times the estimate and which thread count avoids that (busy_note). No MLflow run, no outputs folder, no
 checkpoint; navigation scenes that are not there yet are generated into a temporary folder for the
 estimates and removed.
 """
@@ -218,14 +219,21 @@ def time_estimate(cfg: DictConfig, w: dict) -> str:
             f"  evaluation: at most {_duration(ev)} ({ev_what})")
 
 
-def busy_note() -> str:
-    """A line when other work loads the machine (the warm-up then runs slow: an upper bound)."""
+def busy_note(cfg: DictConfig) -> str:
+    """A line when other work loads the machine (load average against the usable cores). With more
+    torch threads than idle cores the run slows far more than the short warm-up does (measured on
+    2 cores, one busy: the quick look's training took 6x the estimate with 2 threads, 1.4x with 1)."""
     cores = usable_cores()
     load = os.getloadavg()[0]
     if load <= BUSY_LOAD * cores:
         return ""
-    return (f"\n  machine busy: load average {load:.1f} on {cores} usable cores before the warm-up, so this "
-            "is an upper bound (the run is faster once the other work stops)")
+    idle = max(1, int(cores - load + 0.5))
+    threads = cfg.trainer.torch_threads or cores
+    head = f"\n  machine busy: load average {load:.1f} on {cores} usable cores before the warm-up"
+    if threads <= idle:
+        return head + ", timed under that load"
+    return (head + f"; with {threads} torch threads and about {idle} idle cores the run can take several times "
+            f"this estimate (threads wait for busy cores): trainer.torch_threads={idle} keeps it near the estimate")
 
 
 def _duration(s: float) -> str:
@@ -285,7 +293,7 @@ def _report(cfg: DictConfig, work: DictConfig, note: str, verbose: bool) -> tupl
         lines += ["", "# time: no estimate: the run is for a CUDA device and this machine has none "
                       "(a CPU warm-up would not tell the GPU's speed)"]
     else:
-        busy = busy_note()
+        busy = busy_note(cfg)
         threads = cfg.trainer.torch_threads or "torch's default"
         lines += ["", f"# time (estimate from a warm-up on {device}, {threads} torch threads: {WARMUP_STEPS} env "
                   f"steps, {FB_REPEATS} forward/backward passes, a checkpoint; diagnostics not included){note}",

@@ -135,12 +135,17 @@ def test_evaluation_and_checkpoints_in_the_estimate_against_a_hand_computation()
     assert "  checkpoints: 40 s (400 ms each)" in text  # 98 x last.ckpt + 3 x update<N>.ckpt, at 0.4 s
 
 
-def test_a_busy_machine_makes_the_estimate_an_upper_bound(monkeypatch):
+def test_a_busy_machine_is_named_with_the_thread_count_that_keeps_the_estimate(monkeypatch):
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
-    monkeypatch.setattr(os, "getloadavg", lambda: (1.7, 1.0, 1.0))
-    assert "load average 1.7 on 2 usable cores" in busy_note() and "upper bound" in busy_note()
+    default = load_config("coinrun_dynamic.yaml")  # torch_threads 0: as many threads as cores
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.2, 1.0, 1.0))
+    note = busy_note(default)
+    assert "load average 1.2 on 2 usable cores" in note and "with 2 torch threads and about 1 idle cores" in note
+    assert note.endswith("trainer.torch_threads=1 keeps it near the estimate")
+    one = load_config("coinrun_dynamic.yaml", ["trainer.torch_threads=1"])
+    assert busy_note(one).endswith("before the warm-up, timed under that load")
     monkeypatch.setattr(os, "getloadavg", lambda: (0.9, 1.0, 1.0))
-    assert busy_note() == ""
+    assert busy_note(default) == "" and busy_note(one) == ""
 
 
 def test_the_dry_run_shows_the_config_sections_the_run_uses():
