@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from src.config import ConfigError
+from src.config import ConfigError, load_config
 from tools import regime_map as rm
 from tools.cli import ArgumentParser, one_line_errors
 
@@ -102,8 +102,6 @@ def gather(args, names, map_args) -> dict:
                                                  f"{tmp}/{i}")
                 with open(path) as f:
                     rows = list(csv.DictReader(f))
-                from src.config import load_config
-
                 k = load_config("multiscene_dynamic.yaml", list(rm.SETTINGS[g][0])).env.multiscene.num_clusters
                 rec["clusters"] = cluster_summary(rows, k)
                 confusion = client.get_metric_history(run.info.run_id, "diagnostics/confusion")

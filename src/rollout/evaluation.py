@@ -92,8 +92,8 @@ def played(cfg: DictConfig, split: str, num_episodes: int, num_envs: int, parts:
     """How many episodes `split_episodes` returns on one of `parts` ranks: a fixed list's share, else
     a whole number per env (`num_episodes` rounded up to a multiple of the envs)."""
     if _fixed(cfg, split):
-        return len(range(0, num_episodes)[::parts]) if parts > 1 else num_episodes
-    share = math.ceil(num_episodes / parts) if parts > 1 else num_episodes
+        return len(range(num_episodes)[::parts])
+    share = math.ceil(num_episodes / parts)
     envs = min(num_envs, share)
     return math.ceil(share / envs) * envs
 
@@ -157,14 +157,15 @@ class EvaluationCallback(L.Callback):
         tick = ticker(trainer, "evaluating")
         count = final_episodes(self.cfg) if final else e.num_episodes
 
-        episodes, split = {}, None
+        episodes, split, target = {}, None, 0
 
         def stop(done: int) -> bool:
-            tick(f"{split} {done}/{played(self.cfg, split, count, math.ceil(e.num_envs / world), world)} episodes")
+            tick(f"{split} {done}/{target} episodes")
             return trainer.received_sigterm
 
         with trainer.profiler.profile("evaluation"):
             for split in eval_splits(self.cfg):
+                target = played(self.cfg, split, count, math.ceil(e.num_envs / world), world)  # once a split
                 try:
                     episodes[split] = split_episodes(pl_module.agent, self.cfg, split, count,
                                                      math.ceil(e.num_envs / world), e.max_steps,

@@ -25,7 +25,7 @@
   only: while work is left, a remaining time that rounds to 0 s reads `<1s` (`eta_text`). While
   the progress stands still (a rollout, an evaluation) the ETA counts down from its value at the
   last move, so it never rises while nothing moves. An evaluation's lines and the bar also say how
-  many of the split's episodes are done (`evaluating 1m00s | test_levels 37/64 episodes | ...`).
+  many of the split's episodes are done (`evaluating 1m00s | test 37/64 episodes | ...`).
   SPS counts env steps. So the last update of a two-update run reads `step 32768/32768 (75.0%)`
   halfway through its optimisation, never 100% and `ETA 0s` before it ends.
 * `RunConsole`: those plain lines, echoed to stdout and appended to `<run folder>/train.log`,
@@ -162,7 +162,7 @@ class RunProgressBar(TQDMProgressBar):
         self._start_time = self._start_steps = self._last_line = None
         self._start_progress, self._last_draw = 0.0, float("-inf")
         self._eta_at = None  # (progress, clock) when the progress last moved
-        self._detail = None  # what the current phase has done, e.g. "test_levels 37/64 episodes"
+        self._detail = None  # what the current phase has done, e.g. "test 37/64 episodes"
         self._update = None  # the current update (Lightning epoch) and its minibatches done
         self._batches = 0
         self._finished = False
