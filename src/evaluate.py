@@ -1,7 +1,7 @@
 """Evaluate a checkpoint, or pick a run's best checkpoint on val and report it on test.
 
     python -m src.evaluate --checkpoint PATH [--episodes N] [--num-envs 32]
-    python -m src.evaluate --run-id ID [--tracking-uri URI] [--episodes N]
+    python -m src.evaluate --run-id ID [--checkpoint last|best] [--video N] [--tracking-uri URI] [--episodes N]
     python -m src.evaluate --best-of CHECKPOINT_DIR [--episodes N] [--num-envs 32]
     python -m src.evaluate --untrained CONFIG [key=value ...]
 
@@ -10,7 +10,12 @@ and eval/test/*, SPL, success and total reward with 95% intervals and their _L5 
 val and test scenes' fixed episodes) to the checkpoint's own MLflow run, at its env-step count.
 
 --run-id evaluates a run's last.ckpt, found through MLflow (the run's `checkpoint_dir` tag, in
---tracking-uri or the default store), and logs to that run as --checkpoint does.
+--tracking-uri or the default store), or with --checkpoint best the one --best-of chose (its
+`best_checkpoint` tag), and logs to that run as --checkpoint does.
+
+--video N (with --checkpoint PATH or --run-id) also records N episodes per split as GIFs with the
+critic's estimates drawn in (src/diagnostics/video.py) into the run, under
+videos/evaluate_step<env steps>/.
 
 --best-of is SAVN's model selection (allenai/savn evaluates its checkpoints on val and reports
 test for the one with the best val success): every checkpoint of a run's folder (update*.ckpt
@@ -36,6 +41,7 @@ import mlflow
 
 from src.cli import ArgumentParser
 from src.config import ConfigError
+from src.diagnostics.video import log_videos
 from src.envs import eval_splits
 from src.rollout.evaluation import evaluate_splits
 from src.runtime.checkpoints import CheckpointError, datamodule_state, load_checkpoint, read_checkpoint
@@ -52,30 +58,46 @@ def _client(ckpt: dict, cfg, uri: str | None):
 
 
 def evaluate_checkpoint(path: Path, episodes: int | None, num_envs: int, max_steps: int,
-                        log: bool = True, uri: str | None = None) -> dict:
+                        log: bool = True, uri: str | None = None, video: int = 0) -> dict:
+    """Evaluates and logs to the checkpoint's run; `video` > 0 also records that many episodes per
+    split as GIFs into it (videos/evaluate_step<env steps>/, src/diagnostics/video.py)."""
     cfg, agent, ckpt = load_checkpoint(Path(path))
+    run, client = _client(ckpt, cfg, uri)
+    if video and not (log and run):
+        raise ConfigError(f"--video {video}: {path} has no MLflow run to log the videos to"
+                          if log else f"--video {video} logs GIFs to the run; drop --no-log")
     metrics = evaluate_splits(agent, cfg, episodes or final_episodes(cfg), num_envs, max_steps, seed_offset=SEED_OFFSET)
     env_steps = int(datamodule_state(ckpt).get("env_steps", 0))
-    run, client = _client(ckpt, cfg, uri)
+    result = {"run_id": run and run["run_id"], "env_steps": env_steps, "metrics": metrics}
     if log and run:
         for key, value in metrics.items():
             client.log_metric(run["run_id"], key, float(value), step=env_steps)
         client.set_tag(run["run_id"], "evaluated_checkpoint", str(Path(path).resolve()))
-    return {"run_id": run and run["run_id"], "env_steps": env_steps, "metrics": metrics}
+    if video:
+        tag = f"evaluate_step{env_steps}"
+        result["videos"] = {"artifact_path": f"videos/{tag}",
+                            **log_videos(client, run["run_id"], agent, cfg, tag, video)}
+    return result
 
 
-def run_checkpoint(run_id: str, uri: str | None = None) -> Path:
-    """A run's last.ckpt, from its MLflow `checkpoint_dir` tag; a ConfigError names what is missing."""
-    import mlflow
-
-    from src.runtime.tracking import tracking_uri
-
+def run_checkpoint(run_id: str, uri: str | None = None, which: str = "last") -> Path:
+    """A run's last.ckpt (from its MLflow `checkpoint_dir` tag) or, `which`="best", the checkpoint
+    --best-of chose (its `best_checkpoint` tag); a ConfigError names what is missing."""
     uri = uri or tracking_uri()
     try:
         run = mlflow.MlflowClient(uri).get_run(run_id)
     except Exception:
         raise ConfigError(f"--run-id {run_id}: no such run in the MLflow store {uri} (--tracking-uri picks another)") \
             from None
+    if which == "best":
+        best = run.data.tags.get("best_checkpoint")
+        if best is None:
+            raise ConfigError(f"--run-id {run_id} ({run.info.run_name}): the run has no best checkpoint (python -m "
+                              "src.evaluate --best-of chooses one, on navigation); use --checkpoint last")
+        path = Path(best)
+        if not path.exists():
+            raise ConfigError(f"--run-id {run_id} ({run.info.run_name}): its best checkpoint {path} is gone")
+        return path
     folder = run.data.tags.get("checkpoint_dir")
     if folder is None:
         raise ConfigError(f"--run-id {run_id} ({run.info.run_name}): the run has no checkpoint_dir tag (not a "
@@ -152,11 +174,28 @@ def select_best(folder: Path, episodes: int | None, num_envs: int, max_steps: in
             "metrics": chosen}
 
 
+def check_usage(args) -> str | None:
+    """What is wrong with the combination of arguments, or None."""
+    if args.run_id is not None:
+        if args.checkpoint not in (None, "last", "best"):
+            return f"--checkpoint {args.checkpoint} with --run-id: choose last or best"
+    elif args.checkpoint is not None and (args.best_of is not None or args.untrained is not None):
+        return "--checkpoint PATH, --run-id, --best-of and --untrained are exclusive: give one"
+    elif args.checkpoint is None and args.best_of is None and args.untrained is None:
+        return "give one of --checkpoint PATH, --run-id ID, --best-of CHECKPOINT_DIR, --untrained CONFIG"
+    if args.video < 0:
+        return f"--video must be >= 0, got {args.video}"
+    if args.video and (args.best_of is not None or args.untrained is not None):
+        return "--video records into a run: it goes with --checkpoint PATH or --run-id"
+    return None
+
+
 def main(argv=None) -> int:
     parser = ArgumentParser("python -m src.evaluate", description=__doc__.splitlines()[0])
-    what = parser.add_mutually_exclusive_group(required=True)
-    what.add_argument("--checkpoint", type=Path, help="one checkpoint to evaluate on its splits")
-    what.add_argument("--run-id", help="a run's last checkpoint, found through MLflow (in --tracking-uri)")
+    what = parser.add_mutually_exclusive_group()
+    parser.add_argument("--checkpoint", help="one checkpoint file to evaluate on its splits; with --run-id: "
+                                             "last (default) or best (the one --best-of chose)")
+    what.add_argument("--run-id", help="a run's checkpoint, found through MLflow (in --tracking-uri)")
     what.add_argument("--best-of", type=Path, metavar="CHECKPOINT_DIR",
                       help="a run's checkpoint folder: pick the best on val, report it on test (navigation)")
     what.add_argument("--untrained", metavar="CONFIG", help="a config's initial weights (logs nothing)")
@@ -170,7 +209,13 @@ def main(argv=None) -> int:
                         help="the MLflow store of --run-id, or where to log instead of the checkpoint's own "
                              "(default: the checkpoint's; for --run-id $MLFLOW_TRACKING_URI or sqlite:///mlruns/mlflow.db)")
     parser.add_argument("--no-log", action="store_true", help="print only; log nothing to MLflow")
+    parser.add_argument("--video", type=int, default=0, metavar="N",
+                        help="also record N episodes per split as GIFs into the run (with --checkpoint or --run-id)")
     args = parser.parse_args(argv)
+    usage = check_usage(args)
+    if usage:
+        print(f"error: {usage}", file=sys.stderr)
+        return 2
     for name in ("episodes", "num_envs", "max_steps"):
         value = getattr(args, name)
         if value is not None and value <= 0:
@@ -189,9 +234,10 @@ def main(argv=None) -> int:
             result = select_best(args.best_of, args.episodes, args.num_envs, args.max_steps,
                                  log=not args.no_log, uri=args.tracking_uri)
         else:
-            path = args.checkpoint if args.run_id is None else run_checkpoint(args.run_id, args.tracking_uri)
+            path = Path(args.checkpoint) if args.run_id is None else \
+                run_checkpoint(args.run_id, args.tracking_uri, args.checkpoint or "last")
             result = evaluate_checkpoint(path, args.episodes, args.num_envs, args.max_steps,
-                                         log=not args.no_log, uri=args.tracking_uri)
+                                         log=not args.no_log, uri=args.tracking_uri, video=args.video)
     except (ConfigError, ValueError) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2

@@ -170,6 +170,10 @@ class EvalConfig:
     final_num_episodes: int = 0      # the final evaluation's; 0: num_episodes (navigation: the whole fixed lists)
     num_envs: int = 32
     max_steps: int = 20_000          # per evaluation, a safety bound on env steps
+    video_episodes: int = 2          # GIFs per split at the final evaluation (src/diagnostics/media.py); 0: none
+    video_every_n_evals: int = 0     # also at every N-th periodic evaluation; 0: the final one only
+    video_size: int = 256            # the picture's side in pixels (Procgen: its 512x512 render, resized)
+    video_fps: float = 10.0
 
 
 @dataclass
@@ -187,6 +191,9 @@ class DiagnosticsConfig:
     true_values_final_states: int = 256  # at the last update
     true_values_rollouts: int = 8    # Monte Carlo rollouts per (state, first action)
     true_values_max_start: int = 100  # Procgen: states drawn at steps [0, this); the others use their horizon
+    frame_figures: bool = True       # dynamic critic: the paper's confusion and contribution frames at the end
+    frame_levels: int = 6            # training levels they show
+    frame_k: int = 3                 # the confusion figure's most and least confused frames per level
 
 
 @dataclass
@@ -196,6 +203,7 @@ class LoggerConfig:
     experiment: Optional[str] = None     # None: the game's name
     run_name: Optional[str] = None
     tags: dict = field(default_factory=dict)
+    system_metrics_every_s: float = 10.0  # MLflow's system/* metrics (CPU, memory, GPU) this often; 0: off
 
 
 @dataclass

@@ -32,6 +32,7 @@ _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_
              "trainer.total_steps", "trainer.devices", "trainer.num_nodes", "trainer.collective_timeout_s", "trainer.checkpoint_every_n_updates",
              "trainer.log_every_s",
              "eval.num_episodes", "eval.num_envs", "eval.max_steps",
+             "eval.video_fps", "diagnostics.frame_levels", "diagnostics.frame_k",
              "diagnostics.kl_envs", "diagnostics.sample_episodes", "diagnostics.true_values_states",
              "diagnostics.true_values_final_states", "diagnostics.true_values_rollouts", "diagnostics.true_values_max_start",
              "env.multiscene.num_scenes", "env.multiscene.test_num_scenes", "env.multiscene.num_clusters",
@@ -40,7 +41,8 @@ _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_
              "env.navigation.feature_channels", "env.navigation.eval_episodes_per_room")
 
 # Bounds where the paper gives a range: N_b is chosen by GMM/AIC over 1..10 clusters (Fig. 7), 6 by default.
-_RANGES = {"model.num_basis": (1, 64, "the paper's N_b: a GMM/AIC choice over 1..10 clusters, 6 by default")}
+_RANGES = {"model.num_basis": (1, 64, "the paper's N_b: a GMM/AIC choice over 1..10 clusters, 6 by default"),
+           "eval.video_size": (64, 1024, "the video picture's side in pixels")}
 
 
 def validate(cfg: DictConfig) -> None:
@@ -104,7 +106,8 @@ def validate(cfg: DictConfig) -> None:
     _validate_navigation(cfg.env.navigation)
     _validate_eval(cfg)
     for key in ("env.start_level", "eval.every_n_updates", "diagnostics.figures_every_n_updates",
-                "diagnostics.true_values_every_n_updates"):
+                "diagnostics.true_values_every_n_updates", "eval.video_episodes", "eval.video_every_n_evals",
+                "logger.system_metrics_every_s"):
         if OmegaConf.select(cfg, key) < 0:
             raise ConfigError(f"{key}={OmegaConf.select(cfg, key)} must be >= 0")
 

@@ -158,3 +158,53 @@ def test_run_id_finds_the_runs_last_checkpoint_through_mlflow(trained, capsys):
     other = client.create_run(client.get_run(result["run_id"]).info.experiment_id, run_name="not_a_training_run")
     assert main(["--run-id", other.info.run_id, "--tracking-uri", uri]) == 2
     assert "the run has no checkpoint_dir tag" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def multiscene_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("eval_video")
+    cfg = load_config("multiscene_dynamic.yaml", [
+        "trainer.total_steps=512", "env.num_envs=8", "algo.num_steps=64", "eval.every_n_updates=0",
+        "diagnostics.true_values=false", "logger.system_metrics_every_s=0",
+        f"logger.tracking_uri=sqlite:///{tmp}/mlflow.db", f"output_dir={tmp}/out"])
+    return f"sqlite:///{tmp}/mlflow.db", train(cfg)
+
+
+def test_run_id_with_video_records_gifs_into_the_run(multiscene_run, capsys):
+    uri, result = multiscene_run
+    assert main(["--run-id", result["run_id"], "--tracking-uri", uri, "--episodes", "4", "--video", "1"]) == 0
+    client = mlflow.MlflowClient(uri)
+    files = [a.path.rsplit("/", 1)[1] for a in client.list_artifacts(result["run_id"], "videos/evaluate_step512")]
+    assert sorted((f.split("_level")[0], f.rsplit(".", 1)[1]) for f in files) == \
+        [("test_episode0", "gif"), ("test_episode0", "json"), ("train_episode0", "gif"), ("train_episode0", "json")]
+    assert '"episodes": 2' in capsys.readouterr().out
+
+
+def test_run_id_best_takes_the_checkpoint_best_of_chose(multiscene_run, capsys):
+    uri, result = multiscene_run
+    client = mlflow.MlflowClient(uri)
+    assert main(["--run-id", result["run_id"], "--tracking-uri", uri, "--checkpoint", "best"]) == 2
+    assert "the run has no best checkpoint" in capsys.readouterr().err
+    chosen = result["checkpoint_dir"] / "last.ckpt"
+    client.set_tag(result["run_id"], "best_checkpoint", str(chosen))
+    assert main(["--run-id", result["run_id"], "--tracking-uri", uri, "--checkpoint", "best", "--episodes", "2"]) == 0
+    assert client.get_run(result["run_id"]).data.tags["evaluated_checkpoint"] == str(chosen.resolve())
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--run-id", "x", "--checkpoint", "first"], "--checkpoint first with --run-id: choose last or best"),
+    (["--checkpoint", "a.ckpt", "--video", "-1"], "--video must be >= 0, got -1"),
+    (["--untrained", "multiscene_dynamic.yaml", "--video", "2"], "--video records into a run"),
+    (["--checkpoint", "a.ckpt", "--untrained", "multiscene_dynamic.yaml"], "are exclusive: give one"),
+    ([], "give one of --checkpoint PATH, --run-id ID"),
+])
+def test_bad_argument_combinations_exit_2_with_one_line(argv, fragment, capsys):
+    assert main(argv) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert fragment in line
+
+
+def test_video_with_no_log_is_refused_before_anything_runs(multiscene_run, capsys):
+    uri, result = multiscene_run
+    assert main(["--checkpoint", str(result["checkpoint_dir"] / "last.ckpt"), "--no-log", "--video", "1"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --video 1 logs GIFs to the run; drop --no-log"

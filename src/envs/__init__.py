@@ -1,7 +1,8 @@
 """Vectorized multi-scene environments behind one interface (`VecEnv` in base.py), and their registry.
 
 Each env family is a module with `spec(cfg) -> EnvSpec` and a VecEnv class with
-`from_config(cfg, split, num_envs, seed)`. `make_env` is the one place that picks the family,
+`from_config(cfg, split, num_envs, seed[, render])` and `view(i)` (what a picture of env i's
+state is drawn from: src/diagnostics/pictures.py). `make_env` is the one place that picks the family,
 checks the split, fills the default env count and derives the seed (`env_seed`).
 """
 from __future__ import annotations
@@ -45,13 +46,16 @@ def eval_splits(cfg) -> tuple:
     return ("val", "test") if "val" in splits else ("train", "test")
 
 
-def make_env(cfg, split: str = "train", num_envs: int | None = None, seed_offset: int = 0) -> VecEnv:
+def make_env(cfg, split: str = "train", num_envs: int | None = None, seed_offset: int = 0,
+             render: bool = False) -> VecEnv:
     """split: 'train' (the training levels/scenes), 'test' (unseen ones outside that range), and
     'val' where the family has one (navigation). num_envs defaults to env.num_envs for training
-    and eval.num_envs otherwise."""
+    and eval.num_envs otherwise. `render`: the env's `view` shows its large picture (Procgen's
+    512x512 render; the other families draw theirs from the state, so it changes nothing there)."""
     module, cls, splits = _family(cfg)
     if split not in splits:
         raise ValueError(f"split={split!r}: choose {', '.join(splits[:-1])} or {splits[-1]}")
     if num_envs is None:
         num_envs = cfg.env.num_envs if split == "train" else cfg.eval.num_envs
-    return getattr(import_module(module), cls).from_config(cfg, split, num_envs, env_seed(cfg, split, seed_offset))
+    return getattr(import_module(module), cls).from_config(cfg, split, num_envs, env_seed(cfg, split, seed_offset),
+                                                           render=render)

@@ -97,7 +97,8 @@ class MultiSceneVecEnv(VecEnv):
         self.obs = self.render(self.pos, self.t, self.scene, cue=self.cue)
 
     @classmethod
-    def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int):
+    def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int, render: bool = False):
+        """`render` changes nothing: `view` draws from the state (src/diagnostics/pictures.py)."""
         m = cfg.env.multiscene
         lo = 0 if split == "train" else m.num_scenes
         hi = m.num_scenes if split == "train" else m.num_scenes + m.test_num_scenes
@@ -145,6 +146,18 @@ class MultiSceneVecEnv(VecEnv):
         self.obs = self.render(self.pos, self.t, self.scene, cue=self.cue)
         episodes = self._tracker.update(reward, done, played)
         return StepResult(self.obs.copy(), reward, done.copy(), self.scene.copy(), episodes)
+
+    def view(self, i: int) -> dict:
+        """What a picture of env i's current state is drawn from (src/diagnostics/pictures.py): the
+        agent's cell, the step, the scene's cluster and goal, every cluster's goal cell, and the
+        cluster the cue names where it is shown at this step (else None)."""
+        k = int(self.cluster[self.scene[i]])
+        shown = bool(self.cue_shown(self.t[i]))
+        return {"pos": tuple(int(v) for v in self.pos[i]), "t": int(self.t[i]), "horizon": self.horizon,
+                "level_seed": int(self.scene[i]), "cluster": k, "num_clusters": self.num_clusters,
+                "goal": tuple(int(v) for v in self.goals[k]), "goals": [tuple(int(v) for v in g) for g in self.goals],
+                "background": float(self.background[self.scene[i]]),
+                "cue": int(self.cue[i]) if shown else None}
 
     # ---- observation -----------------------------------------------------------------------
     def _static_image(self) -> np.ndarray:

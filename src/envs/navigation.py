@@ -27,7 +27,7 @@ per process (`scene_set`).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -123,6 +123,7 @@ class SceneSet:
     instances: list            # per scene: class index k of each instance of a usable target (SAVN's draw)
     starts: dict               # (scene, k) -> (global start state ids at horizon 0, their shortest paths L)
     distances: dict            # (scene, k) -> [states of the scene] L from each (-1: unreachable)
+    objects: list = field(default_factory=list)  # per scene: k -> [n, 2] (x, z) of its instances (the map's)
 
     @classmethod
     def build(cls, scenes: list, embeddings_path, targets: dict, max_shortest_path: int = 0) -> "SceneSet":
@@ -143,7 +144,7 @@ class SceneSet:
         sizes = [len(sc.states) for sc in scenes]
         offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         visible = np.zeros((offsets[-1], len(classes)), dtype=bool)
-        starts, distances, instances = {}, {}, []
+        starts, distances, instances, objects = {}, {}, [], []
         for s, (sc, usable) in enumerate(zip(scenes, per_scene)):
             level = np.array([ns.parse_state(key)[3] == 0 for key in sc.states])
             drawn = []
@@ -161,11 +162,14 @@ class SceneSet:
                 limit = f" with L <= {max_shortest_path} (env.navigation.max_shortest_path)" if max_shortest_path else ""
                 raise ns.NavSceneError(f"{sc.name}: no start state at horizon 0{limit} for any of its targets")
             instances.append(np.array(drawn, dtype=np.int64))
+            objects.append({k_of[c]: np.array([[float(v) for v in oid.split("|")[1:4:2]] for oid in sc.objects
+                                               if ns.object_class(oid) == c], dtype=np.float64).reshape(-1, 2)
+                            for c in usable})
         return cls([sc.name for sc in scenes], np.array([sc.number for sc in scenes], dtype=np.int64),
                    [sc.room_type for sc in scenes], offsets, [key for sc in scenes for key in sc.states],
                    np.concatenate([sc.features for sc in scenes]),
                    np.concatenate([sc.transitions + o for sc, o in zip(scenes, offsets)]),
-                   classes, visible, np.stack([emb[c] for c in classes]), instances, starts, distances)
+                   classes, visible, np.stack([emb[c] for c in classes]), instances, starts, distances, objects)
 
     def scenes_of(self, room_type: str) -> np.ndarray:
         return np.array([s for s, rt in enumerate(self.room_types) if rt == room_type], dtype=np.int64)
@@ -238,7 +242,8 @@ class NavigationVecEnv(VecEnv):
                 self._reset(i)
 
     @classmethod
-    def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int):
+    def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int, render: bool = False):
+        """`render` changes nothing: `view` draws from the state (src/diagnostics/pictures.py)."""
         from src.envs.nav_episodes import split_episode_list
 
         nav = cfg.env.navigation
@@ -314,6 +319,28 @@ class NavigationVecEnv(VecEnv):
             self._reset(i)
         self.first = done
         return StepResult(self._obs(), reward, done.copy(), self.set.numbers[self.scene], episodes)
+
+    def view(self, i: int) -> dict:
+        """What a picture of env i's current state is drawn from (src/diagnostics/pictures.py): the
+        agent's (x, z), rotation and camera horizon, the scene and target, whether the target is in
+        view, the episode's L, and the scene's map for this target (`layout`)."""
+        x, z, rotation, horizon = ns.parse_state(self.set.states[self.state[i]])
+        s, k = int(self.scene[i]), int(self.target[i])
+        return {"x": x, "z": z, "rotation": rotation, "horizon": horizon, "t": int(self.t[i]),
+                "level_seed": int(self.set.numbers[s]), "scene": self.set.names[s], "target": self.set.classes[k],
+                "visible": bool(self.set.visible[self.state[i], k]), "shortest_path": int(self.shortest[i]),
+                "cap": int(self.caps[s]), "layout": self.layout(s, k)}
+
+    def layout(self, s: int, k: int) -> dict:
+        """The map of scene s for target k, computed once: every reachable (x, z), the (x, z) from
+        which some rotation and horizon sees an instance, and the instances' own (x, z)."""
+        cache = self.__dict__.setdefault("_layouts", {})
+        if (s, k) not in cache:
+            lo, hi = self.set.offsets[s], self.set.offsets[s + 1]
+            xz = np.array([ns.parse_state(key)[:2] for key in self.set.states[lo:hi]], dtype=np.float64)
+            cache[(s, k)] = {"points": np.unique(xz, axis=0), "seen_from": np.unique(xz[self.set.visible[lo:hi, k]], axis=0),
+                             "targets": self.set.objects[s].get(k, np.zeros((0, 2)))}
+        return cache[(s, k)]
 
     # ---- state cloning: snapshots for Monte Carlo true values (src/diagnostics/true_values.py) --
     CLONED = ("state", "scene", "target", "shortest", "t", "first", "type_order", "episode_count")

@@ -32,19 +32,23 @@ class ProcgenVecEnv(VecEnv):
     spec = PROCGEN_SPEC
 
     def __init__(self, game: str, num_envs: int, num_levels: int, start_level: int,
-                 distribution_mode: str, seed: int, num_threads: int = 0):
+                 distribution_mode: str, seed: int, num_threads: int = 0, render: bool = False):
         from procgen import ProcgenGym3Env
 
         self.num_envs = num_envs
         self.levels = (start_level, start_level + num_levels)
+        # render: Procgen also draws each state at 512x512 (info["rgb"]) for `view`; the 64x64
+        # observations and the dynamics are the same either way
         self._env = ProcgenGym3Env(num=num_envs, env_name=game, num_levels=num_levels,
                                    start_level=start_level, distribution_mode=distribution_mode,
-                                   rand_seed=int(seed), num_threads=num_threads or default_env_threads())
+                                   rand_seed=int(seed), num_threads=num_threads or default_env_threads(),
+                                   **({"render_mode": "rgb_array"} if render else {}))
+        self.rendered = render
         self._tracker = EpisodeTracker(num_envs)
         self._level = self._levels()
 
     @classmethod
-    def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int):
+    def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int, render: bool = False):
         env = cfg.env
         if split == "train":
             start, count = env.start_level, env.num_levels
@@ -54,7 +58,7 @@ class ProcgenVecEnv(VecEnv):
             count = env.test_num_levels
         return cls(env.game, num_envs, count, start, env.distribution_mode, seed=seed,
                    num_threads=OmegaConf.select(cfg, "env.num_threads", default=0)
-                   or default_env_threads(OmegaConf.select(cfg, "trainer.devices", default=1)))
+                   or default_env_threads(OmegaConf.select(cfg, "trainer.devices", default=1)), render=render)
 
     def _levels(self) -> np.ndarray:
         return np.fromiter((i["level_seed"] for i in self._env.get_info()), np.int64, self.num_envs)
@@ -71,6 +75,12 @@ class ProcgenVecEnv(VecEnv):
         episodes = self._tracker.update(reward, first, played)
         return StepResult(obs["rgb"], reward.astype(np.float32), first.astype(bool),
                           self._level.copy(), episodes)
+
+    def view(self, i: int) -> dict:
+        """What a picture of env i's current state is drawn from: its frame, Procgen's 512x512 render
+        when the env was built with `render`, else the 64x64 observation."""
+        frame = self._env.get_info()[i]["rgb"] if self.rendered else self._env.observe()[1]["rgb"][i]
+        return {"frame": np.asarray(frame), "level_seed": int(self._level[i])}
 
     # ---- state cloning ---------------------------------------------------------------------
     def get_state(self) -> dict:

@@ -13,6 +13,7 @@ eval/{val,test}/{spl,success,total_reward} with 95% intervals and their _L5 vari
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 
 import lightning as L
 import numpy as np
@@ -41,10 +42,7 @@ def run_episodes(agent, env, episodes_per_env, max_steps: int, stop=None, genera
     adapts), and leaves `agent` as it was. `generator`: the actions' own random stream (else torch's
     global one)."""
     quota = np.broadcast_to(np.asarray(episodes_per_env, dtype=np.int64), (env.num_envs,))
-    training = agent.training
-    agent.eval()
-    try:
-        policy = agent.episode_policy() if hasattr(agent, "episode_policy") else agent
+    with acting(agent) as policy:
         runner = RecurrentRunner(env, policy, generator=generator)
         done_count = np.zeros(env.num_envs, dtype=np.int64)
         episodes = []
@@ -59,6 +57,16 @@ def run_episodes(agent, env, episodes_per_env, max_steps: int, stop=None, genera
                     episodes.append(ep)
                 done_count[ep["env"]] += 1
         return episodes
+
+
+@contextmanager
+def acting(agent):
+    """The policy an evaluation acts with: `agent` in eval mode (dropout off), through its episode
+    policy where it has one (SAVN's inner steps); `agent` is put back in its mode afterwards."""
+    training = agent.training
+    agent.eval()
+    try:
+        yield agent.episode_policy() if hasattr(agent, "episode_policy") else agent
     finally:
         agent.train(training)
 

@@ -21,9 +21,11 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
     from lightning.pytorch.callbacks import ModelCheckpoint
 
     from src.diagnostics import make_diagnostics
+    from src.diagnostics.media import MediaCallback, media_enabled
     from src.runtime.distributed import ParameterSyncCheck, PhaseProfiler, RankZeroReportsFailures, ddp_strategy
     from src.rollout.evaluation import EvaluationCallback
     from src.runtime.progress import RunProgressBar
+    from src.runtime.system_metrics import SystemMetricsCallback
 
     t = cfg.trainer
     every = t.checkpoint_every_n_updates
@@ -46,6 +48,10 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
         warnings.filterwarnings("ignore", message=r"It is recommended to use `self.log\(.*sync_dist=True")
     if cfg.eval.every_n_updates:
         callbacks.append(EvaluationCallback(cfg))
+    if media_enabled(cfg):  # after evaluation: videos and frame figures follow its episodes
+        callbacks.append(MediaCallback(cfg))
+    if cfg.logger.system_metrics_every_s:
+        callbacks.append(SystemMetricsCallback(cfg.logger.system_metrics_every_s))
     if t.progress_bar:
         callbacks.append(RunProgressBar.for_config(cfg, console))  # after evaluation: its lines follow it
     return L.Trainer(max_epochs=updates_for(cfg), accelerator=t.accelerator, devices=t.devices,
