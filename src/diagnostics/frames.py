@@ -18,6 +18,7 @@ import torch
 
 from src.diagnostics.clusters import contribution
 from src.diagnostics.pictures import picture
+from src.diagnostics.recording import record_episodes
 
 
 @dataclass
@@ -44,8 +45,6 @@ class FrameSample:
 
 def sample_levels(agent, cfg, levels: int, k: int, size: int = 128, seed_offset: int = 40_000, stop=None) -> list:
     """FrameSamples of `levels` episodes on distinct training levels (at most 4 x levels tried)."""
-    from src.diagnostics.recording import record_episodes
-
     seen = set()
 
     def keep(level: int) -> bool:
@@ -77,7 +76,7 @@ def confusion_frames(samples: list):
                 continue
             t = steps[j % k]
             ax.imshow(s.pictures[t])
-            ax.set_title(f"level {s.level_seed} t={t}\ndelta {s.delta[t]:.2f}\nalpha {_alpha_text(s.alpha[t])}",
+            ax.set_title(f"level {s.level_seed} t={t}\ndelta {s.delta[t]:.3f}\nalpha {_alpha_text(s.alpha[t])}",
                          fontsize=6)
     fig.suptitle(f"highest confusion delta (left {k}) and lowest (right {k}) per level", fontsize=9)
     fig.tight_layout()

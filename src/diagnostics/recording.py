@@ -61,10 +61,16 @@ class RecordedEpisode:
         out = {"split": self.split, "level_seed": self.level_seed, "length": self.length,
                "record": {k: (v if isinstance(v, (str, bool, int, float)) else float(v)) for k, v in self.record.items()},
                "outcome": self.outcome(), "action": self.action.tolist(), "reward": self.reward.tolist(),
-               "value": self.value.tolist()}
+               "value": self.value.tolist(), "states": [_facts(v) for v in self.views]}
         if self.alpha is not None:
             out.update(alpha=self.alpha.tolist(), delta=self.delta.tolist())
         return out
+
+
+def _facts(view: dict) -> dict:
+    """A view's plain numbers and names (the agent's position, heading, step, cue, ...), no pictures or maps."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in view.items()
+            if isinstance(v, (bool, int, float, str, tuple)) or v is None}
 
 
 @torch.no_grad()

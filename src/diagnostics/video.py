@@ -21,6 +21,8 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from src.diagnostics.pictures import CLUSTER_COLOURS, FONT, picture
+from src.diagnostics.recording import record_episodes
+from src.envs import eval_splits
 
 STRIP_HEIGHT = 88
 STRIP_TOP = 16          # first row of the value plot and of the alpha bars
@@ -105,7 +107,7 @@ def frames(ep, family: str, size: int) -> list:
     out = []
     for t in range(ep.length):
         pic = picture(family, ep.views, t, size, outcome=ep.outcome() if t == ep.length - 1 else None)
-        pic = pic.quantize(colors=PICTURE_COLOURS, method=Image.Quantize.MEDIANCUT)
+        pic = pic.quantize(colors=PICTURE_COLOURS, method=Image.Quantize.FASTOCTREE)  # 4x faster than median cut, smaller files
         pal = pic.getpalette()[:3 * PICTURE_COLOURS]
         pal += [0] * (3 * PICTURE_COLOURS - len(pal))
         index = np.concatenate([np.asarray(pic, dtype=np.uint8) + len(STRIP_PALETTE),
@@ -129,9 +131,6 @@ def log_videos(client, run_id: str, agent, cfg, tag: str, episodes: int, stop=No
     videos/<tag>/<split>_episode<k>_level<L>.gif with its .json. The same episodes each time (the
     envs' seed is fixed), so videos of one run compare the agent on the same levels as it learns.
     `stop()`: a signal; `tick(text)`: progress. Returns {"episodes", "frames", "seconds"}."""
-    from src.diagnostics.recording import record_episodes
-    from src.envs import eval_splits
-
     e, family = cfg.eval, cfg.env.name
     done = {"episodes": 0, "frames": 0, "seconds": 0.0}
 
