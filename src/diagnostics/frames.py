@@ -44,7 +44,8 @@ class FrameSample:
 
 
 def sample_levels(agent, cfg, levels: int, k: int, size: int = 128, seed_offset: int = 40_000, stop=None) -> list:
-    """FrameSamples of `levels` episodes on distinct training levels (at most 4 x levels tried)."""
+    """FrameSamples of `levels` episodes on distinct training levels, within eval.max_steps env
+    steps; Procgen's pictures are its 64x64 observations, as the paper's figures show them."""
     seen = set()
 
     def keep(level: int) -> bool:
@@ -55,7 +56,7 @@ def sample_levels(agent, cfg, levels: int, k: int, size: int = 128, seed_offset:
 
     return [FrameSample.of(ep, cfg.env.name, k, size)
             for ep in record_episodes(agent, cfg, "train", levels, seed_offset, size, stop=stop, keep=keep,
-                                      max_steps=cfg.eval.max_steps)]
+                                      max_steps=cfg.eval.max_steps, render=False)]
 
 
 def _alpha_text(alpha: np.ndarray) -> str:

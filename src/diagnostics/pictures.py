@@ -27,7 +27,8 @@ CLUSTER_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189
 def compact(family: str, view: dict, size: int) -> dict:
     """What of `view` a picture needs; Procgen's frame resized to size x size here, once."""
     if family == "procgen":
-        return {**view, "frame": Image.fromarray(view["frame"]).resize((size, size), Image.BILINEAR)}
+        frame = Image.fromarray(view["frame"])
+        return {**view, "frame": frame.resize((size, size), Image.NEAREST if frame.width < size else Image.BILINEAR)}
     return view
 
 

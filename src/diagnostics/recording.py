@@ -75,16 +75,17 @@ def _facts(view: dict) -> dict:
 
 @torch.no_grad()
 def record_episodes(agent, cfg, split: str, count: int, seed_offset: int, size: int = 256, stop=None,
-                    max_steps: int | None = None, keep=None, num_envs: int = MAX_ENVS):
+                    max_steps: int | None = None, keep=None, num_envs: int = MAX_ENVS, render: bool = True):
     """Yields `count` RecordedEpisodes of `split`, each as soon as it ends. min(count, num_envs)
     envs play side by side (one batched forward a step), each its first episodes up to an equal
     share, as evaluation counts (src/rollout/evaluation.py: no bias towards short episodes); on a
     fixed list (navigation's val and test), env i plays the first `count` episodes' share i, and
     they are played to their end. `stop()` is asked before every step: when true (a signal),
     EvaluationStopped is raised. `max_steps` bounds the env steps (default eval.max_steps);
-    `keep(level_seed)` may refuse an ended episode (a level already shown): it does not count."""
+    `keep(level_seed)` may refuse an ended episode (a level already shown): it does not count.
+    `render=False`: Procgen's pictures are its 64x64 observations (no 512x512 render: cheaper)."""
     envs = max(1, min(count, num_envs))
-    env = make_env(cfg, split, num_envs=envs, seed_offset=seed_offset, render=True)
+    env = make_env(cfg, split, num_envs=envs, seed_offset=seed_offset, render=render)
     family = cfg.env.name
     try:
         bound = max_steps or cfg.eval.max_steps

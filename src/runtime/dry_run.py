@@ -198,6 +198,44 @@ def eval_seconds(cfg: DictConfig, w: dict) -> tuple[float, str]:
                    f"each at most {eval_episode_cap(cfg)} steps")
 
 
+def media_seconds(cfg: DictConfig, w: dict) -> tuple[float, str]:
+    """At most how long the videos and frame figures take (src/diagnostics/media.py): every recording
+    plays each split until each of its envs (up to MAX_ENVS side by side) has its episodes, every
+    episode at its cap, at the warm-up's speed per env step, plus the drawing of each video frame
+    (VIDEO_FRAME_S) and the picture of each frame-figure step (FIGURE_STEP_S)."""
+    from src.diagnostics.media import frame_figures_enabled, media_enabled
+    from src.diagnostics.recording import MAX_ENVS
+    from src.envs import eval_splits
+
+    if not media_enabled(cfg):
+        return 0.0, "no videos or frame figures"
+    e, cap = cfg.eval, eval_episode_cap(cfg)
+
+    def steps(episodes: int) -> int:  # batched steps to play `episodes` on min(episodes, MAX_ENVS) envs
+        return math.ceil(episodes / min(episodes, MAX_ENVS)) * cap
+
+    per_env = w["step_s"] / w["envs"]
+    total, parts = 0.0, []
+    if e.video_episodes:
+        periodic = (updates_for(cfg) - 1) // e.every_n_updates
+        recordings = 1 + (periodic // e.video_every_n_evals if e.video_every_n_evals else 0)
+        splits = len(eval_splits(cfg))
+        frames = recordings * splits * e.video_episodes * cap
+        total += recordings * splits * steps(e.video_episodes) * min(e.video_episodes, MAX_ENVS) * per_env + \
+            frames * VIDEO_FRAME_S
+        parts.append(f"videos: {recordings} x {e.video_episodes} episodes a split")
+    if frame_figures_enabled(cfg):
+        levels = cfg.diagnostics.frame_levels
+        total += steps(levels) * min(levels, MAX_ENVS) * (per_env + FIGURE_STEP_S)
+        parts.append(f"frame figures: {levels} levels")
+    return total, f"{'; '.join(parts)}; each at most {cap} steps"
+
+
+VIDEO_FRAME_S = 0.015   # a video frame's render, picture, strip, palette and GIF share (18 ms measured on a
+                        # 2-core EPYC for CoinRun at 256 px, the env step and the forward included)
+FIGURE_STEP_S = 0.002   # a frame-figure step's picture (Procgen's 64x64 observation, no large render)
+
+
 def time_estimate(cfg: DictConfig, w: dict) -> str:
     """Training (rollouts and updates, or A3C's parallel segments), checkpoints, and evaluation's bound."""
     T, upd = cfg.algo.num_steps, updates_for(cfg)
@@ -214,9 +252,12 @@ def time_estimate(cfg: DictConfig, w: dict) -> str:
         train = upd * (rollout + update)
         what = f"{upd} updates x ({rollout:.1f} s rollout + {update:.1f} s update)"
     ev, ev_what = eval_seconds(cfg, w)
-    return (f"~{_duration(train + ckpt)} training and checkpoints, up to {_duration(ev)} evaluation\n"
+    media, media_what = media_seconds(cfg, w)
+    return (f"~{_duration(train + ckpt)} training and checkpoints, up to {_duration(ev + media)} evaluation"
+            f"{' and recording' if media else ''}\n"
             f"  training: {what}\n  checkpoints: {_duration(ckpt)} ({w['ckpt_s'] * 1000:.0f} ms each)\n"
-            f"  evaluation: at most {_duration(ev)} ({ev_what})")
+            f"  evaluation: at most {_duration(ev)} ({ev_what})" +
+            (f"\n  recording: at most {_duration(media)} ({media_what})" if media else ""))
 
 
 def busy_note(cfg: DictConfig) -> str:

@@ -11,7 +11,8 @@ import pytest
 from src.config import load_config
 from src.errors import ConfigError
 from src.models.build import build_agent
-from src.runtime.dry_run import busy_note, eval_seconds, parameter_parts, schedule, time_estimate, used_config
+from src.runtime.dry_run import (FIGURE_STEP_S, VIDEO_FRAME_S, busy_note, eval_seconds, media_seconds,
+                                  parameter_parts, schedule, time_estimate, used_config)
 from src.schema import updates_for
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -40,7 +41,8 @@ def test_dry_run_reports_and_writes_nothing(tmp_path):
     assert "  evaluations: 10" in out  # after updates 10, 20, ..., 90, and the final one
     assert "3 x update<N>.ckpt (every 25)" in out and schedule(cfg)["evaluations"] == 10
     assert re.search(r"rollout storage: [0-9.]+ GB", out) and "total:" in out
-    assert re.search(r"\n  ~[0-9.]+ (s|min|h|days) training and checkpoints, up to [0-9.]+ (s|min|h|days) evaluation\n"
+    assert re.search(r"\n  ~[0-9.]+ (s|min|h|days) training and checkpoints, up to [0-9.]+ (s|min|h|days) evaluation"
+                     r" and recording\n"
                      r"  training: 98 updates x \([0-9.]+ s rollout \+ [0-9.]+ s update\)\n"
                      r"  checkpoints: [0-9.]+ (s|min|h|days) \([0-9]+ ms each\)\n"
                      r"  evaluation: at most [0-9.]+ (s|min|h|days) \(9 x 64 \+ 1 x 64 episodes a split, each at most 16 "
@@ -133,6 +135,26 @@ def test_evaluation_and_checkpoints_in_the_estimate_against_a_hand_computation()
     assert eval_seconds(load_config("multiscene_dynamic.yaml", ["eval.every_n_updates=0"]), w) == (0.0, "no evaluation")
     text = time_estimate(cfg, w)
     assert "  checkpoints: 40 s (400 ms each)" in text  # 98 x last.ckpt + 3 x update<N>.ckpt, at 0.4 s
+
+
+def test_recording_in_the_estimate_against_a_hand_computation():
+    """Videos: each recording plays each split until each of min(V, 8) envs has its ceil(V / envs)
+    episodes at the cap, and draws every frame; frame figures: the levels' episodes on min(L, 8) envs."""
+    cfg = load_config("multiscene_dynamic.yaml", ["trainer.total_steps=100000", "eval.every_n_updates=10",
+                                                  "eval.video_episodes=10", "eval.video_every_n_evals=3",
+                                                  "diagnostics.frame_levels=5"])
+    w = {"step_s": 0.064, "fb_s": 0.0, "envs": 32, "ckpt_s": 0.0}
+    per_env = 0.064 / 32
+    recordings = 1 + 9 // 3                       # the final one and evaluations 3, 6, 9 of the 9 periodic ones
+    videos = recordings * 2 * (2 * 16) * 8 * per_env + recordings * 2 * 10 * 16 * VIDEO_FRAME_S
+    figures = 16 * 5 * (per_env + FIGURE_STEP_S)
+    total, what = media_seconds(cfg, w)
+    assert math.isclose(total, videos + figures)
+    assert what == "videos: 4 x 10 episodes a split; frame figures: 5 levels; each at most 16 steps"
+    assert "\n  recording: at most " in time_estimate(cfg, w)
+    off = load_config("multiscene_baseline.yaml", ["eval.video_episodes=0"])
+    assert media_seconds(off, w) == (0.0, "no videos or frame figures")
+    assert "recording" not in time_estimate(off, w)
 
 
 def test_a_busy_machine_is_named_with_the_thread_count_that_keeps_the_estimate(monkeypatch):
