@@ -86,3 +86,15 @@ def test_navigation_successes_end_in_view_of_the_target(tmp_path):
     assert len(frames) == ep.length
     last = np.asarray(frames[-1].convert("RGB"))[:128]
     assert ((last == (220, 0, 0)).all(-1)).sum() > 5  # the agent, drawn on the map
+
+
+def test_savn_records_through_its_episode_policy_and_is_left_as_it_was(tmp_path):
+    write_tiny_data_dir(tmp_path / "nav")
+    cfg = load_config("navigation_dynamic_savn.yaml", tiny_overrides(tmp_path / "nav"))
+    torch.manual_seed(0)
+    agent = build_agent(cfg)
+    before = {k: v.clone() for k, v in agent.state_dict().items()}
+    episodes = list(record_episodes(agent, cfg, "val", 3, seed_offset=0, size=64))
+    assert len(episodes) == 3 and all(e.alpha.shape == (e.length, cfg.model.num_basis) for e in episodes)
+    assert all(torch.equal(before[k], v) for k, v in agent.state_dict().items())
+    assert agent.training
