@@ -43,7 +43,8 @@ class FrameSample:
                    most, least)
 
 
-def sample_levels(agent, cfg, levels: int, k: int, size: int = 128, seed_offset: int = 40_000, stop=None) -> list:
+def sample_levels(agent, cfg, levels: int, k: int, size: int = 128, seed_offset: int = 40_000, stop=None,
+                  tick=None) -> list:
     """FrameSamples of `levels` episodes on distinct training levels, within eval.max_steps env
     steps; Procgen's pictures are its 64x64 observations, as the paper's figures show them."""
     seen = set()
@@ -54,9 +55,17 @@ def sample_levels(agent, cfg, levels: int, k: int, size: int = 128, seed_offset:
         seen.add(level)
         return True
 
-    return [FrameSample.of(ep, cfg.env.name, k, size)
-            for ep in record_episodes(agent, cfg, "train", levels, seed_offset, size, stop=stop, keep=keep,
-                                      max_steps=cfg.eval.max_steps, render=False)]
+    samples = []
+
+    def asked() -> bool:  # at every env step: the progress line, then the signal
+        if tick is not None:
+            tick(f"frame figures {len(samples)}/{levels} levels")
+        return stop is not None and stop()
+
+    for ep in record_episodes(agent, cfg, "train", levels, seed_offset, size, stop=asked, keep=keep,
+                              max_steps=cfg.eval.max_steps, render=False):
+        samples.append(FrameSample.of(ep, cfg.env.name, k, size))
+    return samples
 
 
 def _alpha_text(alpha: np.ndarray) -> str:

@@ -61,10 +61,9 @@ class MediaCallback(DiagnosticCallback):
         if client is None or stopping(trainer):
             return
         d = self.cfg.diagnostics
-        tick = ticker(trainer, "evaluating")
         try:
             samples = sample_levels(pl_module.agent, self.cfg, d.frame_levels, d.frame_k,
-                                    stop=lambda: tick("frame figures") or stopping(trainer))
+                                    stop=lambda: stopping(trainer), tick=ticker(trainer, "evaluating"))
         except EvaluationStopped:
             return
         if samples:

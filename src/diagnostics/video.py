@@ -134,16 +134,18 @@ def log_videos(client, run_id: str, agent, cfg, tag: str, episodes: int, stop=No
     e, family = cfg.eval, cfg.env.name
     done = {"episodes": 0, "frames": 0, "seconds": 0.0}
 
-    def asked(split: str, k: int) -> bool:  # at every env step: the progress line, then the signal
+    finished = [0]  # of the split being recorded
+
+    def asked(split: str) -> bool:  # at every env step: the progress line, then the signal
         if tick is not None:
-            tick(f"video {split} {k}/{episodes}")
+            tick(f"video {split} {finished[0]}/{episodes} episodes")
         return stop is not None and stop()
 
     with tempfile.TemporaryDirectory() as tmp:
         for split in eval_splits(cfg):
-            start, k = time.perf_counter(), 0
+            start, finished[0] = time.perf_counter(), 0
             for k, ep in enumerate(record_episodes(agent, cfg, split, episodes, VIDEO_SEED_OFFSET, e.video_size,
-                                                   stop=lambda: asked(split, k + 1))):
+                                                   stop=lambda: asked(split))):
                 name = f"{split}_episode{k}_level{ep.level_seed}"
                 path = Path(tmp) / f"{name}.gif"
                 done["frames"] += write_gif(ep, family, path, e.video_size, e.video_fps)
@@ -151,6 +153,7 @@ def log_videos(client, run_id: str, agent, cfg, tag: str, episodes: int, stop=No
                     client.log_artifact(run_id, str(path), f"videos/{tag}")
                     client.log_text(run_id, json.dumps(ep.summary()), f"videos/{tag}/{name}.json")
                 done["episodes"] += 1
+                finished[0] += 1
                 done["seconds"] += time.perf_counter() - start
                 start = time.perf_counter()
     return done

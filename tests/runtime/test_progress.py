@@ -27,7 +27,8 @@ from src.train import main
 from tiny import CONFIG, STEPS_PER_UPDATE, tiny_overrides
 
 ROOT = Path(__file__).resolve().parents[2]
-LINE = re.compile(r"(train|rollout|evaluating|eval|done) \S+ \| (?:\S+ \d+/\d+ episodes \| )?step \d+/\d+ \(\d+\.\d%\) \| \S+ SPS \| ETA \S+ \| return \S+ \| "
+LINE = re.compile(r"(train|rollout|evaluating|eval|done) \S+ \| "
+                  r"(?:(?:video )?\S+ \d+/\d+ episodes \| |frame figures \d+/\d+ levels \| )?step \d+/\d+ \(\d+\.\d%\) \| \S+ SPS \| ETA \S+ \| return \S+ \| "
                   r"test return \S+ \| loss policy \S+ value \S+ entropy \S+")
 
 
@@ -410,8 +411,11 @@ def test_a_real_run_writes_lines_in_its_rollouts_and_evaluations(tmp_path, mlflo
     kinds = [line.split(" ")[0] for line in lines]
     runs = [kind for i, kind in enumerate(kinds) if i == 0 or kinds[i - 1] != kind]
     assert runs == ["train", "rollout", "train", "evaluating", "eval", "rollout", "train", "evaluating", "eval", "run"], lines
-    # a line per env step: 32 per rollout, at most eval.max_steps per split and evaluation
-    assert kinds.count("rollout") == 2 * 32 and kinds.count("evaluating") <= 2 * 2 * 8
+    # a line per env step: 32 per rollout, at most eval.max_steps per split and evaluation, and after
+    # the final one the recording's, at most eval.max_steps per split (videos) and once (frame figures)
+    assert kinds.count("rollout") == 2 * 32 and kinds.count("evaluating") <= 2 * 2 * 8 + 2 * 8 + 8
+    assert any(" | video test 0/2 episodes | " in line for line in lines)  # no bossfight episode ends in 8 steps
+    assert any(" | frame figures 0/6 levels | " in line for line in lines)
     assert all(LINE.fullmatch(line) for line in lines[:-1]), lines
     first, second = kinds.index("rollout"), kinds.index("rollout", kinds.index("eval"))
     shown = [re.search(r"\| step (\d+)/256 \((\S+)%\) \| \S+ SPS \| ETA (\S+) ", line).groups() for line in lines[:-1]]
