@@ -8,7 +8,9 @@ The parts (bytes):
   memory), with its gradients and Adam's two moments (x4 in all); A3C workers add a local copy
   with gradients each (x2 per worker);
 * activations: one minibatch's forward and backward, every layer's outputs counted per sample
-  on the meta device, x2 (kept for backward, and their gradients): an estimate.
+  on the meta device, x2 (kept for backward, and their gradients): an estimate;
+* recording (Procgen): the frames rank zero holds while it records the final videos and frame
+  figures (`recording_bytes`).
 
 DDP ranks on one machine (`trainer.devices`) each hold their own. `check(cfg)` compares the total
 with the machine's available RAM (MemAvailable) and raises a one-line ConfigError naming the part
@@ -139,15 +141,47 @@ def estimate(cfg: DictConfig) -> dict:
     if asynchronous:  # each worker is a process of its own: interpreter, torch and its env
         parts["worker processes"] = (cfg.algo.num_workers * WORKER_PROCESS_BYTES,
                                      f"algo.num_workers={cfg.algo.num_workers} x {WORKER_PROCESS_BYTES / GB:.2f} GB")
+    recording = recording_bytes(cfg)
+    if recording[0] and not on_cuda(cfg.trainer.accelerator):
+        parts["recording (at the end)"] = recording
     gpu = on_cuda(cfg.trainer.accelerator)
     if gpu:  # per device: the tensors above for one rank, and the CUDA context and cuDNN workspace
         parts["CUDA context and cuDNN workspace"] = (ranks * (CUDA_CONTEXT_BYTES + CUDNN_WORKSPACE_BYTES),
                                                      f"{(CUDA_CONTEXT_BYTES + CUDNN_WORKSPACE_BYTES) / GB:.1f} GB "
                                                      "per device")
-    return {"parts": parts, "parameters": params, "ranks": ranks, "gpu": gpu,
-            "host": {"rank processes": (ranks * GPU_RANK_HOST_BYTES, f"{GPU_RANK_HOST_BYTES / GB:.1f} GB per rank"),
-                     "rollout copies": (ranks * storage, "the CPU copy of each rank's rollout for the diagnostics")}
-            if gpu else None}
+    host = None
+    if gpu:
+        host = {"rank processes": (ranks * GPU_RANK_HOST_BYTES, f"{GPU_RANK_HOST_BYTES / GB:.1f} GB per rank"),
+                "rollout copies": (ranks * storage, "the CPU copy of each rank's rollout for the diagnostics")}
+        if recording[0]:
+            host["recording (at the end)"] = recording
+    return {"parts": parts, "parameters": params, "ranks": ranks, "gpu": gpu, "host": host}
+
+
+PROCGEN_RENDER_BYTES = int(0.38 * GB)  # a Procgen env built with render_mode=rgb_array: 373 MB with 1 env, 383 MB
+                                      # with 4 (measured, CoinRun), whatever the env count
+
+
+def recording_bytes(cfg: DictConfig) -> tuple[int, str]:
+    """Rank zero's pictures while it records (src/diagnostics/media.py): Procgen keeps each step's
+    frame of the envs recorded side by side until their episodes end (videos at eval.video_size,
+    frame figures at 128 px), plus one video's palette frames; the other families' views are a few
+    numbers a step; the videos' env renders at 512x512 (PROCGEN_RENDER_BYTES). Videos and frame
+    figures come one after the other: the larger counts."""
+    from src.diagnostics.media import frame_figures_enabled, media_enabled
+    from src.diagnostics.recording import MAX_ENVS
+    from src.runtime.dry_run import eval_episode_cap
+
+    if not media_enabled(cfg) or cfg.env.name != "procgen":
+        return 0, ""
+    cap, e, size = eval_episode_cap(cfg), cfg.eval, cfg.eval.video_size
+    videos = (PROCGEN_RENDER_BYTES + min(e.video_episodes, MAX_ENVS) * cap * size * size * 3 +
+              cap * size * (size + 88)) if e.video_episodes else 0
+    figures = min(cfg.diagnostics.frame_levels, MAX_ENVS) * cap * 128 * 128 * 3 if frame_figures_enabled(cfg) else 0
+    if videos >= figures:
+        return videos, (f"Procgen's 512x512 render, and eval.video_episodes={e.video_episodes} episodes side by side "
+                        f"x {cap} steps x eval.video_size={size} px frames")
+    return figures, f"diagnostics.frame_levels={cfg.diagnostics.frame_levels} episodes side by side x {cap} steps"
 
 
 def available_bytes() -> int | None:

@@ -238,3 +238,18 @@ def test_savns_inner_step_copies_are_within_3x_of_a_measured_peak(tmp_path):
     estimate = models["savn"] - models["a3c"]  # one worker's extra copies (and the learned loss's 151 parameters)
     measured = runs["savn"]["growth"] - runs["a3c"]["growth"]
     assert measured / 3 <= estimate <= 3 * measured, (estimate, measured, runs)
+
+
+def test_the_recordings_frames_are_counted_on_procgen_only():
+    from src.runtime.memory import PROCGEN_RENDER_BYTES, estimate, recording_bytes
+
+    cfg = load_config("coinrun_dynamic.yaml", ["eval.video_episodes=3", "eval.video_size=128"])
+    videos = PROCGEN_RENDER_BYTES + 3 * 1000 * 128 * 128 * 3 + 1000 * 128 * (128 + 88)
+    assert recording_bytes(cfg)[0] == videos  # more than the frame figures' 6 x 1000 x 128 x 128 x 3
+    assert estimate(cfg)["parts"]["recording (at the end)"][0] == videos
+    figures_only = load_config("coinrun_dynamic.yaml", ["eval.video_episodes=0"])
+    assert recording_bytes(figures_only) == (6 * 1000 * 128 * 128 * 3, "diagnostics.frame_levels=6 episodes side by "
+                                                                      "side x 1000 steps")
+    for off in (load_config("coinrun_baseline.yaml", ["eval.video_episodes=0"]),
+                load_config("coinrun_dynamic.yaml", ["eval.every_n_updates=0"]), load_config("multiscene_dynamic.yaml")):
+        assert recording_bytes(off) == (0, "") and "recording (at the end)" not in estimate(off)["parts"]
