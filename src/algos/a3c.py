@@ -54,13 +54,7 @@ class A3CModule(ActorCriticModule):
         """One worker's report: its loss terms (weighted by its env steps) and its step count."""
         self.track_losses({k: torch.tensor(v) for k, v in report["losses"].items()}, report["env_steps"])
         self._optimizer_steps = max(self._optimizer_steps, report["optimizer_steps"])
-        # Each report is one step of the shared optimizer, taken in a worker. Lightning counts
-        # manual-optimization steps only through its own optimizer wrapper, so count it here: the
-        # trainer's global_step (checkpoint names, ModelCheckpoint's "anything new?" test) is then
-        # the number of worker updates consumed.
-        progress = self.trainer.fit_loop.epoch_loop.manual_optimization.optim_step_progress
-        progress.increment_ready()
-        progress.increment_completed()
+        count_optimizer_step(self.trainer)  # each report is one step of the shared optimizer, taken in a worker
         return None
 
     def on_train_epoch_end(self) -> None:
@@ -69,6 +63,19 @@ class A3CModule(ActorCriticModule):
         self.log("charts/optimizer_steps", torch.tensor(steps), on_step=False, on_epoch=True)
         self.log("charts/optimizer_steps_per_env_step", torch.tensor(steps / max(1, self.rollout.env_steps)),
                  on_step=False, on_epoch=True)
+
+
+def count_optimizer_step(trainer) -> None:
+    """Count one optimizer step that happened outside Lightning (in an A3C worker process).
+
+    Lightning's trainer.global_step (checkpoint names, ModelCheckpoint's "anything new?" test)
+    counts manual-optimization steps only when they go through its own optimizer wrapper, and no
+    public API counts a step taken elsewhere (stepping the wrapper here would step Adam again). So
+    this one function touches Lightning's internals: the manual-optimization loop's step progress.
+    tests/algos/test_a3c.py::test_count_optimizer_step_moves_global_step fails if Lightning moves it."""
+    progress = trainer.fit_loop.epoch_loop.manual_optimization.optim_step_progress
+    progress.increment_ready()
+    progress.increment_completed()
 
 
 class WorkerRollouts:

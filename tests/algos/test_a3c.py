@@ -478,3 +478,32 @@ def test_a_non_finite_loss_or_gradient_stops_the_worker_before_the_shared_step(t
         worker._update(torch.sqrt((weight * 0).sum()))  # a finite value with an infinite derivative
     assert optimizer.steps == 0
     assert all(torch.equal(a, b) for a, b in zip(before, module.agent.parameters()))
+
+
+def test_count_optimizer_step_moves_global_step(tmp_path):
+    """The one place that touches Lightning's internals (src/algos/a3c.py): if Lightning renames or
+    stops reading the manual-optimization step progress, global_step no longer follows it here."""
+    import lightning as L
+
+    from src.algos.a3c import count_optimizer_step
+
+    class Module(L.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.automatic_optimization = False
+            self.layer = torch.nn.Linear(1, 1)
+
+        def training_step(self, batch, batch_idx):
+            for _ in range(2):
+                count_optimizer_step(self.trainer)
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=0.0)
+
+        def train_dataloader(self):
+            return torch.utils.data.DataLoader(torch.zeros(3, 1), batch_size=1)
+
+    trainer = L.Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, default_root_dir=tmp_path)
+    trainer.fit(Module())
+    assert trainer.global_step == 3 * 2
