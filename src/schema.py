@@ -7,7 +7,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
+
+from src.algos import algo_spec
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
@@ -25,9 +27,6 @@ PROCGEN_MODE_GAMES = {"easy": ALL_PROCGEN_GAMES, "hard": ALL_PROCGEN_GAMES,
 INT32_MAX = 2**31 - 1
 MAX_SEED = 2_000_000                 # Procgen's int32 rand_seed is seed * 1000 + offsets
 TRACKING_SCHEMES = ("sqlite", "file", "http", "https", "postgresql", "mysql", "mssql", "databricks")
-
-
-ASYNCHRONOUS = ("a3c", "savn")  # algo.name values run by Hogwild worker processes (src/rollout/workers.py)
 
 
 @dataclass
@@ -220,9 +219,9 @@ class RunConfig:
 
 
 def rollout_envs(cfg: DictConfig) -> int:
-    """The env batch of one rollout: algo.num_workers for a2c and a3c (one env per A3C worker), else
-    env.num_envs; an update (Lightning epoch) covers this many envs x algo.num_steps env steps."""
-    return cfg.algo.num_workers if cfg.algo.name in ("a2c", *ASYNCHRONOUS) else cfg.env.num_envs
+    """The env batch of one rollout, sized by the algorithm's setting (src/algos: algo.num_workers for
+    A2C, A3C and SAVN, one env per A3C worker; env.num_envs for PPO); an update (Lightning epoch) covers this many envs x algo.num_steps env steps."""
+    return OmegaConf.select(cfg, algo_spec(cfg).env_batch)
 
 
 def flat_tags(tags) -> dict:
@@ -240,7 +239,7 @@ def flat_tags(tags) -> dict:
 def steps_per_update(cfg: DictConfig) -> int:
     """Env steps (per DDP worker) of one update, i.e. one Lightning epoch: one rollout of the env
     batch; for a3c the workers' reported steps summed, algo.update_steps when set."""
-    if cfg.algo.name in ASYNCHRONOUS and cfg.algo.update_steps:
+    if algo_spec(cfg).asynchronous and cfg.algo.update_steps:
         return cfg.algo.update_steps
     return rollout_envs(cfg) * cfg.algo.num_steps
 

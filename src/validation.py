@@ -10,9 +10,9 @@ import re
 
 from omegaconf import DictConfig, OmegaConf
 
-from src.algos import ALGORITHMS
+from src.algos import ALGORITHMS, algo_spec
 from src.errors import ConfigError
-from src.schema import (ALL_PROCGEN_GAMES, ASYNCHRONOUS, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES,
+from src.schema import (ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES,
                         PROCGEN_MODE_GAMES, TRACKING_SCHEMES, VARIANTS, flat_tags, rollout_envs)
 
 _CHOICES = {
@@ -61,18 +61,18 @@ def validate(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not low <= value <= high:
             raise ConfigError(f"{key}={value!r} must lie in {low}..{high} ({why})")
-    if cfg.algo.name == "a2c" and cfg.algo.update_epochs != 1:
-        raise ConfigError(f"algo.name=a2c uses each rollout once: algo.update_epochs must be 1, got "
+    spec = algo_spec(cfg)
+    if spec.single_pass and cfg.algo.update_epochs != 1:
+        raise ConfigError(f"algo.name={cfg.algo.name} uses each rollout once: algo.update_epochs must be 1, got "
                           f"{cfg.algo.update_epochs} (algo.num_minibatches splits it into per-worker steps)")
-    if cfg.algo.name in ASYNCHRONOUS:
+    if spec.asynchronous:
         _validate_a3c(cfg)
-    if cfg.algo.name == "savn":
+    if spec.adapts:
         _validate_savn(cfg)
     envs = rollout_envs(cfg)
-    if cfg.algo.name not in ASYNCHRONOUS and envs % cfg.algo.num_minibatches:  # A3C's workers take no minibatches
+    if not spec.asynchronous and envs % cfg.algo.num_minibatches:  # A3C's workers take no minibatches
         divisors = [d for d in range(1, envs + 1) if envs % d == 0][:12]
-        batch = "algo.num_workers" if cfg.algo.name == "a2c" else "env.num_envs"
-        raise ConfigError(f"{batch}={envs} must be divisible by "
+        raise ConfigError(f"{spec.env_batch}={envs} must be divisible by "
                           f"algo.num_minibatches={cfg.algo.num_minibatches} (minibatches are whole env sequences); "
                           f"allowed algo.num_minibatches: {', '.join(map(str, divisors))}")
     if not 0.0 < cfg.algo.gamma <= 1.0:

@@ -179,7 +179,7 @@ BUGS = [
   "return AdaptingPolicy(self, self.adapt_every, self.gradient_limit, self.inner_lr, meta)",
   "return AdaptingPolicy(self, self.adapt_every, self.gradient_limit, self.inner_lr, False)", "tests/algos/test_savn.py::test_the_meta_gradient_equals_an_independent_replay_of_the_episode"),
  ("28 memory: SAVN's inner-step copies left out", "src/runtime/memory.py",
-  "per_worker = 2 + (2 * s.adapt_every * s.gradient_limit if cfg.algo.name == \"savn\" else 0)", "per_worker = 2",
+  "per_worker = 2 + (2 * s.adapt_every * s.gradient_limit if algo.adapts else 0)", "per_worker = 2",
   "tests/runtime/test_memory.py::test_savns_inner_step_copies_are_within_3x_of_a_measured_peak"),
  ("28 memory: activations of one sample, not of a minibatch", "src/runtime/memory.py",
   "activations = 2 * 4 * samples * _activation_elems(cfg, spec, params)", "activations = 2 * 4 * _activation_elems(cfg, spec, params)",

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from omegaconf import DictConfig, OmegaConf
 
+from src.algos import algo_spec
 from src.envs import env_spec
 from src.models.agent import ActorCritic
 
@@ -14,7 +15,7 @@ def build_agent(cfg: DictConfig):
     if cfg.env.name == "navigation":
         from src.models.nav_agent import NavigationAgent
         shape = (spec.num_actions, tuple(spec.obs_shape["features"]), spec.obs_shape["target"][0])
-        if cfg.algo.name == "savn":
+        if algo_spec(cfg).adapts:
             from src.models.savn import SAVNAgent
             s = cfg.algo.savn
             return SAVNAgent(*shape, critic=m.critic, num_basis=m.num_basis, hidden_size=m.hidden_size,

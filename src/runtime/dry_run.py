@@ -23,7 +23,8 @@ import time
 from omegaconf import DictConfig, OmegaConf
 
 from src.machine import on_cuda, usable_cores
-from src.schema import ASYNCHRONOUS, rollout_envs, steps_per_update, updates_for
+from src.algos import algo_spec
+from src.schema import rollout_envs, steps_per_update, updates_for
 
 WARMUP_STEPS = 8
 FB_REPEATS = 3
@@ -38,7 +39,7 @@ def used_config(cfg: DictConfig) -> DictConfig:
     for family in ("multiscene", "navigation"):
         if cfg.env.name != family:
             out["env"].pop(family, None)
-    if cfg.algo.name != "savn":
+    if not algo_spec(cfg).adapts:
         out["algo"].pop("savn", None)
     return OmegaConf.create(out)
 
@@ -102,11 +103,11 @@ def warmup(cfg: DictConfig, device: str = "cpu") -> dict:
 
     if cfg.trainer.torch_threads:
         torch.set_num_threads(cfg.trainer.torch_threads)
-    a3c = cfg.algo.name in ASYNCHRONOUS
+    a3c = algo_spec(cfg).asynchronous
     envs = 1 if a3c else rollout_envs(cfg)
     agent = build_agent(cfg).to(device)
     env = make_env(cfg, "train", num_envs=envs)
-    if cfg.algo.name == "savn":
+    if algo_spec(cfg).adapts:
         try:
             return _savn_warmup(agent, env)
         finally:
@@ -240,7 +241,7 @@ def time_estimate(cfg: DictConfig, w: dict) -> str:
     """Training (rollouts and updates, or A3C's parallel segments), checkpoints, and evaluation's bound."""
     T, upd = cfg.algo.num_steps, updates_for(cfg)
     ckpt = (upd + upd // cfg.trainer.checkpoint_every_n_updates) * w["ckpt_s"]  # last.ckpt and update<N>.ckpt
-    if cfg.algo.name in ASYNCHRONOUS:
+    if algo_spec(cfg).asynchronous:
         segment = T * (w["step_s"] + w["fb_s"])
         parallel = min(cfg.algo.num_workers, usable_cores())
         sps = parallel * T / segment

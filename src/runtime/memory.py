@@ -28,7 +28,8 @@ from omegaconf import DictConfig
 
 from src.errors import ConfigError
 from src.machine import on_cuda
-from src.schema import ASYNCHRONOUS, rollout_envs
+from src.algos import algo_spec
+from src.schema import rollout_envs
 
 GB = 1e9
 # RolloutStorage's scalars a step: prev_reward, logprob, value, reward, raw_reward, advantages and
@@ -112,8 +113,8 @@ def estimate(cfg: DictConfig) -> dict:
     if cfg.env.name == "navigation" and cfg.model.dropout:  # the dropout keep masks, bool [2, 64, H, W] a step
         masks = 2 * 64 * int(np.prod(spec.obs_shape["features"][1:]))
     storage = T * B * (per_step + critic + masks) + B * 4 * 3 * hidden
-    asynchronous = cfg.algo.name in ASYNCHRONOUS
-    envs = "algo.num_workers" if cfg.algo.name == "a2c" or asynchronous else "env.num_envs"
+    algo = algo_spec(cfg)
+    asynchronous, envs = algo.asynchronous, algo.env_batch
     dominant = max(((per_step, f"{envs}={B} x algo.num_steps={T} x {_obs_bytes(spec):,} bytes an observation"),
                     (critic, f"model.num_basis={cfg.model.num_basis} x {T} steps x {B} envs"),
                     (masks, f"model.dropout={cfg.model.dropout}: {masks:,} bytes of masks a step x algo.num_steps={T} "
@@ -123,7 +124,7 @@ def estimate(cfg: DictConfig) -> dict:
     # terms, about 2k parameter copies per inner step (calibrated: a SAVN worker on the default
     # scenes, k = 6, 4 inner steps, 7.5M parameters, peaked 1.43 GB above an A3C worker's RSS).
     s = cfg.algo.savn
-    per_worker = 2 + (2 * s.adapt_every * s.gradient_limit if cfg.algo.name == "savn" else 0)
+    per_worker = 2 + (2 * s.adapt_every * s.gradient_limit if algo.adapts else 0)
     copies = 4 + (per_worker * cfg.algo.num_workers if asynchronous else 0)
     model = 4 * params * copies
     if asynchronous:  # every worker's segment at once

@@ -33,9 +33,9 @@ def resolve_accelerator(accelerator: str, algo: str) -> str:
     the agent and SharedAdam's state through CPU shared memory (`share_memory_()` does nothing on
     CUDA tensors, and a CPU worker cannot hand its gradient to a CUDA parameter), so on a CUDA host
     Lightning's `auto` would break them; validation refuses `gpu`/`cuda` for them in one line."""
-    from src.schema import ASYNCHRONOUS
+    from src.algos import algo_spec
 
-    return "cpu" if accelerator == "auto" and algo in ASYNCHRONOUS else accelerator
+    return "cpu" if accelerator == "auto" and algo_spec(algo).asynchronous else accelerator
 
 
 def resolve_precision(precision: str, accelerator: str) -> str:

@@ -10,7 +10,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from src.config import updates_for
-from src.schema import ASYNCHRONOUS
+from src.algos import algo_spec
 from src.errors import ConfigError
 from src.machine import on_cuda
 
@@ -59,7 +59,7 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
                      precision=t.precision, profiler=PhaseProfiler(),
                      logger=logger if hasattr(logger, "experiment") else False, callbacks=callbacks,
                      # A3C's workers clip their own gradients (manual optimization)
-                     gradient_clip_val=None if cfg.algo.name in ASYNCHRONOUS else cfg.algo.max_grad_norm,
+                     gradient_clip_val=None if algo_spec(cfg).asynchronous else cfg.algo.max_grad_norm,
                      gradient_clip_algorithm="norm",
                      log_every_n_steps=1, num_sanity_val_steps=0, limit_val_batches=0,
                      enable_progress_bar=t.progress_bar, enable_model_summary=False,
