@@ -8,22 +8,20 @@ two systems are measured on the same episodes. The agent acts in eval mode (no d
 Procgen and multiscene log eval/{train,test}_levels/{episode_return,...}; navigation logs
 eval/{val,test}/{spl,success,total_reward} with 95% intervals and their _L5 variants
 (src.envs.nav_metrics.navigation_metrics), each episode capped by the env itself
-(env.navigation.eval_max_steps, eval_max_steps_by_room).
+(env.navigation.eval_max_steps, eval_max_steps_by_room). The callback that runs them during
+training is src/diagnostics/evaluation.py's.
 """
 from __future__ import annotations
 
 import math
 from contextlib import contextmanager
 
-import lightning as L
 import numpy as np
 import torch
 from omegaconf import DictConfig
 
 from src.envs import env_seed, eval_splits, make_env
-from src.schema import final_episodes
 from src.rollout.runner import RecurrentRunner
-from src.runtime.progress import ticker
 
 
 class EvaluationStopped(Exception):
@@ -146,64 +144,3 @@ def evaluate_splits(agent, cfg: DictConfig, num_episodes: int, num_envs: int, ma
         episodes = split_episodes(agent, cfg, split, num_episodes, num_envs, max_steps, seed_offset)
         metrics.update(split_metrics(cfg, split, episodes))
     return metrics
-
-
-class EvaluationCallback(L.Callback):
-    """Every `eval.every_n_updates` updates and at the end: eval/{train,test}_levels/* metrics."""
-
-    def __init__(self, cfg: DictConfig):
-        self.cfg = cfg
-
-    def _evaluate(self, trainer, pl_module, final: bool = False) -> bool:
-        """Under DDP every rank runs its share of the episodes (its own envs and seeds; of a fixed
-        list, its own part) and rank zero logs the pooled episodes: no rank idles in a collective
-        while another evaluates. The final evaluation plays `final_episodes(cfg)` per split,
-        the periodic ones eval.num_episodes. A signal stops it at the next env step: nothing is
-        logged, and it returns False. Each env step also ticks the progress bar (an `evaluating`
-        line every trainer.log_every_s)."""
-        e, world, rank = self.cfg.eval, trainer.world_size, trainer.global_rank
-        tick = ticker(trainer, "evaluating")
-        count = final_episodes(self.cfg) if final else e.num_episodes
-
-        episodes, split, target = {}, None, 0
-
-        def stop(done: int) -> bool:
-            tick(f"{split} {done}/{target} episodes")
-            return trainer.received_sigterm
-
-        with trainer.profiler.profile("evaluation"):
-            for split in eval_splits(self.cfg):
-                target = played(self.cfg, split, count, math.ceil(e.num_envs / world), world)  # once a split
-                try:
-                    episodes[split] = split_episodes(pl_module.agent, self.cfg, split, count,
-                                                     math.ceil(e.num_envs / world), e.max_steps,
-                                                     seed_offset=10_000 + trainer.current_epoch * world + rank,
-                                                     stop=stop, part=rank, parts=world)
-                except EvaluationStopped:
-                    return False
-        if world > 1:
-            gathered = [None] * world
-            torch.distributed.all_gather_object(gathered, episodes)
-            episodes = {split: [ep for part in gathered for ep in part[split]] for split in episodes}
-        metrics = {}
-        for split, finished in episodes.items():
-            metrics.update(split_metrics(self.cfg, split, finished))
-        if trainer.is_global_zero and trainer.logger is not None:
-            trainer.logger.log_metrics(metrics, step=pl_module.rollout.env_steps)
-        return True
-
-    def on_train_epoch_end(self, trainer, pl_module) -> None:
-        """A periodic evaluation cut short by a signal returns quietly: the update's checkpoint is
-        still written (ModelCheckpoint runs after this), then Lightning stops the loop."""
-        every = self.cfg.eval.every_n_updates
-        if every and (trainer.current_epoch + 1) % every == 0 and \
-                trainer.current_epoch + 1 < trainer.max_epochs and not trainer.should_stop and \
-                not trainer.received_sigterm:
-            self._evaluate(trainer, pl_module)
-
-    def on_train_end(self, trainer, pl_module) -> None:
-        """The final evaluation; a signal during it (or before it) ends the run KILLED, not FINISHED."""
-        if self.cfg.eval.every_n_updates and (trainer.received_sigterm or
-                                              not self._evaluate(trainer, pl_module, final=True)):
-            from lightning.pytorch.utilities.exceptions import SIGTERMException
-            raise SIGTERMException

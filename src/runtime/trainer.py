@@ -23,7 +23,7 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
     from src.diagnostics import make_diagnostics
     from src.diagnostics.media import MediaCallback, media_enabled
     from src.runtime.distributed import ParameterSyncCheck, PhaseProfiler, RankZeroReportsFailures, ddp_strategy
-    from src.rollout.evaluation import EvaluationCallback
+    from src.diagnostics.evaluation import EvaluationCallback
     from src.runtime.progress import RunProgressBar
     from src.runtime.system_metrics import SystemMetricsCallback
 

@@ -21,7 +21,7 @@ from lightning.pytorch.profilers import PassThroughProfiler
 import src.rollout.evaluation
 from coded_envs import CodedFrameEnv, make_rl2_datamodule
 from src.config import ConfigError, load_config
-from src.rollout.evaluation import EvaluationCallback
+from src.diagnostics.evaluation import EvaluationCallback
 from src.runtime.progress import RunConsole, RunProgressBar, duration, eta_text, ticker
 from src.train import main
 from tiny import CONFIG, STEPS_PER_UPDATE, tiny_overrides
