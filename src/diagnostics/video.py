@@ -35,6 +35,8 @@ BASIS = 6               # palette index of basis colour 0
 STRIP_PALETTE = [(0, 0, 0), (255, 255, 255), (128, 128, 128), (60, 60, 60), (255, 0, 0), (0, 200, 0),
                  *CLUSTER_COLOURS]
 PICTURE_COLOURS = 256 - len(STRIP_PALETTE)
+VIDEO_SEED_OFFSET = 30_000  # the recorded episodes' env seeds: apart from evaluation's (10_000 + round) and
+                            # src.evaluate's (20_000)
 
 
 def value_range(value: np.ndarray) -> tuple[float, float]:
@@ -133,17 +135,16 @@ def log_videos(client, run_id: str, agent, cfg, tag: str, episodes: int, stop=No
     `stop()`: a signal; `tick(text)`: progress. Returns {"episodes", "frames", "seconds"}."""
     e, family = cfg.eval, cfg.env.name
     done = {"episodes": 0, "frames": 0, "seconds": 0.0}
-
-    finished = [0]  # of the split being recorded
+    finished = {"split": 0}  # episodes of the split being recorded
 
     def asked(split: str) -> bool:  # at every env step: the progress line, then the signal
         if tick is not None:
-            tick(f"video {split} {finished[0]}/{episodes} episodes")
+            tick(f"video {split} {finished['split']}/{episodes} episodes")
         return stop is not None and stop()
 
     with tempfile.TemporaryDirectory() as tmp:
         for split in eval_splits(cfg):
-            start, finished[0] = time.perf_counter(), 0
+            start, finished["split"] = time.perf_counter(), 0
             for k, ep in enumerate(record_episodes(agent, cfg, split, episodes, VIDEO_SEED_OFFSET, e.video_size,
                                                    stop=lambda: asked(split))):
                 name = f"{split}_episode{k}_level{ep.level_seed}"
@@ -153,10 +154,8 @@ def log_videos(client, run_id: str, agent, cfg, tag: str, episodes: int, stop=No
                     client.log_artifact(run_id, str(path), f"videos/{tag}")
                     client.log_text(run_id, json.dumps(ep.summary()), f"videos/{tag}/{name}.json")
                 done["episodes"] += 1
-                finished[0] += 1
+                finished["split"] += 1
                 done["seconds"] += time.perf_counter() - start
                 start = time.perf_counter()
     return done
 
-
-VIDEO_SEED_OFFSET = 30_000  # the recorded episodes' env seeds: apart from evaluation's (10_000 +) and src.evaluate's
