@@ -52,7 +52,7 @@ class MarkEvaluations(L.Callback):
         import itertools
         from pathlib import Path
 
-        import src.rollout.evaluation as evaluation
+        import src.diagnostics.evaluation as evaluation  # the callback's own name for it
 
         original, count = evaluation.split_episodes, itertools.count()
 
