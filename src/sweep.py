@@ -22,6 +22,7 @@ import signal
 import sys
 import time
 from dataclasses import dataclass, field
+from typing import Collection
 from pathlib import Path
 
 from src.machine import usable_cores
@@ -118,11 +119,14 @@ class Tracker:
                 out.setdefault(int(run.data.tags["sweep_cell"]), []).append(run)
         return out
 
-    def finish(self, parent: str, status: str | None = None) -> list:
-        """Mark the parent FINISHED when every cell has a FINISHED run (else FAILED, or `status`); the missing cells."""
+    def finish(self, parent: str, status: str | None = None, elsewhere: Collection[int] = ()) -> list:
+        """Mark the parent FINISHED when every cell has a FINISHED run, here or (`elsewhere`) in another
+        store (else FAILED, or `status`); the missing cells."""
         done = self.children(parent, "FINISHED")
-        missing = [i for i in range(len(self.sweep.cells)) if i not in done]
+        missing = [i for i in range(len(self.sweep.cells)) if i not in done and i not in elsewhere]
         self.client.set_tag(parent, "missing_cells", ",".join(map(str, missing)))
+        if elsewhere:
+            self.client.set_tag(parent, "cells_measured_elsewhere", ",".join(map(str, sorted(elsewhere))))
         self.client.set_terminated(parent, status or ("FAILED" if missing else "FINISHED"))
         return missing
 
@@ -271,8 +275,9 @@ def open_sweep(sweep: Sweep, create: bool = True) -> tuple[Tracker, str | None]:
 
 
 def run(sweep: Sweep, launcher: str = "local", jobs: int = 1, slurm: dict | None = None,
-        only: int | None = None) -> dict:
-    """Validate, find or create the parent, skip finished cells, run (local) or submit (slurm) the rest.
+        only: int | None = None, elsewhere: Collection[int] = ()) -> dict:
+    """Validate, find or create the parent, skip finished cells and those measured `elsewhere` (in
+    another store), run (local) or submit (slurm) the rest.
 
     Returns {parent, tracker, results, skipped, submitted, signal}. `only` runs that one cell in
     this process (a SLURM array task of a hand-written script), without touching the parent's status.
@@ -285,10 +290,12 @@ def run(sweep: Sweep, launcher: str = "local", jobs: int = 1, slurm: dict | None
           file=sys.stderr)
     done = tracker.children(parent, "FINISHED")
     wanted = [only] if only is not None else list(range(len(sweep.cells)))
-    skipped = [i for i in wanted if i in done]
-    todo = [i for i in wanted if i not in done]
+    skipped = [i for i in wanted if i in done or i in elsewhere]
+    todo = [i for i in wanted if i not in skipped]
     if skipped:
-        print(f"skipping finished cells {skipped}", file=sys.stderr)
+        print(f"skipping finished cells {[i for i in skipped if i in done]}"
+              + (f" and cells measured elsewhere {[i for i in skipped if i not in done]}"
+                 if any(i not in done for i in skipped) else ""), file=sys.stderr)
     out = {"parent": parent, "tracker": tracker, "results": [], "skipped": skipped, "submitted": [], "signal": None}
     if only is not None:
         out["results"] = [_report(sweep, CellJob()(cell_spec(sweep, tracker, parent, i))) for i in todo]

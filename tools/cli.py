@@ -60,7 +60,8 @@ SLURM_ONLY = ("partition", "gpus_per_task", "cpus_per_task", "mem", "time", "acc
 def run_sweep_modes(args, definition, finish) -> int:
     """A sweep tool's modes on src/sweep.py: --init (the parent run only), --collect (no training),
     --cell (one cell here), else the whole sweep. `finish(args, tracker, parent, out, failures,
-    status)` collects, writes and logs the outputs and returns the exit code."""
+    status)` collects, writes and logs the outputs and returns the exit code. Cells in
+    `args.elsewhere` (if set) were measured in another store and are not run."""
     from src import sweep
 
     if args.init or args.collect or args.cell is not None:
@@ -73,7 +74,8 @@ def run_sweep_modes(args, definition, finish) -> int:
             return 0
         if args.collect:
             return finish(args, tracker, parent, definition.out, [])
-    done = sweep.run(definition, args.launcher, args.jobs, launcher_options(args), only=args.cell)
+    done = sweep.run(definition, args.launcher, args.jobs, launcher_options(args), only=args.cell,
+                     elsewhere=getattr(args, "elsewhere", ()))
     failures = [r for r in done["results"] if r["exit_code"] != 0]
     if args.cell is not None:
         return 1 if failures else 0

@@ -26,8 +26,8 @@ statement: the smallest paired difference the seeds could detect (two-sided 5%, 
 2.80 x sd / sqrt(n)), next to the paper's return effect (CoinRun +18.2%, CaveFlyer +32.3%, in %
 of the baseline's mean). Outputs: <out>/regime_map.{json,md,png}, logged to the parent run and
 copied to --docs (default docs/regime_map). Each run records the parent run (store) it was measured in:
---previous takes an earlier regime_map.json of the same sweep key (another machine's store) for the
-cells this store has not finished. Exit 0 when every cell finished, 1 when some failed
+--previous takes an earlier regime_map.json of this sweep (another machine's store), or of another
+sweep with the same --steps and overrides (e.g. without control), for the cells this store has not finished. Exit 0 when every cell finished, 1 when some failed
 or are missing, 2 on bad arguments.
 """
 from __future__ import annotations
@@ -85,8 +85,9 @@ def parse_args(argv):
     p.add_argument("--out", type=Path, default=None, help="default outputs/regime_map/<sweep_key>")
     p.add_argument("--docs", type=Path, default=Path("docs/regime_map"), help="where the figure and table are copied")
     p.add_argument("--previous", type=Path, default=None,
-                   help="a regime_map.json of this sweep (same key) written from another store: its runs fill "
-                        "the cells this store has not finished, each marked with the parent run it came from")
+                   help="a regime_map.json written from another store, of this sweep or of one with the same --steps "
+                        "and overrides: its runs fill the cells (setting, critic, seed) this store has not "
+                        "finished, each marked with the parent run it came from")
     add_launcher_arguments(p)
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--list", action="store_true", help="print the grid and exit")
@@ -157,33 +158,40 @@ def compare(base: dict, other: dict, reps: int = 2000) -> dict:
             "p_greater": stats.probability_of_improvement(o, b), "detectable": Z_POWER * sd / np.sqrt(len(d))}
 
 
-def previous_runs(path: Path | None, key: str, cells: list) -> dict:
-    """{cell: record} from an earlier collect's regime_map.json of the same sweep key (another store,
-    e.g. another machine's): the finished runs it records, each with the parent run it was measured in."""
+def previous_runs(path: Path | None, args, key: str) -> dict:
+    """{cell: record} from an earlier collect's regime_map.json (another store, e.g. another machine's,
+    or another sweep of this grid, such as one without the control critic): its finished runs fill
+    the cells of this sweep with the same (setting, critic, seed), each with the parent run it was
+    measured in. The earlier sweep must be this one (same key) or have run with the same --steps and
+    overrides; a setting must have had the overrides it has now."""
     if path is None:
         return {}
     try:
         data = json.loads(path.read_text())
-        runs, their_key, their_parent = list(data["runs"]), data.get("key"), data["parent_run_id"]
+        runs, their_parent = list(data["runs"]), data["parent_run_id"]
+        their_settings = {r["setting"]: list(r["overrides"]) for r in data.get("settings", [])}
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ConfigError(f"--previous {path}: not a readable regime_map.json ({e})") from None
-    if their_key != key:
-        raise ConfigError(f"--previous {path}: sweep key {their_key}, this sweep's is {key} "
-                          "(same --settings, --critics, --seeds, --steps and overrides needed)")
+    same_runs = data.get("steps") == args.steps and sorted(data.get("overrides", ())) == sorted(args.overrides)
+    if data.get("key") != key and not ("overrides" in data and same_runs):
+        raise ConfigError(f"--previous {path}: sweep key {data.get('key')}, this sweep's is {key}, and its runs "
+                          f"were not made with the same --steps ({args.steps}) and overrides")
+    index = {cell: i for i, cell in enumerate(args.cells)}
     out = {}
     for r in runs:
-        i = r.get("cell")
-        if not r.get("run_id"):
+        cell = (r.get("setting"), r.get("critic"), r.get("seed"))
+        if not r.get("run_id") or cell not in index:
             continue
-        if not (isinstance(i, int) and 0 <= i < len(cells)) or (r["setting"], r["critic"], r["seed"]) != cells[i]:
-            raise ConfigError(f"--previous {path}: run {r.get('run_id')} does not match cell {i} of this sweep")
-        out[i] = {**r, "parent_run_id": r.get("parent_run_id") or their_parent}
+        if cell[0] in their_settings and their_settings[cell[0]] != list(SETTINGS[cell[0]][0]):
+            raise ConfigError(f"--previous {path}: setting {cell[0]} ran with {their_settings[cell[0]]}, "
+                              f"this grid's is {list(SETTINGS[cell[0]][0])}")
+        out[index[cell]] = {**r, "cell": index[cell], "parent_run_id": r.get("parent_run_id") or their_parent}
     return out
 
 
 def collect(args, tracker, parent: str, key: str) -> dict:
     done = tracker.children(parent, "FINISHED")
-    earlier = previous_runs(args.previous, key, args.cells)
+    earlier = previous_runs(args.previous, args, key)
     runs = []
     for i, (g, critic, seed) in enumerate(args.cells):
         run = done[i][0] if i in done else None
@@ -203,6 +211,7 @@ def collect(args, tracker, parent: str, key: str) -> dict:
                                                 {s: r[m] for s, r in by[c].items()}) for m in MEASURES}
         settings.append(row)
     return {"parent_run_id": parent, "key": key, "steps": args.steps, "seeds": args.seeds, "critics": args.critic_names,
+            "overrides": list(args.overrides),
             "runs": runs, "settings": settings, "paper_return_effect": PAPER_RETURN_EFFECT}
 
 
@@ -286,7 +295,7 @@ def finish(args, tracker, parent: str, out: Path, failures: list, status: str | 
     for f in files:
         tracker.client.log_artifact(parent, str(f))
         shutil.copy(f, args.docs / f.name)
-    missing = tracker.finish(parent, status)
+    missing = tracker.finish(parent, status, elsewhere=args.elsewhere)
     print(md, end="")
     print(f"parent run {parent}: {len(args.cells) - len(missing)}/{len(args.cells)} cells finished"
           + (f"; missing {missing}" if missing else ""), file=sys.stderr)
@@ -300,7 +309,9 @@ def main(argv=None) -> int:
         for name, (overrides, what) in SETTINGS.items():
             print(f"{name}: {what} ({' '.join(overrides) or 'no overrides'})")
         return 0
-    return run_sweep_modes(args, definition(args), finish)
+    the_sweep = definition(args)
+    args.elsewhere = sorted(previous_runs(args.previous, args, the_sweep.key))  # not run here
+    return run_sweep_modes(args, the_sweep, finish)
 
 
 if __name__ == "__main__":

@@ -90,11 +90,21 @@ def test_measures_and_the_paired_comparison_against_a_hand_computation(tmp_path)
     assert merged["settings"][0]["vs_baseline"]["dynamic"]["return_auc"]["pairs"] == 4
     assert f"{parent} 7, elsewhere 1." in rm.markdown(merged, [])
     for change, says in [({"key": "0" * 16}, "sweep key 0000000000000000"),
-                         ({"runs": [{**earlier["runs"][0], "seed": 2}]}, "does not match cell"),
+                         ({"key": "0" * 16, "overrides": [], "steps": 99}, "same --steps"),
+                         ({"settings": [{"setting": "default", "overrides": ["seed=1"]}]}, "setting default ran with"),
                          ({"runs": None}, "not a readable")]:
         (tmp_path / "prev.json").write_text(json.dumps({**earlier, **change}))
         with pytest.raises(ConfigError, match=says):
             rm.collect(args, tracker, parent, key)
+
+    # another sweep of the grid with the same steps and overrides (here: with control too) takes the
+    # runs by (setting, critic, seed) and does not run them: only its control cells are left to run
+    (tmp_path / "prev.json").write_text(json.dumps({**earlier, "key": "0" * 16, "overrides": [], "steps": args.steps}))
+    wider = rm.parse_args(["--settings", "default", "--seeds", "4", "--critics", "baseline,dynamic,control",
+                           "--tracking-uri", uri, "--previous", str(tmp_path / "prev.json")])
+    filled = rm.previous_runs(wider.previous, wider, rm.definition(wider).key)
+    assert sorted(filled) == [0, 4 + 3]  # baseline seed 0 and dynamic seed 3, at their cells in the wider grid
+    assert filled[7]["run_id"] == "r3" and filled[7]["cell"] == 7
 
 
 @pytest.mark.slow  # ~2 min: four real tiny training runs
@@ -117,3 +127,20 @@ def test_a_tiny_real_regime_map_writes_its_table_figure_and_parent_artifacts(tmp
     assert {a.path for a in client.list_artifacts(parent.info.run_id)} >= {"regime_map.md", "regime_map.png",
                                                                             "regime_map.json"}
     assert (docs / "regime_map.png").exists() and "| shared_goal | dynamic | 1 |" in (docs / "regime_map.md").read_text()
+
+    # control added later: the baseline and dynamic runs come from the first sweep's record, only control runs
+    argv_control = [*argv[:2], "--critics", "baseline,dynamic,control", "--previous", str(docs / "regime_map.json"),
+                    *argv[2:]]
+    proc = subprocess.run([sys.executable, "-m", "tools.regime_map", *argv_control], cwd=ROOT, capture_output=True,
+                          text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "cells measured elsewhere [0, 1, 3, 4]" in proc.stderr
+    wider = json.loads((docs / "regime_map.json").read_text())
+    assert wider["parent_run_id"] != result["parent_run_id"] and client.get_run(wider["parent_run_id"]).info.status == "FINISHED"
+    by_critic = {(r["setting"], r["critic"]): r for r in wider["runs"]}
+    first = {(r["setting"], r["critic"]): r for r in result["runs"]}
+    assert all(by_critic[k]["run_id"] == first[k]["run_id"] and by_critic[k]["parent_run_id"] == result["parent_run_id"]
+               for k in first)
+    controls = [r for r in wider["runs"] if r["critic"] == "control"]
+    assert len(controls) == 2 and all(r["run_id"] and r["parent_run_id"] == wider["parent_run_id"] for r in controls)
+    assert "| shared_goal | control | 1 |" in (docs / "regime_map.md").read_text()
