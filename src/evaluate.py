@@ -28,7 +28,7 @@ without a val split (Procgen, multi-scene) are refused in one line.
 --untrained evaluates a config's initial weights (seeded by its `seed`) on the same splits and
 episodes, printing the metrics and logging nothing: the untrained reference row of a table.
 
---episodes defaults to the run's final evaluation size (src.schema.final_episodes): for
+--episodes defaults to the run's final evaluation size (src.config.schema.final_episodes): for
 navigation, the whole fixed list of each split.
 """
 from __future__ import annotations
@@ -40,15 +40,15 @@ from pathlib import Path
 import mlflow
 
 from src.cli import ArgumentParser
-from src.config import ConfigError
+from src.errors import ConfigError
 from src.diagnostics.video import log_videos
 from src.envs import eval_splits
 from src.rollout.evaluation import evaluate_splits
-from src.runtime.checkpoints import CheckpointError, datamodule_state, load_checkpoint, read_checkpoint
+from src.run.checkpoints import CheckpointError, datamodule_state, load_checkpoint, read_checkpoint
 from src.runtime.tracking import tracking_uri
-from src.schema import final_episodes
+from src.config.schema import final_episodes
 
-__all__ = ["load_checkpoint", "evaluate_checkpoint", "select_best", "main"]  # load_checkpoint lives in src.runtime.checkpoints
+__all__ = ["load_checkpoint", "evaluate_checkpoint", "select_best", "main"]  # load_checkpoint lives in src.run.checkpoints
 SEED_OFFSET = 20_000
 
 

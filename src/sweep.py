@@ -5,7 +5,7 @@ A sweep is a list of cells, each a config plus overrides. In MLflow it is one pa
 `kind`, `sweep_key` = a hash of the definition); every cell is an ordinary `python -m src.train`
 run nested under it (tags `mlflow.parentRunId`, `sweep`, `sweep_cell`, `sweep_<label>`), so it is
 tracked, checkpointed and resumable like any run. Rerunning a sweep skips its FINISHED cells and
-reruns the others: with `--resume` from the cell's newest checkpoint when `src.runtime.resume`
+reruns the others: with `--resume` from the cell's newest checkpoint when `src.run.resume`
 accepts it (a cell killed by a signal, a time limit or a crash), from scratch otherwise. A failed
 cell never stops the others; it is reported with its exit code and its log (`<out>/cell<i>.log`).
 
@@ -72,7 +72,7 @@ class Sweep:
     def validate(self) -> None:
         """Every cell's config and overrides load and validate (a ConfigError otherwise); nothing is created."""
         from src.config import load_config
-        from src.validation import validate
+        from src.config.validation import validate
 
         if not self.cells:
             raise ConfigError("the sweep has no cells")

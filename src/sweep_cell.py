@@ -28,7 +28,7 @@ def _die_with_parent() -> None:
 
 def resume_target(client, exp_id: str, parent: str, index: int) -> str | None:
     """The newest checkpoint of the cell's newest run, if `--resume` would accept it."""
-    from src.runtime.resume import plan_resume
+    from src.run.resume import plan_resume
 
     runs = client.search_runs([exp_id], f"tags.`mlflow.parentRunId` = '{parent}' and tags.sweep_cell = '{index}'",
                               order_by=["attributes.start_time DESC"], max_results=1)

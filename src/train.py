@@ -22,7 +22,8 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from src.cli import ArgumentParser
-from src.config import ConfigError, load_config
+from src.errors import ConfigError
+from src.config import load_config
 
 # Rank zero creates the MLflow run; the ranks that Lightning's DDP launcher starts inherit its id.
 RUN_ID_ENV = "DVE_MLFLOW_RUN_ID"
@@ -79,7 +80,7 @@ def _fit_run(cfg, module, datamodule, logger, checkpoint_dir: Path, guard, callb
     from src.runtime.distributed import collective_failure, stop_launched_ranks
     from src.runtime.faults import FaultCallback
 
-    from src.runtime.trainer import build_trainer
+    from src.run.trainer import build_trainer
 
     faults = FaultCallback(guard, checkpoint_dir, resuming=ckpt_path is not None)
     trainer = None
@@ -139,7 +140,7 @@ def train(cfg: DictConfig, callbacks=()) -> dict:
     quiet_third_party()
     from src.runtime.tracking import TrackingError, experiment_name, log_config, make_logger, tracking_uri
 
-    from src.runtime.trainer import prepare_run
+    from src.run.trainer import prepare_run
 
     uri = tracking_uri(cfg)
     module, datamodule, from_config = prepare_run(cfg, uri)  # checks first: a bad store fails in seconds
@@ -183,7 +184,7 @@ def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -
     """Continue the run of checkpoint `target` (or 'last': the newest of `config`'s runs) in the
     same MLflow run at the same env step; model, optimizer, reward normalizer and RNG restored."""
     from src.runtime.quiet import quiet_third_party
-    from src.runtime.resume import plan_resume
+    from src.run.resume import plan_resume
 
     quiet_third_party()
     plan = plan_resume(target, config, overrides)  # every check; nothing created yet
@@ -193,7 +194,7 @@ def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -
     from src.runtime.distributed import OtherRankRun
     from src.runtime.faults import SignalGuard
     from src.runtime.tracking import make_logger
-    from src.runtime.trainer import prepare_run
+    from src.run.trainer import prepare_run
 
     cfg = plan.cfg
     module, datamodule, from_config = prepare_run(cfg, plan.tracking_uri)  # as a fresh run's
@@ -210,7 +211,7 @@ def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -
 
 def _epilog() -> str:
     """The config families in configs/ and where runs go, for --help."""
-    from src.config import CONFIG_DIR
+    from src.config.schema import CONFIG_DIR
     from src.runtime.tracking import DEFAULT_TRACKING_URI
 
     names = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml") if not p.stem.endswith("base"))
@@ -266,7 +267,7 @@ def _main(argv=None, callbacks=()) -> int:
     args = parse_args(argv)
     try:
         if args.dry_run:
-            from src.runtime.dry_run import report
+            from src.run.dry_run import report
 
             text, refused = report(load_config(args.config, args.overrides), verbose=args.verbose)
             print(text, end="")

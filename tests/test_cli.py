@@ -13,7 +13,7 @@ from src.cli import ArgumentParser
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ["src.train", "src.evaluate"] + sorted(
     f"tools.{p.stem}" for p in (ROOT / "tools").glob("*.py")
-    if p.stem not in ("__init__", "cli", "mutation", "planted_bugs", "true_value_methods")
+    if p.stem not in ("__init__", "cli", "mutation", "planted_bugs")
     and "ArgumentParser(" in p.read_text())
 
 

@@ -6,7 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from src.config import CONFIG_DIR, GAMES, VARIANTS, ConfigError, load_config
+from src.config.schema import CONFIG_DIR, GAMES, VARIANTS
+from src.errors import ConfigError
+from src.config import load_config
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -247,7 +249,7 @@ def test_savn_settings_are_checked_in_one_line(override, fragments):
 
 
 def test_a3c_update_length_sets_the_number_of_updates():
-    from src.config import steps_per_update, updates_for
+    from src.config.schema import steps_per_update, updates_for
 
     cfg = load_config("navigation_small.yaml", ["trainer.total_steps=5001"])
     assert (steps_per_update(cfg), updates_for(cfg)) == (2000, 3)

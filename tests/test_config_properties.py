@@ -15,8 +15,9 @@ from pathlib import Path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from src.config import ConfigError, load_config
-from src.validation import validate
+from src.errors import ConfigError
+from src.config import load_config
+from src.config.validation import validate
 from src.runtime.tracking import flat_params
 
 ROOT = Path(__file__).resolve().parent.parent

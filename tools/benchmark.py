@@ -93,7 +93,7 @@ def bench_critic_overhead(cfg, device: str, T: int, B: int, rounds: int) -> dict
     """Seconds per minibatch update of each critic, the variants interleaved round by round, so
     that a drift in machine speed (a shared host, turbo, thermals) hits all of them alike; the
     overhead is the ratio of medians. bf16 + channels_last, the default."""
-    from src.config import VARIANTS
+    from src.config.schema import VARIANTS
 
     steps = {}
     for variant in VARIANTS:
@@ -197,7 +197,8 @@ def main(argv=None) -> int:
 
 
 def loop_main(args) -> int:
-    from src.config import VARIANTS, ConfigError
+    from src.config.schema import VARIANTS
+    from src.errors import ConfigError
     from tools.loop_benchmark import run, table
 
     variants = [v for v in args.variants.split(",") if v]

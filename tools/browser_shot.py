@@ -23,7 +23,7 @@ import time
 import urllib.request
 from pathlib import Path
 
-from src.config import ConfigError
+from src.errors import ConfigError
 from tools.cli import ArgumentParser, one_line_errors
 
 PORT = 9333

@@ -38,7 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from src.config import CONFIG_DIR, ConfigError
+from src.analysis.mixtures import information_criteria, mixture_fits
+from src.config.schema import CONFIG_DIR
+from src.errors import ConfigError
 from tools.cli import ArgumentParser, one_line_errors
 
 EXPERIMENT = "analysis"
@@ -95,17 +97,12 @@ def load_values(path: Path, key: str = "values") -> tuple[np.ndarray, dict]:
     return values, meta
 
 
-def _gmm(x: np.ndarray, c: int, covariance: str, n_init: int, seed: int):
-    from sklearn.mixture import GaussianMixture
-    return GaussianMixture(c, covariance_type=covariance, n_init=n_init, random_state=seed).fit(x)
-
-
 def per_state_fits(values: np.ndarray, states, seed: int, max_c: int = 5) -> dict:
     """For each state k in `states`, the AIC-best 1-D GMM over the levels' values (one k-means init)."""
     best = {}
     for k in states:
         x = values[:, k:k + 1]
-        fits = [_gmm(x, c, "full", 1, seed) for c in range(1, min(max_c, len(x) - 1) + 1)]
+        fits = mixture_fits(x, range(1, min(max_c, len(x) - 1) + 1), seed=seed)
         best[int(k)] = fits[int(np.argmin([g.aic(x) for g in fits]))]
     return best
 
@@ -125,8 +122,7 @@ def multivariate_aic(values: np.ndarray, args) -> dict:
     dims = min(int(np.searchsorted(cum, args.pca_variance)) + 1, len(cum))
     x = pca.transform(values)[:, :dims]
     cs = list(range(1, min(args.max_components, N) + 1))
-    fits = [_gmm(x, c, args.covariance, args.n_init, args.seed) for c in cs]
-    aic, bic = [float(g.aic(x)) for g in fits], [float(g.bic(x)) for g in fits]
+    aic, bic = information_criteria(x, mixture_fits(x, cs, args.covariance, args.n_init, args.seed))
     return {"components": cs, "aic": aic, "aic_per_level": [a / N for a in aic], "best": cs[int(np.argmin(aic))],
             "bic": bic, "best_bic": cs[int(np.argmin(bic))], "pca_dims": dims,
             "pca_explained_variance": float(cum[dims - 1])}

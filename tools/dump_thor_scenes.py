@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from src.config import NAV_ROOM_TYPES, ConfigError
+from src.config.schema import NAV_ROOM_TYPES
+from src.errors import ConfigError
 from src.envs import nav_scenes as ns
 from tools.cli import ArgumentParser, one_line_errors
 

@@ -35,7 +35,7 @@ Output: an npz (values = the fine-tuned matrix, or the rollout one with --method
 state_level, each method's matrix, stderr, v_hat, meta = JSON) written atomically, and an MLflow run
 in experiment 'analysis' (tags kind=true_values, source_run_id = the checkpoint's run) with the
 npz, summary.json and values.png. Bad arguments or files: one 'error:' line, exit 2, nothing written.
-The estimators themselves are in tools/true_value_methods.py.
+The estimators themselves are in src/analysis/true_value_methods.py.
 """
 from __future__ import annotations
 
@@ -49,9 +49,9 @@ from pathlib import Path
 
 import numpy as np
 
-from src.config import ConfigError
+from src.errors import ConfigError
 from tools.cli import ArgumentParser, one_line_errors
-from tools.true_value_methods import (Features, compare, finetune_matrix, reward_scale,
+from src.analysis.true_value_methods import (Features, compare, finetune_matrix, reward_scale,
                                       rollout_values, sample_states, training_levels)
 
 EXPERIMENT = "analysis"
@@ -119,7 +119,7 @@ def figure(result: dict, title: str):
 def estimate(args, log=print) -> dict:
     import torch
 
-    from src.runtime.checkpoints import datamodule_state, load_checkpoint
+    from src.run.checkpoints import datamodule_state, load_checkpoint
 
     torch.set_num_threads(args.threads)
     cfg, agent, ckpt = load_checkpoint(args.checkpoint)

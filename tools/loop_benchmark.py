@@ -75,7 +75,8 @@ def make_timer():
 def worker(config: str, variant: str, overrides: list, updates: int, out: Path) -> None:
     import torch
 
-    from src.config import load_config, rollout_envs
+    from src.config import load_config
+    from src.config.schema import rollout_envs
     from src.train import train
 
     with tempfile.TemporaryDirectory(prefix="dve-bench-") as tmp:

@@ -18,7 +18,8 @@ from pathlib import Path
 from types import SimpleNamespace
 
 
-from src.config import NAV_ROOM_TYPES, ConfigError
+from src.config.schema import NAV_ROOM_TYPES
+from src.errors import ConfigError
 from tools.cli import ArgumentParser, one_line_errors
 
 

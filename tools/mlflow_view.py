@@ -13,7 +13,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from src.config import ConfigError
+from src.errors import ConfigError
 from tools.cli import ArgumentParser, one_line_errors
 
 

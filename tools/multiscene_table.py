@@ -28,9 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from src import stats
+from src.analysis.mixtures import information_criteria, mixture_fits
+from src.config.schema import VARIANTS
 from tools.cli import ArgumentParser, one_line_errors
 
-VARIANTS = ("baseline", "dynamic", "control")
 EXPERIMENT = "multiscene"
 COLUMNS = [("return_train", "eval/train_levels/episode_return", "return (train scenes)"),
            ("return_test", "eval/test_levels/episode_return", "return (test scenes)"),
@@ -94,15 +95,9 @@ def fetch(client, runs: list, tmp: Path) -> None:
 
 
 def gmm_scores(values: np.ndarray, max_components: int = MAX_COMPONENTS, n_init: int = 3) -> tuple[list, list]:
-    """(AIC, BIC) of 1-D GaussianMixture fits with 1..max_components components (sklearn)."""
-    from sklearn.mixture import GaussianMixture
-    from threadpoolctl import threadpool_limits
-
+    """(AIC, BIC) of 1-D GaussianMixture fits with 1..max_components components (src/analysis/mixtures.py)."""
     x = np.asarray(values, dtype=float).reshape(-1, 1)
-    with threadpool_limits(1):  # tiny fits: extra BLAS/OpenMP threads only contend for the cores
-        fits = [GaussianMixture(n, n_init=n_init, random_state=0).fit(x)
-                for n in range(1, min(max_components, len(x)) + 1)]
-    return [float(g.aic(x)) for g in fits], [float(g.bic(x)) for g in fits]
+    return information_criteria(x, mixture_fits(x, range(1, min(max_components, len(x)) + 1), n_init=n_init))
 
 
 def summarize(runs: list, reps: int) -> dict:

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from src import sweep
-from src.config import ConfigError
+from src.errors import ConfigError
 from tools.cli import ArgumentParser, add_launcher_arguments, one_line_errors, run_sweep_modes
 
 KIND = "regime_map"

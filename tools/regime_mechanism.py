@@ -30,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from src.config import ConfigError, load_config
+from src.errors import ConfigError
+from src.config import load_config
 from tools import regime_map as rm
 from tools.cli import ArgumentParser, one_line_errors
 

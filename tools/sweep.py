@@ -24,10 +24,9 @@ from pathlib import Path
 
 from src import sweep
 from src.errors import ConfigError
-from src.schema import GAMES
+from src.config.schema import GAMES, VARIANTS
 from tools.cli import ArgumentParser, add_launcher_arguments, launcher_options, one_line_errors
 
-VARIANTS = ("baseline", "dynamic", "control")
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from src.config import ConfigError
+from src.errors import ConfigError
 from src import sweep
 from tools.cli import ArgumentParser, add_launcher_arguments, one_line_errors, run_sweep_modes
 

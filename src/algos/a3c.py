@@ -22,10 +22,15 @@ from torch.distributions import Categorical
 
 from src.algos.base import ActorCriticModule
 from src.algos.losses import a2c_loss
-from src.algos.returns import gae
 from src.algos.shared_adam import SharedAdam
-from src.rollout.obs import assign_obs
+from src.envs import env_seed, make_env
+from src.models.build import build_agent
+from src.rollout.collector import Collected, collect_segment
+from src.rollout.rollout import WorkerReport
+from src.rollout.runner import RecurrentRunner
 from src.rollout.storage import RolloutStorage, replay_inputs
+from src.rollout.workers import WorkerDataModule
+from src.runtime.faults import NonFiniteError
 
 
 class A3CModule(ActorCriticModule):
@@ -46,14 +51,12 @@ class A3CModule(ActorCriticModule):
         return self.trainer.optimizers[0]
 
     def make_datamodule(self):
-        from src.rollout.workers import WorkerDataModule
-
         return WorkerDataModule(self.cfg, self, WorkerRollouts)
 
-    def training_step(self, report: dict, batch_idx: int):
+    def training_step(self, report: WorkerReport, batch_idx: int):
         """One worker's report: its loss terms (weighted by its env steps) and its step count."""
-        self.track_losses({k: torch.tensor(v) for k, v in report["losses"].items()}, report["env_steps"])
-        self._optimizer_steps = max(self._optimizer_steps, report["optimizer_steps"])
+        self.track_losses({k: torch.tensor(v) for k, v in report.losses.items()}, report.env_steps)
+        self._optimizer_steps = max(self._optimizer_steps, report.optimizer_steps)
         count_optimizer_step(self.trainer)  # each report is one step of the shared optimizer, taken in a worker
         return None
 
@@ -82,10 +85,6 @@ class WorkerRollouts:
     """A worker's side of A3C: its env, its local agent, and one rollout plus update at a time."""
 
     def __init__(self, cfg, rank: int, shared_agent, optimizer: SharedAdam):
-        from src.envs import env_seed, make_env
-        from src.models.build import build_agent
-        from src.rollout.runner import RecurrentRunner
-
         torch.manual_seed(env_seed(cfg, "train", rank))  # this worker's own sampling stream
         self.cfg, self.rank, self.shared, self.optimizer = cfg, rank, shared_agent, optimizer
         self.env = make_env(cfg, "train", num_envs=1, seed_offset=rank)
@@ -93,32 +92,24 @@ class WorkerRollouts:
         self.agent.load_state_dict(shared_agent.state_dict())
         self.runner = RecurrentRunner(self.env, self.agent)
 
-    def rollout_and_update(self) -> dict:
-        a, runner = self.cfg.algo, self.runner
+    def collect(self, keep_graph: bool = False) -> Collected:
+        """One segment of this worker's env through the one collector: up to algo.num_steps steps,
+        cut at the episode's end, bootstrapped from V_hat unless the episode ended, with GAE."""
+        a, spec = self.cfg.algo, self.env.spec
+        storage = RolloutStorage(a.num_steps, 1, spec.obs_shape, obs_dtype=spec.obs_dtype,
+                                 initial_state=self.runner.carry.state)
+        return collect_segment(self.runner, storage, a.gamma, a.gae_lambda, cut_at_episode_end=True,
+                               keep_graph=keep_graph, lanes=torch.tensor([self.rank]))
+
+    def report(self, seg: Collected, terms: dict, **extra) -> WorkerReport:
+        return WorkerReport(self.rank, seg.env_steps, seg.episodes, {k: float(terms[k].detach()) for k in A3CModule.LOSS_TERMS},
+                            self.optimizer.steps, seg.env_seconds, seg.storage.to_arrays(), seg.next_value.numpy(), extra)
+
+    def rollout_and_update(self) -> WorkerReport:
+        a = self.cfg.algo
         self.agent.load_state_dict(self.shared.state_dict())  # sync with the shared weights
-        c = runner.carry
-        init_state = None if c.state is None else tuple(x.clone() for x in c.state)
-        env_start = runner.env_seconds
-        steps, outs, episodes = [], [], []
-        with torch.no_grad():  # acting; the loss below replays the segment in one forward pass
-            for _ in range(a.num_steps):
-                c = runner.carry
-                steps.append({"obs": c.obs, "first": c.first, "prev_action": c.prev_action,
-                              "prev_reward": c.prev_reward, "level_seed": c.level_seed})
-                out = runner.act()
-                res = runner.step(out)
-                outs.append(out)
-                steps[-1]["reward"] = runner.carry.prev_reward
-                for e in res.episodes:
-                    episodes.append({**e, "env": self.rank})
-                if bool(runner.carry.first.all()):  # the episode ended: the rollout ends with it
-                    break
-            next_first = runner.carry.first.clone()
-            next_value = torch.zeros(1) if bool(next_first.all()) else runner.bootstrap().value
-            s = self._storage(steps, outs, init_state, next_first)
-            advantages, returns = gae(s.reward, s.value, s.first, next_value, next_first, a.gamma, a.gae_lambda)
-            s.advantages.copy_(advantages)
-            s.returns.copy_(returns)
+        seg = self.collect()
+        s = seg.storage
         # The segment's loss from one forward pass over its T steps, started from the state the
         # rollout started from: the same weights and inputs as the acting steps, so the same
         # values and log-probs, and the state carried into the next rollout stays detached
@@ -131,17 +122,12 @@ class WorkerRollouts:
         terms = a2c_loss(dist.log_prob(batch["action"]), dist.entropy(), out["value"].float(),
                          batch["advantages"], batch["returns"], a.ent_coef, a.vf_coef)
         self._update(terms["loss"])
-        return {"worker": self.rank, "env_steps": len(steps), "episodes": episodes,
-                "losses": {k: float(terms[k].detach()) for k in A3CModule.LOSS_TERMS},
-                "optimizer_steps": self.optimizer.steps, "env_seconds": runner.env_seconds - env_start,
-                "segment": {"storage": s.to_arrays(), "next_value": next_value.numpy()}}
+        return self.report(seg, terms)
 
     def _update(self, loss: torch.Tensor) -> None:
         """Backward, clip to algo.max_grad_norm (A3C: 100, as SAVN's nonadaptivea3c_train.py; SAVN's
         configs: inf, as its savn_train.py does not clip the meta-gradient), and a Hogwild step of
         the shared optimizer with this worker's gradient."""
-        from src.runtime.faults import NonFiniteError
-
         self.agent.zero_grad(set_to_none=True)
         loss.backward()
         norm = torch.nn.utils.clip_grad_norm_(self.agent.parameters(), self.cfg.algo.max_grad_norm)
@@ -154,20 +140,3 @@ class WorkerRollouts:
             # transfer_gradient_*: zeros), so Adam still moves its moments and, with them, it.
             shared.grad = local.grad if local.grad is not None else torch.zeros_like(shared)
         self.optimizer.step()
-
-    def _storage(self, steps: list, outs: list, init_state, next_first) -> RolloutStorage:
-        """The segment as a [T, 1] RolloutStorage (detached), as the diagnostics read it."""
-        spec = self.env.spec
-        T = len(steps)
-        s = RolloutStorage(T, 1, spec.obs_shape, obs_dtype=spec.obs_dtype, initial_state=init_state)
-        for t, (step, out) in enumerate(zip(steps, outs)):
-            for key in ("first", "prev_action", "prev_reward", "level_seed"):
-                getattr(s, key)[t] = step[key]
-            assign_obs(s.obs, t, step["obs"])
-            s.action[t], s.logprob[t], s.value[t] = out.action, out.logprob.detach(), out.value.detach()
-            s.reward[t] = s.raw_reward[t] = step["reward"]
-            s.store_extra("logits", t, out.logits.detach())
-            for name, value in out.extras.items():
-                s.store_extra(name, t, value.detach())
-        s.next_first = next_first
-        return s

@@ -28,7 +28,7 @@ from src.envs import env_spec
 from src.models.build import build_agent
 from src.rollout.rollout import Rollout
 from src.rollout.storage import replay_inputs
-from src.runtime.checkpoints import rng_state, set_rng_state
+from src.runtime.rng import rng_state, set_rng_state
 from src.runtime.distributed import EpisodeMetrics, reseed_per_rank, world_size
 
 class ActorCriticModule(L.LightningModule, ABC):

@@ -24,7 +24,8 @@ from torchmetrics import MeanMetric
 
 from src.algos.a3c import A3CModule, WorkerRollouts
 from src.algos.losses import a2c_loss
-from src.algos.returns import gae
+from src.rollout.rollout import WorkerReport
+from src.rollout.workers import WorkerDataModule
 
 
 class SAVNModule(A3CModule):
@@ -33,14 +34,11 @@ class SAVNModule(A3CModule):
         self.savn_means = torch.nn.ModuleDict({"inner_steps": MeanMetric(), "learned_loss": MeanMetric()})
 
     def make_datamodule(self):
-        from src.rollout.workers import WorkerDataModule
-
         return WorkerDataModule(self.cfg, self, SAVNRollouts)
 
-    def training_step(self, report: dict, batch_idx: int):
-        savn = report["savn"]
-        self.savn_means["inner_steps"].update(torch.tensor(float(savn["inner_steps"])))
-        for loss in savn["learned_losses"]:
+    def training_step(self, report: WorkerReport, batch_idx: int):
+        self.savn_means["inner_steps"].update(torch.tensor(float(report.extra["inner_steps"])))
+        for loss in report.extra["learned_losses"]:
             self.savn_means["learned_loss"].update(torch.tensor(loss))
         return super().training_step(report, batch_idx)
 
@@ -55,46 +53,24 @@ class SAVNModule(A3CModule):
 class SAVNRollouts(WorkerRollouts):
     """A worker's side of SAVN: one episode with inner steps, then its meta-update."""
 
-    def rollout_and_update(self) -> dict:
+    def rollout_and_update(self) -> WorkerReport:
         a, runner = self.cfg.algo, self.runner
         self.agent.load_state_dict(self.shared.state_dict())  # theta_0: the shared weights
         if not bool(runner.carry.first.all()):
             raise RuntimeError("a SAVN rollout must start at an episode's start")
         policy = self.agent.episode_policy(meta=True)
         runner.agent = policy
-        env_start = runner.env_seconds
-        steps, outs, logprob, entropy, value = [], [], [], [], []
-        init_state = tuple(x.clone() for x in runner.carry.state)
-        for _ in range(a.num_steps):  # >= train_max_steps (validated): the episode ends within it
-            c = runner.carry
-            steps.append({"obs": c.obs, "first": c.first, "prev_action": c.prev_action,
-                          "prev_reward": c.prev_reward, "level_seed": c.level_seed})
-            out = runner.act()
-            dist = Categorical(logits=out.logits, validate_args=False)
-            logprob.append(out.logprob)
-            entropy.append(dist.entropy())
-            value.append(out.value)
-            res = runner.step(out)
-            outs.append(out)
-            steps[-1]["reward"] = runner.carry.prev_reward
-            if bool(runner.carry.first.all()):
-                break
-        next_first = runner.carry.first.clone()
-        if not bool(next_first.all()):
+        # One whole episode (algo.num_steps >= train_max_steps, validated), acting with the graph
+        # kept: each step's outputs under theta_0 ... theta_j, through the inner steps.
+        seg = self.collect(keep_graph=True)
+        if not bool(seg.storage.next_first.all()):
             raise RuntimeError(f"a SAVN episode ran past algo.num_steps={a.num_steps} steps without ending")
-        episodes = [{**e, "env": self.rank} for e in res.episodes]  # the one episode, which just ended
         # The next episode starts from a fresh state; drop this one's graph.
         runner.carry.state = tuple(s.detach() for s in runner.carry.state)
-        with torch.no_grad():
-            s = self._storage(steps, outs, init_state, next_first)
-            advantages, returns = gae(s.reward, s.value, s.first, torch.zeros(1), next_first, a.gamma, a.gae_lambda)
-            s.advantages.copy_(advantages)
-            s.returns.copy_(returns)
         stack = lambda xs: torch.stack(xs).float()  # noqa: E731  [T, 1]
-        terms = a2c_loss(stack(logprob), stack(entropy), stack(value), s.advantages, s.returns, a.ent_coef, a.vf_coef)
+        outs = seg.outputs
+        entropy = [Categorical(logits=out.logits, validate_args=False).entropy() for out in outs]
+        terms = a2c_loss(stack([o.logprob for o in outs]), stack(entropy), stack([o.value for o in outs]),
+                         seg.storage.advantages, seg.storage.returns, a.ent_coef, a.vf_coef)
         self._update(terms["loss"])  # backward to theta_0 through the inner steps: the meta-gradient
-        return {"worker": self.rank, "env_steps": len(steps), "episodes": episodes,
-                "losses": {k: float(terms[k].detach()) for k in A3CModule.LOSS_TERMS},
-                "optimizer_steps": self.optimizer.steps, "env_seconds": runner.env_seconds - env_start,
-                "savn": {"inner_steps": policy.inner_steps, "learned_losses": policy.learned_losses},
-                "segment": {"storage": s.to_arrays(), "next_value": torch.zeros(1).numpy()}}
+        return self.report(seg, terms, inner_steps=policy.inner_steps, learned_losses=policy.learned_losses)

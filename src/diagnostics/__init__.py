@@ -1,7 +1,7 @@
 """The paper's diagnostics as Lightning callbacks: KL, advantage variance, cluster probabilities,
 and the true-value variance decomposition (Eq. 5) on env families that can clone their state. The
 evaluations' videos and frame figures (media.py) are registered after the evaluation callback
-(src/runtime/trainer.py), so that they follow the final evaluation."""
+(src/run/trainer.py), so that they follow the final evaluation."""
 from __future__ import annotations
 
 from omegaconf import DictConfig

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 import src.diagnostics.figures as figures
-from src.config import rollout_envs
+from src.config.schema import rollout_envs
 from src.diagnostics.base import DiagnosticCallback
 from src.diagnostics.variance import LevelAccumulator
 

@@ -11,7 +11,7 @@ from omegaconf import DictConfig
 from src.envs import eval_splits
 from src.rollout.evaluation import EvaluationStopped, played, split_episodes, split_metrics
 from src.runtime.progress import ticker
-from src.schema import final_episodes
+from src.config.schema import final_episodes
 
 
 class EvaluationCallback(L.Callback):

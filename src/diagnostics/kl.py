@@ -5,7 +5,7 @@ import torch
 from torch.distributions import Categorical, kl_divergence
 
 from src.diagnostics.base import DiagnosticCallback
-from src.rollout.obs import map_obs
+from src.envs.obs import map_obs
 from src.rollout.storage import replay_inputs
 
 

@@ -32,7 +32,7 @@ from src.diagnostics.base import DiagnosticCallback
 from src.envs import make_env
 from src.envs.base import state_assign, state_rows
 from src.envs.multiscene import CENTER
-from src.rollout.obs import obs_from_numpy
+from src.envs.obs import obs_from_numpy
 from src.rollout.runner import Carry, RecurrentRunner, StepOutput, policy_step
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from src.diagnostics.base import DiagnosticCallback
-from src.algos.returns import gae
+from src.rollout.returns import gae
 
 
 class LevelAccumulator:

@@ -35,10 +35,8 @@ FOLDER = "episodes"
 
 def list_settings(nav, room_type: str, split: str, scenes) -> dict:
     """What the list of `room_type` in `split` depends on (hashed into its file name)."""
-    from src.envs.navigation import data_dir
-
     names = [scenes.names[s] for s in scenes.scenes_of(room_type)]
-    meta = {name: ns.read_metadata(data_dir(nav) / name) for name in names}
+    meta = {name: ns.read_metadata(ns.data_dir(nav) / name) for name in names}
     return {"format_version": FORMAT_VERSION, "room_type": room_type, "split": split,
             "seed": int(nav.episode_seed), "count": int(nav.eval_episodes_per_room),
             "scenes": [{"name": n, "source": meta[n]["source"], "generator": meta[n].get("generator"),
@@ -47,10 +45,8 @@ def list_settings(nav, room_type: str, split: str, scenes) -> dict:
 
 
 def list_path(nav, settings: dict) -> Path:
-    from src.envs.navigation import data_dir
-
     key = hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]
-    return data_dir(nav) / FOLDER / f"{settings['room_type']}_{settings['split']}_{key}.json"
+    return ns.data_dir(nav) / FOLDER / f"{settings['room_type']}_{settings['split']}_{key}.json"
 
 
 def draw_list(scenes, room_type: str, split: str, count: int, seed: int) -> list:

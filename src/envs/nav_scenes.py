@@ -45,6 +45,15 @@ class NavSceneError(ConfigError):
     """A missing or malformed navigation scene or embedding file; one line naming it."""
 
 
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def data_dir(nav) -> Path:
+    """env.navigation.data_dir, relative to the repository unless absolute."""
+    path = Path(nav.data_dir)
+    return path if path.is_absolute() else ROOT / path
+
+
 # ---- loading ---------------------------------------------------------------------------------
 @dataclass
 class NavScene:

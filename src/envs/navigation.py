@@ -37,14 +37,8 @@ from src.machine import usable_cores
 from src.envs import nav_scenes as ns
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv, state_repeat
 
-ROOT = Path(__file__).resolve().parent.parent.parent
 SPLITS = ("train", "val", "test")
 _CACHE: dict = {}
-
-
-def data_dir(nav) -> Path:
-    path = Path(nav.data_dir)
-    return path if path.is_absolute() else ROOT / path
 
 
 def split_indices(nav, split: str) -> list:
@@ -65,7 +59,7 @@ def split_indices(nav, split: str) -> list:
 
 def split_scenes(nav, split: str) -> list:
     """Scene folders of a split, room type by room type (see `split_indices`)."""
-    root = data_dir(nav)
+    root = ns.data_dir(nav)
     return [root / ns.scene_name(rt, i) for rt in nav.room_types for i in split_indices(nav, split)]
 
 
@@ -77,10 +71,10 @@ def prepare(nav) -> Path:
 
     def progress(done, total):
         if done == 0:
-            print(f"generating {total} synthetic navigation scenes into {data_dir(nav)} (once)", file=sys.stderr)
+            print(f"generating {total} synthetic navigation scenes into {ns.data_dir(nav)} (once)", file=sys.stderr)
 
-    ensure_scenes(nav, data_dir(nav), workers=min(4, usable_cores()), progress=progress)
-    return data_dir(nav)
+    ensure_scenes(nav, ns.data_dir(nav), workers=min(4, usable_cores()), progress=progress)
+    return ns.data_dir(nav)
 
 
 def spec(cfg) -> EnvSpec:

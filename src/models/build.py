@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from omegaconf import DictConfig, OmegaConf
 
-from src.algos import algo_spec
+from src.config.algorithms import algo_spec
 from src.envs import env_spec
 from src.models.agent import ActorCritic
 

@@ -20,7 +20,7 @@ from torch.func import functional_call
 from torch.nn import functional as F
 
 from src.models.nav_agent import NavigationAgent
-from src.rollout.obs import map_obs
+from src.envs.obs import map_obs
 
 LEARNED = "learned_loss."  # parameter-name prefix never adapted by an inner step
 

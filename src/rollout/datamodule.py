@@ -16,14 +16,15 @@ import torch
 from omegaconf import DictConfig
 from torch.utils.data import DataLoader, IterableDataset
 
-from src.algos.returns import RewardNormalizer, gae
-from src.config import ConfigError, rollout_envs
+from src.rollout.collector import collect_segment
+from src.rollout.returns import RewardNormalizer
+from src.errors import ConfigError
+from src.config.schema import rollout_envs
 from src.envs import env_spec, make_env
-from src.rollout.obs import assign_obs, map_obs
 from src.rollout.rollout import Rollout, Segment
 from src.rollout.runner import Carry, RecurrentRunner
 from src.rollout.storage import RolloutStorage
-from src.runtime.progress import ticker
+from src.runtime.progress import RunHooks
 
 # Our iterable is consumed in the main process only (num_workers=0), so its __len__ is exact.
 warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
@@ -87,59 +88,26 @@ class RolloutDataModule(L.LightningDataModule):
 
     # ---- rollout ---------------------------------------------------------------------------
     @torch.no_grad()
-    def collect(self, agent) -> Rollout:
-        """Fill the storage with `num_steps` steps of every env with `agent`, then compute GAE. The
-        storage lives on the agent's device (moved there on the first rollout), so that the
-        update's minibatches are gathered there rather than on the host and copied over; on a GPU
-        the policy reads each step's observation from the storage slot it was copied to once."""
+    def collect(self, agent, hooks: RunHooks | None = None) -> Rollout:
+        """Fill the storage with `num_steps` steps of every env with `agent`, with its GAE
+        (src/rollout/collector.py). The storage lives on the agent's device (moved there on the
+        first rollout), so that the update's minibatches are gathered there rather than on the host
+        and copied over; on a GPU the policy reads each step's observation from the storage slot it
+        was copied to once. `hooks`: the run's progress and stop (default: the trainer's `rollout`
+        lines; a SIGTERM/SIGINT abandons the rollout at the next env step)."""
         cfg, runner = self.cfg, self.runner
         device = next(agent.parameters()).device
-        self.storage = s = self.storage.to(device)
-        on_device = device.type != "cpu"
+        self.storage = self.storage.to(device)
         runner.agent = agent
         context = self.trainer.precision_plugin.forward_context() if self.trainer is not None \
             else torch.autocast("cpu", enabled=False)
-        start, env_start = time.perf_counter(), runner.env_seconds
-        tick = ticker(self.trainer, "rollout")  # the progress lines go on during a long rollout
-        episodes = []
-        if s.init_state is not None:
-            s.init_state = tuple(x.detach().float().to(device, copy=True) for x in runner.carry.state)
-        with context:
-            for t in range(s.num_steps):
-                self._check_stop()
-                tick()
-                c = runner.carry
-                assign_obs(s.obs, t, c.obs)
-                s.first[t], s.level_seed[t] = c.first, c.level_seed
-                s.prev_action[t], s.prev_reward[t] = c.prev_action, c.prev_reward
-                out = runner.act(obs=map_obs(lambda x: x[t], s.obs) if on_device else None)
-                s.action[t], s.logprob[t], s.value[t] = out.action, out.logprob, out.value
-                s.store_extra("logits", t, out.logits)  # pi_old, for KL(old || new)
-                for name, value in out.extras.items():  # the critic's: alpha, mu
-                    s.store_extra(name, t, value)
-                res = runner.step(out)
-                reward = runner.carry.prev_reward  # the raw reward of this step (the RL^2 input)
-                s.raw_reward[t] = reward
-                s.reward[t] = self.normalizer(reward, runner.carry.first) if self.normalizer else reward
-                episodes.extend(res.episodes)
-            # Bootstrap V(o_T); the LSTM state it produces is discarded: o_T is step 0 next time.
-            next_value = runner.bootstrap().value
-        s.next_first = runner.carry.first.to(device, copy=True)
-        advantages, returns = gae(s.reward, s.value, s.first, next_value.to(device), s.next_first,
-                                  cfg.algo.gamma, cfg.algo.gae_lambda)
-        s.advantages.copy_(advantages)  # into the preallocated storage
-        s.returns.copy_(returns)
-        self.env_steps += s.num_steps * s.num_envs
-        self.rollout = Rollout([Segment(s, next_value, torch.arange(s.num_envs))], episodes,
-                               time.perf_counter() - start, runner.env_seconds - env_start, self.env_steps)
+        start = time.perf_counter()
+        seg = collect_segment(runner, self.storage, cfg.algo.gamma, cfg.algo.gae_lambda, normalizer=self.normalizer,
+                              hooks=hooks or RunHooks.of(self.trainer, "rollout"), context=context)
+        self.env_steps += seg.env_steps
+        self.rollout = Rollout([Segment(seg.storage, seg.next_value, torch.arange(seg.storage.num_envs))], seg.episodes,
+                               time.perf_counter() - start, seg.env_seconds, self.env_steps)
         return self.rollout
-
-    def _check_stop(self) -> None:
-        """A SIGTERM/SIGINT (see src/runtime/faults.py) abandons the rollout at once: the partial
-        rollout is discarded and the last completed update's checkpoint is the resume point."""
-        if self.trainer is not None and self.trainer.received_sigterm:
-            from lightning.pytorch.utilities.exceptions import SIGTERMException
-            raise SIGTERMException
 
     # ---- checkpointing ---------------------------------------------------------------------
     def state_dict(self) -> dict:

@@ -1,7 +1,8 @@
-"""What one rollout collection produced: the typed record callbacks read, as `pl_module.rollout`."""
+"""What one rollout collection produced: the typed record callbacks read, as `pl_module.rollout`;
+and what an asynchronous worker reports to the main process."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -31,11 +32,41 @@ class Segment:
         return self.storage.num_steps * self.storage.num_envs
 
     @classmethod
-    def from_report(cls, report: dict) -> "Segment":
+    def from_report(cls, report: "WorkerReport") -> "Segment":
         """An asynchronous worker's reported segment (numpy arrays; see RolloutStorage.to_arrays)."""
-        seg = report["segment"]
-        return cls(RolloutStorage.from_arrays(seg["storage"]), torch.as_tensor(seg["next_value"]),
-                   torch.tensor([report["worker"]]))
+        return cls(RolloutStorage.from_arrays(report.storage), torch.as_tensor(report.next_value),
+                   torch.tensor([report.worker]))
+
+
+@dataclass
+class WorkerReport:
+    """What an asynchronous worker (A3C, SAVN) reports after each rollout and update, through its
+    process's queue: its segment as numpy arrays (`storage`: RolloutStorage.to_arrays, `next_value`),
+    the episodes that ended in it, its loss terms, the shared optimizer's step count after its
+    step, its seconds inside env.step, and what the algorithm adds (SAVN: inner steps, learned losses)."""
+    worker: int
+    env_steps: int
+    episodes: list
+    losses: dict
+    optimizer_steps: int
+    env_seconds: float
+    storage: dict
+    next_value: object          # numpy [1]
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class WorkerIdle:
+    """A worker paused (between rollouts) as the main process asked."""
+    worker: int
+
+
+@dataclass
+class WorkerError:
+    """A worker's error, after which it ends: the exception's class name and its one-line text."""
+    worker: int
+    kind: str
+    error: str
 
 
 @dataclass

@@ -18,7 +18,7 @@ import torch
 from torch.distributions import Categorical
 
 from src.envs.base import StepResult
-from src.rollout.obs import map_obs, obs_from_numpy
+from src.envs.obs import map_obs, obs_from_numpy
 
 
 @dataclass

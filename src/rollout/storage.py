@@ -6,7 +6,7 @@ from typing import Optional
 
 import torch
 
-from src.rollout.obs import allocate_obs, map_obs
+from src.envs.obs import allocate_obs, map_obs
 
 
 class RolloutStorage:
@@ -55,6 +55,19 @@ class RolloutStorage:
         if name not in self.extras:
             self.extras[name] = torch.zeros((self.num_steps, *value.shape), dtype=value.dtype, device=self.device)
         self.extras[name][t] = value
+
+    def first_steps(self, T: int) -> "RolloutStorage":
+        """The first T steps (itself when T is all of them): views of this storage's buffers, for a
+        segment cut at an episode's end (A3C, SAVN)."""
+        if T == self.num_steps:
+            return self
+        s = RolloutStorage.__new__(RolloutStorage)
+        s.num_steps, s.num_envs, s.device = T, self.num_envs, self.device
+        for k in self.FIELDS:
+            setattr(s, k, map_obs(lambda x: x[:T], getattr(self, k)))
+        s.next_first, s.init_state = self.next_first, self.init_state
+        s.extras = {k: v[:T] for k, v in self.extras.items()}
+        return s
 
     def to(self, device) -> "RolloutStorage":
         """This storage on `device` (itself when it is there already; else a copy of every buffer):

@@ -29,10 +29,14 @@ import lightning as L
 import torch
 import torch.multiprocessing as mp
 from omegaconf import DictConfig, OmegaConf
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from torch.utils.data import DataLoader, IterableDataset
 
+from src.config.schema import steps_per_update
 from src.errors import ConfigError
-from src.runtime.progress import ticker
+from src.rollout.rollout import Rollout, Segment, WorkerError, WorkerIdle, WorkerReport
+from src.runtime.faults import NonFiniteError
+from src.runtime.progress import RunHooks
 
 POLL_S = 0.5
 FLAG_POLL_S = 0.02  # how often an idle worker looks at the run/stop flags
@@ -58,7 +62,7 @@ def worker_main(rank: int, cfg: dict, work, shared_agent, optimizer, reports, ru
         work = work(cfg, rank, shared_agent, optimizer)
         while not stop.value and os.getppid() == parent:
             if not running.value:
-                reports.put({"worker": rank, "idle": True})
+                reports.put(WorkerIdle(rank))
                 while not running.value:
                     if stop.value or os.getppid() != parent:
                         return
@@ -67,7 +71,7 @@ def worker_main(rank: int, cfg: dict, work, shared_agent, optimizer, reports, ru
             reports.put(work.rollout_and_update())
     except BaseException as exc:  # noqa: BLE001 - reported, then this worker ends
         text = " ".join(str(exc).split()) or type(exc).__name__
-        reports.put({"worker": rank, "error": text, "kind": type(exc).__name__})
+        reports.put(WorkerError(rank, type(exc).__name__, text))
 
 
 class WorkerPool:
@@ -89,14 +93,13 @@ class WorkerPool:
     def resume(self) -> None:
         self.running.value = 1
 
-    def get(self, should_stop=lambda: False) -> dict:
+    def get(self, should_stop=lambda: False) -> WorkerReport:
         """The next data report; raises on a worker's error or death, and when `should_stop()`."""
         while True:
             if should_stop():
-                from lightning.pytorch.utilities.exceptions import SIGTERMException
                 raise SIGTERMException
             report = self._receive()
-            if report is not None and not report.get("idle"):
+            if isinstance(report, WorkerReport):
                 return report
 
     def pause(self) -> list:
@@ -107,8 +110,8 @@ class WorkerPool:
             report = self._receive()
             if report is None:
                 continue
-            if report.get("idle"):
-                idle.add(report["worker"])
+            if isinstance(report, WorkerIdle):
+                idle.add(report.worker)
             else:
                 pending.append(report)
         return pending
@@ -125,7 +128,7 @@ class WorkerPool:
         except queue.Empty:
             self._check_alive()
             return None
-        if "error" in report:
+        if isinstance(report, WorkerError):
             raise failure(report)
         return report
 
@@ -134,7 +137,7 @@ class WorkerPool:
             if not p.is_alive():
                 try:  # a report of its error may still be in flight
                     report = self.reports.get(timeout=POLL_S)
-                    if "error" in report:
+                    if isinstance(report, WorkerError):
                         raise failure(report)
                 except queue.Empty:
                     pass
@@ -158,13 +161,11 @@ class WorkerPool:
         self.reports.close()
 
 
-def failure(report: dict) -> Exception:
+def failure(report: WorkerError) -> Exception:
     """The exception a worker's error report stands for."""
-    from src.runtime.faults import NonFiniteError
-
-    if report.get("kind") == "NonFiniteError":
-        return NonFiniteError(f"A3C worker {report['worker']}: {report['error']}")
-    return WorkerFailure(f"A3C worker {report['worker']} failed: {report['kind']}: {report['error']}")
+    if report.kind == "NonFiniteError":
+        return NonFiniteError(f"A3C worker {report.worker}: {report.error}")
+    return WorkerFailure(f"A3C worker {report.worker} failed: {report.kind}: {report.error}")
 
 
 # ---- the DataModule --------------------------------------------------------------------------
@@ -177,35 +178,32 @@ class _Reports(IterableDataset):
         self.dm = dm
 
     def __iter__(self):
-        from src.config import steps_per_update
-        from src.rollout.rollout import Rollout, Segment
-
         dm = self.dm
         pool = dm.start()
         quota = steps_per_update(dm.cfg)
         start, done, segments, episodes, env_seconds = time.perf_counter(), 0, [], [], 0.0
         pool.resume()
-        tick = ticker(dm.trainer, "train")  # a wait for a report (asked every POLL_S) writes lines too
+        hooks = RunHooks.of(dm.trainer, "train")  # a wait for a report (asked every POLL_S) writes lines too
 
         def stop() -> bool:
-            tick()
-            return dm.trainer is not None and dm.trainer.received_sigterm
+            hooks.tick()
+            return hooks.stopping()
 
         with dm.trainer.profiler.profile("rollout"):
             while done < quota:
                 report = pool.get(stop)
-                done += report["env_steps"]
-                dm.env_steps += report["env_steps"]
+                done += report.env_steps
+                dm.env_steps += report.env_steps
                 segments.append(Segment.from_report(report))
-                episodes += report["episodes"]
-                env_seconds += report["env_seconds"]
+                episodes += report.episodes
+                env_seconds += report.env_seconds
                 yield report
             pending = pool.pause()
         for report in pending:
-            dm.env_steps += report["env_steps"]
+            dm.env_steps += report.env_steps
             segments.append(Segment.from_report(report))
-            episodes += report["episodes"]
-            env_seconds += report["env_seconds"]
+            episodes += report.episodes
+            env_seconds += report.env_seconds
             yield report
         dm.learner.receive(Rollout(segments, episodes, time.perf_counter() - start, env_seconds, dm.env_steps))
         if dm.env_steps >= dm.cfg.trainer.total_steps:

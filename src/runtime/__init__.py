@@ -1,1 +1,1 @@
-"""What a run needs around the training loop: checkpoints, resume, faults and signals, DDP, tracking, progress."""
+"""The services a run uses around the training loop (below the algorithms and the rollouts): faults and signals, DDP, tracking, progress, RNG states, system metrics. The wiring of a run is src/run/."""

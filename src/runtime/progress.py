@@ -38,7 +38,9 @@ from __future__ import annotations
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 from lightning.pytorch.callbacks import TQDMProgressBar
 from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
@@ -84,6 +86,25 @@ DRAW_EVERY_S = 0.5  # on a terminal, `tick()` redraws the bar at most this often
 
 def _nothing(detail=None) -> None:
     pass
+
+
+def received_signal(trainer) -> bool:
+    """SIGINT/SIGTERM arrived (src/runtime/faults.py sets Lightning's stop flag); False without a trainer."""
+    return bool(getattr(trainer, "received_sigterm", False))
+
+
+@dataclass(frozen=True)
+class RunHooks:
+    """What a collector (a rollout, a worker pool's wait, an evaluation, a recording) asks of the run
+    while it plays, injected by its caller: `tick(detail=None)` at each env step (the progress
+    lines), `stopping()` whether a signal asks it to stop. The default: no run around it."""
+    tick: Callable = _nothing
+    stopping: Callable[[], bool] = lambda: False
+
+    @classmethod
+    def of(cls, trainer, kind: str) -> "RunHooks":
+        """The hooks of a phase of `kind` (PERIODIC) under `trainer` (None: no run)."""
+        return cls(ticker(trainer, kind), lambda: received_signal(trainer))
 
 
 def ticker(trainer, kind: str):

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from src.config import ConfigError, flat_tags
+from src.errors import ConfigError
+from src.config.schema import flat_tags
 
 DEFAULT_TRACKING_URI = "sqlite:///mlruns/mlflow.db"
 

@@ -3,7 +3,8 @@ import pytest
 import torch
 from torch.distributions import Categorical
 
-from src.config import ConfigError, load_config
+from src.errors import ConfigError
+from src.config import load_config
 from src.algos.losses import a2c_loss
 from src.models.nav_agent import NavigationAgent
 
@@ -96,7 +97,7 @@ def test_value_step_moves_v_hat_towards_returns_and_total_loss_falls():
 def test_a2c_config_checks():
     cfg = load_config("coinrun_baseline.yaml", ["algo.name=a2c", "algo.update_epochs=1", "algo.num_minibatches=1",
                                                 "algo.num_workers=4", "algo.num_steps=50"])
-    from src.config import rollout_envs, updates_for
+    from src.config.schema import rollout_envs, updates_for
     assert rollout_envs(cfg) == 4 and updates_for(cfg) == -(-cfg.trainer.total_steps // 200)
     with pytest.raises(ConfigError, match="algo.name=a2c uses each rollout once"):
         load_config("coinrun_baseline.yaml", ["algo.name=a2c"])  # update_epochs=3

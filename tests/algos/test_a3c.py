@@ -77,7 +77,7 @@ def test_two_workers_update_one_shared_parameter_set_and_optimizer(tmp_path):
     try:
         pool.resume()
         reports, deadline = [], time.monotonic() + 120
-        while min(sum(r["worker"] == w for r in reports) for w in (0, 1)) < 4:  # spawn start-up differs
+        while min(sum(r.worker == w for r in reports) for w in (0, 1)) < 4:  # spawn start-up differs
             assert time.monotonic() < deadline, "both workers did not report four updates"
             reports.append(pool.get())
         reports += pool.pause()
@@ -88,14 +88,14 @@ def test_two_workers_update_one_shared_parameter_set_and_optimizer(tmp_path):
             pool.reports.get(timeout=1.0)
         assert all(torch.equal(a, b) for a, b in zip(frozen, module.agent.parameters()))
         assert any(not torch.equal(a, b) for a, b in zip(before, frozen))
-        by_worker = {w: [r["optimizer_steps"] for r in reports if r["worker"] == w] for w in (0, 1)}
+        by_worker = {w: [r.optimizer_steps for r in reports if r.worker == w] for w in (0, 1)}
         assert by_worker[0] and by_worker[1]  # both workers stepped
         # one step counter for both: this process sees every step either worker took, and each
         # worker's count jumps over the other's steps (with separate states each would count 1, 2, ...)
-        assert optimizer.steps == max(r["optimizer_steps"] for r in reports) >= len(reports) - 1
+        assert optimizer.steps == max(r.optimizer_steps for r in reports) >= len(reports) - 1
         for w in (0, 1):
             assert by_worker[w][-1] > len(by_worker[w])
-        assert all(r["env_steps"] <= STEPS for r in reports) and {r["worker"] for r in reports} == {0, 1}
+        assert all(r.env_steps <= STEPS for r in reports) and {r.worker for r in reports} == {0, 1}
     finally:
         pool.close()
     assert not any(p.is_alive() for p in pool.procs)
@@ -197,16 +197,16 @@ def test_the_loss_replays_the_acting_steps_exactly(tmp_path, monkeypatch):
         before = [p.detach().clone() for p in module.agent.parameters()]
         report = worker.rollout_and_update()
         assert all(torch.equal(a, b) for a, b in zip(local["params"], before))  # synced from the shared weights
-        fields = report["segment"]["storage"]["fields"]
+        fields = report.storage["fields"]
         torch.testing.assert_close(seen["logprob"], torch.from_numpy(fields["logprob"]), rtol=0, atol=1e-5)
         torch.testing.assert_close(seen["value"], torch.from_numpy(fields["value"]), rtol=0, atol=1e-5)
-        assert seen["logprob"].shape == (report["env_steps"], 1)
-        assert report["optimizer_steps"] == optimizer.steps
+        assert seen["logprob"].shape == (report.env_steps, 1)
+        assert report.optimizer_steps == optimizer.steps
         assert any(not torch.equal(a, b) for a, b in zip(before, module.agent.parameters()))
         mid_episode += not bool(fields["first"][0, 0])
-        assert report["optimizer_steps"] < 50, "no rollout started mid-episode"
+        assert report.optimizer_steps < 50, "no rollout started mid-episode"
     assert worker.agent.training and worker.agent.dropout == 0.25
-    masks = torch.from_numpy(report["segment"]["storage"]["extras"]["dropout_masks"])
+    masks = torch.from_numpy(report.storage["extras"]["dropout_masks"])
     assert masks.dtype == torch.bool and masks.shape[1:] == (1, 2, 64, 2, 2)
     assert 0.15 < 1 - masks.float().mean() < 0.35  # a quarter dropped
 
@@ -265,7 +265,7 @@ def _hand_update(ref, ref_opt, report, carry, cfg):
     computed here from the worker's carry, 0 where the episode ended), its loss (sums over the
     segment), the clip, one torch Adam step."""
     a = cfg.algo
-    seg = report["segment"]["storage"]
+    seg = report.storage
     f = {k: torch.from_numpy(v) if not isinstance(v, dict) else {n: torch.from_numpy(x) for n, x in v.items()}
          for k, v in seg["fields"].items()}
     T = f["reward"].shape[0]
@@ -329,7 +329,7 @@ def test_a_worker_update_equals_a_hand_computation(tmp_path):
         for _ in range(3):
             report = worker.rollout_and_update()
             hands.append(_hand_update(ref, ref_opt, report, worker.runner.carry, cfg))
-            stored = report["segment"]["storage"]["fields"]
+            stored = report.storage["fields"]
             torch.testing.assert_close(torch.from_numpy(stored["returns"][:, 0]), hands[-1]["returns"], rtol=1e-5, atol=1e-6)
             torch.testing.assert_close(torch.from_numpy(stored["advantages"][:, 0]), hands[-1]["advantages"],
                                        rtol=1e-5, atol=1e-6)
@@ -368,7 +368,7 @@ def test_the_shared_optimizer_state_and_the_step_count_survive_a_checkpoint(tmp_
     update load back into a new SharedAdam and stay in shared memory; the workers' DataModule
     keeps its env-step count; a state without it is refused."""
     from src.algos.shared_adam import SharedAdam
-    from src.config import ConfigError
+    from src.errors import ConfigError
     from src.rollout.workers import WorkerDataModule
 
     write_tiny_data_dir(tmp_path / "scenes")
@@ -435,24 +435,24 @@ def test_a_workers_report_holds_what_the_learner_reads(tmp_path, monkeypatch, ki
     optimizer = module.configure_optimizers()
     worker = (SAVNRollouts if kind == "savn" else WorkerRollouts)(cfg, 1, module.agent, optimizer)
     env_seconds, reports = worker.runner.env_seconds, []
-    while len(reports) < 3 or not any(r["episodes"] for r in reports):
+    while len(reports) < 3 or not any(r.episodes for r in reports):
         seen.clear()
         report = worker.rollout_and_update()
         reports.append(report)
-        assert report["worker"] == 1 and report["optimizer_steps"] == len(reports) == optimizer.steps
+        assert report.worker == 1 and report.optimizer_steps == len(reports) == optimizer.steps
         logprob, value = seen.pop("inputs")
-        fields = report["segment"]["storage"]["fields"]
+        fields = report.storage["fields"]
         obs, dtype = fields["obs"], worker.env.spec.obs_dtype  # the env's own (real scenes' features are not integers)
         assert ({k: str(v.dtype) for k, v in obs.items()} if isinstance(obs, dict) else str(obs.dtype)) == dtype
         torch.testing.assert_close(logprob, torch.from_numpy(fields["logprob"]), rtol=0, atol=1e-5)
         torch.testing.assert_close(value, torch.from_numpy(fields["value"]), rtol=0, atol=1e-5)
-        assert report["losses"] == seen and set(seen) == set(A3CModule.LOSS_TERMS)
-        assert [e["env"] for e in report["episodes"]] == [1] * len(report["episodes"])
-        next_value, ended = report["segment"]["next_value"], bool(report["segment"]["storage"]["next_first"].all())
+        assert report.losses == seen and set(seen) == set(A3CModule.LOSS_TERMS)
+        assert [e["env"] for e in report.episodes] == [1] * len(report.episodes)
+        next_value, ended = report.next_value, bool(report.storage["next_first"].all())
         assert next_value.shape == (1,) and (not ended or next_value[0] == 0.0)
-        assert bool(report["episodes"]) == ended and report["env_seconds"] > 0
+        assert bool(report.episodes) == ended and report.env_seconds > 0
         assert len(reports) < 40, "no episode ended"
-    assert sum(r["env_seconds"] for r in reports) == pytest.approx(worker.runner.env_seconds - env_seconds, rel=1e-9)
+    assert sum(r.env_seconds for r in reports) == pytest.approx(worker.runner.env_seconds - env_seconds, rel=1e-9)
     assert (worker.runner.carry.state is None) == (kind == "a3c_feedforward")
     if kind == "a3c_rl2":
         assert worker.agent.rl2_inputs

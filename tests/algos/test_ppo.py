@@ -10,7 +10,7 @@ from torch.distributions import Categorical
 from nav_tiny import tiny_overrides, write_tiny_data_dir
 from src.algos import build_module
 from src.config import load_config
-from src.runtime.trainer import build_trainer
+from src.run.trainer import build_trainer
 
 T, B = 6, 4
 SMALL = ["model.channels=[4,8,8]", "model.hidden_size=32", "model.num_basis=3", "trainer.channels_last=false"]

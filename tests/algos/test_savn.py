@@ -39,14 +39,14 @@ def test_a_rollout_is_one_episode_whose_meta_update_trains_the_learned_loss(tmp_
     for _ in range(12):
         before, others = learned(), [p.detach().clone() for p in module.agent.lstm.parameters()]
         report = worker.rollout_and_update()
-        fields = report["segment"]["storage"]["fields"]
-        length = report["env_steps"]
+        fields = report.storage["fields"]
+        length = report.env_steps
         assert fields["first"][0, 0] and not fields["first"][1:].any()  # one whole episode, from its start
-        (episode,) = report["episodes"]
+        (episode,) = report.episodes
         assert episode["length"] == length <= MAX_STEPS
-        inner = report["savn"]["inner_steps"]
+        inner = report.extra["inner_steps"]
         assert inner == min(cfg.algo.savn.gradient_limit, (length - 1) // K)
-        assert len(report["savn"]["learned_losses"]) == inner
+        assert len(report.extra["learned_losses"]) == inner
         assert any(not torch.equal(a, b) for a, b in zip(others, module.agent.lstm.parameters()))
         moved = any(not torch.equal(a, b) for a, b in zip(before, learned()))
         # the learned loss gets a gradient only through an inner step (the meta-gradient); without
@@ -96,8 +96,8 @@ def test_the_kl_diagnostic_replays_the_adapted_acting_policy(tmp_path):
     module = build_module(cfg)
     worker = SAVNRollouts(cfg, 0, module.agent, module.configure_optimizers())
     worker._update = lambda loss: None  # keep theta_0 as it acted
-    report = {"savn": {"inner_steps": 0}}
-    while report["savn"]["inner_steps"] < 2:
+    report = None
+    while report is None or report.extra["inner_steps"] < 2:
         report = worker.rollout_and_update()
     s = Segment.from_report(report).storage
     batch = s.minibatch(torch.arange(1))
@@ -141,7 +141,7 @@ def _replayed_meta_gradient(agent, theta0: dict, report: dict, cfg, names: list)
     from torch.func import functional_call
 
     a, s = cfg.algo, cfg.algo.savn
-    seg = report["segment"]["storage"]
+    seg = report.storage
     f = {k: torch.from_numpy(v) if not isinstance(v, dict) else {n: torch.from_numpy(x) for n, x in v.items()}
          for k, v in seg["fields"].items()}
     masks = torch.from_numpy(seg["extras"]["dropout_masks"])
@@ -195,12 +195,12 @@ def test_the_meta_gradient_equals_an_independent_replay_of_the_episode(tmp_path)
         ref.load_state_dict(module.agent.state_dict())
         theta0 = dict(ref.named_parameters())
         report = worker.rollout_and_update()
-        if report["savn"]["inner_steps"] > 0:
+        if report.extra["inner_steps"] > 0:
             break
-    assert report["savn"]["inner_steps"] > 0, "no episode reached an inner step"
+    assert report.extra["inner_steps"] > 0, "no episode reached an inner step"
     hand = _replayed_meta_gradient(ref, theta0, report, cfg, names)
-    assert hand["inner"] == report["savn"]["inner_steps"]
-    torch.testing.assert_close(torch.from_numpy(report["segment"]["storage"]["fields"]["returns"][:, 0]),
+    assert hand["inner"] == report.extra["inner_steps"]
+    torch.testing.assert_close(torch.from_numpy(report.storage["fields"]["returns"][:, 0]),
                                hand["returns"], rtol=1e-5, atol=1e-6)
     shared = dict(module.agent.named_parameters())
     for name in names:
@@ -235,6 +235,7 @@ def test_the_module_logs_the_mean_inner_steps_and_learned_loss_of_each_update(tm
     all of its inner steps (not over episodes); both start again at the next update, and an
     update without an inner step logs no learned loss."""
     from src.algos.a3c import A3CModule
+    from src.rollout.rollout import WorkerReport
 
     write_tiny_data_dir(tmp_path / "scenes")
     module = build_module(load_config("navigation_savn.yaml", _overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400)))
@@ -253,7 +254,7 @@ def test_the_module_logs_the_mean_inner_steps_and_learned_loss_of_each_update(tm
     for reports in updates:
         logged.clear()
         for i, (inner, losses) in enumerate(reports):
-            sent.append(({"savn": {"inner_steps": inner, "learned_losses": losses}}, i))
+            sent.append((WorkerReport(0, 1, [], {}, i, 0.0, {}, None, {"inner_steps": inner, "learned_losses": losses}), i))
             module.training_step(*sent[-1])
         module.on_train_epoch_end()
         if reports is updates[0]:

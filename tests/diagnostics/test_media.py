@@ -6,7 +6,8 @@ import mlflow
 import pytest
 from PIL import Image
 
-from src.config import ConfigError, load_config
+from src.errors import ConfigError
+from src.config import load_config
 from src.train import train
 from tiny import fresh_store
 

@@ -12,7 +12,7 @@ from src.diagnostics.recording import record_episodes
 from src.envs import env_seed, make_env
 from src.models.build import build_agent
 from src.rollout.evaluation import EvaluationStopped
-from src.rollout.obs import obs_from_numpy
+from src.envs.obs import obs_from_numpy
 
 OVERRIDES = ["model.num_basis=3", "eval.video_size=96"]
 

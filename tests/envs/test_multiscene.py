@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from src.config import ConfigError, load_config
+from src.errors import ConfigError
+from src.config import load_config
 from src.envs import env_spec, make_env
 from src.envs.multiscene import CENTER, MultiSceneVecEnv, index_state, tile_state
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from nav_tiny import POSITIONS, tiny_embeddings, tiny_scene_data, write_tiny_scene
-from src.config import ConfigError
+from src.errors import ConfigError
 from src.envs import nav_scenes as ns
 from src.envs.navigation import SceneSet
 

@@ -37,5 +37,5 @@ Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
 before = high_water()
 report = worker.rollout_and_update()
 after = high_water()
-print(json.dumps({"growth": after - before, "inner_steps": report.get("savn", {}).get("inner_steps", 0),
-                  "steps": report["env_steps"], "parameters": sum(p.numel() for p in module.agent.parameters())}))
+print(json.dumps({"growth": after - before, "inner_steps": report.extra.get("inner_steps", 0),
+                  "steps": report.env_steps, "parameters": sum(p.numel() for p in module.agent.parameters())}))

@@ -162,7 +162,7 @@ def test_sigterm_during_an_evaluation_stops_within_seconds(tmp_path, mlflow_uri,
     """SIGTERM while a real run evaluates (untrained bossfight episodes last long): exit 143 within
     10 s, run KILLED, no partial evaluation logged. A periodic evaluation still leaves the update's
     checkpoint in step with the logged history, so --resume accepts it."""
-    from src.runtime.resume import plan_resume
+    from src.run.resume import plan_resume
 
     marks = tmp_path / "marks"
     marks.mkdir()
@@ -221,7 +221,7 @@ def _sigterm_when_marked(tmp_path, mlflow_uri, marker: str, callback: str, *extr
 
 
 def _resumable_at_first_update(run) -> None:
-    from src.runtime.resume import plan_resume
+    from src.run.resume import plan_resume
 
     last = Path(run.data.tags["resume_checkpoint"])
     assert last.name == "last.ckpt" and plan_resume(str(last)).env_steps == STEPS_PER_UPDATE

@@ -20,7 +20,8 @@ from lightning.pytorch.profilers import PassThroughProfiler
 
 import src.rollout.evaluation
 from coded_envs import CodedFrameEnv, make_rl2_datamodule
-from src.config import ConfigError, load_config
+from src.errors import ConfigError
+from src.config import load_config
 from src.diagnostics.evaluation import EvaluationCallback
 from src.runtime.progress import RunConsole, RunProgressBar, duration, eta_text, ticker
 from src.train import main

@@ -8,7 +8,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from src.config import NAV_TARGETS, load_config
+from src.config.schema import NAV_TARGETS
+from src.config import load_config
 from src.envs import env_spec, make_env
 from src.envs import nav_generator as gen
 from src.envs import nav_scenes as ns

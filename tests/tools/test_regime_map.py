@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from src import sweep
-from src.config import ConfigError, load_config
+from src.errors import ConfigError
+from src.config import load_config
 from tools import regime_map as rm
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from src import sweep
-from src.config import ConfigError
+from src.errors import ConfigError
 from tools import regime_map as rm
 from tools import regime_mechanism as mech
 

@@ -28,14 +28,12 @@ def cpu_has_amx_bf16(cpuinfo: Path | None = None) -> bool:
     return any(line.startswith("flags") and "amx_bf16" in line.split() for line in text.splitlines())
 
 
-def resolve_accelerator(accelerator: str, algo: str) -> str:
-    """`accelerator` unchanged, except `auto` for A3C and SAVN: `cpu`. Their Hogwild workers share
+def resolve_accelerator(accelerator: str, asynchronous: bool) -> str:
+    """`accelerator` unchanged, except `auto` for an asynchronous algorithm (A3C, SAVN): `cpu`. Their Hogwild workers share
     the agent and SharedAdam's state through CPU shared memory (`share_memory_()` does nothing on
     CUDA tensors, and a CPU worker cannot hand its gradient to a CUDA parameter), so on a CUDA host
     Lightning's `auto` would break them; validation refuses `gpu`/`cuda` for them in one line."""
-    from src.algos import algo_spec
-
-    return "cpu" if accelerator == "auto" and algo_spec(algo).asynchronous else accelerator
+    return "cpu" if accelerator == "auto" and asynchronous else accelerator
 
 
 def resolve_precision(precision: str, accelerator: str) -> str:

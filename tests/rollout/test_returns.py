@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from src.algos.returns import RewardNormalizer, RunningMeanStd, gae
+from src.rollout.returns import RewardNormalizer, RunningMeanStd, gae
 
 F, T_ = False, True
 

@@ -1,6 +1,6 @@
 """The typed run configuration: the schema of every key (dataclasses, read by OmegaConf's structured
 merge), the allowed choices it refers to, and small derived quantities of a config. Loading and
-overrides are src/config.py's; the value checks that types cannot express are src/validation.py's."""
+overrides are in src/config/__init__.py; the value checks that types cannot express in validation.py."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -9,9 +9,9 @@ from typing import Optional
 
 from omegaconf import DictConfig, OmegaConf
 
-from src.algos import algo_spec
+from src.config.algorithms import algo_spec
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
 GAMES = ("coinrun", "caveflyer", "plunder", "bigfish", "jumper",
          "chaser", "climber", "dodgeball", "fruitbot", "bossfight")
@@ -151,14 +151,14 @@ class TrainerConfig:
     devices: int = 1                 # > 1: Lightning DDP, one rank per device (src/distributed.py)
     collective_timeout_s: int = 300  # DDP: a collective that waits longer fails the run (gloo/nccl timeout)
     num_nodes: int = 1               # multi-node DDP (torchrun / SLURM launch every rank)
-    precision: str = "auto"   # bf16-mixed (conv trunk only) with AMX-BF16 or CUDA bf16, else 32-true (src/runtime/precision.py)
+    precision: str = "auto"   # bf16-mixed (conv trunk only) with AMX-BF16 or CUDA bf16, else 32-true (src/precision.py)
     channels_last: bool = True
     checkpoint_every_n_updates: int = 50
     progress_bar: bool = True        # a whole-run bar on a terminal; plain lines off one (src/runtime/progress.py)
     log_every_s: float = 60.0        # off a terminal: one progress line this often (and one at each evaluation)
     torch_threads: int = 0           # 0: leave torch's default
     compile: bool = False            # torch.compile the conv trunk (Module.compile: checkpoint keys unchanged)
-    # Extra Lightning callbacks, each {_target_: package.module.Class, **kwargs} (src/runtime/trainer.py)
+    # Extra Lightning callbacks, each {_target_: package.module.Class, **kwargs} (src/run/trainer.py)
     callbacks: list = field(default_factory=list)
 
 

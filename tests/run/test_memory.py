@@ -1,4 +1,4 @@
-"""The memory preflight (src/runtime/memory.py): its estimate against what a run really allocates,
+"""The memory preflight (src/run/memory.py): its estimate against what a run really allocates,
 and the CLI's refusals (one line, exit 2, no MLflow run, no outputs)."""
 import math
 import subprocess
@@ -13,7 +13,7 @@ from src.errors import ConfigError
 from src.envs import env_spec
 from src.models.build import build_agent
 from src.rollout.storage import RolloutStorage
-from src.runtime import memory
+from src.run import memory
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -241,7 +241,7 @@ def test_savns_inner_step_copies_are_within_3x_of_a_measured_peak(tmp_path):
 
 
 def test_the_recordings_frames_are_counted_on_procgen_only():
-    from src.runtime.memory import PROCGEN_RENDER_BYTES, estimate, recording_bytes
+    from src.run.memory import PROCGEN_RENDER_BYTES, estimate, recording_bytes
 
     cfg = load_config("coinrun_dynamic.yaml", ["eval.video_episodes=3", "eval.video_size=128"])
     videos = PROCGEN_RENDER_BYTES + 3 * 1000 * 128 * 128 * 3 + 1000 * 128 * (128 + 88)

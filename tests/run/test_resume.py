@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from src.runtime.checkpoints import CheckpointError
-from src.config import ConfigError
+from src.run.checkpoints import CheckpointError
+from src.errors import ConfigError
 from src.runtime.faults import SignalGuard, TrainingInterrupted
-from src.runtime.resume import find_last_checkpoint
+from src.run.resume import find_last_checkpoint
 from src.train import main, resume, train
 from tiny import CONFIG, STEPS_PER_UPDATE, count_runs, metric_steps, tiny_cfg, tiny_overrides
 
@@ -114,7 +114,7 @@ def test_resume_continues_the_same_run_without_gap_or_duplicate(interrupted, tmp
     ckpt = torch.load(stop.checkpoint, weights_only=True)
     # a machine that would resolve trainer.precision=auto the other way: the resume keeps the run's
     saved_precision = ckpt["hyper_parameters"]["cfg"]["trainer"]["precision"]
-    import src.runtime.precision as precision
+    import src.precision as precision
     (tmp_path / "cpuinfo").write_text("flags\t\t: fpu avx512f" + (" amx_bf16" if saved_precision == "32-true" else "") + "\n")
     monkeypatch.setattr(precision, "CPUINFO", tmp_path / "cpuinfo")
     assert precision.resolve_precision("auto", "cpu") != saved_precision

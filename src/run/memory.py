@@ -24,12 +24,18 @@ or run on the CPU for it (but the small navigation model), and nothing is compil
 from __future__ import annotations
 
 import numpy as np
-from omegaconf import DictConfig
+import torch
+from omegaconf import DictConfig, OmegaConf
 
+from src.config.algorithms import algo_spec
+from src.config.schema import rollout_envs
+from src.diagnostics.media import frame_figures_enabled, media_enabled
+from src.diagnostics.recording import MAX_ENVS
+from src.envs import env_spec
+from src.envs.obs import allocate_obs
 from src.errors import ConfigError
 from src.machine import on_cuda
-from src.algos import algo_spec
-from src.schema import rollout_envs
+from src.models.build import build_agent
 
 GB = 1e9
 # RolloutStorage's scalars a step: prev_reward, logprob, value, reward, raw_reward, advantages and
@@ -45,17 +51,11 @@ def _obs_bytes(spec) -> int:
 
 def _uncompiled(cfg: DictConfig) -> DictConfig:
     """The config with trainer.compile off: sizing an agent must not compile it."""
-    from omegaconf import OmegaConf
-
     return OmegaConf.merge(cfg, {"trainer": {"compile": False}}) if cfg.trainer.compile else cfg
 
 
 def meta_agent(cfg: DictConfig):
     """The run's agent on PyTorch's meta device (shapes only, no memory), never compiled."""
-    import torch
-
-    from src.models.build import build_agent
-
     with torch.device("meta"):
         return build_agent(_uncompiled(cfg))
 
@@ -64,11 +64,6 @@ def _activation_elems(cfg: DictConfig, spec, params: int) -> int:
     """Per sample: the sum of every layer's outputs in one forward step of a real batch-1 agent;
     an agent over 1 GB, or one for a GPU run, is not built: its conv trunk alone is traced on the
     meta device (the navigation model, which has none, is small enough to run). Never compiled."""
-    import torch
-
-    from src.models.build import build_agent
-    from src.rollout.obs import allocate_obs
-
     total = []
     hook = lambda m, i, o: total.append(sum(t.numel() for t in (o if isinstance(o, tuple) else (o,))  # noqa: E731
                                             if torch.is_tensor(t)))
@@ -99,8 +94,6 @@ GPU_RANK_HOST_BYTES = int(2.0e9)  # a rank process on the host with torch's CUDA
 
 def estimate(cfg: DictConfig) -> dict:
     """{part: (bytes per machine, what dominates it)} and the parameter count, without allocating."""
-    from src.envs import env_spec
-
     spec = env_spec(cfg)
     T, B = cfg.algo.num_steps, rollout_envs(cfg)
     ranks = cfg.trainer.devices  # the local ranks: one process (and on a GPU run one device) each
@@ -163,16 +156,26 @@ PROCGEN_RENDER_BYTES = int(0.38 * GB)  # a Procgen env built with render_mode=rg
                                       # with 4 (measured, CoinRun), whatever the env count
 
 
+PROCGEN_EPISODE_CAP = 1000  # Procgen ends every episode at 1000 steps at the latest
+
+
+def eval_episode_cap(cfg: DictConfig) -> int:
+    """The longest an evaluation episode can be: the multi-scene horizon, navigation's evaluation
+    caps, Procgen's timeout."""
+    if cfg.env.name == "multiscene":
+        return cfg.env.multiscene.horizon
+    if cfg.env.name == "navigation":
+        nav = cfg.env.navigation
+        return max([nav.eval_max_steps, *dict(nav.eval_max_steps_by_room).values()])
+    return PROCGEN_EPISODE_CAP
+
+
 def recording_bytes(cfg: DictConfig) -> tuple[int, str]:
     """Rank zero's pictures while it records (src/diagnostics/media.py): Procgen keeps each step's
     frame of the envs recorded side by side until their episodes end (videos at eval.video_size,
     frame figures at 128 px), plus one video's palette frames; the other families' views are a few
     numbers a step; the videos' env renders at 512x512 (PROCGEN_RENDER_BYTES). Videos and frame
     figures come one after the other: the larger counts."""
-    from src.diagnostics.media import frame_figures_enabled, media_enabled
-    from src.diagnostics.recording import MAX_ENVS
-    from src.runtime.dry_run import eval_episode_cap
-
     if not media_enabled(cfg) or cfg.env.name != "procgen":
         return 0, ""
     cap, e, size = eval_episode_cap(cfg), cfg.eval, cfg.eval.video_size
@@ -216,7 +219,6 @@ def check(cfg: DictConfig, available: int | None = None, gpu_free: list | None =
     parts = est["parts"]
     if est["gpu"]:
         if gpu_free is None:
-            import torch
 
             count = torch.cuda.device_count() if torch.cuda.is_available() else 0
             gpu_free = [torch.cuda.mem_get_info(i)[0] for i in range(min(count, cfg.trainer.devices))]

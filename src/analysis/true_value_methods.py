@@ -7,7 +7,7 @@ import copy
 
 import numpy as np
 
-from src.config import ConfigError
+from src.errors import ConfigError
 
 MAX_MC_ENVS = 4096  # Monte Carlo envs per batch (states x actions x rollouts)
 
@@ -33,7 +33,7 @@ def reward_scale(cfg, ckpt) -> float:
     """sigma: the critic learned V of r / sigma (src/returns.RewardNormalizer, frozen at the checkpoint)."""
     if not cfg.algo.norm_reward:
         return 1.0
-    from src.runtime.checkpoints import datamodule_state
+    from src.run.checkpoints import datamodule_state
 
     rms = datamodule_state(ckpt).get("normalizer", {}).get("rms")
     if rms is None:
@@ -119,7 +119,7 @@ def finetune_head(critic, data: dict, scale: float, gamma: float, lam: float, ep
     """A copy of `critic` fitted to lambda-returns of r / scale on `data` (value loss only)."""
     import torch
 
-    from src.algos.returns import gae
+    from src.rollout.returns import gae
 
     head = copy.deepcopy(critic).train()
     head._forward_pre_hooks.clear()  # the copy would inherit the Features hook

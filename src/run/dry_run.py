@@ -1,7 +1,7 @@
 """`python -m src.train --config X --dry-run`: what a run would do, with nothing written.
 
 It prints the config sections the run uses (all of it with --verbose), the parameters per part of
-the agent, the memory estimate (src/runtime/memory.py) with the preflight's verdict (a run that
+the agent, the memory estimate (src/run/memory.py) with the preflight's verdict (a run that
 would be refused exits 2, as the run would, with the same line), the number of updates,
 evaluations and checkpoints, and a time estimate from a short timed warm-up with the run's own
 thread settings: a few real env steps of the policy (the rollout), the median of three forward and
@@ -18,17 +18,29 @@ import io
 import math
 import os
 import statistics
+import tempfile
 import time
 
+import torch
 from omegaconf import DictConfig, OmegaConf
 
+from src.config import merge_overrides
+from src.config.algorithms import algo_spec
+from src.config.schema import final_episodes, rollout_envs, steps_per_update, updates_for
+from src.diagnostics.media import frame_figures_enabled, media_enabled
+from src.diagnostics.recording import MAX_ENVS
+from src.envs import env_spec, eval_splits, make_env
+from src.envs.nav_scenes import data_dir
+from src.envs.obs import allocate_obs, map_obs
+from src.errors import ConfigError
 from src.machine import on_cuda, usable_cores
-from src.algos import algo_spec
-from src.schema import rollout_envs, steps_per_update, updates_for
+from src.models.build import build_agent
+from src.rollout.runner import RecurrentRunner
+from src.run import memory
+from src.runtime.quiet import quiet_third_party
 
 WARMUP_STEPS = 8
 FB_REPEATS = 3
-PROCGEN_EPISODE_CAP = 1000  # Procgen ends every episode at 1000 steps at the latest
 BUSY_LOAD = 0.5              # load average per usable core above which the machine counts as busy
 
 
@@ -42,17 +54,6 @@ def used_config(cfg: DictConfig) -> DictConfig:
     if not algo_spec(cfg).adapts:
         out["algo"].pop("savn", None)
     return OmegaConf.create(out)
-
-
-def eval_episode_cap(cfg: DictConfig) -> int:
-    """The longest an evaluation episode can be: the multi-scene horizon, navigation's evaluation
-    caps, Procgen's timeout."""
-    if cfg.env.name == "multiscene":
-        return cfg.env.multiscene.horizon
-    if cfg.env.name == "navigation":
-        nav = cfg.env.navigation
-        return max([nav.eval_max_steps, *dict(nav.eval_max_steps_by_room).values()])
-    return PROCGEN_EPISODE_CAP
 
 
 def parameter_parts(agent) -> dict:
@@ -72,7 +73,6 @@ def schedule(cfg: DictConfig) -> dict:
 def _scenes_missing(cfg: DictConfig) -> bool:
     if cfg.env.name != "navigation":
         return False
-    from src.envs.navigation import data_dir
 
     return not (data_dir(cfg.env.navigation) / "embeddings.hdf5").exists()
 
@@ -80,8 +80,6 @@ def _scenes_missing(cfg: DictConfig) -> bool:
 def warmup_device(cfg: DictConfig) -> str | None:
     """Where the warm-up runs: the run's device ("cuda" for a GPU run on a machine with CUDA,
     else "cpu"); None for a GPU run on a machine without CUDA (a CPU warm-up would mislead)."""
-    import torch
-
     if not on_cuda(cfg.trainer.accelerator):
         return "cpu"
     return "cuda" if torch.cuda.is_available() else None
@@ -90,13 +88,6 @@ def warmup_device(cfg: DictConfig) -> str | None:
 def warmup(cfg: DictConfig, device: str = "cpu") -> dict:
     """Seconds per env step of the policy in the run's env batch, and of one minibatch's forward and
     backward per time step, on `device` (the device's queue drained before each clock read)."""
-    import torch
-
-    from src.envs import env_spec, make_env
-    from src.models.build import build_agent
-    from src.rollout.obs import allocate_obs, map_obs
-    from src.rollout.runner import RecurrentRunner
-
     def sync():
         if device != "cpu":
             torch.cuda.synchronize()
@@ -149,8 +140,6 @@ def warmup(cfg: DictConfig, device: str = "cpu") -> dict:
 
 def checkpoint_seconds(agent) -> float:
     """Seconds to serialise the weights and Adam's two moments (a checkpoint's bulk), in memory."""
-    import torch
-
     state = {k: v.detach().cpu() for k, v in agent.state_dict().items()}
     start = time.perf_counter()
     torch.save({"weights": state, "exp_avg": state, "exp_avg_sq": state}, io.BytesIO())
@@ -161,10 +150,6 @@ def _savn_warmup(agent, env) -> dict:
     """SAVN acts with autograd on, takes its inner steps within the episode and backpropagates
     through them: time a worker's WARMUP_STEPS + 1 steps that way (its first inner step included)
     and the backward of their outputs."""
-    import torch
-
-    from src.rollout.runner import RecurrentRunner
-
     with torch.enable_grad():
         runner = RecurrentRunner(env, agent.episode_policy(meta=True))
         runner.step(runner.act())  # first step: lazy init, not timed
@@ -185,18 +170,16 @@ def eval_seconds(cfg: DictConfig, w: dict) -> tuple[float, str]:
     every = cfg.eval.every_n_updates
     if not every:
         return 0.0, "no evaluation"
-    from src.envs import eval_splits
-    from src.schema import final_episodes
 
     def one(episodes: int) -> float:
         envs = min(cfg.eval.num_envs, episodes)
-        steps = min(cfg.eval.max_steps, math.ceil(episodes / envs) * eval_episode_cap(cfg))
+        steps = min(cfg.eval.max_steps, math.ceil(episodes / envs) * memory.eval_episode_cap(cfg))
         return len(eval_splits(cfg)) * steps * w["step_s"] * envs / w["envs"]
 
     periodic = (updates_for(cfg) - 1) // every
     total = periodic * one(cfg.eval.num_episodes) + one(final_episodes(cfg))
     return total, (f"{periodic} x {cfg.eval.num_episodes} + 1 x {final_episodes(cfg)} episodes a split, "
-                   f"each at most {eval_episode_cap(cfg)} steps")
+                   f"each at most {memory.eval_episode_cap(cfg)} steps")
 
 
 def media_seconds(cfg: DictConfig, w: dict) -> tuple[float, str]:
@@ -204,13 +187,9 @@ def media_seconds(cfg: DictConfig, w: dict) -> tuple[float, str]:
     plays each split until each of its envs (up to MAX_ENVS side by side) has its episodes, every
     episode at its cap, at the warm-up's speed per env step, plus the drawing of each video frame
     (VIDEO_FRAME_S) and the picture of each frame-figure step (FIGURE_STEP_S)."""
-    from src.diagnostics.media import frame_figures_enabled, media_enabled
-    from src.diagnostics.recording import MAX_ENVS
-    from src.envs import eval_splits
-
     if not media_enabled(cfg):
         return 0.0, "no videos or frame figures"
-    e, cap = cfg.eval, eval_episode_cap(cfg)
+    e, cap = cfg.eval, memory.eval_episode_cap(cfg)
 
     def steps(episodes: int) -> int:  # batched steps to play `episodes` on min(episodes, MAX_ENVS) envs
         return math.ceil(episodes / min(episodes, MAX_ENVS)) * cap
@@ -292,15 +271,11 @@ def report(cfg: DictConfig, verbose: bool = False) -> tuple[str, str | None]:
     """The dry run's text, and the memory preflight's refusal (None when the run fits): the line the
     real run would stop with. Navigation scenes that are missing (the first real run would generate
     them) are generated into a temporary folder for the estimates, and removed."""
-    from src.runtime.quiet import quiet_third_party
-
     quiet_third_party()
     if not _scenes_missing(cfg):
         return _report(cfg, cfg, "", verbose)
-    import tempfile
 
     with tempfile.TemporaryDirectory(prefix="dve_dry_run_scenes_") as tmp:
-        from src.config import merge_overrides
 
         work = cfg.copy()
         OmegaConf.set_readonly(work, False)
@@ -310,9 +285,6 @@ def report(cfg: DictConfig, verbose: bool = False) -> tuple[str, str | None]:
 
 
 def _report(cfg: DictConfig, work: DictConfig, note: str, verbose: bool) -> tuple[str, str | None]:
-    from src.errors import ConfigError
-    from src.runtime import memory
-
     est = memory.estimate(work)
     agent = memory.meta_agent(work)
     try:

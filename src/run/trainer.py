@@ -7,26 +7,30 @@ import importlib
 import warnings
 from pathlib import Path
 
+import lightning as L
+import torch
+from lightning.pytorch import Callback
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.utilities.rank_zero import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
-from src.config import updates_for
-from src.algos import algo_spec
+from src.algos import build_module
+from src.config.algorithms import algo_spec
+from src.config.schema import updates_for
+from src.diagnostics import make_diagnostics
+from src.diagnostics.evaluation import EvaluationCallback
+from src.diagnostics.media import MediaCallback, media_enabled
 from src.errors import ConfigError
 from src.machine import on_cuda
+from src.run import memory
+from src.runtime.distributed import ParameterSyncCheck, PhaseProfiler, RankZeroReportsFailures, ddp_strategy
+from src.runtime.progress import RunProgressBar
+from src.runtime.system_metrics import SystemMetricsCallback
+from src.runtime.tracking import check_tracking_uri
 
 
 def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks=(), console=None):
     """`console`: the run's RunConsole (stdout and train.log) for the progress bar's lines."""
-    import lightning as L
-    from lightning.pytorch.callbacks import ModelCheckpoint
-
-    from src.diagnostics import make_diagnostics
-    from src.diagnostics.media import MediaCallback, media_enabled
-    from src.runtime.distributed import ParameterSyncCheck, PhaseProfiler, RankZeroReportsFailures, ddp_strategy
-    from src.diagnostics.evaluation import EvaluationCallback
-    from src.runtime.progress import RunProgressBar
-    from src.runtime.system_metrics import SystemMetricsCallback
-
     t = cfg.trainer
     every = t.checkpoint_every_n_updates
     # Periodic checkpoints update{N}.ckpt every `every` updates, and last.ckpt after every update.
@@ -69,13 +73,6 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
 def preflight(cfg: DictConfig, uri: str) -> None:
     """Checks that need the machine rather than the config alone (devices, memory, the tracking
     store); nothing is created."""
-    import torch
-
-    from src.runtime import memory
-    from src.runtime.tracking import check_tracking_uri
-
-    from lightning.pytorch.utilities.rank_zero import rank_zero_only
-
     t = cfg.trainer
     if t.accelerator in ("gpu", "cuda") and torch.cuda.device_count() < t.devices:
         raise ConfigError(f"trainer.accelerator={t.accelerator!r} with trainer.devices={t.devices}, but this "
@@ -87,8 +84,6 @@ def preflight(cfg: DictConfig, uri: str) -> None:
 
 def config_callbacks(cfg: DictConfig) -> list:
     """The Lightning callbacks of `trainer.callbacks`: items {_target_: "package.module.Class", **kwargs}."""
-    from lightning.pytorch import Callback
-
     callbacks = []
     for i, item in enumerate(cfg.trainer.callbacks):
         where = f"trainer.callbacks[{i}]"
@@ -116,7 +111,6 @@ def configure_cuda(accelerator: str) -> bool:
     so CPU runs stay bit-identical. Returns whether it applied."""
     if not on_cuda(accelerator):
         return False
-    import torch
 
     torch.backends.cudnn.benchmark = True
     torch.set_float32_matmul_precision("high")
@@ -127,10 +121,6 @@ def prepare_run(cfg: DictConfig, uri: str):
     """(module, datamodule, config callbacks) of `cfg`, set up alike for a fresh and a resumed run:
     the machine checks (preflight), torch's thread count, the seeds, then the objects."""
     preflight(cfg, uri)
-    import lightning as L
-    import torch
-
-    from src.algos import build_module
 
     if cfg.trainer.torch_threads:
         torch.set_num_threads(cfg.trainer.torch_threads)

@@ -11,9 +11,9 @@ import pytest
 from src.config import load_config
 from src.errors import ConfigError
 from src.models.build import build_agent
-from src.runtime.dry_run import (FIGURE_STEP_S, VIDEO_FRAME_S, busy_note, eval_seconds, media_seconds,
+from src.run.dry_run import (FIGURE_STEP_S, VIDEO_FRAME_S, busy_note, eval_seconds, media_seconds,
                                   parameter_parts, schedule, time_estimate, used_config)
-from src.schema import updates_for
+from src.config.schema import updates_for
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -57,7 +57,7 @@ def test_the_dry_run_of_a_run_the_preflight_would_refuse_exits_2_with_the_runs_l
     """The dry run gives the preflight's verdict with the machine's free memory: a SAVN run with 20
     workers (about 37 GB) is refused here as the run itself would be, with the same one line on
     stderr and exit 2, without a warm-up at the run's sizes; nothing is written."""
-    from src.runtime import memory
+    from src.run import memory
 
     extra = ["algo.num_workers=20"]
     cfg = load_config("navigation_dynamic_savn.yaml", extra)
@@ -194,7 +194,7 @@ def test_a_gpu_run_warms_up_on_its_device_or_not_at_all(monkeypatch):
     estimate rather than a CPU one; CPU runs warm up on the CPU."""
     import torch
 
-    from src.runtime.dry_run import warmup_device
+    from src.run.dry_run import warmup_device
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert warmup_device(load_config("coinrun_dynamic.yaml")) == "cpu"

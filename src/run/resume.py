@@ -13,12 +13,21 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from mlflow.tracking import MlflowClient
 from omegaconf import DictConfig, OmegaConf
 
-from src.runtime.checkpoints import (CheckpointError, check_weights, checkpoint_config, config_differences,
-                                     datamodule_state, read_checkpoint)
-from src.config import ConfigError, load_config, merge_overrides
-from src.validation import validate
+from src.config import load_config, merge_overrides
+from src.config.validation import validate
+from src.errors import ConfigError
+from src.run.checkpoints import (
+    CheckpointError,
+    check_weights,
+    checkpoint_config,
+    config_differences,
+    datamodule_state,
+    read_checkpoint,
+)
+from src.runtime.tracking import TrackingError, check_tracking_uri, experiment_name, tracking_uri
 
 RESUME_OVERRIDES = ("trainer.total_steps",)  # the budget; anything else would change the run
 HISTORY_METRIC = "losses/policy"             # logged once per update at the env-step count
@@ -49,10 +58,6 @@ def apply_overrides(cfg: DictConfig, overrides) -> DictConfig:
 
 def find_last_checkpoint(cfg: DictConfig) -> Path:
     """last.ckpt of the newest run of cfg's experiment, variant and seed that has one."""
-    from mlflow.tracking import MlflowClient
-
-    from src.runtime.tracking import check_tracking_uri, experiment_name, tracking_uri
-
     uri, name = tracking_uri(cfg), experiment_name(cfg)
     check_tracking_uri(uri)
     client = MlflowClient(uri)
@@ -70,10 +75,6 @@ def find_last_checkpoint(cfg: DictConfig) -> Path:
 
 
 def plan_resume(target: str, config: str | None = None, overrides=()) -> ResumePlan:
-    from mlflow.tracking import MlflowClient
-
-    from src.runtime.tracking import TrackingError, check_tracking_uri
-
     located = load_config(config, overrides) if config else None
     if target == "last":
         if located is None:

@@ -4,8 +4,8 @@ from __future__ import annotations
 import pytest
 
 from src.config import load_config
-from src.runtime import precision
-from src.runtime.precision import cpu_has_amx_bf16, resolve_precision
+from src import precision
+from src.precision import cpu_has_amx_bf16, resolve_precision
 
 AMX = "processor\t: 0\nflags\t\t: fpu avx512f avx512bw amx_bf16 amx_tile amx_int8\n"
 NO_AMX = "processor\t: 0\nflags\t\t: fpu avx512f avx512bw avx512_vnni\n"
@@ -58,13 +58,15 @@ def test_asynchronous_algorithms_stay_on_the_cpu_of_a_cuda_host(monkeypatch):
     memory); PPO and A2C keep auto; an explicit gpu is refused for A3C in one line."""
     import torch
 
-    from src.config import ConfigError
-    from src.runtime.precision import resolve_accelerator
+    from src.errors import ConfigError
+    from src.config.algorithms import algo_spec
+    from src.precision import resolve_accelerator
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: True)
-    assert resolve_accelerator("auto", "a3c") == resolve_accelerator("auto", "savn") == "cpu"
-    assert resolve_accelerator("auto", "ppo") == "auto" and resolve_accelerator("gpu", "a2c") == "gpu"
+    spec = lambda name: algo_spec(name).asynchronous  # noqa: E731
+    assert resolve_accelerator("auto", spec("a3c")) == resolve_accelerator("auto", spec("savn")) == "cpu"
+    assert resolve_accelerator("auto", spec("ppo")) == "auto" and resolve_accelerator("gpu", spec("a2c")) == "gpu"
     cfg = load_config("navigation_dynamic_a3c.yaml", ["trainer.accelerator=auto", "trainer.precision=auto"])
     assert cfg.trainer.accelerator == "cpu"
     ppo = load_config("coinrun_dynamic.yaml", ["trainer.accelerator=auto"])
@@ -74,7 +76,7 @@ def test_asynchronous_algorithms_stay_on_the_cpu_of_a_cuda_host(monkeypatch):
 
 
 def test_a_bad_precision_names_the_allowed_values():
-    from src.config import ConfigError
+    from src.errors import ConfigError
 
     with pytest.raises(ConfigError, match="trainer.precision.*auto"):
         load_config("coinrun_dynamic.yaml", ["trainer.precision=fp8"])

@@ -1,4 +1,4 @@
-"""src.runtime.trainer: a resumed run is wired as a fresh one (threads, checks, callbacks), and the
+"""src.run.trainer: a resumed run is wired as a fresh one (threads, checks, callbacks), and the
 callbacks a config names are built, or refused with one line before anything is created."""
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import lightning as L
 import pytest
 import torch
 
-import src.runtime.trainer as wiring
-from src.config import ConfigError
+import src.run.trainer as wiring
+from src.errors import ConfigError
 from src.train import resume, train
 from tiny import STEPS_PER_UPDATE, count_runs, tiny_cfg
 
@@ -44,7 +44,7 @@ def test_a_resumed_run_gets_the_same_threads_checks_and_callbacks_as_a_fresh_one
 
 @pytest.mark.parametrize("item,fragment", [
     ("{_target_: tests.helpers.no_such_module.Callback}", "cannot import tests.helpers.no_such_module.Callback"),
-    ("{_target_: src.config.RunConfig}", "is not a lightning.pytorch.Callback class"),
+    ("{_target_: src.config.schema.RunConfig}", "is not a lightning.pytorch.Callback class"),
     ("{_target_: tests.helpers.faults.InjectNaN, bogus: 1}", "unexpected keyword argument 'bogus'"),
 ])
 def test_a_bad_config_callback_is_one_line_before_any_run(tmp_path, mlflow_uri, item, fragment):
@@ -58,7 +58,7 @@ def test_a_bad_config_callback_is_one_line_before_any_run(tmp_path, mlflow_uri, 
 def test_cuda_runs_turn_on_cudnn_autotuning_and_tf32_and_cpu_runs_do_not(monkeypatch):
     import torch
 
-    from src.runtime.trainer import configure_cuda
+    from src.run.trainer import configure_cuda
 
     set_to = []
     monkeypatch.setattr(torch, "set_float32_matmul_precision", lambda p: set_to.append(p))

@@ -1,7 +1,7 @@
 """Value checks on a merged run config, for what the schema's types alone cannot express:
 allowed choices, positive sizes, ranges, Procgen's level limits, tag names, the navigation scenes.
 
-`validate(cfg)` raises src.config.ConfigError with a one-line message; src.config.load_config
+`validate(cfg)` raises src.errors.ConfigError with a one-line message; src.config.load_config
 calls it after every merge, and checkpoints and resume call it on the configs they rebuild.
 """
 from __future__ import annotations
@@ -10,10 +10,9 @@ import re
 
 from omegaconf import DictConfig, OmegaConf
 
-from src.algos import ALGORITHMS, algo_spec
+from src.config.algorithms import ALGORITHMS, algo_spec
 from src.errors import ConfigError
-from src.schema import (ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES,
-                        PROCGEN_MODE_GAMES, TRACKING_SCHEMES, VARIANTS, flat_tags, rollout_envs)
+from src.config.schema import (ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES, PROCGEN_MODE_GAMES, TRACKING_SCHEMES, VARIANTS, flat_tags, rollout_envs)
 
 _CHOICES = {
     "env.name": ("procgen", "multiscene", "navigation"),

@@ -1,8 +1,8 @@
-"""Loading a run configuration: the schema (src/schema.py) <- YAML files with `_base_` <- CLI overrides.
+"""Loading a run configuration: the schema (schema.py) <- YAML files with `_base_` <- CLI overrides.
 
 Unknown keys and wrong types are rejected by OmegaConf's structured merge before any run
 directory, MLflow run or checkpoint is created; `ConfigError` carries a one-line message. The
-value checks that types cannot express live in src/validation.py.
+value checks that types cannot express live in validation.py.
 """
 from __future__ import annotations
 
@@ -13,11 +13,12 @@ from typing import Any, Optional
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
 
-from src.runtime.precision import resolve_accelerator, resolve_precision
-from src.errors import ConfigError  # noqa: F401  (re-exported: raised by load_config and validate)
-from src.schema import *  # noqa: F401,F403  (the schema and its choices, re-exported for the callers)
-from src.schema import RunConfig
-from src.validation import validate
+from src.precision import resolve_accelerator, resolve_precision
+from src.errors import ConfigError
+from src.config import schema
+from src.config.algorithms import algo_spec
+from src.config.schema import CONFIG_DIR, RunConfig
+from src.config.validation import validate
 
 def _one_line(exc: Exception) -> str:
     text = str(exc).strip().splitlines()
@@ -61,7 +62,7 @@ def load_config(name: Optional[str] = None, overrides: Optional[list] = None) ->
             raise ConfigError(_merge_message(exc, None)) from None
     cfg = merge_overrides(cfg, overrides)
     validate(cfg)
-    cfg.trainer.accelerator = resolve_accelerator(cfg.trainer.accelerator, cfg.algo.name)
+    cfg.trainer.accelerator = resolve_accelerator(cfg.trainer.accelerator, algo_spec(cfg).asynchronous)
     cfg.trainer.precision = resolve_precision(cfg.trainer.precision, cfg.trainer.accelerator)
     OmegaConf.set_readonly(cfg, True)
     return cfg
@@ -106,7 +107,7 @@ def _field_type(full_key: Optional[str]) -> str:
         if part not in fields:
             return ""
         node = fields[part].type
-        node = globals().get(node, node) if isinstance(node, str) else node
+        node = vars(schema).get(node, node) if isinstance(node, str) else node  # the annotation's name
     if dataclasses.is_dataclass(node):
         return f"a mapping with keys: {', '.join(f.name for f in dataclasses.fields(node))}"
     return str(node).replace("typing.", "").replace("Optional[", "null or ").rstrip("]")
