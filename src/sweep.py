@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Collection
 from pathlib import Path
 
+from src.analysis.runs import children_by_cell
 from src.machine import usable_cores
 from src.errors import ConfigError
 from src.sweep_cell import STOP_GRACE_S, CellJob
@@ -111,13 +112,7 @@ class Tracker:
 
     def children(self, parent: str, status: str | None = None) -> dict:
         """cell index -> its child runs, newest first (optionally only those with `status`)."""
-        query = f"tags.`mlflow.parentRunId` = '{parent}'" + (f" and attributes.status = '{status}'" if status else "")
-        out: dict = {}
-        for run in self.client.search_runs([self.exp_id], query, order_by=["attributes.start_time DESC"],
-                                           max_results=50000):
-            if "sweep_cell" in run.data.tags:
-                out.setdefault(int(run.data.tags["sweep_cell"]), []).append(run)
-        return out
+        return children_by_cell(self.client, self.exp_id, parent, status)
 
     def finish(self, parent: str, status: str | None = None, elsewhere: Collection[int] = ()) -> list:
         """Mark the parent FINISHED when every cell has a FINISHED run, here or (`elsewhere`) in another

@@ -23,6 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from src.analysis.runs import metric_history
 from src.errors import ConfigError
 from tools.cli import ArgumentParser, one_line_errors
 
@@ -59,8 +60,7 @@ def histories(uri: str) -> dict:
     out = {}
     for name in sorted(run.data.metrics):
         if not TIMING.search(name):
-            out[name] = [[m.step, m.value] for m in sorted(client.get_metric_history(run.info.run_id, name),
-                                                           key=lambda m: (m.step, m.timestamp))]
+            out[name] = [[m.step, m.value] for m in metric_history(client, run.info.run_id, name)]
     return {"metrics": out, "params": {k: run.data.params[k] for k in ("trainer.precision",) if k in run.data.params},
             "status": run.info.status}
 

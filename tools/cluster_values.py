@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from src.analysis.outputs import publish, save_figure
 from src.analysis.mixtures import information_criteria, mixture_fits
 from src.config.schema import CONFIG_DIR
 from src.errors import ConfigError
@@ -142,9 +143,7 @@ def plot_aic(results: list, path: Path) -> None:
     ax.set(xlabel="GMM components C", ylabel="AIC / N", title="AIC of GMM fits to V(s, M) (paper Fig. 7)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_states(values: np.ndarray, fits: dict, chosen: list, label: str, path: Path) -> None:
@@ -165,9 +164,7 @@ def plot_states(values: np.ndarray, fits: dict, chosen: list, label: str, path: 
         ax.legend(fontsize=7)
     axes[0, 0].set_ylabel("density")
     fig.suptitle(f"Per-state value distributions across levels (paper Fig. 2): {label}", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def config_path(name: str) -> Path:
@@ -228,8 +225,7 @@ def log_run(uri: str, files: list, results: list) -> str:
         client.log_metric(rid, "best_num_components", a["best"])
         for c, value in zip(a["components"], a["aic_per_level"]):
             client.log_metric(rid, "aic_per_level", value, step=c)
-        for f in files:
-            client.log_artifact(rid, str(f))
+        publish(files, client, rid)
     return rid
 
 

@@ -23,7 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from src.analysis.outputs import publish, save_figure
 from src import stats
+from src.analysis.runs import curve, open_store, search_all
 from src.errors import ConfigError
 from src.runtime.tracking import tool_run
 from tools.cli import ArgumentParser, one_line_errors
@@ -72,13 +74,10 @@ def filter_string(tags: dict) -> str:
 
 
 def open_client(uri: str | None):
-    import mlflow
     if uri is None:
         from src.runtime.tracking import tracking_uri
         uri = tracking_uri()
-    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).exists():
-        raise Refusal(f"no MLflow store at {uri}")
-    return mlflow.MlflowClient(uri)
+    return open_store(uri)
 
 
 def collect(client, experiments, tags) -> tuple[dict, dict, dict]:
@@ -90,22 +89,15 @@ def collect(client, experiments, tags) -> tuple[dict, dict, dict]:
         if exp is None:
             raise Refusal(f"no experiment named {name!r}")
         exp_ids[name] = exp.experiment_id
-        token, matched = None, []
-        while True:
-            page = client.search_runs([exp.experiment_id], filter_string(tags), max_results=1000, page_token=token)
-            matched += [r for r in page if r.info.status == "FINISHED" and r.data.tags.get("kind") != "comparison"]
-            token = page.token
-            if not token:
-                break
+        matched = [r for r in search_all(client, [exp.experiment_id], filter_string(tags))
+                   if r.info.status == "FINISHED" and r.data.tags.get("kind") != "comparison"]
         untagged[name] = sum("variant" not in r.data.tags for r in matched)
         for r in matched:
             if "variant" not in r.data.tags:
                 continue
             m, rid = r.data.metrics, r.info.run_id
-            hist = sorted(client.get_metric_history(rid, CURVE), key=lambda x: (x.step, x.timestamp))
             rec = {"run_id": rid, "test": m.get(FINAL["test"], np.nan), "train": m.get(FINAL["train"], np.nan),
-                   "train_fallback": FINAL["train"] not in m and CURVE in m,
-                   "curve": ([h.step for h in hist], [h.value for h in hist])}
+                   "train_fallback": FINAL["train"] not in m and CURVE in m, "curve": curve(client, rid, CURVE)}
             if rec["train_fallback"]:
                 rec["train"] = m[CURVE]
             runs.setdefault(r.data.tags["variant"], {}).setdefault(name, []).append(rec)
@@ -218,9 +210,7 @@ def plot(path, runs, experiments, reps) -> None:
         ax.set(title=task, xlabel="env steps", ylabel="training episode return")
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 @one_line_errors
@@ -251,8 +241,7 @@ def main(argv=None) -> int:
             for key, value in (("min_seeds", args.min_seeds), ("reps", args.reps),
                                ("runs", sum(len(rs) for per in runs.values() for rs in per.values()))):
                 client.log_param(rid, key, value)
-            for f in files:
-                client.log_artifact(rid, str(f))
+            publish(files, client, rid)
         print(f"logged comparison run {rid} in experiment {experiments[0]}", file=sys.stderr)
     if sum(untagged.values()):
         print(f"note: ignored {sum(untagged.values())} run(s) without a variant tag", file=sys.stderr)

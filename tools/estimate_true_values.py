@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from src.analysis.outputs import publish, save_figure
 from src.errors import ConfigError
 from tools.cli import ArgumentParser, one_line_errors
 from src.analysis.true_value_methods import (Features, compare, finetune_matrix, reward_scale,
@@ -215,9 +216,7 @@ def log_run(uri: str, out: Path, result: dict) -> str:
             summary.write_text(json.dumps({k: v for k, v in meta.items() if k != "config_yaml"}, indent=2))
             fig = figure(result, f"{meta['game']} {meta['critic']} @ {meta['env_steps']} env steps: "
                                  f"N={meta['num_levels']} levels, K={meta['num_states']} states")
-            fig.savefig(Path(tmp) / "values.png", dpi=120)
-            for f in (out, summary, Path(tmp) / "values.png"):
-                client.log_artifact(rid, str(f))
+            publish((out, summary, save_figure(fig, Path(tmp) / "values.png", tight=False)), client, rid)
     return rid
 
 

@@ -27,8 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
+from src.analysis.outputs import publish, save_figure
 from src import stats
 from src.analysis.mixtures import information_criteria, mixture_fits
+from src.analysis.runs import curve
 from src.config.schema import VARIANTS
 from tools.cli import ArgumentParser, one_line_errors
 
@@ -86,8 +88,7 @@ def fetch(client, runs: list, tmp: Path) -> None:
         run = client.get_run(r["run_id"])
         r["designed_clusters"] = int(run.data.params["env.multiscene.num_clusters"])
         r["final"] = {key: run.data.metrics.get(metric, np.nan) for key, metric, _ in COLUMNS}
-        hist = sorted(client.get_metric_history(r["run_id"], "variance/prediction_error"), key=lambda m: m.step)
-        r["curve"] = ([m.step for m in hist], [m.value for m in hist])
+        r["curve"] = curve(client, r["run_id"], "variance/prediction_error")
         path = client.download_artifacts(r["run_id"], "true_values/scene_values.csv", str(tmp / r["run_id"]))
         rows = list(csv.DictReader(open(path)))
         r["true_values"] = np.array([float(x["true_value"]) for x in rows])
@@ -197,9 +198,7 @@ def plot(out: Path, runs: list, reps: int) -> list:
            title="Multi-scene benchmark: critic prediction error (Eq. 5)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "prediction_error.png", dpi=120)
-    plt.close(fig)
+    save_figure(fig, out / "prediction_error.png")
 
     fig, axes = plt.subplots(1, len(VARIANTS), figsize=(4 * len(VARIANTS), 3.2), sharey=True)
     for ax, v in zip(axes, VARIANTS):
@@ -210,9 +209,7 @@ def plot(out: Path, runs: list, reps: int) -> list:
         ax.set(title=v, xlabel="GMM components")
         ax.legend(fontsize=7)
     axes[0].set_ylabel("AIC / N (true V(s0, M))")
-    fig.tight_layout()
-    fig.savefig(out / "gmm_aic.png", dpi=120)
-    plt.close(fig)
+    save_figure(fig, out / "gmm_aic.png")
     return [out / "prediction_error.png", out / "gmm_aic.png"]
 
 
@@ -252,8 +249,7 @@ def main(argv=None) -> int:
                            ("runs", ",".join(r["run_id"] for r in runs))):
             client.log_param(rid, key, value)
         client.log_metric(rid, "wall_seconds", wall)
-        for f in files:
-            client.log_artifact(rid, str(f))
+        publish(files, client, rid)
     print(md, end="")
     print(f"logged table run {rid} in experiment {EXPERIMENT}; wrote {', '.join(str(f) for f in files)}",
           file=sys.stderr)

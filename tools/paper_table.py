@@ -25,7 +25,9 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
+from src.analysis.outputs import publish, save_figure
 from src import stats
+from src.analysis.runs import children_by_cell
 from src.errors import ConfigError
 from tools.cli import ArgumentParser, one_line_errors
 
@@ -77,12 +79,7 @@ def load_runs(client, parent: str) -> list:
         raise ConfigError(f"--sweep {parent}: no such run in {client.tracking_uri}") from None
     if "sweep_key" not in run.data.tags:
         raise ConfigError(f"--sweep {parent}: run '{run.info.run_name}' is not a sweep's parent (no sweep_key tag)")
-    found = client.search_runs([run.info.experiment_id], f"tags.`mlflow.parentRunId` = '{parent}' and "
-                               "attributes.status = 'FINISHED'", order_by=["attributes.start_time DESC"],
-                               max_results=50000)
-    newest = {}
-    for r in found:
-        newest.setdefault(r.data.tags.get("sweep_cell", r.info.run_id), r)
+    newest = {cell: runs[0] for cell, runs in children_by_cell(client, run.info.experiment_id, parent, "FINISHED").items()}
     if not newest:
         raise ConfigError(f"--sweep {parent}: the sweep has no FINISHED runs yet")
     return [{"run_id": r.info.run_id, "tags": r.data.tags, "params": r.data.params, "metrics": r.data.metrics}
@@ -246,9 +243,7 @@ def plot(path: Path, rows: list, key: str, columns: list, paper_cols: dict, titl
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 @one_line_errors
@@ -287,8 +282,7 @@ def main(argv=None) -> int:
         files += [out / "table2.md", out / "table2.csv", out / "table2.png"]
         print(md)
     if not args.no_log:
-        for f in files:
-            client.log_artifact(args.sweep, str(f), "paper_table")
+        publish(files, client, args.sweep, "paper_table")
     print(f"wrote {', '.join(map(str, files))}", file=sys.stderr)
     return 0
 

@@ -34,13 +34,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from src.analysis.outputs import publish, save_figure
 from src import sweep
+from src.analysis.runs import curve
 from src.errors import ConfigError
 from tools.cli import ArgumentParser, add_launcher_arguments, one_line_errors, run_sweep_modes
 
@@ -136,7 +137,7 @@ def run_measures(client, run) -> dict:
     """The MEASURES of one finished run (None where the run logged no such metric)."""
     out = {}
     for name, (metric, how, _) in MEASURES.items():
-        values = [m.value for m in sorted(client.get_metric_history(run.info.run_id, metric), key=lambda m: m.step)]
+        values = curve(client, run.info.run_id, metric)[1]
         values = [v for v in values if np.isfinite(v)]
         out[name] = None if not values else float(np.mean(values) if how == "mean" else values[-1])
     return out
@@ -277,9 +278,7 @@ def plot(result: dict, path: Path) -> None:
     axes[0].set_ylim(len(names) - 0.5, -0.5)  # the first setting on top, none on the frame
     axes[0].legend(fontsize=7)
     fig.suptitle(f"critic - baseline, paired by seed ({result['seeds']} seeds, {result['steps']} env steps a run)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def finish(args, tracker, parent: str, out: Path, failures: list, status: str | None = None) -> int:
@@ -291,10 +290,7 @@ def finish(args, tracker, parent: str, out: Path, failures: list, status: str | 
     md = markdown(result, failures)
     files[1].write_text(md)
     plot(result, files[2])
-    args.docs.mkdir(parents=True, exist_ok=True)
-    for f in files:
-        tracker.client.log_artifact(parent, str(f))
-        shutil.copy(f, args.docs / f.name)
+    publish(files, tracker.client, parent, copy_to=args.docs)
     missing = tracker.finish(parent, status, elsewhere=args.elsewhere)
     print(md, end="")
     print(f"parent run {parent}: {len(args.cells) - len(missing)}/{len(args.cells)} cells finished"

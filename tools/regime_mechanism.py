@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from src.analysis.outputs import save_figure
+from src.analysis.runs import curve, metric_history
 from src.errors import ConfigError
 from src.config import load_config
 from tools import regime_map as rm
@@ -96,8 +98,7 @@ def gather(args, names, map_args) -> dict:
             run = done[i][0]
             rec = {"seed": seed, "run_id": run.info.run_id, "curves": {}}
             for metric in CURVES:
-                hist = sorted(client.get_metric_history(run.info.run_id, metric), key=lambda m: m.step)
-                rec["curves"][metric] = ([h.step for h in hist], [h.value for h in hist])
+                rec["curves"][metric] = curve(client, run.info.run_id, metric)
             if critic == "dynamic":
                 path = client.download_artifacts(run.info.run_id, "diagnostics/per_level/contribution_final.csv",
                                                  f"{tmp}/{i}")
@@ -105,8 +106,8 @@ def gather(args, names, map_args) -> dict:
                     rows = list(csv.DictReader(f))
                 k = load_config("multiscene_dynamic.yaml", list(rm.SETTINGS[g][0])).env.multiscene.num_clusters
                 rec["clusters"] = cluster_summary(rows, k)
-                confusion = client.get_metric_history(run.info.run_id, "diagnostics/confusion")
-                rec["final_confusion"] = max(confusion, key=lambda m: m.step).value if confusion else None
+                confusion = metric_history(client, run.info.run_id, "diagnostics/confusion")
+                rec["final_confusion"] = confusion[-1].value if confusion else None
             out[g][critic].append(rec)
     for g, by in out.items():
         if not all(by.values()):
@@ -174,9 +175,7 @@ def plot(s: dict, path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{s['setting']}: {s['what']} (mean and 95% bootstrap band over seeds)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 @one_line_errors

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from src.analysis.runs import metric_history
 from src.errors import ConfigError
 from src import sweep
 from tools.cli import ArgumentParser, add_launcher_arguments, one_line_errors, run_sweep_modes
@@ -102,7 +103,7 @@ def collect(args, tracker, parent: str) -> dict:
             cells.append({"cell": i, "levels": L, "seed": seed, "run_id": None, "mean_advantage_variance": None})
             continue
         run = done[i][0]
-        hist = tracker.client.get_metric_history(run.info.run_id, METRIC)
+        hist = metric_history(tracker.client, run.info.run_id, METRIC)
         mean = float(np.mean([m.value for m in hist])) if hist else None
         cells.append({"cell": i, "levels": L, "seed": seed, "run_id": run.info.run_id, "updates": len(hist),
                       "mean_advantage_variance": mean})

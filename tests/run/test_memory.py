@@ -135,20 +135,18 @@ def test_a_gpu_run_is_sized_per_device_on_the_meta_device_and_refused_in_one_lin
     built or run on the CPU for it (build_agent only under the meta device)."""
     import torch
 
-    import src.models.build as build
-
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
     monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: True)
     free = {0: 40 * 10**9, 1: 30 * 10**9}
     monkeypatch.setattr(torch.cuda, "mem_get_info", lambda i=0: (free[i], 80 * 10**9))
-    real_build, devices = build.build_agent, []
+    real_build, devices = memory.build_agent, []
 
     def recording(cfg):
         devices.append(torch.empty(0).device.type)  # the default device the agent is built on
         return real_build(cfg)
 
-    monkeypatch.setattr(build, "build_agent", recording)
+    monkeypatch.setattr(memory, "build_agent", recording)  # the builder the preflight calls
     cfg = load_config("coinrun_dynamic.yaml", ["trainer.accelerator=auto", "trainer.devices=2"])
     est = memory.check(cfg, available=10**12)
     assert devices and set(devices) == {"meta"}
