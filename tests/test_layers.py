@@ -19,8 +19,9 @@ LAYERS = [
     {"src.algos"},
     {"src.diagnostics"},
     {"src.run", "src.sweep_cell"},
+    {"src.train", "src.evaluate", "src.cli"},
     {"src.analysis"},
-    {"src.train", "src.evaluate", "src.sweep", "src.cli"},
+    {"src.sweep"},
 ]
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from src import stats
+from src.analysis import paper_tables
 from tools import paper_table
 
 RETURNS = {("coinrun", "baseline"): [5.0, 7.0], ("coinrun", "dynamic"): [8.0, 9.0, 10.0],
@@ -110,16 +111,14 @@ def test_refusals_are_one_line(tmp_path, mlflow_uri, capsys):
 def test_select_best_runs_on_the_navigation_runs_without_best_metrics(tmp_path, mlflow_uri, monkeypatch):
     """--select-best calls src.evaluate.select_best on each navigation run that lacks best/* (with
     its checkpoint_dir tag), then reads the run's metrics again; the others are left as they are."""
-    import src.evaluate
-
     client, parent = _sweep(mlflow_uri, with_nav=True)
-    runs = paper_table.load_runs(client, parent)
+    runs = paper_tables.load_runs(client, parent)
     lacking = [r["run_id"] for r in runs if r["tags"].get("env_family") == "navigation"
                and not any(k.startswith("best/") for k in r["metrics"])]
     assert len(lacking) == 2  # the two baseline A3C runs
     for rid in lacking:
         client.set_tag(rid, "checkpoint_dir", str(tmp_path / rid))
-    runs = paper_table.load_runs(client, parent)
+    runs = paper_tables.load_runs(client, parent)
     called = []
 
     def fake(folder, episodes, num_envs, max_steps, log=True, uri=None):
@@ -127,8 +126,8 @@ def test_select_best_runs_on_the_navigation_runs_without_best_metrics(tmp_path, 
         called.append(rid)
         client.log_metric(rid, "best/test/success", 0.5, step=1)
 
-    monkeypatch.setattr(src.evaluate, "select_best", fake)
-    after = paper_table.select_missing(client, runs, 4)
+    monkeypatch.setattr(paper_tables, "select_best", fake)  # the selection the tables call
+    after = paper_tables.select_missing(client, runs, 4)
     assert sorted(called) == sorted(lacking)
     assert all(r["metrics"]["best/test/success"] == 0.5 for r in after if r["run_id"] in lacking)
     assert [r["run_id"] for r in after] == [r["run_id"] for r in runs]
