@@ -44,6 +44,16 @@ def add_launcher_arguments(p: argparse.ArgumentParser) -> None:
                    help="a shell line run before each cell on the node, e.g. 'source .venv/bin/activate'; repeatable")
 
 
+def add_sweep_modes(p: argparse.ArgumentParser):
+    """The modes of a sweep tool on src/sweep.py (run_sweep_modes): --init, --cell, --collect; the
+    group is returned, for a tool's own modes (e.g. --list)."""
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--init", action="store_true", help="create the parent run and exit")
+    mode.add_argument("--cell", type=int, default=None, help="run only this cell index")
+    mode.add_argument("--collect", action="store_true", help="only collect, plot and log")
+    return mode
+
+
 def launcher_options(args) -> dict:
     """SlurmExecutor parameters from add_launcher_arguments' options (None: submitit's default)."""
     if args.jobs <= 0:

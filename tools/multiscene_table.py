@@ -1,10 +1,12 @@
 """Train baseline / dynamic / control on the multi-scene benchmark over seeds; tabulate Eq. 5.
 
-    python tools/multiscene_table.py [--seeds 5] [--total-steps N] [--tracking-uri URI]
-        [--out outputs/multiscene] [--quick]
+    python -m tools.multiscene_table [--seeds 5] [--total-steps N] [--tracking-uri URI]
+        [--out outputs/multiscene] [--quick] [--launcher local --jobs 2 | --launcher slurm ...]
+    ... --init | --cell INDEX | --collect     as tools/variance_saturation.py
 
-For each seed and variant, src.train.train(cfg) on configs/multiscene_{variant}.yaml: a normal
-tracked run in MLflow experiment 'multiscene' (tag table_id=<this table>). Then, from MLflow:
+For each seed and variant, a run of configs/multiscene_{variant}.yaml as a cell of a sweep on the
+sweep engine (src/sweep.py: one MLflow parent in experiment 'multiscene', nested children,
+finished cells skipped, killed ones resumed; cell index = 3 x seed + variant). Then, from MLflow:
   * multiscene_table.md / .csv: per variant, mean and 95% bootstrap CI over seeds (src/stats.py)
     of the final return (last evaluation, train and test scenes) and of the variance terms of
     Eq. 5 at the last update (variance/prediction_error, minimal, total, residual, mc_stderr);
@@ -14,25 +16,28 @@ tracked run in MLflow experiment 'multiscene' (tag table_id=<this table>). Then,
     V(s_0, M) of the train scenes (true_values/scene_values.csv), the AIC-best number of
     components against the designed env.multiscene.num_clusters, how far (in AIC) the designed
     number is from the best, and the BIC-best number; the AIC-best number for V_hat(s_0, M).
-The files go to --out and, as artifacts, to a run 'multiscene_table' tagged kind=multiscene_table.
+The files go to --out and, as artifacts, to the sweep's parent run (kind=multiscene_table).
 --quick: a tiny budget for tests (2 updates, 24 scenes, few Monte Carlo rollouts, 1 GMM init).
 """
 from __future__ import annotations
 
 import csv
+import hashlib
+import json
 import sys
-import time
-import uuid
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from src.analysis.outputs import publish, save_figure
-from src import stats
+from src import stats, sweep
 from src.analysis.mixtures import information_criteria, mixture_fits
 from src.analysis.runs import curve
 from src.config.schema import VARIANTS
-from tools.cli import ArgumentParser, one_line_errors
+from src.errors import ConfigError
+from src.runtime.tracking import tracking_uri
+from tools.cli import ArgumentParser, add_launcher_arguments, add_sweep_modes, one_line_errors, run_sweep_modes
 
 EXPERIMENT = "multiscene"
 COLUMNS = [("return_train", "eval/train_levels/episode_return", "return (train scenes)"),
@@ -59,27 +64,28 @@ def parse_args(argv):
     p.add_argument("--out", default="outputs/multiscene", help="folder of the table, figure and JSON")
     p.add_argument("--quick", action="store_true", help="tiny budget, for tests")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
-    return p.parse_args(argv)
+    add_launcher_arguments(p)
+    add_sweep_modes(p)
+    args = p.parse_args(argv)
+    for name in ("seeds", "jobs", "reps"):
+        if getattr(args, name) <= 0:
+            raise ConfigError(f"--{name} must be > 0, got {getattr(args, name)}")
+    args.cells = [(seed, variant) for seed in range(args.seeds) for variant in VARIANTS]
+    if args.cell is not None and not 0 <= args.cell < len(args.cells):
+        raise ConfigError(f"--cell {args.cell}: this sweep has cells 0..{len(args.cells) - 1}")
+    return args
 
 
-def train_all(args, uri: str, table_id: str, out: Path) -> list:
-    from src.config import load_config
-    from src.train import train
-
-    runs = []
-    for seed in range(args.seeds):
-        for variant in VARIANTS:
-            overrides = (QUICK if args.quick else []) + [
-                f"seed={seed}", f"logger.tracking_uri={uri}", f"output_dir={out / 'checkpoints'}",
-                "trainer.progress_bar=false", f"logger.tags.table_id={table_id}"]
-            if args.total_steps:
-                overrides.append(f"trainer.total_steps={args.total_steps}")
-            start = time.perf_counter()
-            result = train(load_config(f"multiscene_{variant}.yaml", overrides))
-            print(f"[{variant} seed {seed}] run {result['run_id']}: {time.perf_counter() - start:.1f}s",
-                  file=sys.stderr)
-            runs.append({"variant": variant, "seed": seed, "run_id": result["run_id"]})
-    return runs
+def definition(args) -> "sweep.Sweep":
+    """One cell per (seed, variant); nothing is created."""
+    steps = [f"trainer.total_steps={args.total_steps}"] if args.total_steps else []
+    where = f"output_dir={Path(args.out) / 'checkpoints'}"
+    cells = [sweep.Cell(f"multiscene_{variant}.yaml", (*(QUICK if args.quick else ()), f"seed={seed}", *steps, where),
+                        (("variant", variant), ("seed", seed))) for seed, variant in args.cells]
+    key = hashlib.sha1(json.dumps(["multiscene_table", args.seeds, args.total_steps, args.quick]).encode()).hexdigest()[:16]
+    return sweep.Sweep("multiscene_table", "multiscene_table", EXPERIMENT, args.tracking_uri or tracking_uri(), cells,
+                       out=Path(args.out) / "sweep" / key, key=key,
+                       params={"seeds": args.seeds, "total_steps": args.total_steps, "quick": args.quick})
 
 
 def fetch(client, runs: list, tmp: Path) -> None:
@@ -147,7 +153,7 @@ def markdown(table: dict, runs: list, args, wall: float) -> str:
               f"{designed} is within 2 AIC units of the best in {sum(_delta_aic(r) <= 2 for r in runs)} of "
               f"{len(runs)}; the BIC picks {designed} in "
               f"{sum(int(np.argmin(r['bic_true'])) + 1 == designed for r in runs)} of {len(runs)}.",
-              f"- Wall time: {wall / 60:.1f} min for {len(runs)} training runs"
+              f"- Training time: {wall / 60:.1f} min summed over {len(runs)} runs"
               f"{' (--quick)' if args.quick else ''}."]
     return "\n".join(lines) + "\n"
 
@@ -213,24 +219,18 @@ def plot(out: Path, runs: list, reps: int) -> list:
     return [out / "prediction_error.png", out / "gmm_aic.png"]
 
 
-@one_line_errors
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    import mlflow
-    import tempfile
-
-    from src.runtime.tracking import prepare_store, tool_run, tracking_uri
-
-    uri = args.tracking_uri or tracking_uri()
-    prepare_store(uri)
+def finish(args, tracker, parent: str, out: Path, failures: list, status: str | None = None) -> int:
+    """The table, figures and GMM fits of the finished cells, logged to the parent run."""
+    done = tracker.children(parent, "FINISHED")
+    runs = [{"variant": variant, "seed": seed, "run_id": done[i][0].info.run_id,
+             "wall_s": (done[i][0].info.end_time - done[i][0].info.start_time) / 1000}
+            for i, (seed, variant) in enumerate(args.cells) if i in done]
+    if not runs:
+        raise ConfigError(f"parent run {parent}: no finished cells to tabulate")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    table_id = uuid.uuid4().hex[:12]
-    start = time.perf_counter()
-    runs = train_all(args, uri, table_id, out)
-    client = mlflow.MlflowClient(uri)
     with tempfile.TemporaryDirectory() as tmp:
-        fetch(client, runs, Path(tmp))
+        fetch(tracker.client, runs, Path(tmp))
     for r in runs:
         n_init = 1 if args.quick else 3
         r["aic_true"], r["bic_true"] = gmm_scores(r["true_values"], n_init=n_init)
@@ -240,20 +240,23 @@ def main(argv=None) -> int:
     files = plot(out, runs, args.reps) + [out / "multiscene_table.md", out / "multiscene_table.csv", out / "gmm.csv"]
     write_csv(files[3], table)
     write_gmm_csv(files[4], runs)
-    wall = time.perf_counter() - start
+    wall = sum(r["wall_s"] for r in runs)
     md = markdown(table, runs, args, wall)
     files[2].write_text(md)
-    with tool_run(uri, EXPERIMENT, "multiscene_table", {"kind": "multiscene_table", "table_id": table_id}) \
-            as (client, rid):
-        for key, value in (("seeds", args.seeds), ("total_steps", args.total_steps), ("quick", args.quick),
-                           ("runs", ",".join(r["run_id"] for r in runs))):
-            client.log_param(rid, key, value)
-        client.log_metric(rid, "wall_seconds", wall)
-        publish(files, client, rid)
+    tracker.client.log_metric(parent, "wall_seconds", wall)
+    publish(files, tracker.client, parent)
+    missing = tracker.finish(parent, status)
     print(md, end="")
-    print(f"logged table run {rid} in experiment {EXPERIMENT}; wrote {', '.join(str(f) for f in files)}",
+    print(f"parent run {parent}: {len(runs)}/{len(args.cells)} cells tabulated"
+          + (f"; missing {missing}" if missing else "") + f"; wrote {', '.join(str(f) for f in files)}",
           file=sys.stderr)
-    return 0
+    return 1 if missing else 0
+
+
+@one_line_errors
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    return run_sweep_modes(args, definition(args), finish)
 
 
 if __name__ == "__main__":

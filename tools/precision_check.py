@@ -1,27 +1,36 @@
 """Does a bf16 run learn like an fp32 run? Train both precisions over seeds and compare.
 
-    python tools/precision_check.py [--config multiscene_dynamic.yaml] [--seeds 3]
-        [--tracking-uri URI] [--out outputs/precision_check] [overrides ...]
+    python -m tools.precision_check [--config multiscene_dynamic.yaml] [--seeds 3] [--tracking-uri URI]
+        [--out outputs/precision_check] [--launcher local --jobs 2 | --launcher slurm ...] [overrides ...]
+    ... --init | --cell INDEX | --collect     as tools/variance_saturation.py
 
 For each seed, one run with trainer.precision=32-true and one with bf16-mixed (the conv trunk
-in bf16 autocast; the LSTM, the heads and PPO's ratios, advantages and losses stay fp32), both
-ordinary tracked runs tagged precision_check=<id>. Reported per precision, with 95% bootstrap
-CIs over seeds (src/stats.py): the final evaluation returns, the final training return, and
-(where the env clones its state) the final value prediction error E[(V - V_hat)^2] of Eq. 5;
-plus P(bf16 > fp32) on the test return. Writes precision_check.md / .json to --out.
+in bf16 autocast; the LSTM, the heads and PPO's ratios, advantages and losses stay fp32), as the
+cells of a sweep on the sweep engine (src/sweep.py: one MLflow parent, nested children, finished
+cells skipped, killed ones resumed; cell index = 2 x seed + (0 for fp32, 1 for bf16)). Reported per
+precision, with 95% bootstrap CIs over seeds (src/stats.py): the final evaluation returns, the
+final training return, and (where the env clones its state) the final value prediction error
+E[(V - V_hat)^2] of Eq. 5; the paired difference bf16 - fp32 by seed; P(bf16 > fp32) on the test
+return. Writes precision_check.md / .json to --out and logs them to the parent run. Exit 0 when
+every cell finished, 1 when some failed or are missing, 2 on bad arguments.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
-import uuid
 from pathlib import Path
 
 import numpy as np
 
-from src import stats
-from tools.cli import ArgumentParser, one_line_errors
+from src import stats, sweep
+from src.analysis.outputs import publish
+from src.config import load_config
+from src.errors import ConfigError
+from src.runtime.tracking import experiment_name, tracking_uri
+from tools.cli import ArgumentParser, add_launcher_arguments, add_sweep_modes, one_line_errors, run_sweep_modes
 
+KIND = "precision_check"
 PRECISIONS = ("32-true", "bf16-mixed")
 METRICS = {"return_train": "eval/train_levels/episode_return", "return_test": "eval/test_levels/episode_return",
            "episode_return": "charts/episode_return", "prediction_error": "variance/prediction_error"}
@@ -31,36 +40,46 @@ def parse_args(argv):
     p = ArgumentParser(prog="python -m tools.precision_check", description=__doc__.split("\n")[0])
     p.add_argument("--config", default="multiscene_dynamic.yaml", help="config trained at each precision")
     p.add_argument("--seeds", type=int, default=3, help="seeds 0..S-1 per precision")
-    p.add_argument("--tracking-uri", default=None, help="MLflow store (default: $MLFLOW_TRACKING_URI or sqlite:///mlruns/mlflow.db)")
-    p.add_argument("--out", default="outputs/precision_check", help="folder of the comparison JSON and table")
+    p.add_argument("--tracking-uri", default=None, help="MLflow store (default: the config's)")
+    p.add_argument("--name", default=None, help="parent run name (default precision_check)")
+    p.add_argument("--out", type=Path, default=Path("outputs/precision_check"),
+                   help="folder of the comparison JSON and table")
+    add_launcher_arguments(p)
+    add_sweep_modes(p)
     p.add_argument("overrides", nargs="*", help="key=value overrides for every run")
     args = p.parse_args(argv)
     if args.seeds < 2:
-        p.error("--seeds must be >= 2 for a confidence interval")
+        raise ConfigError(f"--seeds must be >= 2 for a confidence interval, got {args.seeds}")
+    if args.jobs <= 0:
+        raise ConfigError(f"--jobs must be > 0, got {args.jobs}")
+    args.cells = [(seed, prec) for seed in range(args.seeds) for prec in PRECISIONS]
+    if args.cell is not None and not 0 <= args.cell < len(args.cells):
+        raise ConfigError(f"--cell {args.cell}: this sweep has cells 0..{len(args.cells) - 1}")
     return args
 
 
-def run_all(args, check_id: str) -> dict:
-    import mlflow
+def definition(args) -> "sweep.Sweep":
+    """One cell per (seed, precision) of --config; nothing is created."""
+    cfg = load_config(args.config, list(args.overrides))
+    cells = [sweep.Cell(args.config, (*args.overrides, f"seed={seed}", f"trainer.precision={prec}"),
+                        (("seed", seed), ("precision", prec))) for seed, prec in args.cells]
+    key = hashlib.sha1(json.dumps([KIND, args.config, args.seeds, sorted(args.overrides)]).encode()).hexdigest()[:16]
+    return sweep.Sweep(KIND, args.name or KIND, experiment_name(cfg), args.tracking_uri or tracking_uri(cfg), cells,
+                       out=args.out / key, params={"config": args.config, "seeds": args.seeds,
+                                                   "overrides": " ".join(args.overrides)}, key=key)
 
-    from src.config import load_config
-    from src.runtime.tracking import tracking_uri
-    from src.train import train
 
+def collect(args, tracker, parent: str) -> dict:
+    """{precision: {measure: [final value per seed, in seed order]}} of the finished cells (the last
+    value of each metric, as MLflow holds it)."""
+    done = tracker.children(parent, "FINISHED")
     final = {prec: {k: [] for k in METRICS} for prec in PRECISIONS}
-    extra = [f"logger.tracking_uri={args.tracking_uri}"] if args.tracking_uri else []
-    for seed in range(args.seeds):
-        for prec in PRECISIONS:
-            cfg = load_config(args.config, [*args.overrides, *extra, f"seed={seed}", f"trainer.precision={prec}",
-                                            f"logger.tags.precision_check={check_id}", "trainer.progress_bar=false"])
-            result = train(cfg)
-            # the last value of each metric, as MLflow holds it (evaluation logs to MLflow directly)
-            logged = mlflow.MlflowClient(tracking_uri(cfg)).get_run(result["run_id"]).data.metrics
+    for i, (seed, prec) in enumerate(args.cells):
+        if i in done:
+            logged = done[i][0].data.metrics
             for key, metric in METRICS.items():
                 if metric in logged:
                     final[prec][key].append(logged[metric])
-            print(f"seed {seed} {prec}: " + ", ".join(f"{k}={v[-1]:.4g}" for k, v in final[prec].items() if v),
-                  flush=True)
     return final
 
 
@@ -81,9 +100,9 @@ def summarize(final: dict) -> dict:
     return rows
 
 
-def markdown(rows: dict, args, check_id: str) -> str:
+def markdown(rows: dict, args, parent: str) -> str:
     keys = [k for k in METRICS if all(k in rows.get(p, {}) for p in PRECISIONS)]
-    lines = [f"# bf16 vs fp32 learning check ({args.config}, {args.seeds} seeds, id {check_id})", "",
+    lines = [f"# bf16 vs fp32 learning check ({args.config}, {args.seeds} seeds, parent run {parent})", "",
              "| precision | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
     for prec in PRECISIONS:
         cells = [f"{rows[prec][k]['mean']:.4g} [{rows[prec][k]['ci_low']:.4g}, {rows[prec][k]['ci_high']:.4g}]"
@@ -100,19 +119,26 @@ def markdown(rows: dict, args, check_id: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def finish(args, tracker, parent: str, out: Path, failures: list, status: str | None = None) -> int:
+    final = collect(args, tracker, parent)
+    rows = summarize(final)
+    text = markdown(rows, args, parent)
+    args.out.mkdir(parents=True, exist_ok=True)
+    files = [args.out / "precision_check.md", args.out / "precision_check.json"]
+    files[0].write_text(text)
+    files[1].write_text(json.dumps({"parent_run_id": parent, "final": final, "summary": rows}, indent=2))
+    publish(files, tracker.client, parent)
+    missing = tracker.finish(parent, status)
+    print(text)
+    if missing:
+        print(f"parent run {parent}: missing cells {missing}", file=sys.stderr)
+    return 1 if missing else 0
+
+
 @one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
-    check_id = uuid.uuid4().hex[:8]
-    final = run_all(args, check_id)
-    rows = summarize(final)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    text = markdown(rows, args, check_id)
-    (out / "precision_check.md").write_text(text)
-    (out / "precision_check.json").write_text(json.dumps({"final": final, "summary": rows}, indent=2))
-    print(text)
-    return 0
+    return run_sweep_modes(args, definition(args), finish)
 
 
 if __name__ == "__main__":

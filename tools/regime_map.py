@@ -43,7 +43,7 @@ from src.analysis.outputs import publish, save_figure
 from src import sweep
 from src.analysis.runs import curve
 from src.errors import ConfigError
-from tools.cli import ArgumentParser, add_launcher_arguments, one_line_errors, run_sweep_modes
+from tools.cli import ArgumentParser, add_launcher_arguments, add_sweep_modes, one_line_errors, run_sweep_modes
 
 KIND = "regime_map"
 # name -> (overrides, what it varies); fixed before the grid is run (issue 29: report every cell)
@@ -90,11 +90,8 @@ def parse_args(argv):
                         "and overrides: its runs fill the cells (setting, critic, seed) this store has not "
                         "finished, each marked with the parent run it came from")
     add_launcher_arguments(p)
-    mode = p.add_mutually_exclusive_group()
+    mode = add_sweep_modes(p)
     mode.add_argument("--list", action="store_true", help="print the grid and exit")
-    mode.add_argument("--init", action="store_true", help="create the parent run and exit")
-    mode.add_argument("--cell", type=int, default=None, help="run only this cell index")
-    mode.add_argument("--collect", action="store_true", help="only collect, plot and log")
     p.add_argument("overrides", nargs="*", help="key=value overrides for every run")
     args = p.parse_args(argv)
     args.setting_names = [s for s in args.settings.split(",") if s]

@@ -36,7 +36,7 @@ import numpy as np
 from src.analysis.runs import metric_history
 from src.errors import ConfigError
 from src import sweep
-from tools.cli import ArgumentParser, add_launcher_arguments, one_line_errors, run_sweep_modes
+from tools.cli import ArgumentParser, add_launcher_arguments, add_sweep_modes, one_line_errors, run_sweep_modes
 
 METRIC = "diagnostics/advantage_variance"
 KIND = "variance_saturation"
@@ -53,10 +53,7 @@ def parse_args(argv):
     p.add_argument("--tracking-uri", default=None, help="MLflow store (default: the config's)")
     p.add_argument("--out", type=Path, default=None, help="default outputs/variance_saturation/<sweep_key>")
     add_launcher_arguments(p)
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--init", action="store_true", help="create the parent run and exit")
-    mode.add_argument("--cell", type=int, default=None, help="run only this cell index")
-    mode.add_argument("--collect", action="store_true", help="only collect, plot and log")
+    add_sweep_modes(p)
     p.add_argument("overrides", nargs="*", help="key=value overrides for every cell")
     args = p.parse_args(argv)
     try:

@@ -44,11 +44,15 @@ def test_quick_table_writes_everything(tmp_path, capsys):
     runs = client.search_runs([exp.experiment_id])
     table = [r for r in runs if r.data.tags.get("kind") == "multiscene_table"]
     training = [r for r in runs if r.data.tags.get("kind") != "multiscene_table"]
-    assert len(table) == 1 and len(training) == 6
-    assert all(r.info.status == "FINISHED" and r.data.tags["table_id"] == table[0].data.tags["table_id"]
-               for r in training)
+    assert len(table) == 1 and len(training) == 6 and table[0].info.status == "FINISHED"
+    assert all(r.info.status == "FINISHED" and r.data.tags["mlflow.parentRunId"] == table[0].info.run_id
+               for r in training)  # the sweep's children
     assert sorted((r.data.tags["variant"], r.data.tags["seed"]) for r in training) == \
         sorted((v, str(s)) for v in ("baseline", "dynamic", "control") for s in (0, 1))
     artifacts = {a.path for a in client.list_artifacts(table[0].info.run_id)}
     assert {"multiscene_table.md", "multiscene_table.csv", "prediction_error.png", "gmm.csv"} <= artifacts
     assert table[0].data.metrics["wall_seconds"] > 0
+    # resumable: run again, nothing trains (every cell finished), the table is written again
+    assert multiscene_table.main(["--seeds", "2", "--quick", "--tracking-uri", uri, "--out", str(out),
+                                  "--reps", "200"]) == 0
+    assert len(client.search_runs([exp.experiment_id])) == 7
