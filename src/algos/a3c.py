@@ -75,7 +75,7 @@ def count_optimizer_step(trainer) -> None:
     counts manual-optimization steps only when they go through its own optimizer wrapper, and no
     public API counts a step taken elsewhere (stepping the wrapper here would step Adam again). So
     this one function touches Lightning's internals: the manual-optimization loop's step progress.
-    tests/algos/test_a3c.py::test_count_optimizer_step_moves_global_step fails if Lightning moves it."""
+    tests/algos/test_a3c_processes.py::test_count_optimizer_step_moves_global_step fails if Lightning moves it."""
     progress = trainer.fit_loop.epoch_loop.manual_optimization.optim_step_progress
     progress.increment_ready()
     progress.increment_completed()
