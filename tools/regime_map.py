@@ -27,7 +27,8 @@ statement: the smallest paired difference the seeds could detect (two-sided 5%, 
 of the baseline's mean). Outputs: <out>/regime_map.{json,md,png}, logged to the parent run and
 copied to --docs (default docs/regime_map). Each run records the parent run (store) it was measured in:
 --previous takes an earlier regime_map.json of this sweep (another machine's store), or of another
-sweep with the same --steps and overrides (e.g. without control), for the cells this store has not finished. Exit 0 when every cell finished, 1 when some failed
+sweep with the same --steps and overrides (e.g. without control), for the cells this store has not
+finished; it may be given more than once (the first file that has a cell fills it). Exit 0 when every cell finished, 1 when some failed
 or are missing, 2 on bad arguments.
 """
 from __future__ import annotations
@@ -85,10 +86,11 @@ def parse_args(argv):
     p.add_argument("--tracking-uri", default=None, help="MLflow store (default: the config's)")
     p.add_argument("--out", type=Path, default=None, help="default outputs/regime_map/<sweep_key>")
     p.add_argument("--docs", type=Path, default=Path("docs/regime_map"), help="where the figure and table are copied")
-    p.add_argument("--previous", type=Path, default=None,
+    p.add_argument("--previous", type=Path, action="append", default=[],
                    help="a regime_map.json written from another store, of this sweep or of one with the same --steps "
                         "and overrides: its runs fill the cells (setting, critic, seed) this store has not "
-                        "finished, each marked with the parent run it came from")
+                        "finished, each marked with the parent run it came from; repeatable (the first that has "
+                        "a cell fills it)")
     add_launcher_arguments(p)
     mode = add_sweep_modes(p)
     mode.add_argument("--list", action="store_true", help="print the grid and exit")
@@ -156,14 +158,20 @@ def compare(base: dict, other: dict, reps: int = 2000) -> dict:
             "p_greater": stats.probability_of_improvement(o, b), "detectable": Z_POWER * sd / np.sqrt(len(d))}
 
 
-def previous_runs(path: Path | None, args, key: str) -> dict:
-    """{cell: record} from an earlier collect's regime_map.json (another store, e.g. another machine's,
-    or another sweep of this grid, such as one without the control critic): its finished runs fill
-    the cells of this sweep with the same (setting, critic, seed), each with the parent run it was
-    measured in. The earlier sweep must be this one (same key) or have run with the same --steps and
-    overrides; a setting must have had the overrides it has now."""
-    if path is None:
-        return {}
+def previous_runs(paths: list, args, key: str) -> dict:
+    """{cell: record} from earlier collects' regime_map.json files (another store, e.g. another
+    machine's, or another sweep of this grid, such as one without the control critic): their finished
+    runs fill the cells of this sweep with the same (setting, critic, seed), each with the parent run
+    it was measured in; the first file that has a cell fills it. Each earlier sweep must be this one
+    (same key) or have run with the same --steps and overrides; a setting must have had the
+    overrides it has now."""
+    out = {}
+    for path in reversed(paths):
+        out.update(_previous_file(path, args, key))
+    return out
+
+
+def _previous_file(path: Path, args, key: str) -> dict:
     try:
         data = json.loads(path.read_text())
         runs, their_parent = list(data["runs"]), data["parent_run_id"]

@@ -84,7 +84,7 @@ def test_measures_and_the_paired_comparison_against_a_hand_computation(tmp_path)
          **{m: 100.0 for m in rm.MEASURES}},
         {"cell": 0, "setting": "default", "critic": "baseline", "seed": 0, "run_id": "r0", **{m: -100.0 for m in rm.MEASURES}}]}
     (tmp_path / "prev.json").write_text(json.dumps(earlier))
-    args.previous = tmp_path / "prev.json"
+    args.previous = [tmp_path / "prev.json"]
     merged = rm.collect(args, tracker, parent, key)
     assert merged["runs"][missing]["run_id"] == "r3" and merged["runs"][missing]["parent_run_id"] == "elsewhere"
     assert merged["runs"][0]["run_id"] != "r0" and np.isclose(merged["runs"][0]["kl"], truth[("baseline", 0)]["kl"])
@@ -106,6 +106,15 @@ def test_measures_and_the_paired_comparison_against_a_hand_computation(tmp_path)
     filled = rm.previous_runs(wider.previous, wider, rm.definition(wider).key)
     assert sorted(filled) == [0, 4 + 3]  # baseline seed 0 and dynamic seed 3, at their cells in the wider grid
     assert filled[7]["run_id"] == "r3" and filled[7]["cell"] == 7
+
+    # --previous twice: the first file that has a cell fills it, the second fills what the first lacks
+    second = {**earlier, "parent_run_id": "second", "key": "0" * 16, "overrides": [], "steps": args.steps, "runs": [
+        {"cell": 0, "setting": "default", "critic": "dynamic", "seed": 3, "run_id": "other r3", **{m: 1.0 for m in rm.MEASURES}},
+        {"cell": 1, "setting": "default", "critic": "control", "seed": 1, "run_id": "c1", **{m: 2.0 for m in rm.MEASURES}}]}
+    (tmp_path / "second.json").write_text(json.dumps(second))
+    wider.previous.append(tmp_path / "second.json")
+    filled = rm.previous_runs(wider.previous, wider, rm.definition(wider).key)
+    assert sorted(filled) == [0, 7, 8 + 1] and filled[7]["run_id"] == "r3" and filled[9]["parent_run_id"] == "second"
 
 
 @pytest.mark.slow  # ~2 min: four real tiny training runs
