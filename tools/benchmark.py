@@ -32,9 +32,9 @@ from torch.distributions import Categorical
 
 from src.config import load_config
 from src.envs import make_env
-from src.rollout.runner import RecurrentRunner
 from src.models.build import build_agent
-from tools.cli import ArgumentParser, one_line_errors
+from src.rollout.runner import RecurrentRunner
+from tools.cli import ArgumentParser
 
 # A CPU-only 2-core machine is the floor this project must stay usable on.
 TARGETS = {"update_frames_per_s_min": 600.0, "rollout_sps_min": 300.0}

@@ -26,6 +26,20 @@ def one_line_errors(main):
     return wrapper
 
 
+def require_positive(args, *names: str) -> None:
+    """ConfigError naming the first option among `names` (attribute names) whose value is not > 0."""
+    for name in names:
+        if not getattr(args, name) > 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+
+
+def sweep_cells(args, cells: list) -> list:
+    """`cells`, after checking that --cell (if given) indexes one of them."""
+    if getattr(args, "cell", None) is not None and not 0 <= args.cell < len(cells):
+        raise ConfigError(f"--cell {args.cell}: this sweep has cells 0..{len(cells) - 1}")
+    return cells
+
+
 def add_launcher_arguments(p: argparse.ArgumentParser) -> None:
     """The sweep launcher's options (src/sweep.py, submitit): local processes or a SLURM job array."""
     g = p.add_argument_group("launcher (submitit)")
@@ -56,8 +70,7 @@ def add_sweep_modes(p: argparse.ArgumentParser):
 
 def launcher_options(args) -> dict:
     """SlurmExecutor parameters from add_launcher_arguments' options (None: submitit's default)."""
-    if args.jobs <= 0:
-        raise ConfigError(f"--jobs must be > 0, got {args.jobs}")
+    require_positive(args, "jobs")
     if args.launcher == "local" and any(getattr(args, k) is not None for k in SLURM_ONLY):
         given = [f"--{k.replace('_', '-')}" for k in SLURM_ONLY if getattr(args, k) is not None]
         raise ConfigError(f"{', '.join(given)} only apply to --launcher slurm")

@@ -38,11 +38,11 @@ from pathlib import Path
 
 import numpy as np
 
-from src.analysis.outputs import publish, save_figure
 from src.analysis.mixtures import information_criteria, mixture_fits
+from src.analysis.outputs import publish, save_figure
 from src.config.schema import CONFIG_DIR
 from src.errors import ConfigError
-from tools.cli import ArgumentParser, one_line_errors
+from tools.cli import ArgumentParser, one_line_errors, require_positive
 
 EXPERIMENT = "analysis"
 COVARIANCES = ("diag", "full", "spherical", "tied")
@@ -69,9 +69,7 @@ def parse_args(argv):
     args = p.parse_args(argv)
     if not 0 < args.pca_variance <= 1:
         raise ConfigError(f"--pca-variance must lie in (0, 1], got {args.pca_variance}")
-    for name in ("max_components", "pca_max", "n_init", "plot_states", "per_state"):
-        if getattr(args, name) <= 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    require_positive(args, "max_components", "pca_max", "n_init", "plot_states", "per_state")
     if args.write_config is not None and len(args.values) != 1:
         raise ConfigError("--write-config takes one --values file (the best C differs per file)")
     return args

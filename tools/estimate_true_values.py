@@ -50,10 +50,17 @@ from pathlib import Path
 import numpy as np
 
 from src.analysis.outputs import publish, save_figure
+from src.analysis.true_value_methods import (
+    Features,
+    compare,
+    finetune_matrix,
+    reward_scale,
+    rollout_values,
+    sample_states,
+    training_levels,
+)
 from src.errors import ConfigError
-from tools.cli import ArgumentParser, one_line_errors
-from src.analysis.true_value_methods import (Features, compare, finetune_matrix, reward_scale,
-                                      rollout_values, sample_states, training_levels)
+from tools.cli import ArgumentParser, one_line_errors, require_positive
 
 EXPERIMENT = "analysis"
 
@@ -78,11 +85,8 @@ def parse_args(argv):
     p.add_argument("--no-log", action="store_true", help="write the npz only; log nothing to MLflow")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: tiny batches contend)")
     args = p.parse_args(argv)
-    for name in ("threads", "levels", "states", "rollouts", "finetune_envs", "finetune_steps", "epochs", "max_start_step"):
-        if getattr(args, name) <= 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    if not args.lr > 0:
-        raise ConfigError(f"--lr must be > 0, got {args.lr}")
+    require_positive(args, "threads", "levels", "states", "rollouts", "finetune_envs", "finetune_steps", "epochs",
+                     "max_start_step", "lr")
     if args.states < args.levels:
         raise ConfigError(f"--states={args.states} must be >= --levels={args.levels} (states are drawn per level)")
     return args

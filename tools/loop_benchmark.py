@@ -12,7 +12,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from tools.cli import ArgumentParser, one_line_errors
+from tools.cli import ArgumentParser
 
 ROOT = Path(__file__).resolve().parent.parent
 

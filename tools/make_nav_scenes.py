@@ -19,7 +19,6 @@ from types import SimpleNamespace
 
 
 from src.config.schema import NAV_ROOM_TYPES
-from src.errors import ConfigError
 from tools.cli import ArgumentParser, one_line_errors
 
 

@@ -30,14 +30,22 @@ from pathlib import Path
 
 import numpy as np
 
-from src.analysis.outputs import publish, save_figure
 from src import stats, sweep
 from src.analysis.mixtures import information_criteria, mixture_fits
+from src.analysis.outputs import publish, save_figure
 from src.analysis.runs import curve
 from src.config.schema import VARIANTS
 from src.errors import ConfigError
 from src.runtime.tracking import tracking_uri
-from tools.cli import ArgumentParser, add_launcher_arguments, add_sweep_modes, one_line_errors, run_sweep_modes
+from tools.cli import (
+    ArgumentParser,
+    add_launcher_arguments,
+    add_sweep_modes,
+    one_line_errors,
+    require_positive,
+    run_sweep_modes,
+    sweep_cells,
+)
 
 EXPERIMENT = "multiscene"
 COLUMNS = [("return_train", "eval/train_levels/episode_return", "return (train scenes)"),
@@ -67,12 +75,8 @@ def parse_args(argv):
     add_launcher_arguments(p)
     add_sweep_modes(p)
     args = p.parse_args(argv)
-    for name in ("seeds", "jobs", "reps"):
-        if getattr(args, name) <= 0:
-            raise ConfigError(f"--{name} must be > 0, got {getattr(args, name)}")
-    args.cells = [(seed, variant) for seed in range(args.seeds) for variant in VARIANTS]
-    if args.cell is not None and not 0 <= args.cell < len(args.cells):
-        raise ConfigError(f"--cell {args.cell}: this sweep has cells 0..{len(args.cells) - 1}")
+    require_positive(args, "seeds", "jobs", "reps")
+    args.cells = sweep_cells(args, [(seed, variant) for seed in range(args.seeds) for variant in VARIANTS])
     return args
 
 

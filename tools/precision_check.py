@@ -28,7 +28,15 @@ from src.analysis.outputs import publish
 from src.config import load_config
 from src.errors import ConfigError
 from src.runtime.tracking import experiment_name, tracking_uri
-from tools.cli import ArgumentParser, add_launcher_arguments, add_sweep_modes, one_line_errors, run_sweep_modes
+from tools.cli import (
+    ArgumentParser,
+    add_launcher_arguments,
+    add_sweep_modes,
+    one_line_errors,
+    require_positive,
+    run_sweep_modes,
+    sweep_cells,
+)
 
 KIND = "precision_check"
 PRECISIONS = ("32-true", "bf16-mixed")
@@ -50,11 +58,8 @@ def parse_args(argv):
     args = p.parse_args(argv)
     if args.seeds < 2:
         raise ConfigError(f"--seeds must be >= 2 for a confidence interval, got {args.seeds}")
-    if args.jobs <= 0:
-        raise ConfigError(f"--jobs must be > 0, got {args.jobs}")
-    args.cells = [(seed, prec) for seed in range(args.seeds) for prec in PRECISIONS]
-    if args.cell is not None and not 0 <= args.cell < len(args.cells):
-        raise ConfigError(f"--cell {args.cell}: this sweep has cells 0..{len(args.cells) - 1}")
+    require_positive(args, "jobs")
+    args.cells = sweep_cells(args, [(seed, prec) for seed in range(args.seeds) for prec in PRECISIONS])
     return args
 
 

@@ -40,11 +40,19 @@ from pathlib import Path
 
 import numpy as np
 
-from src.analysis.outputs import publish, save_figure
 from src import sweep
+from src.analysis.outputs import publish, save_figure
 from src.analysis.runs import curve
 from src.errors import ConfigError
-from tools.cli import ArgumentParser, add_launcher_arguments, add_sweep_modes, one_line_errors, run_sweep_modes
+from tools.cli import (
+    ArgumentParser,
+    add_launcher_arguments,
+    add_sweep_modes,
+    one_line_errors,
+    require_positive,
+    run_sweep_modes,
+    sweep_cells,
+)
 
 KIND = "regime_map"
 # name -> (overrides, what it varies); fixed before the grid is run (issue 29: report every cell)
@@ -104,12 +112,9 @@ def parse_args(argv):
     if (len(args.critic_names) < 2 or args.critic_names[0] != "baseline" or len(set(args.critic_names)) !=
             len(args.critic_names) or not set(args.critic_names) <= set(CRITICS)):
         raise ConfigError(f"--critics {args.critics!r}: baseline first, then distinct ones of dynamic, control")
-    for name in ("steps", "seeds", "jobs"):
-        if getattr(args, name) <= 0:
-            raise ConfigError(f"--{name} must be > 0, got {getattr(args, name)}")
-    args.cells = [(g, c, s) for g in args.setting_names for c in args.critic_names for s in range(args.seeds)]
-    if args.cell is not None and not 0 <= args.cell < len(args.cells):
-        raise ConfigError(f"--cell {args.cell}: this sweep has cells 0..{len(args.cells) - 1}")
+    require_positive(args, "steps", "seeds", "jobs")
+    args.cells = sweep_cells(args, [(g, c, s) for g in args.setting_names for c in args.critic_names
+                                    for s in range(args.seeds)])
     return args
 
 

@@ -23,9 +23,9 @@ import sys
 from pathlib import Path
 
 from src import sweep
-from src.errors import ConfigError
 from src.config.schema import GAMES, VARIANTS
-from tools.cli import ArgumentParser, add_launcher_arguments, launcher_options, one_line_errors
+from src.errors import ConfigError
+from tools.cli import ArgumentParser, add_launcher_arguments, launcher_options, one_line_errors, require_positive
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -53,9 +53,7 @@ def parse_args(argv):
     add_launcher_arguments(p)
     p.add_argument("overrides", nargs="*", help="key=value overrides for every cell")
     args = p.parse_args(argv)
-    for name in ("steps", "seeds"):
-        if getattr(args, name) <= 0:
-            raise ConfigError(f"--{name} must be > 0, got {getattr(args, name)}")
+    require_positive(args, "steps", "seeds")
     if args.games is not None:
         args.game_list, args.variant_list = _names(args.games, "--games"), _names(args.variants, "--variants")
         bad = [g for g in args.game_list if g not in GAMES]

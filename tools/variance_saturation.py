@@ -33,10 +33,18 @@ from pathlib import Path
 
 import numpy as np
 
+from src import sweep
 from src.analysis.runs import metric_history
 from src.errors import ConfigError
-from src import sweep
-from tools.cli import ArgumentParser, add_launcher_arguments, add_sweep_modes, one_line_errors, run_sweep_modes
+from tools.cli import (
+    ArgumentParser,
+    add_launcher_arguments,
+    add_sweep_modes,
+    one_line_errors,
+    require_positive,
+    run_sweep_modes,
+    sweep_cells,
+)
 
 METRIC = "diagnostics/advantage_variance"
 KIND = "variance_saturation"
@@ -62,12 +70,8 @@ def parse_args(argv):
         raise ConfigError(f"--levels {args.levels!r}: expected comma-separated integers, e.g. 10,50,100") from None
     if not args.level_counts or min(args.level_counts) <= 0 or len(set(args.level_counts)) != len(args.level_counts):
         raise ConfigError(f"--levels {args.levels!r}: level counts must be distinct and > 0")
-    for name in ("steps", "seeds", "jobs"):
-        if getattr(args, name) <= 0:
-            raise ConfigError(f"--{name} must be > 0, got {getattr(args, name)}")
-    args.cells = [(L, s) for L in args.level_counts for s in range(args.seeds)]
-    if args.cell is not None and not 0 <= args.cell < len(args.cells):
-        raise ConfigError(f"--cell {args.cell}: this sweep has cells 0..{len(args.cells) - 1}")
+    require_positive(args, "steps", "seeds", "jobs")
+    args.cells = sweep_cells(args, [(L, s) for L in args.level_counts for s in range(args.seeds)])
     return args
 
 
