@@ -1,25 +1,24 @@
-"""tools/regime_map.py: the fixed grid, the per-run measures from real MLflow histories, the paired
-comparison and power statement against a hand computation, and a tiny real sweep end to end."""
+"""tools/regime_map.py: the fixed grid loads for every critic, the command line, and a tiny real
+sweep end to end (the library: tests/analysis/test_regime.py)."""
 import json
 import subprocess
 import sys
 from pathlib import Path
 
 import mlflow
-import numpy as np
 import pytest
 
-from src import sweep
 from src.errors import ConfigError
 from src.config import load_config
+from src.analysis import regime
 from tools import regime_map as rm
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_every_setting_of_the_fixed_grid_loads_for_every_critic_and_cells_are_ordered():
-    for name, (overrides, _) in rm.SETTINGS.items():
-        for critic in rm.CRITICS:
+    for name, (overrides, _) in regime.SETTINGS.items():
+        for critic in regime.CRITICS:
             cfg = load_config(f"multiscene_{critic}.yaml", list(overrides))
             assert cfg.model.critic == critic
     args = rm.parse_args(["--settings", "no_cue,shared_goal", "--seeds", "3", "--tracking-uri", "sqlite:///x.db"])
@@ -33,88 +32,6 @@ def test_every_setting_of_the_fixed_grid_loads_for_every_critic_and_cells_are_or
                       (["--seeds", "0"], "--seeds"), (["--cell", "99", "--settings", "default"], "--cell 99")]:
         with pytest.raises(ConfigError, match=says):
             rm.parse_args(bad)
-
-
-def test_measures_and_the_paired_comparison_against_a_hand_computation(tmp_path):
-    """Children with known histories in a real MLflow store: each measure is the mean or the last
-    value of its metric; the comparison pairs by seed (a seed missing on one side drops out)."""
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
-    args = rm.parse_args(["--settings", "default", "--seeds", "4", "--tracking-uri", uri])
-    definition = rm.definition(args)
-    key = definition.key
-    tracker, parent = sweep.open_sweep(definition)
-    client = tracker.client
-    rng = np.random.default_rng(0)
-    truth = {}
-    for i, (g, critic, seed) in enumerate(args.cells):
-        if critic == "dynamic" and seed == 3:
-            continue  # cell not finished: the pair drops out
-        rid = client.create_run(tracker.exp_id, tags={"mlflow.parentRunId": parent, "sweep_cell": str(i)}).info.run_id
-        hist = {m: rng.normal(size=5) + (1.0 if critic == "dynamic" else 0.0) for m in
-                {metric for metric, _, _ in rm.MEASURES.values()}}
-        for metric, values in hist.items():
-            for step, v in enumerate(values):
-                client.log_metric(rid, metric, float(v), step=step)
-        client.set_terminated(rid, "FINISHED")
-        truth[(critic, seed)] = {name: (hist[metric].mean() if how == "mean" else hist[metric][-1])
-                                 for name, (metric, how, _) in rm.MEASURES.items()}
-    result = rm.collect(args, tracker, parent, key)
-    assert result["key"] == key and all(r["parent_run_id"] == parent for r in result["runs"] if r["run_id"])
-    got = {(r["critic"], r["seed"]): r for r in result["runs"] if r["run_id"]}
-    assert set(got) == set(truth)
-    for k, want in truth.items():
-        assert all(np.isclose(got[k][m], want[m]) for m in rm.MEASURES)
-    cmp = result["settings"][0]["vs_baseline"]["dynamic"]["return_auc"]
-    d = np.array([truth[("dynamic", s)]["return_auc"] - truth[("baseline", s)]["return_auc"] for s in range(3)])
-    assert cmp["pairs"] == 3 and np.isclose(cmp["diff"], d.mean()) and cmp["ci_low"] <= d.mean() <= cmp["ci_high"]
-    assert np.isclose(cmp["detectable"], 2.801585 * d.std(ddof=1) / np.sqrt(3), rtol=1e-5)
-    dyn = np.array([truth[("dynamic", s)]["return_auc"] for s in range(3)])
-    base = np.array([truth[("baseline", s)]["return_auc"] for s in range(3)])
-    assert np.isclose(cmp["p_greater"], np.mean([(a > b) + 0.5 * (a == b) for a in dyn for b in base]))
-    md = rm.markdown(result, [])
-    assert "| default | dynamic | 3 | " in md and f"{cmp['p_greater']:.2f}" in md
-    assert f"Runs finished: 7 of 8; by the parent run (store) they were measured in: {parent} 7." in md
-    rm.plot(result, tmp_path / "map.png")
-    assert (tmp_path / "map.png").stat().st_size > 10_000
-
-    # --previous: an earlier store's record fills the cell this store has not finished, and only that one
-    missing = next(i for i, c in enumerate(args.cells) if c == ("default", "dynamic", 3))
-    earlier = {"parent_run_id": "elsewhere", "key": key, "runs": [
-        {"cell": missing, "setting": "default", "critic": "dynamic", "seed": 3, "run_id": "r3",
-         **{m: 100.0 for m in rm.MEASURES}},
-        {"cell": 0, "setting": "default", "critic": "baseline", "seed": 0, "run_id": "r0", **{m: -100.0 for m in rm.MEASURES}}]}
-    (tmp_path / "prev.json").write_text(json.dumps(earlier))
-    args.previous = [tmp_path / "prev.json"]
-    merged = rm.collect(args, tracker, parent, key)
-    assert merged["runs"][missing]["run_id"] == "r3" and merged["runs"][missing]["parent_run_id"] == "elsewhere"
-    assert merged["runs"][0]["run_id"] != "r0" and np.isclose(merged["runs"][0]["kl"], truth[("baseline", 0)]["kl"])
-    assert merged["settings"][0]["vs_baseline"]["dynamic"]["return_auc"]["pairs"] == 4
-    assert f"{parent} 7, elsewhere 1." in rm.markdown(merged, [])
-    for change, says in [({"key": "0" * 16}, "sweep key 0000000000000000"),
-                         ({"key": "0" * 16, "overrides": [], "steps": 99}, "same --steps"),
-                         ({"settings": [{"setting": "default", "overrides": ["seed=1"]}]}, "setting default ran with"),
-                         ({"runs": None}, "not a readable")]:
-        (tmp_path / "prev.json").write_text(json.dumps({**earlier, **change}))
-        with pytest.raises(ConfigError, match=says):
-            rm.collect(args, tracker, parent, key)
-
-    # another sweep of the grid with the same steps and overrides (here: with control too) takes the
-    # runs by (setting, critic, seed) and does not run them: only its control cells are left to run
-    (tmp_path / "prev.json").write_text(json.dumps({**earlier, "key": "0" * 16, "overrides": [], "steps": args.steps}))
-    wider = rm.parse_args(["--settings", "default", "--seeds", "4", "--critics", "baseline,dynamic,control",
-                           "--tracking-uri", uri, "--previous", str(tmp_path / "prev.json")])
-    filled = rm.previous_runs(wider.previous, wider, rm.definition(wider).key)
-    assert sorted(filled) == [0, 4 + 3]  # baseline seed 0 and dynamic seed 3, at their cells in the wider grid
-    assert filled[7]["run_id"] == "r3" and filled[7]["cell"] == 7
-
-    # --previous twice: the first file that has a cell fills it, the second fills what the first lacks
-    second = {**earlier, "parent_run_id": "second", "key": "0" * 16, "overrides": [], "steps": args.steps, "runs": [
-        {"cell": 0, "setting": "default", "critic": "dynamic", "seed": 3, "run_id": "other r3", **{m: 1.0 for m in rm.MEASURES}},
-        {"cell": 1, "setting": "default", "critic": "control", "seed": 1, "run_id": "c1", **{m: 2.0 for m in rm.MEASURES}}]}
-    (tmp_path / "second.json").write_text(json.dumps(second))
-    wider.previous.append(tmp_path / "second.json")
-    filled = rm.previous_runs(wider.previous, wider, rm.definition(wider).key)
-    assert sorted(filled) == [0, 7, 8 + 1] and filled[7]["run_id"] == "r3" and filled[9]["parent_run_id"] == "second"
 
 
 @pytest.mark.slow  # ~2 min: four real tiny training runs

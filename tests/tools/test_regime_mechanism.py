@@ -1,41 +1,29 @@
-"""tools/regime_mechanism.py: the per-cluster summary against a hand computation, and the whole
-tool on a regime-map sweep with known histories and contribution tables in a real MLflow store."""
+"""tools/regime_mechanism.py: the whole tool on a regime-map sweep with known histories and
+contribution tables in a real MLflow store (the per-cluster summary: tests/analysis/test_mechanism.py)."""
 import csv
 import json
 
+import mlflow
 import numpy as np
 import pytest
 
 from src import sweep
+from src.analysis import mechanism
 from src.errors import ConfigError
 from tools import regime_map as rm
 from tools import regime_mechanism as mech
 
 
-def test_cluster_summary_against_a_hand_computation():
-    # 6 scenes, 2 clusters (scene mod 2), 3 bases: cluster 0 leans on basis 2, cluster 1 on basis 0
-    rows = [{"level_seed": str(m), "episodes": "5", "rho_0": str(r0), "rho_1": "0.1", "rho_2": str(r2)}
-            for m, r0, r2 in [(0, 0.1, 0.6), (1, 0.5, 0.2), (2, 0.1, 0.4), (3, 0.7, 0.2), (4, 0.1, 0.5), (5, 0.6, 0.2)]]
-    s = mech.cluster_summary(rows, 2)
-    assert np.allclose(s["rho"], [[0.1, 0.1, 0.5], [0.6, 0.1, 0.2]])
-    assert s["top_basis"] == [2, 0] and s["clusters_with_own_basis"] == 2 and s["num_bases"] == 3
-    assert np.allclose(s["top_share"], [0.5 / 0.7, 0.6 / 0.9])
-    same = mech.cluster_summary([{**r, "rho_0": "0.9"} for r in rows], 2)  # both lean on basis 0
-    assert same["top_basis"] == [0, 0] and same["clusters_with_own_basis"] == 0
-
-
 def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     map_args = rm.parse_args(["--settings", "clusters_2", "--seeds", "2", "--tracking-uri", uri])
-    import mlflow
-
     mlflow.MlflowClient(uri).create_experiment("multiscene", artifact_location=str(tmp_path / "artifacts"))
     tracker, parent = sweep.open_sweep(rm.definition(map_args))
     client = tracker.client
     for i, (g, critic, seed) in enumerate(map_args.cells):
         rid = client.create_run(tracker.exp_id, tags={"mlflow.parentRunId": parent, "sweep_cell": str(i)}).info.run_id
         for step in (1024, 2048, 4096):
-            for metric in mech.CURVES:
+            for metric in mechanism.CURVES:
                 client.log_metric(rid, metric, step / 1024 + (seed if critic == "dynamic" else 0), step=step)
             client.log_metric(rid, "diagnostics/confusion", 1.0 - step / 8192, step=step)
         if critic == "dynamic":  # 2 clusters: own bases on seed 0, one shared basis on seed 1
@@ -49,8 +37,8 @@ def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_pa
             client.log_artifact(rid, str(table), "diagnostics/per_level")
         client.set_terminated(rid, "FINISHED")
     docs = tmp_path / "docs"
-    assert mech.main(["--settings", "clusters_2", "--grid", "clusters_2", "--seeds", "2", "--tracking-uri", uri, "--docs", str(docs),
-                      "--reps", "50"]) == 0
+    assert mech.main(["--settings", "clusters_2", "--grid", "clusters_2", "--seeds", "2", "--tracking-uri", uri,
+                      "--docs", str(docs), "--reps", "50"]) == 0
     s = json.loads((docs / "mechanism_clusters_2.json").read_text())
     assert s["own_basis_counts"] == [2, 0] and s["num_clusters"] == 2
     assert [r["final_confusion"] for r in s["dynamic_runs"]] == [0.5, 0.5]
@@ -61,7 +49,7 @@ def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_pa
     assert "| 0 | 2 | 0.75, 0.75 | 0.500 |" in md and "mean 1.00 of 2 over 2 runs (all 2 in 1 runs)" in md
     assert (docs / "mechanism_clusters_2.png").stat().st_size > 10_000
     with pytest.raises(ConfigError, match="no regime-map sweep"):
-        mech.gather(*mech.parse_args(["--settings", "clusters_2", "--grid", "clusters_2", "--seeds", "3",
-                                      "--tracking-uri", uri]))
+        mech.finished_runs(mech.parse_args(["--settings", "clusters_2", "--grid", "clusters_2", "--seeds", "3",
+                                            "--tracking-uri", uri])[2])
     with pytest.raises(ConfigError, match="--settings"):
         mech.parse_args(["--settings", "nope"])

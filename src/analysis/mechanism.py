@@ -1,0 +1,142 @@
+"""The regime map's mechanism check (tools/regime_mechanism.py is its command line): does the dynamic
+critic work the way the paper says, alpha tracking the scene's cluster (Eq. 8-9)?
+
+  curves    charts/episode_return, variance/prediction_error, diagnostics/advantage_variance and
+            diagnostics/kl_old_new against env steps: mean and 95% bootstrap band over seeds per
+            critic (src/stats.curve_band)
+  clusters  from each dynamic run's diagnostics/per_level/contribution_final.csv (rho_i, the share
+            of basis i in the scene's value over its episodes, per training scene; a scene's
+            cluster is its index mod K, src/envs/multiscene.py): each cluster's mean rho, the basis
+            it leans on most and that basis' share (1/N_b: no preference, 1: one basis), how many
+            clusters have a basis no other cluster leans on most, and the final confusion delta
+            (1: alpha uniform, 1/N_b: one basis). Bases are numbered per run, so runs are not averaged
+            basis by basis, only by these summaries.
+"""
+from __future__ import annotations
+
+import csv
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from src import stats
+from src.analysis import regime
+from src.analysis.outputs import save_figure
+from src.analysis.runs import curve, metric_history
+from src.config import load_config
+from src.errors import ConfigError
+
+CURVES = {"charts/episode_return": "training episode return", "variance/prediction_error": "E[(V - V_hat)^2]",
+          "diagnostics/advantage_variance": "E[psi^2]", "diagnostics/kl_old_new": "KL(old || new)"}
+
+
+
+def cluster_summary(rows: list, num_clusters: int) -> dict:
+    """From a contribution table's rows ({level_seed, episodes, rho_0..}): per cluster the mean rho
+    per basis, the basis it leans on most and that basis' share of the row."""
+    keys = sorted((k for k in rows[0] if k.startswith("rho_")), key=lambda k: int(k[4:]))
+    rho = np.array([[float(r[k]) for k in keys] for r in rows])
+    cluster = np.array([int(r["level_seed"]) for r in rows]) % num_clusters
+    means = np.array([rho[cluster == k].mean(axis=0) if (cluster == k).any() else np.full(len(keys), np.nan)
+                      for k in range(num_clusters)])
+    shares = means / means.sum(axis=1, keepdims=True)
+    top = [int(np.nanargmax(s)) for s in shares]
+    own = sum(top.count(b) == 1 for b in top)
+    return {"rho": means.tolist(), "top_basis": top, "top_share": [float(s[b]) for s, b in zip(shares, top)],
+            "clusters_with_own_basis": own, "num_bases": len(keys)}
+
+
+def gather(client, done: dict, grid: regime.Grid, names: list) -> dict:
+    """{setting: {critic: [run record]}} of `names` from a regime-map sweep's finished children
+    `done` ({cell: [run, ...]}): the CURVES, and for dynamic runs the cluster summary of their final
+    contribution table and the final confusion."""
+    out = {g: {c: [] for c in grid.critics} for g in names}
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (g, critic, seed) in enumerate(grid.cells):
+            if g not in out or i not in done:
+                continue
+            run = done[i][0]
+            rec = {"seed": seed, "run_id": run.info.run_id, "curves": {}}
+            for metric in CURVES:
+                rec["curves"][metric] = curve(client, run.info.run_id, metric)
+            if critic == "dynamic":
+                path = client.download_artifacts(run.info.run_id, "diagnostics/per_level/contribution_final.csv",
+                                                 f"{tmp}/{i}")
+                with open(path) as f:
+                    rows = list(csv.DictReader(f))
+                k = load_config("multiscene_dynamic.yaml", list(regime.SETTINGS[g][0])).env.multiscene.num_clusters
+                rec["clusters"] = cluster_summary(rows, k)
+                confusion = metric_history(client, run.info.run_id, "diagnostics/confusion")
+                rec["final_confusion"] = confusion[-1].value if confusion else None
+            out[g][critic].append(rec)
+    for g, by in out.items():
+        if not all(by.values()):
+            raise ConfigError(f"setting {g}: no finished runs of {[c for c, r in by.items() if not r]} in the sweep")
+    return out
+
+
+def summarize(g: str, by: dict, reps: int) -> dict:
+    """A setting's curves (mean and 95% bootstrap band over seeds per critic) and its dynamic runs'
+    cluster summaries."""
+    curves = {}
+    for metric in CURVES:
+        curves[metric] = {}
+        for critic, recs in by.items():
+            series = [r["curves"][metric] for r in recs if r["curves"][metric][0]]
+            if series:
+                grid, mean, lo, hi = stats.curve_band(series, grid=100, reps=reps)
+                curves[metric][critic] = {"n": len(series), "grid": list(map(float, grid)), "mean": list(map(float, mean)),
+                                          "low": list(map(float, lo)), "high": list(map(float, hi))}
+    dyn = by.get("dynamic", [])
+    clusters = [r["clusters"] for r in dyn if "clusters" in r]
+    return {"setting": g, "what": regime.SETTINGS[g][1], "curves": curves,
+            "dynamic_runs": [{"seed": r["seed"], "run_id": r["run_id"], "final_confusion": r.get("final_confusion"),
+                              **r.get("clusters", {})} for r in dyn],
+            "own_basis_counts": [c["clusters_with_own_basis"] for c in clusters],
+            "num_clusters": len(clusters[0]["top_basis"]) if clusters else None}
+
+
+def markdown(s: dict) -> str:
+    """Per dynamic run the clusters with a basis of their own, the top shares and the final
+    confusion; the curves' final values."""
+    k = s["num_clusters"]
+    lines = [f"# Mechanism check: {s['setting']} ({s['what']})", "",
+             "Per dynamic run: how many of the K clusters lean most on a basis no other cluster leans on most, "
+             "the share of that basis in each cluster's value (1/N_b: no preference), and the final confusion δ "
+             "(1: α uniform, 1/N_b: one basis).", "",
+             f"| seed | clusters with their own basis (of {k}) | top share per cluster | final δ |", "|---|---|---|---|"]
+    for r in s["dynamic_runs"]:
+        shares = ", ".join(f"{x:.2f}" for x in r.get("top_share", []))
+        conf = f"{r['final_confusion']:.3f}" if r.get("final_confusion") is not None else "n/a"
+        lines.append(f"| {r['seed']} | {r.get('clusters_with_own_basis', 'n/a')} | {shares} | {conf} |")
+    counts = s["own_basis_counts"]
+    if counts:
+        lines += ["", f"Clusters with a basis of their own: mean {np.mean(counts):.2f} of {k} over {len(counts)} runs "
+                  f"(all {k} in {sum(c == k for c in counts)} runs)."]
+    lines += ["", "Final values of the curves (mean over seeds, last point of the band):", "",
+              "| measure | " + " | ".join(s["curves"][next(iter(CURVES))]) + " |",
+              "|---|" + "---|" * len(s["curves"][next(iter(CURVES))])]
+    for metric, label in CURVES.items():
+        cells = [f"{c['mean'][-1]:.4g} [{c['low'][-1]:.4g}, {c['high'][-1]:.4g}] (n={c['n']})"
+                 for c in s["curves"][metric].values()]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(s: dict, path: Path) -> None:
+    """One panel per curve: each critic's mean and band over env steps."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(CURVES), figsize=(4 * len(CURVES), 3.4))
+    for ax, (metric, label) in zip(axes, CURVES.items()):
+        for i, (critic, c) in enumerate(s["curves"][metric].items()):
+            ax.plot(c["grid"], c["mean"], color=f"C{i}", label=f"{critic} (n={c['n']})")
+            ax.fill_between(c["grid"], c["low"], c["high"], color=f"C{i}", alpha=0.25, linewidth=0)
+        ax.set(title=label, xlabel="env steps")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{s['setting']}: {s['what']} (mean and 95% bootstrap band over seeds)", fontsize=9)
+    save_figure(fig, path, dpi=110)

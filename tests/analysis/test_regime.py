@@ -1,0 +1,103 @@
+"""src/analysis/regime.py: the per-run measures from real MLflow histories, the paired comparison and
+power statement against a hand computation, earlier records filling cells, the table and figure."""
+import json
+
+import mlflow
+import numpy as np
+import pytest
+
+from src.analysis import regime
+from src.analysis.runs import children_by_cell
+from src.errors import ConfigError
+
+
+def test_the_grid_orders_its_cells_setting_critic_seed_and_its_key_names_the_whole_grid():
+    grid = regime.Grid(("no_cue", "shared_goal"), ("baseline", "dynamic"), 3, 4096)
+    assert grid.cells[:4] == [("no_cue", "baseline", 0), ("no_cue", "baseline", 1), ("no_cue", "baseline", 2),
+                              ("no_cue", "dynamic", 0)] and len(grid.cells) == 12
+    keys = {grid.key, regime.Grid(("no_cue",), ("baseline", "dynamic"), 3, 4096).key,
+            regime.Grid(("no_cue", "shared_goal"), ("baseline", "dynamic"), 3, 4096, ("seed=1",)).key,
+            regime.Grid(("no_cue", "shared_goal"), ("baseline", "dynamic"), 3, 8192).key}
+    assert len(keys) == 4 and all(len(k) == 16 for k in keys)
+    assert regime.Grid(("a",), ("b",), 1, 1, ("x=1", "y=2")).key == regime.Grid(("a",), ("b",), 1, 1, ("y=2", "x=1")).key
+    # the key of the grid recorded in docs/ (its parent run carries it): the formula must not drift
+    full = regime.Grid(tuple(regime.SETTINGS), ("baseline", "dynamic"), 10, 40960, ("trainer.torch_threads=1",))
+    assert full.key == "bd0458c289086b8d"
+
+
+def test_measures_and_the_paired_comparison_against_a_hand_computation(tmp_path):
+    """Children with known histories in a real MLflow store: each measure is the mean or the last
+    value of its metric; the comparison pairs by seed (a seed missing on one side drops out)."""
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    grid = regime.Grid(("default",), ("baseline", "dynamic"), 4, 40960)
+    exp_id = client.create_experiment("multiscene")
+    parent = client.create_run(exp_id, tags={"sweep_key": grid.key}).info.run_id
+    rng = np.random.default_rng(0)
+    truth = {}
+    for i, (g, critic, seed) in enumerate(grid.cells):
+        if critic == "dynamic" and seed == 3:
+            continue  # cell not finished: the pair drops out
+        rid = client.create_run(exp_id, tags={"mlflow.parentRunId": parent, "sweep_cell": str(i)}).info.run_id
+        hist = {m: rng.normal(size=5) + (1.0 if critic == "dynamic" else 0.0) for m in
+                {metric for metric, _, _ in regime.MEASURES.values()}}
+        for metric, values in hist.items():
+            for step, v in enumerate(values):
+                client.log_metric(rid, metric, float(v), step=step)
+        client.set_terminated(rid, "FINISHED")
+        truth[(critic, seed)] = {name: (hist[metric].mean() if how == "mean" else hist[metric][-1])
+                                 for name, (metric, how, _) in regime.MEASURES.items()}
+    done = children_by_cell(client, exp_id, parent, "FINISHED")
+    result = regime.collect(grid, client, done, parent)
+    assert result["key"] == grid.key and all(r["parent_run_id"] == parent for r in result["runs"] if r["run_id"])
+    got = {(r["critic"], r["seed"]): r for r in result["runs"] if r["run_id"]}
+    assert set(got) == set(truth)
+    for k, want in truth.items():
+        assert all(np.isclose(got[k][m], want[m]) for m in regime.MEASURES)
+    cmp = result["settings"][0]["vs_baseline"]["dynamic"]["return_auc"]
+    d = np.array([truth[("dynamic", s)]["return_auc"] - truth[("baseline", s)]["return_auc"] for s in range(3)])
+    assert cmp["pairs"] == 3 and np.isclose(cmp["diff"], d.mean()) and cmp["ci_low"] <= d.mean() <= cmp["ci_high"]
+    assert np.isclose(cmp["detectable"], 2.801585 * d.std(ddof=1) / np.sqrt(3), rtol=1e-5)
+    dyn = np.array([truth[("dynamic", s)]["return_auc"] for s in range(3)])
+    base = np.array([truth[("baseline", s)]["return_auc"] for s in range(3)])
+    assert np.isclose(cmp["p_greater"], np.mean([(a > b) + 0.5 * (a == b) for a in dyn for b in base]))
+    md = regime.markdown(result, [])
+    assert "| default | dynamic | 3 | " in md and f"{cmp['p_greater']:.2f}" in md
+    assert f"Runs finished: 7 of 8; by the parent run (store) they were measured in: {parent} 7." in md
+    regime.plot(result, tmp_path / "map.png")
+    assert (tmp_path / "map.png").stat().st_size > 10_000
+
+    # --previous: an earlier store's record fills the cell this store has not finished, and only that one
+    missing = next(i for i, c in enumerate(grid.cells) if c == ("default", "dynamic", 3))
+    earlier = {"parent_run_id": "elsewhere", "key": grid.key, "runs": [
+        {"cell": missing, "setting": "default", "critic": "dynamic", "seed": 3, "run_id": "r3",
+         **{m: 100.0 for m in regime.MEASURES}},
+        {"cell": 0, "setting": "default", "critic": "baseline", "seed": 0, "run_id": "r0", **{m: -100.0 for m in regime.MEASURES}}]}
+    (tmp_path / "prev.json").write_text(json.dumps(earlier))
+    merged = regime.collect(grid, client, done, parent, [tmp_path / "prev.json"])
+    assert merged["runs"][missing]["run_id"] == "r3" and merged["runs"][missing]["parent_run_id"] == "elsewhere"
+    assert merged["runs"][0]["run_id"] != "r0" and np.isclose(merged["runs"][0]["kl"], truth[("baseline", 0)]["kl"])
+    assert merged["settings"][0]["vs_baseline"]["dynamic"]["return_auc"]["pairs"] == 4
+    assert f"{parent} 7, elsewhere 1." in regime.markdown(merged, [])
+    for change, says in [({"key": "0" * 16}, "sweep key 0000000000000000"),
+                         ({"key": "0" * 16, "overrides": [], "steps": 99}, "same --steps"),
+                         ({"settings": [{"setting": "default", "overrides": ["seed=1"]}]}, "setting default ran with"),
+                         ({"runs": None}, "not a readable")]:
+        (tmp_path / "prev.json").write_text(json.dumps({**earlier, **change}))
+        with pytest.raises(ConfigError, match=says):
+            regime.collect(grid, client, done, parent, [tmp_path / "prev.json"])
+
+    # another sweep of the grid with the same steps and overrides (here: with control too) takes the
+    # runs by (setting, critic, seed) and does not run them: only its control cells are left to run
+    (tmp_path / "prev.json").write_text(json.dumps({**earlier, "key": "0" * 16, "overrides": [], "steps": grid.steps}))
+    wider = regime.Grid(("default",), ("baseline", "dynamic", "control"), 4, 40960)
+    filled = regime.previous_runs([tmp_path / "prev.json"], wider)
+    assert sorted(filled) == [0, 4 + 3]  # baseline seed 0 and dynamic seed 3, at their cells in the wider grid
+    assert filled[7]["run_id"] == "r3" and filled[7]["cell"] == 7
+
+    # --previous twice: the first file that has a cell fills it, the second fills what the first lacks
+    second = {**earlier, "parent_run_id": "second", "key": "0" * 16, "overrides": [], "steps": grid.steps, "runs": [
+        {"cell": 0, "setting": "default", "critic": "dynamic", "seed": 3, "run_id": "other r3", **{m: 1.0 for m in regime.MEASURES}},
+        {"cell": 1, "setting": "default", "critic": "control", "seed": 1, "run_id": "c1", **{m: 2.0 for m in regime.MEASURES}}]}
+    (tmp_path / "second.json").write_text(json.dumps(second))
+    filled = regime.previous_runs([tmp_path / "prev.json", tmp_path / "second.json"], wider)
+    assert sorted(filled) == [0, 7, 8 + 1] and filled[7]["run_id"] == "r3" and filled[9]["parent_run_id"] == "second"
