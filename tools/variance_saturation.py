@@ -20,7 +20,7 @@ as one job array and the command returns; --collect afterwards makes the outputs
 At the end (and with --collect): the mean of diagnostics/advantage_variance over each finished run's
 updates (E[psi^2] of the raw GAE advantages, in normalized-reward units; the paper averages over
 the first 5M steps of baseline PPO), per cell and per level count (mean and 95% bootstrap CI over
-seeds, src/stats.py); printed as a table, written to <out>/variance_saturation.{json,md,png} (variance
+seeds, src/analysis/saturation.py); printed as a table, written to <out>/variance_saturation.{json,md,png} (variance
 against level count, log x) and logged as artifacts of the parent. Exit 0 when every cell is
 finished, 1 when some failed or are missing (after the plot of the finished ones), 2 on bad arguments.
 """
@@ -31,11 +31,12 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from src import sweep
-from src.analysis.runs import metric_history
+from src.analysis import saturation
+from src.analysis.outputs import publish
+from src.config import load_config
 from src.errors import ConfigError
+from src.runtime.tracking import experiment_name, tracking_uri
 from tools.cli import (
     ArgumentParser,
     add_launcher_arguments,
@@ -46,7 +47,6 @@ from tools.cli import (
     sweep_cells,
 )
 
-METRIC = "diagnostics/advantage_variance"
 KIND = "variance_saturation"
 
 
@@ -77,9 +77,6 @@ def parse_args(argv):
 
 def definition(args) -> "sweep.Sweep":
     """The sweep: one cell per (levels, seed), in the config's experiment; nothing is created."""
-    from src.config import load_config
-    from src.runtime.tracking import experiment_name, tracking_uri
-
     cfg = load_config(args.config, args.overrides)
     key = hashlib.sha1(json.dumps([args.config, args.level_counts, args.steps, args.seeds, args.levels_key,
                                    sorted(args.overrides)]).encode()).hexdigest()[:16]
@@ -94,84 +91,16 @@ def definition(args) -> "sweep.Sweep":
                        params=params, key=key)
 
 
-def collect(args, tracker, parent: str) -> dict:
-    from src import stats
-
-    done = tracker.children(parent, "FINISHED")
-    cells = []
-    for i, (L, seed) in enumerate(args.cells):
-        if i not in done:
-            cells.append({"cell": i, "levels": L, "seed": seed, "run_id": None, "mean_advantage_variance": None})
-            continue
-        run = done[i][0]
-        hist = metric_history(tracker.client, run.info.run_id, METRIC)
-        mean = float(np.mean([m.value for m in hist])) if hist else None
-        cells.append({"cell": i, "levels": L, "seed": seed, "run_id": run.info.run_id, "updates": len(hist),
-                      "mean_advantage_variance": mean})
-    per_level = []
-    for L in args.level_counts:
-        x = np.array([c["mean_advantage_variance"] for c in cells
-                      if c["levels"] == L and c["mean_advantage_variance"] is not None], dtype=float)
-        row = {"levels": L, "seeds": int(x.size)}
-        if x.size:
-            row["mean"], row["ci_low"], row["ci_high"] = stats.mean_ci(x, reps=2000)
-        per_level.append(row)
-    return {"parent_run_id": parent, "config": args.config, "steps": args.steps, "cells": cells,
-            "per_level": per_level}
-
-
-def plot(result: dict, path: Path, title: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    pts = [(c["levels"], c["mean_advantage_variance"]) for c in result["cells"] if c["mean_advantage_variance"]]
-    if pts:
-        ax.scatter(*zip(*pts), s=14, color="gray", alpha=0.7, label="one seed")
-    rows = [r for r in result["per_level"] if r["seeds"]]
-    if rows:
-        L = np.array([r["levels"] for r in rows])
-        m = np.array([r["mean"] for r in rows])
-        ax.errorbar(L, m, yerr=[m - [r["ci_low"] for r in rows], [r["ci_high"] for r in rows] - m], marker="o",
-                    capsize=3, label="mean over seeds (95% CI)")
-    ys = [v for _, v in pts]
-    log_y = bool(ys) and min(ys) > 0 and max(ys) / min(ys) > 100  # values orders of magnitude apart
-    ax.set(xscale="log", yscale="log" if log_y else "linear", xlabel="training levels",
-           ylabel="mean E[psi^2] over the run", title=title)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def markdown(result: dict, failures: list) -> str:
-    lines = ["| levels | seed | mean advantage variance | updates | run |", "|---|---|---|---|---|"]
-    for c in result["cells"]:
-        v = c["mean_advantage_variance"]
-        lines.append(f"| {c['levels']} | {c['seed']} | {'missing' if v is None else f'{v:.4g}'} | "
-                     f"{c.get('updates', '')} | {c['run_id'] or ''} |")
-    lines += ["", "| levels | seeds | mean | 95% CI |", "|---|---|---|---|"]
-    for r in result["per_level"]:
-        lines.append(f"| {r['levels']} | {r['seeds']} | " + (f"{r['mean']:.4g} | [{r['ci_low']:.4g}, {r['ci_high']:.4g}] |"
-                                                            if r["seeds"] else "n/a | |"))
-    for f in failures:
-        lines.append(f"\nfailed: cell {f['cell']} (levels={f['levels']} seed={f['seed']}) exit {f['exit_code']}, "
-                     f"log {f['log']}")
-    return "\n".join(lines) + "\n"
-
-
 def finish(args, tracker, parent: str, out: Path, failures: list, status: str | None = None) -> int:
-    result = collect(args, tracker, parent)
+    result = saturation.collect(tracker.client, tracker.children(parent, "FINISHED"), args.cells, parent,
+                                args.config, args.steps)
     result["failures"] = failures
     files = [out / "variance_saturation.json", out / "variance_saturation.md", out / "variance_saturation.png"]
     files[0].write_text(json.dumps(result, indent=2))
-    md = markdown(result, failures)
+    md = saturation.markdown(result, failures)
     files[1].write_text(md)
-    plot(result, files[2], f"{Path(args.config).stem}: {args.steps} env steps per run, {args.seeds} seed(s)")
-    for f in files:
-        tracker.client.log_artifact(parent, str(f))
+    saturation.plot(result, files[2], f"{Path(args.config).stem}: {args.steps} env steps per run, {args.seeds} seed(s)")
+    publish(files, tracker.client, parent)
     missing = tracker.finish(parent, status)
     print(md, end="")
     print(f"parent run {parent}: {len(args.cells) - len(missing)}/{len(args.cells)} cells finished"

@@ -12,6 +12,7 @@ from pathlib import Path
 import mlflow
 import pytest
 
+from src.analysis import saturation
 from tools import variance_saturation as vs
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -80,7 +81,7 @@ def test_sweep_resumes_after_a_child_is_killed(tmp_path, mlflow_uri):
         child = client.get_run(c["run_id"])
         assert child.data.tags["mlflow.parentRunId"] == parent.info.run_id
         assert child.data.params["env.multiscene.num_scenes"] == str(c["levels"])
-        values = [m.value for m in client.get_metric_history(c["run_id"], vs.METRIC)]
+        values = [m.value for m in client.get_metric_history(c["run_id"], saturation.METRIC)]
         assert len(values) == 32 and abs(sum(values) / len(values) - c["mean_advantage_variance"]) < 1e-9
 
 
