@@ -38,14 +38,13 @@ from pathlib import Path
 
 import numpy as np
 
-from src.analysis.mixtures import information_criteria, mixture_fits
-from src.analysis.outputs import publish, save_figure
-from src.config.schema import CONFIG_DIR
+from src.analysis import value_clusters as vc
+from src.analysis.outputs import publish
 from src.errors import ConfigError
+from src.runtime.tracking import tool_run, tracking_uri
 from tools.cli import ArgumentParser, one_line_errors, require_positive
 
 EXPERIMENT = "analysis"
-COVARIANCES = ("diag", "full", "spherical", "tied")
 
 
 def parse_args(argv):
@@ -55,7 +54,7 @@ def parse_args(argv):
     p.add_argument("--max-components", type=int, default=10, help="fit GMMs of 1..K components")
     p.add_argument("--pca-variance", type=float, default=0.9, help="share of the variance the PCs keep")
     p.add_argument("--pca-max", type=int, default=10, help="at most this many PCs (and N-1)")
-    p.add_argument("--covariance", choices=COVARIANCES, default="tied", help="GMM covariance type (scikit-learn)")
+    p.add_argument("--covariance", choices=vc.COVARIANCES, default="tied", help="GMM covariance type (scikit-learn)")
     p.add_argument("--n-init", type=int, default=5, help="EM restarts per GMM")
     p.add_argument("--seed", type=int, default=0, help="GMM and state-sampling seed")
     p.add_argument("--plot-states", type=int, default=4, help="states drawn in the value-histogram figure")
@@ -75,146 +74,8 @@ def parse_args(argv):
     return args
 
 
-def load_values(path: Path, key: str = "values") -> tuple[np.ndarray, dict]:
-    """(values [N, K], meta) of an estimate_true_values npz, checked."""
-    if not path.is_file():
-        raise ConfigError(f"--values {path} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            values = np.asarray(data[key], dtype=float)
-            meta = json.loads(str(data["meta"])) if "meta" in data.files else {}
-    except KeyError:
-        raise ConfigError(f"--values {path} has no '{key}' array (not written by estimate_true_values?)") from None
-    except Exception as exc:
-        raise ConfigError(f"--values {path} cannot be read as an npz file: {type(exc).__name__}") from None
-    if values.ndim != 2 or min(values.shape) < 2:
-        raise ConfigError(f"--values {path}: 'values' must be [N levels x K states] with N, K >= 2, "
-                          f"got shape {values.shape}")
-    if not np.isfinite(values).all():
-        raise ConfigError(f"--values {path}: 'values' has non-finite entries (a Procgen rollout matrix has "
-                          "only own-level entries; cluster the fine-tuned matrix)")
-    return values, meta
-
-
-def per_state_fits(values: np.ndarray, states, seed: int, max_c: int = 5) -> dict:
-    """For each state k in `states`, the AIC-best 1-D GMM over the levels' values (one k-means init)."""
-    best = {}
-    for k in states:
-        x = values[:, k:k + 1]
-        fits = mixture_fits(x, range(1, min(max_c, len(x) - 1) + 1), seed=seed)
-        best[int(k)] = fits[int(np.argmin([g.aic(x) for g in fits]))]
-    return best
-
-
-def spread_states(values: np.ndarray, count: int) -> list:
-    """The `count` states whose values spread most across levels (the ones plotted)."""
-    return [int(k) for k in np.argsort(-values.std(axis=0), kind="stable")[:count]]
-
-
-def multivariate_aic(values: np.ndarray, args) -> dict:
-    """AIC (and BIC) of GMMs with C = 1..max on the levels' value vectors, after PCA (module docstring)."""
-    from sklearn.decomposition import PCA
-
-    N, K = values.shape
-    pca = PCA(min(args.pca_max, N - 1, K), svd_solver="full").fit(values)
-    cum = np.cumsum(pca.explained_variance_ratio_)
-    dims = min(int(np.searchsorted(cum, args.pca_variance)) + 1, len(cum))
-    x = pca.transform(values)[:, :dims]
-    cs = list(range(1, min(args.max_components, N) + 1))
-    aic, bic = information_criteria(x, mixture_fits(x, cs, args.covariance, args.n_init, args.seed))
-    return {"components": cs, "aic": aic, "aic_per_level": [a / N for a in aic], "best": cs[int(np.argmin(aic))],
-            "bic": bic, "best_bic": cs[int(np.argmin(bic))], "pca_dims": dims,
-            "pca_explained_variance": float(cum[dims - 1])}
-
-
-def plot_aic(results: list, path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.6))
-    for i, r in enumerate(results):
-        a = r["multivariate"]
-        ax.plot(a["components"], a["aic_per_level"], marker="o", ms=4, color=f"C{i}",
-                label=f"{r['label']} (best C={a['best']})")
-        ax.plot([a["best"]], [a["aic_per_level"][a["best"] - 1]], "*", ms=14, color=f"C{i}")
-    ax.set(xlabel="GMM components C", ylabel="AIC / N", title="AIC of GMM fits to V(s, M) (paper Fig. 7)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    save_figure(fig, path)
-
-
-def plot_states(values: np.ndarray, fits: dict, chosen: list, label: str, path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(chosen), figsize=(3.2 * len(chosen), 2.8), squeeze=False)
-    for ax, k in zip(axes[0], chosen):
-        x, g = values[:, k], fits[k]
-        pad = 0.1 * (x.max() - x.min() + 1e-9)
-        grid = np.linspace(x.min() - pad, x.max() + pad, 300)
-        ax.hist(x, bins=min(30, max(5, len(x) // 2)), density=True, color="lightgray", edgecolor="gray")
-        ax.plot(grid, np.exp(g.score_samples(grid[:, None])), "k", lw=1.5, label=f"GMM, {g.n_components} comp.")
-        for w, m, v in zip(g.weights_, g.means_[:, 0], g.covariances_.reshape(-1)):
-            ax.plot(grid, w * np.exp(-(grid - m) ** 2 / (2 * v)) / np.sqrt(2 * np.pi * v), "--", lw=1)
-        ax.set(title=f"state {k}", xlabel=f"V(s_{k}, M) over {len(x)} levels")
-        ax.legend(fontsize=7)
-    axes[0, 0].set_ylabel("density")
-    fig.suptitle(f"Per-state value distributions across levels (paper Fig. 2): {label}", fontsize=9)
-    save_figure(fig, path)
-
-
-def config_path(name: str) -> Path:
-    return Path(name) if "/" in name or name.endswith(".yaml") else CONFIG_DIR / f"{name}.yaml"
-
-
-def write_config(path: Path, base: str, best: int, source: str, force: bool) -> None:
-    """configs/NAME.yaml with _base_ and model.num_basis, checked by load_config, written atomically."""
-    from src.config import load_config, resolve_config_path
-
-    if path.exists() and not force:
-        raise ConfigError(f"--write-config {path} exists; pass --force to overwrite")
-    base_path = resolve_config_path(base).resolve()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rel = base_path.name if base_path.parent == path.parent.resolve() else str(base_path)
-    text = (f"# N_b chosen by tools/cluster_values.py: the AIC-best number of GMM components on {source}\n"
-            f"_base_: {rel}\nmodel:\n  critic: dynamic\n  num_basis: {best}\n")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".yaml")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        cfg = load_config(tmp)  # the new file must load as a valid run config
-        if cfg.model.num_basis != best:
-            raise ConfigError(f"--write-config: {path} does not set model.num_basis={best}")
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-
-
-def analyse(args) -> list:
-    from threadpoolctl import threadpool_limits
-
-    results = []
-    for path in args.values:
-        values, meta = load_values(path, args.key)
-        N, K = values.shape
-        plotted = spread_states(values, args.plot_states)
-        rng = np.random.default_rng(args.seed)
-        summary_states = sorted(rng.choice(K, min(K, args.per_state), replace=False).tolist())
-        with threadpool_limits(1):  # tiny fits: extra BLAS threads only contend for the cores
-            fits = per_state_fits(values, sorted(set(plotted) | set(summary_states)), args.seed)
-            multi = multivariate_aic(values, args)
-        label = f"{meta.get('game', path.stem)}{'' if args.key == 'values' else ' ' + args.key}, N={N} levels, K={K} states"
-        results.append({"file": str(path), "label": label, "meta": meta, "values": values, "fits": fits,
-                        "plotted": plotted, "multivariate": multi,
-                        "per_state_components": {k: fits[k].n_components for k in summary_states}})
-    return results
-
-
 def log_run(uri: str, files: list, results: list) -> str:
-    from src.runtime.tracking import tool_run
-
+    """The analysis run (experiment 'analysis', kind=clusters): the best C, the AIC curve, the files."""
     meta = results[0]["meta"]
     tags = {"kind": "clusters", "source_run_id": str(meta.get("source_run_id")),
             "values_files": ",".join(r["file"] for r in results)[:5000]}
@@ -230,17 +91,18 @@ def log_run(uri: str, files: list, results: list) -> str:
 @one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
-    target = config_path(args.write_config) if args.write_config else None
+    target = vc.config_path(args.write_config) if args.write_config else None
     if target is not None and target.exists() and not args.force:
         raise ConfigError(f"--write-config {target} exists; pass --force to overwrite")
-    results = analyse(args)
+    fit = vc.FitOptions(args.max_components, args.pca_variance, args.pca_max, args.covariance, args.n_init, args.seed)
+    results = vc.analyse(args.values, args.key, fit, args.plot_states, args.per_state)
     first = results[0]
     out = args.out or Path("outputs/clusters") / Path(first["file"]).stem
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out, prefix=".tmp."))
     try:
-        plot_aic(results, tmp / "aic.png")
-        plot_states(first["values"], first["fits"], first["plotted"], first["label"], tmp / "states_gmm.png")
+        vc.plot_aic(results, tmp / "aic.png")
+        vc.plot_states(first["values"], first["fits"], first["plotted"], first["label"], tmp / "states_gmm.png")
         summary = [{"file": r["file"], "label": r["label"], "source_run_id": r["meta"].get("source_run_id"),
                     "covariance": args.covariance, "n_init": args.n_init, **r["multivariate"],
                     "per_state_components": r["per_state_components"],
@@ -250,12 +112,11 @@ def main(argv=None) -> int:
         files = [tmp / n for n in ("aic.png", "states_gmm.png", "clusters.json")]
         rid = None
         if not args.no_log:
-            from src.runtime.tracking import tracking_uri
             rid = log_run(args.tracking_uri or first["meta"].get("source_tracking_uri") or tracking_uri(),
                           files, results)
         if target is not None:
             base = args.base or f"{first['meta'].get('game', 'coinrun')}_dynamic.yaml"
-            write_config(target, base, first["multivariate"]["best"], first["file"], args.force)
+            vc.write_config(target, base, first["multivariate"]["best"], first["file"], args.force)
         for f in files:
             os.replace(f, out / f.name)
     finally:
