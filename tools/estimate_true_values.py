@@ -35,7 +35,7 @@ Output: an npz (values = the fine-tuned matrix, or the rollout one with --method
 state_level, each method's matrix, stderr, v_hat, meta = JSON) written atomically, and an MLflow run
 in experiment 'analysis' (tags kind=true_values, source_run_id = the checkpoint's run) with the
 npz, summary.json and values.png. Bad arguments or files: one 'error:' line, exit 2, nothing written.
-The estimators themselves are in src/analysis/true_value_methods.py.
+The estimators are in src/analysis/true_value_methods.py, their assembly in true_value_matrix.py.
 """
 from __future__ import annotations
 
@@ -45,21 +45,13 @@ import shutil
 import sys
 import tempfile
 import time
+from dataclasses import fields
 from pathlib import Path
 
-import numpy as np
-
+from src.analysis import true_value_matrix as tvm
 from src.analysis.outputs import publish, save_figure
-from src.analysis.true_value_methods import (
-    Features,
-    compare,
-    finetune_matrix,
-    reward_scale,
-    rollout_values,
-    sample_states,
-    training_levels,
-)
 from src.errors import ConfigError
+from src.runtime.tracking import tool_run, tracking_uri
 from tools.cli import ArgumentParser, one_line_errors, require_positive
 
 EXPERIMENT = "analysis"
@@ -70,7 +62,7 @@ def parse_args(argv):
     p.add_argument("--checkpoint", required=True, type=Path, help="the trained run's checkpoint (.ckpt)")
     p.add_argument("--levels", type=int, default=50, help="N levels (default 50)")
     p.add_argument("--states", type=int, default=1000, help="K sampled states (default 1000)")
-    p.add_argument("--method", choices=("finetune", "rollout", "both"), default="finetune",
+    p.add_argument("--method", choices=tvm.METHODS, default="finetune",
                    help="finetune a critic per level (the paper's), Monte Carlo rollouts, or both")
     p.add_argument("--rollouts", type=int, default=4, help="MC rollouts per (state, first action)")
     p.add_argument("--finetune-envs", type=int, default=16, help="envs collecting each level's finetuning data")
@@ -92,118 +84,9 @@ def parse_args(argv):
     return args
 
 
-# ---- figure and outputs ---------------------------------------------------------------------------
-def figure(result: dict, title: str):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    V = result["values"]
-    has_mc = "rollout_values" in result and "finetune_values" in result
-    fig, axes = plt.subplots(1, 2 if has_mc else 1, figsize=(10 if has_mc else 5.5, 3.8), squeeze=False)
-    order = np.argsort(result["state_level"], kind="stable")
-    im = axes[0, 0].imshow(V[:, order], aspect="auto", cmap="viridis", interpolation="nearest")
-    axes[0, 0].set(xlabel="state k (grouped by its own level)", ylabel="level M", title="V(s_k, M)")
-    fig.colorbar(im, ax=axes[0, 0])
-    if has_mc:
-        own = result["levels"][:, None] == result["state_level"][None, :]
-        ax = axes[0, 1]
-        mc, se = result["rollout_values"][own], result["rollout_stderr"][own]
-        ax.errorbar(mc, result["finetune_values"][own], xerr=1.96 * se, fmt="o", ms=3, alpha=0.6,
-                    label="fine-tuned head of the state's level")
-        ax.scatter(mc, result["v_hat"], s=6, color="gray", alpha=0.5, label="common critic V_hat")
-        lo, hi = np.nanmin(mc), np.nanmax(mc)
-        ax.plot([lo, hi], [lo, hi], "k:", lw=1)
-        ax.set(xlabel="Monte Carlo V (±1.96 se)", ylabel="estimate", title="own-level entries")
-        ax.legend(fontsize=7)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    return fig
-
-
-def estimate(args, log=print) -> dict:
-    import torch
-
-    from src.run.checkpoints import datamodule_state, load_checkpoint
-
-    torch.set_num_threads(args.threads)
-    cfg, agent, ckpt = load_checkpoint(args.checkpoint)
-    lo, hi = training_levels(cfg)
-    if args.levels > hi - lo:
-        raise ConfigError(f"--levels={args.levels} but the checkpoint trained on {hi - lo} levels [{lo}, {hi})")
-    for p in agent.parameters():
-        p.requires_grad_(False)  # frozen: only the copies of the critic head are trained
-    levels = np.sort(np.random.default_rng(args.seed).choice(np.arange(lo, hi), args.levels, replace=False))
-    scale = reward_scale(cfg, ckpt)
-    feats = Features(agent)
-    times, result = {}, {"levels": levels}
-    start = time.perf_counter()
-    snap, result["state_level"], h_eval, v_hat = sample_states(agent, cfg, levels, args.states,
-                                                               args.max_start_step, args.seed, feats)
-    result["v_hat"] = v_hat * scale
-    times["sample"] = time.perf_counter() - start
-    if args.method in ("finetune", "both"):
-        start = time.perf_counter()
-        for p in agent.critic.parameters():
-            p.requires_grad_(True)  # the head copies inherit it
-        result["finetune_values"] = finetune_matrix(agent, cfg, levels, h_eval, scale, args, feats, log)
-        for p in agent.critic.parameters():
-            p.requires_grad_(False)
-        times["finetune"] = time.perf_counter() - start
-    if args.method in ("rollout", "both"):
-        start = time.perf_counter()
-        result["rollout_values"], result["rollout_stderr"] = rollout_values(
-            agent, cfg, snap, levels, result["state_level"], args.rollouts, args.seed)
-        times["rollout"] = time.perf_counter() - start
-    feats.close()
-    result["values"] = result["finetune_values" if args.method != "rollout" else "rollout_values"]
-    summary = {}
-    if args.method == "both":
-        own = levels[:, None] == result["state_level"][None, :]
-        mc, se = result["rollout_values"], result["rollout_stderr"]
-        summary["finetune_own_level"] = compare(result["finetune_values"][own], mc[own], se[own])
-        summary["common_critic_own_level"] = compare(np.broadcast_to(result["v_hat"], own.shape)[own], mc[own],
-                                                     se[own])
-        if cfg.env.name == "multiscene":
-            summary["finetune_all_entries"] = compare(result["finetune_values"], mc, se)
-            cluster = scene_cluster(cfg, hi)
-            same = cluster[levels][:, None] == cluster[result["state_level"]][None, :]
-            for name, mask in (("same_cluster_other_level", same & ~own), ("other_cluster", ~same)):
-                if mask.any():
-                    summary[f"finetune_{name}"] = compare(result["finetune_values"][mask], mc[mask], se[mask])
-    run = ckpt.get("mlflow") or {}
-    meta = {"checkpoint": str(Path(args.checkpoint).resolve()), "source_run_id": run.get("run_id"),
-            "env_family": cfg.env.name, "game": cfg.env.game, "critic": cfg.model.critic,
-            "env_steps": int(datamodule_state(ckpt).get("env_steps", 0)),
-            "method": args.method, "num_levels": int(len(levels)), "num_states": int(args.states),
-            "rollouts": args.rollouts, "finetune_envs": args.finetune_envs, "finetune_steps": args.finetune_steps,
-            "epochs": args.epochs, "lr": args.lr, "seed": args.seed, "gamma": cfg.algo.gamma,
-            "gae_lambda": cfg.algo.gae_lambda, "reward_scale": scale, "seconds": times, "summary": summary,
-            "source_tracking_uri": run.get("tracking_uri"),
-            "config_yaml": __import__("omegaconf").OmegaConf.to_yaml(cfg),
-            "values_rows": "levels", "values_columns": "states"}
-    if cfg.env.name == "multiscene":
-        meta["designed_clusters"] = int(cfg.env.multiscene.num_clusters)
-        result["level_cluster"] = scene_cluster(cfg, hi)[levels]
-    result["meta"] = meta
-    return result
-
-
-def scene_cluster(cfg, num_scenes: int) -> np.ndarray:
-    """The designed cluster of multiscene scenes 0..num_scenes-1."""
-    from src.envs.multiscene import scene_table
-    m = cfg.env.multiscene
-    return scene_table(num_scenes, m.num_clusters, m.cluster_gap, m.cluster_std, m.design_seed)[0]
-
-
-def write_npz(path: Path, result: dict) -> None:
-    with open(path, "wb") as f:
-        np.savez(f, **{k: v for k, v in result.items() if k != "meta"}, meta=json.dumps(result["meta"]))
-
-
 def log_run(uri: str, out: Path, result: dict) -> str:
-    from src.runtime.tracking import tool_run
-
+    """The analysis run (experiment 'analysis', kind=true_values): parameters, the summary's
+    metrics, the npz, summary.json and values.png."""
     meta = result["meta"]
     tags = {"kind": "true_values", "source_run_id": str(meta["source_run_id"]),
             "source_checkpoint": meta["checkpoint"], "method": meta["method"]}
@@ -218,13 +101,14 @@ def log_run(uri: str, out: Path, result: dict) -> str:
         with tempfile.TemporaryDirectory() as tmp:
             summary = Path(tmp) / "summary.json"
             summary.write_text(json.dumps({k: v for k, v in meta.items() if k != "config_yaml"}, indent=2))
-            fig = figure(result, f"{meta['game']} {meta['critic']} @ {meta['env_steps']} env steps: "
+            fig = tvm.figure(result, f"{meta['game']} {meta['critic']} @ {meta['env_steps']} env steps: "
                                  f"N={meta['num_levels']} levels, K={meta['num_states']} states")
             publish((out, summary, save_figure(fig, Path(tmp) / "values.png", tight=False)), client, rid)
     return rid
 
 
 def default_out(args, result) -> Path:
+    """--out, or outputs/true_values/<source run>_<method>.npz."""
     return args.out or Path("outputs/true_values") / f"{result['meta']['source_run_id'] or 'checkpoint'}_{args.method}.npz"
 
 
@@ -234,7 +118,8 @@ def main(argv=None) -> int:
     if args.out is not None and args.out.exists() and not args.force:
         raise ConfigError(f"--out {args.out} exists; pass --force to overwrite")
     start = time.perf_counter()
-    result = estimate(args, log=lambda m: print(m, file=sys.stderr))
+    options = tvm.Options(**{f.name: getattr(args, f.name) for f in fields(tvm.Options)})
+    result = tvm.estimate(options, log=lambda m: print(m, file=sys.stderr))
     meta = result["meta"]
     out = default_out(args, result)
     if out.exists() and not args.force:
@@ -244,9 +129,8 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=".true_values."))
     rid = None
     try:  # written and logged under its final name in a temp folder, then renamed into place
-        write_npz(tmp / out.name, result)
+        tvm.write_npz(tmp / out.name, result)
         if not args.no_log:
-            from src.runtime.tracking import tracking_uri
             rid = log_run(args.tracking_uri or meta["source_tracking_uri"] or tracking_uri(), tmp / out.name,
                           result)
         os.replace(tmp / out.name, out)

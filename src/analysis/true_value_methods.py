@@ -140,17 +140,20 @@ def finetune_head(critic, data: dict, scale: float, gamma: float, lam: float, ep
     return head.eval()
 
 
-def finetune_matrix(agent, cfg, levels, h_eval, scale, args, feats, log=print) -> np.ndarray:
+def finetune_matrix(agent, cfg, levels, h_eval, scale, opts, feats, log=print) -> np.ndarray:
+    """V[i, k] = a copy of the critic head fine-tuned on level levels[i] (paper §7.1), read at the
+    sampled states' recurrent states h_eval (rescaled to raw reward units). `opts` carries seed,
+    finetune_envs, finetune_steps, epochs and lr (true_value_matrix.Options)."""
     import torch
 
-    gen = torch.Generator().manual_seed(args.seed + 1)
+    gen = torch.Generator().manual_seed(opts.seed + 1)
     V = np.zeros((len(levels), len(h_eval)))
     for i, level in enumerate(levels):
-        env = level_env(cfg, int(level), args.finetune_envs, seed=args.seed * 1000 + 300 + i)
-        data = level_data(agent, env, args.finetune_steps, gen, feats)
+        env = level_env(cfg, int(level), opts.finetune_envs, seed=opts.seed * 1000 + 300 + i)
+        data = level_data(agent, env, opts.finetune_steps, gen, feats)
         env.close()
-        head = finetune_head(agent.critic, data, scale, cfg.algo.gamma, cfg.algo.gae_lambda, args.epochs,
-                             args.lr, gen)
+        head = finetune_head(agent.critic, data, scale, cfg.algo.gamma, cfg.algo.gae_lambda, opts.epochs,
+                             opts.lr, gen)
         with torch.no_grad():
             V[i] = head(h_eval)["value"].double().numpy() * scale
         if (i + 1) % max(1, len(levels) // 5) == 0:
