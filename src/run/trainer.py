@@ -1,4 +1,4 @@
-"""The Lightning wiring of a run, shared by a fresh run and a resumed one (src/train.py): the
+"""The Lightning wiring of a run, shared by a fresh run and a resumed one (src/run/fit.py): the
 machine checks, threads and seeds, the algorithm module with its rollout DataModule, the
 callbacks a config names, and the Trainer with checkpoints, diagnostics, evaluation and DDP."""
 from __future__ import annotations

@@ -137,16 +137,16 @@ def test_same_seed_same_losses_on_cpu(tmp_path, mlflow_uri):
 def test_a_signal_before_fit_starts_stops_at_its_start_with_a_killed_run(tmp_path, mlflow_uri, monkeypatch):
     """SIGTERM while the run is being set up (here: while its config is logged), before trainer.fit:
     training stops as it starts, with the step-0 checkpoint as the resume point and the run KILLED."""
-    import src.runtime.tracking
+    import src.run.fit
     from src.runtime.faults import TrainingInterrupted
 
-    log_config = src.runtime.tracking.log_config
+    log_config = src.run.fit.log_config
 
     def log_then_signal(logger, cfg):
         log_config(logger, cfg)
         os.kill(os.getpid(), signal.SIGTERM)
 
-    monkeypatch.setattr(src.runtime.tracking, "log_config", log_then_signal)
+    monkeypatch.setattr(src.run.fit, "log_config", log_then_signal)
     with pytest.raises(TrainingInterrupted) as info:
         train(tiny_cfg(tmp_path, mlflow_uri, 3))
     stop = info.value
