@@ -14,6 +14,7 @@ from src import stats
 from src.analysis.outputs import save_figure
 from src.analysis.runs import curve, search_all
 from src.errors import ConfigError
+from src.runtime.figures import subplots
 
 CURVE = "charts/episode_return"
 FINAL = {"train": "eval/train_levels/episode_return", "test": "eval/test_levels/episode_return"}
@@ -168,11 +169,7 @@ def write_csv(path, rows, poi) -> None:
 
 def plot(path, runs, experiments, reps) -> None:
     """Per experiment, each variant's mean training return over seeds with its 95% band."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(experiments), figsize=(5.5 * len(experiments), 4), squeeze=False)
+    fig, axes = subplots(1, len(experiments), figsize=(5.5 * len(experiments), 4), squeeze=False)
     for ax, task in zip(axes[0], experiments):
         for i, v in enumerate(ordered(runs)):
             curves = [r["curve"] for r in runs[v].get(task, []) if r["curve"][0]]

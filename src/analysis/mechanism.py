@@ -26,6 +26,7 @@ from src.analysis.outputs import save_figure
 from src.analysis.runs import curve, metric_history
 from src.config import load_config
 from src.errors import ConfigError
+from src.runtime.figures import subplots
 
 CURVES = {"charts/episode_return": "training episode return", "variance/prediction_error": "E[(V - V_hat)^2]",
           "diagnostics/advantage_variance": "E[psi^2]", "diagnostics/kl_old_new": "KL(old || new)"}
@@ -126,11 +127,7 @@ def markdown(s: dict) -> str:
 
 def plot(s: dict, path: Path) -> None:
     """One panel per curve: each critic's mean and band over env steps."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(CURVES), figsize=(4 * len(CURVES), 3.4))
+    fig, axes = subplots(1, len(CURVES), figsize=(4 * len(CURVES), 3.4))
     for ax, (metric, label) in zip(axes, CURVES.items()):
         for i, (critic, c) in enumerate(s["curves"][metric].items()):
             ax.plot(c["grid"], c["mean"], color=f"C{i}", label=f"{critic} (n={c['n']})")

@@ -13,6 +13,7 @@ from src.analysis.mixtures import information_criteria, mixture_fits
 from src.analysis.outputs import save_figure
 from src.analysis.runs import curve
 from src.config.schema import VARIANTS
+from src.runtime.figures import subplots
 
 COLUMNS = [("return_train", "eval/train_levels/episode_return", "return (train scenes)"),
            ("return_test", "eval/test_levels/episode_return", "return (test scenes)"),
@@ -141,11 +142,7 @@ def write_gmm_csv(path: Path, runs: list) -> None:
 def plot(out: Path, runs: list, reps: int) -> list:
     """prediction_error.png (per variant, mean and band over seeds) and gmm_aic.png (AIC per
     component count, per run); returns their paths."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    fig, ax = subplots(figsize=(6.5, 4))
     for i, v in enumerate(VARIANTS):
         curves = [r["curve"] for r in runs if r["variant"] == v and r["curve"][0]]
         if not curves:
@@ -159,7 +156,7 @@ def plot(out: Path, runs: list, reps: int) -> list:
     ax.legend(fontsize=8)
     save_figure(fig, out / "prediction_error.png")
 
-    fig, axes = plt.subplots(1, len(VARIANTS), figsize=(4 * len(VARIANTS), 3.2), sharey=True)
+    fig, axes = subplots(1, len(VARIANTS), figsize=(4 * len(VARIANTS), 3.2), sharey=True)
     for ax, v in zip(axes, VARIANTS):
         for r in (r for r in runs if r["variant"] == v):
             ax.plot(np.arange(1, len(r["aic_true"]) + 1), np.array(r["aic_true"]) / len(r["true_values"]),

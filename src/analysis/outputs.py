@@ -1,4 +1,4 @@
-"""Writing an analysis's outputs, once for every tool: a figure saved and closed, and the files of a
+"""Writing an analysis's outputs, once for every tool: a figure saved, and the files of a
 result logged to its MLflow run and copied where the docs keep them."""
 from __future__ import annotations
 
@@ -7,13 +7,10 @@ from pathlib import Path
 
 
 def save_figure(fig, path: Path, dpi: int = 120, tight: bool = True) -> Path:
-    """`fig` (matplotlib) written to `path` and closed."""
-    import matplotlib.pyplot as plt  # here: the tools import this module before they plot anything
-
+    """`fig` (a matplotlib Figure, e.g. from src.runtime.figures.subplots) written to `path`."""
     if tight:
         fig.tight_layout()
     fig.savefig(path, dpi=dpi)
-    plt.close(fig)
     return Path(path)
 
 

@@ -15,6 +15,7 @@ from src.analysis.outputs import save_figure
 from src.analysis.runs import children_by_cell
 from src.errors import ConfigError
 from src.evaluate import select_best
+from src.runtime.figures import subplots
 
 PAPER = Path(__file__).resolve().parent / "paper_values.yaml"  # the paper's numbers
 TRAIN, CURVE = "eval/train_levels/episode_return", "charts/episode_return"
@@ -193,11 +194,7 @@ def write_csv(path: Path, rows: list, key: str) -> None:
 
 def plot(path: Path, rows: list, key: str, columns: list, paper_cols: dict, title: str) -> None:
     """Grouped bars of our means with CI whiskers; the paper's values as black ticks."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.3 * len(rows) * max(1, len(columns)) * 0.5 + 2), 3.8))
+    fig, ax = subplots(figsize=(max(5.0, 1.3 * len(rows) * max(1, len(columns)) * 0.5 + 2), 3.8))
     width = 0.8 / max(1, len(columns))
     for j, col in enumerate(columns):
         xs = [i + (j - (len(columns) - 1) / 2) * width for i in range(len(rows))]

@@ -27,6 +27,7 @@ from src import stats
 from src.analysis.outputs import save_figure
 from src.analysis.runs import curve
 from src.errors import ConfigError
+from src.runtime.figures import subplots
 
 # name -> (overrides, what it varies); fixed before the grid is run (issue 29: report every cell)
 SETTINGS = {
@@ -207,12 +208,8 @@ def markdown(result: dict, failures: list) -> str:
 def plot(result: dict, path: Path) -> None:
     """Small multiples: one panel per measure, the paired difference in % of the baseline's mean
     per setting (95% interval), one colour per compared critic."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     names = [r["setting"] for r in result["settings"]]
-    fig, axes = plt.subplots(1, len(MEASURES), figsize=(3 * len(MEASURES), 0.35 * len(names) + 1.6), sharey=True)
+    fig, axes = subplots(1, len(MEASURES), figsize=(3 * len(MEASURES), 0.35 * len(names) + 1.6), sharey=True)
     for ax, m in zip(axes, MEASURES):
         for k, c in enumerate(result["critics"][1:]):
             for i, row in enumerate(result["settings"]):

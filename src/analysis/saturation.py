@@ -11,6 +11,7 @@ import numpy as np
 from src import stats
 from src.analysis.outputs import save_figure
 from src.analysis.runs import metric_history
+from src.runtime.figures import subplots
 
 METRIC = "diagnostics/advantage_variance"
 
@@ -42,11 +43,7 @@ def collect(client, done: dict, cells: list, parent: str, config: str, steps: in
 
 def plot(result: dict, path: Path, title: str) -> None:
     """Each seed's mean E[psi^2] and the mean over seeds (95% CI) against the level count (log x)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    fig, ax = subplots(figsize=(5.5, 3.8))
     pts = [(c["levels"], c["mean_advantage_variance"]) for c in result["cells"] if c["mean_advantage_variance"]]
     if pts:
         ax.scatter(*zip(*pts), s=14, color="gray", alpha=0.7, label="one seed")

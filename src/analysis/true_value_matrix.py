@@ -25,6 +25,7 @@ from src.analysis.true_value_methods import (
 from src.envs.multiscene import scene_table
 from src.errors import ConfigError
 from src.run.checkpoints import datamodule_state, load_checkpoint
+from src.runtime.figures import subplots
 
 METHODS = ("finetune", "rollout", "both")
 
@@ -49,13 +50,9 @@ class Options:
 def figure(result: dict, title: str):
     """The value matrix (states grouped by their own level) and, with both methods, the own-level
     fine-tuned and common-critic values against the Monte Carlo ones."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     V = result["values"]
     has_mc = "rollout_values" in result and "finetune_values" in result
-    fig, axes = plt.subplots(1, 2 if has_mc else 1, figsize=(10 if has_mc else 5.5, 3.8), squeeze=False)
+    fig, axes = subplots(1, 2 if has_mc else 1, figsize=(10 if has_mc else 5.5, 3.8), squeeze=False)
     order = np.argsort(result["state_level"], kind="stable")
     im = axes[0, 0].imshow(V[:, order], aspect="auto", cmap="viridis", interpolation="nearest")
     axes[0, 0].set(xlabel="state k (grouped by its own level)", ylabel="level M", title="V(s_k, M)")

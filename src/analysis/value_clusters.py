@@ -36,6 +36,7 @@ from src.analysis.outputs import save_figure
 from src.config import load_config, resolve_config_path
 from src.config.schema import CONFIG_DIR
 from src.errors import ConfigError
+from src.runtime.figures import subplots
 
 COVARIANCES = ("diag", "full", "spherical", "tied")
 
@@ -104,11 +105,7 @@ def multivariate_aic(values: np.ndarray, fit: FitOptions) -> dict:
 
 def plot_aic(results: list, path: Path) -> None:
     """AIC / N against C, one curve per values file, its minimum starred (paper Fig. 7)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.6))
+    fig, ax = subplots(figsize=(5, 3.6))
     for i, r in enumerate(results):
         a = r["multivariate"]
         ax.plot(a["components"], a["aic_per_level"], marker="o", ms=4, color=f"C{i}",
@@ -123,11 +120,7 @@ def plot_aic(results: list, path: Path) -> None:
 def plot_states(values: np.ndarray, fits: dict, chosen: list, label: str, path: Path) -> None:
     """Per chosen state, the histogram of its values across levels, the fitted mixture and its
     components (paper Fig. 2)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(chosen), figsize=(3.2 * len(chosen), 2.8), squeeze=False)
+    fig, axes = subplots(1, len(chosen), figsize=(3.2 * len(chosen), 2.8), squeeze=False)
     for ax, k in zip(axes[0], chosen):
         x, g = values[:, k], fits[k]
         pad = 0.1 * (x.max() - x.min() + 1e-9)

@@ -5,6 +5,7 @@ import io
 import time
 
 import lightning as L
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 import torch
 
 
@@ -34,7 +35,6 @@ class DiagnosticCallback(L.Callback):
         self.finish(trainer, pl_module)
         self.seconds += time.perf_counter() - start
         if stopping(trainer):
-            from lightning.pytorch.utilities.exceptions import SIGTERMException
             raise SIGTERMException
 
     def finish(self, trainer, pl_module) -> None:
@@ -59,12 +59,9 @@ class DiagnosticCallback(L.Callback):
         return logger.experiment, logger.run_id
 
     def log_figure(self, trainer, fig, path: str) -> None:
-        import matplotlib.pyplot as plt
-
         client, run_id = self._mlflow(trainer)
         if client is not None:
             client.log_figure(run_id, fig, path)
-        plt.close(fig)
 
     def log_figures(self, trainer, figures: list) -> None:
         """(path, make) pairs: each figure made and logged in turn. After SIGINT/SIGTERM the rest

@@ -1,17 +1,15 @@
 """Matplotlib figures of the cluster diagnostics (the paper's Fig. 7-8 style)."""
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+import torch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+from src.runtime.figures import subplots
 
 
 def alpha_over_time(episodes: list):
     """Stacked alpha_i(t) within each sample episode."""
-    fig, axes = plt.subplots(len(episodes), 1, figsize=(8, 1.8 * len(episodes)), squeeze=False, sharex=False)
+    fig, axes = subplots(len(episodes), 1, figsize=(8, 1.8 * len(episodes)), squeeze=False, sharex=False)
     for ax, ep in zip(axes[:, 0], episodes):
         alpha = ep["alpha"]
         ax.stackplot(np.arange(len(alpha)), alpha.T, labels=[f"α{i}" for i in range(alpha.shape[1])])
@@ -27,7 +25,7 @@ def alpha_over_time(episodes: list):
 
 def confusion_over_time(episodes: list, confusion_fn):
     """delta(t) per sample episode."""
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig, ax = subplots(figsize=(7, 3.5))
     for ep in episodes:
         delta = confusion_fn(torch.as_tensor(ep["alpha"])).numpy()
         ax.plot(np.arange(len(delta)), delta, lw=1, label=f"level {ep['level_seed']}")
@@ -45,7 +43,7 @@ def contribution_bars(rows: list, max_levels: int = 8):
     """Mean rho_i per level for the most-visited levels (Fig. 8). rows: [level, episodes, rho_0..]."""
     rows = sorted(rows, key=lambda r: -r[1])[:max_levels]
     n_b = len(rows[0]) - 2
-    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(rows)), 3.5))
+    fig, ax = subplots(figsize=(max(6, 1.1 * len(rows)), 3.5))
     width = 0.8 / n_b
     x = np.arange(len(rows))
     for i in range(n_b):
@@ -59,7 +57,7 @@ def contribution_bars(rows: list, max_levels: int = 8):
 
 
 def confusion_histogram(delta: np.ndarray, num_basis: int):
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig, ax = subplots(figsize=(5, 3.2))
     ax.hist(delta, bins=50, range=(1.0 / num_basis, 1.0), color="tab:blue")
     ax.set_xlabel("confusion δ")
     ax.set_ylabel("steps")

@@ -19,6 +19,7 @@ import torch
 from src.diagnostics.clusters import contribution
 from src.diagnostics.pictures import picture
 from src.diagnostics.recording import record_episodes
+from src.runtime.figures import subplots
 
 
 @dataclass
@@ -74,10 +75,8 @@ def _alpha_text(alpha: np.ndarray) -> str:
 
 def confusion_frames(samples: list):
     """Rows: levels; columns: the K most confused frames, then the K least confused."""
-    import matplotlib.pyplot as plt
-
     k = max(len(s.most) for s in samples)
-    fig, axes = plt.subplots(len(samples), 2 * k, figsize=(2.0 * 2 * k, 2.3 * len(samples)), squeeze=False)
+    fig, axes = subplots(len(samples), 2 * k, figsize=(2.0 * 2 * k, 2.3 * len(samples)), squeeze=False)
     for row, s in zip(axes, samples):
         for j, ax in enumerate(row):
             ax.axis("off")
@@ -95,13 +94,11 @@ def confusion_frames(samples: list):
 
 def contribution_frames(samples: list):
     """One row per top basis (argmax_i rho_i), its levels' first frames, strongest first."""
-    import matplotlib.pyplot as plt
-
     groups = {}
     for s in samples:
         groups.setdefault(int(np.argmax(s.rho)), []).append(s)
     width = max(len(g) for g in groups.values())
-    fig, axes = plt.subplots(len(groups), width, figsize=(2.0 * width, 2.3 * len(groups)), squeeze=False)
+    fig, axes = subplots(len(groups), width, figsize=(2.0 * width, 2.3 * len(groups)), squeeze=False)
     for row, (basis, members) in zip(axes, sorted(groups.items())):
         members.sort(key=lambda s: -s.rho[basis])
         for j, ax in enumerate(row):

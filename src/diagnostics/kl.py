@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import torch
-from torch.distributions import Categorical, kl_divergence
 
 from src.diagnostics.base import DiagnosticCallback
 from src.envs.obs import map_obs

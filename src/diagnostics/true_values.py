@@ -34,6 +34,7 @@ from src.envs.base import state_assign, state_rows
 from src.envs.multiscene import CENTER
 from src.envs.obs import obs_from_numpy
 from src.rollout.runner import Carry, RecurrentRunner, StepOutput, policy_step
+from src.runtime.figures import subplots
 
 
 def snapshot_carry(snapshot: dict) -> Carry:
@@ -186,12 +187,8 @@ def scene_values(agent, cfg, num_rollouts: int, seed: int) -> list:
 
 def value_histogram(rows: list):
     """True V(s_0, M) across scenes, coloured by designed cluster, next to V_hat (paper Fig. 2)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     rows = np.array(rows, dtype=float)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2), sharex=True)
+    fig, axes = subplots(1, 2, figsize=(9, 3.2), sharex=True)
     bins = np.linspace(min(rows[:, 3].min(), rows[:, 5].min()), max(rows[:, 3].max(), rows[:, 5].max()), 40)
     for k in np.unique(rows[:, 1]).astype(int):
         axes[0].hist(rows[rows[:, 1] == k, 3], bins, alpha=0.7, label=f"cluster {k}")
