@@ -38,13 +38,17 @@ import sys
 from pathlib import Path
 
 import mlflow
+import torch
 
 from src.cli import ArgumentParser
+from src.config import load_config
 from src.errors import ConfigError
 from src.diagnostics.video import log_videos
 from src.envs import eval_splits
+from src.models.build import build_agent
 from src.rollout.evaluation import evaluate_splits
 from src.run.checkpoints import CheckpointError, datamodule_state, load_checkpoint, read_checkpoint
+from src.runtime.quiet import quiet_third_party
 from src.runtime.tracking import tracking_uri
 from src.config.schema import final_episodes
 
@@ -110,11 +114,6 @@ def run_checkpoint(run_id: str, uri: str | None = None, which: str = "last") -> 
 
 def evaluate_untrained(config: str, overrides: list, episodes: int | None, num_envs: int, max_steps: int) -> dict:
     """A config's initial agent (torch seeded with its `seed`) on its evaluation splits."""
-    import torch
-
-    from src.config import load_config
-    from src.models.build import build_agent
-
     cfg = load_config(config, overrides)
     torch.manual_seed(cfg.seed)
     agent = build_agent(cfg)
@@ -224,8 +223,6 @@ def main(argv=None) -> int:
     if args.overrides and args.untrained is None:
         print(f"error: config overrides ({args.overrides[0]} ...) go with --untrained only", file=sys.stderr)
         return 2
-    from src.runtime.quiet import quiet_third_party
-
     quiet_third_party()
     try:
         if args.untrained is not None:

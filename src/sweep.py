@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import sys
 import time
@@ -26,7 +27,10 @@ from typing import Collection
 from pathlib import Path
 
 from src.analysis.runs import children_by_cell
+from src.config import load_config
+from src.config.validation import validate
 from src.machine import usable_cores
+from src.runtime.tracking import check_tracking_uri, prepare_store
 from src.errors import ConfigError
 from src.sweep_cell import STOP_GRACE_S, CellJob
 
@@ -72,9 +76,6 @@ class Sweep:
 
     def validate(self) -> None:
         """Every cell's config and overrides load and validate (a ConfigError otherwise); nothing is created."""
-        from src.config import load_config
-        from src.config.validation import validate
-
         if not self.cells:
             raise ConfigError("the sweep has no cells")
         for i, cell in enumerate(self.cells):
@@ -85,9 +86,7 @@ class Tracker:
     """The sweep's parent run and its children in MLflow."""
 
     def __init__(self, sweep: Sweep, create: bool = True):
-        import mlflow
-
-        from src.runtime.tracking import check_tracking_uri, prepare_store
+        import mlflow  # lazy: ~3 s; the sweep tools' one-line errors come before any store is opened
 
         check_tracking_uri(sweep.uri)
         if create:
@@ -202,7 +201,7 @@ def _stop_cells(specs: list, jobs: list) -> None:
 
 def run_local(sweep: Sweep, tracker: Tracker, parent: str, todo: list, jobs: int) -> tuple[list, int | None]:
     """At most `jobs` cells at a time as submitit local jobs; (results, the signal that stopped the sweep or None)."""
-    import submitit
+    import submitit  # lazy: only when cells are launched (the tools' --help and errors stay fast)
 
     executor = submitit.LocalExecutor(folder=sweep.out / "submitit")
     executor.update_parameters(timeout_min=LOCAL_TIMEOUT_MIN)
@@ -234,9 +233,7 @@ def _result(spec: dict, job) -> dict:
 
 def slurm_executor(sweep: Sweep, slurm: dict, jobs: int):
     """submitit's SlurmExecutor with the sweep's parameters; a ConfigError off a SLURM login node."""
-    import shutil
-
-    import submitit
+    import submitit  # lazy, as in run_local
 
     missing = [tool for tool in ("sbatch", "srun") if shutil.which(tool) is None]
     if missing:

@@ -28,7 +28,7 @@ def _die_with_parent() -> None:
 
 def resume_target(client, exp_id: str, parent: str, index: int) -> str | None:
     """The newest checkpoint of the cell's newest run, if `--resume` would accept it."""
-    from src.run.resume import plan_resume
+    from src.run.resume import plan_resume  # lazy: checkpoints load torch; the sweep tools import this module
 
     runs = client.search_runs([exp_id], f"tags.`mlflow.parentRunId` = '{parent}' and tags.sweep_cell = '{index}'",
                               order_by=["attributes.start_time DESC"], max_results=1)
@@ -61,7 +61,7 @@ class CellJob:
         self._proc = None
 
     def __call__(self, spec: dict) -> dict:
-        import mlflow
+        import mlflow  # lazy: runs in the cell's job process, not in the tool that imports this module
 
         client = mlflow.MlflowClient(spec["uri"])
         ckpt = resume_target(client, spec["exp_id"], spec["parent"], spec["index"])
@@ -90,7 +90,7 @@ class CellJob:
 
     def checkpoint(self, spec: dict):
         """submitit's time-limit / preemption hook: stop the training (it writes its checkpoint), requeue."""
-        from submitit.helpers import DelayedSubmission
+        from submitit.helpers import DelayedSubmission  # lazy: called by submitit only, with it loaded
 
         if self._proc is not None and self._proc.poll() is None:
             self._proc.send_signal(signal.SIGTERM)

@@ -1,6 +1,7 @@
 """The import graph of src/ (every import, at the top of a file or inside a function): no cycles,
 and each layer imports only from the layers below it (docs/layout.md). No file outside the table
-of algorithm facts (src/config/algorithms.py) compares an algorithm's name."""
+of algorithm facts (src/config/algorithms.py) compares an algorithm's name. An import inside a
+function says why it is there. The test files have distinct names (pytest imports them by name)."""
 from __future__ import annotations
 
 import ast
@@ -84,3 +85,46 @@ def test_no_algorithm_name_is_compared_outside_the_table():
     hits = [f"{p.relative_to(ROOT)}:{n}: {line.strip()}" for base in ("src", "tools") for p in (ROOT / base).rglob("*.py")
             if p != table for n, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
     assert not hits, hits
+
+
+def _unexplained_lazy_imports(path: Path) -> list:
+    """The imports inside functions of `path` with no comment on their lines or on the line above
+    their block (a run of adjacent import statements)."""
+    lines = path.read_text().splitlines()
+    out = []
+    for fn in ast.walk(ast.parse("\n".join(lines))):
+        if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        for node in ast.walk(fn):
+            for body in (getattr(node, f, None) for f in ("body", "orelse", "finalbody")):
+                if not isinstance(body, list):
+                    continue
+                block = []
+                for stmt in body + [None]:
+                    if isinstance(stmt, (ast.Import, ast.ImportFrom)):
+                        block.append(stmt)
+                        continue
+                    if block:
+                        first, last = block[0].lineno, block[-1].end_lineno
+                        said = lines[first - 2].strip().startswith("#") or any(
+                            "#" in line for line in lines[first - 1:last])
+                        if not said:
+                            out.append(f"{path.relative_to(ROOT)}:{first}: {lines[first - 1].strip()}")
+                    block = []
+    return sorted(set(out))
+
+
+def test_an_import_inside_a_function_says_why():
+    """Imports sit at the top of a file. One inside a function (lazy, so that a one-line error or
+    --help comes before torch, Lightning or MLflow load; or an optional dependency) says so in a
+    comment on its block."""
+    unexplained = [hit for base in ("src", "tools") for p in sorted((ROOT / base).rglob("*.py"))
+                   for hit in _unexplained_lazy_imports(p)]
+    assert not unexplained, unexplained
+
+
+def test_test_files_have_distinct_names():
+    """tests/ has no packages, so pytest imports each test file by its basename: two files of one
+    name in different folders stop the whole collection ("import file mismatch")."""
+    names = [p.name for p in (ROOT / "tests").rglob("test_*.py")]
+    assert not sorted({n for n in names if names.count(n) > 1})

@@ -50,7 +50,7 @@ TIMING = re.compile(r"(^system/|^time/|SPS|seconds|_s$|overhead|per_second|durat
 
 def histories(uri: str) -> dict:
     """{metric: [[step, value], ...]} of the one run in this store, timing metrics left out."""
-    import mlflow
+    import mlflow  # lazy: the parent process only starts the runs and compares JSON
 
     client = mlflow.MlflowClient(uri)
     runs = [r for e in client.search_experiments() for r in client.search_runs([e.experiment_id])]

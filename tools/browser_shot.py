@@ -51,7 +51,7 @@ def parse_args(argv):
 
 
 async def _capture(ws_url: str, args) -> list:
-    import aiohttp
+    import aiohttp  # lazy and optional: only this tool needs it
 
     async with aiohttp.ClientSession() as session, session.ws_connect(ws_url, max_msg_size=0) as ws:
         ids = iter(range(1, 10 ** 6))
@@ -102,7 +102,7 @@ def screenshots(args) -> list:
 
 @one_line_errors
 def main(argv=None) -> int:
-    from PIL import Image
+    from PIL import Image  # lazy and optional, as aiohttp
 
     args = parse_args(argv)
     images = [Image.open(io.BytesIO(png)).convert("RGB") for png in screenshots(args)]

@@ -7,6 +7,7 @@ import argparse
 import functools
 import sys
 
+from src import sweep
 from src.cli import ArgumentParser  # noqa: F401  (the tools' parser)
 from src.errors import ConfigError
 
@@ -85,8 +86,6 @@ def run_sweep_modes(args, definition, finish) -> int:
     --cell (one cell here), else the whole sweep. `finish(args, tracker, parent, out, failures,
     status)` collects, writes and logs the outputs and returns the exit code. Cells in
     `args.elsewhere` (if set) were measured in another store and are not run."""
-    from src import sweep
-
     if args.init or args.collect or args.cell is not None:
         tracker, parent = sweep.open_sweep(definition, create=args.init)
         if parent is None:

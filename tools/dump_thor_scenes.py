@@ -18,15 +18,18 @@ exits 2 before writing anything.
 """
 from __future__ import annotations
 
+import importlib.util
 import signal
 import sys
 from pathlib import Path
 
+import networkx as nx
 import numpy as np
 
 from src.config.schema import NAV_ROOM_TYPES
 from src.errors import ConfigError
 from src.envs import nav_scenes as ns
+from src.envs.nav_generator import ALL_CLASSES, make_embeddings
 from tools.cli import ArgumentParser, one_line_errors
 
 FRAME = 300
@@ -81,7 +84,7 @@ def records_to_scene(folder, scene_name: str, reachable: list, records: list, ex
 def resnet18_extractor(device: str = "cpu"):
     """frames [B, 300, 300, 3] uint8 -> [B, 512, 7, 7] float32: ImageNet ResNet-18 up to layer4."""
     require_modules()
-    import torch
+    import torch  # lazy and optional: torchvision and ai2thor come with the [thor] extra, checked above
     import torchvision
 
     net = torchvision.models.resnet18(weights=torchvision.models.ResNet18_Weights.IMAGENET1K_V1)
@@ -99,7 +102,7 @@ def resnet18_extractor(device: str = "cpu"):
 
 def start_controller(timeout_s: int):
     require_modules()
-    from ai2thor.controller import Controller
+    from ai2thor.controller import Controller  # lazy and optional, as in resnet18_extractor
     from ai2thor.platform import CloudRendering
 
     def _timeout(*_):
@@ -119,8 +122,6 @@ def start_controller(timeout_s: int):
 
 def dump_scene(controller, extract, scene_name: str, out: Path, batch: int = 64) -> Path:
     """Breadth-first over the scene's motion graph: teleport to each state, keep its event and features."""
-    import networkx as nx
-
     controller.reset(scene=scene_name)
     event = controller.step(action="GetReachablePositions")
     reachable = event.metadata["actionReturn"]
@@ -183,8 +184,6 @@ def parse_args(argv):
 
 def require_modules() -> None:
     """Fail fast, before anything slow, if the optional dependencies are missing."""
-    import importlib.util
-
     if importlib.util.find_spec("ai2thor") is None:
         raise Refusal("ai2thor is not installed (pip install -e '.[thor]'); it also needs a machine that can run "
                       "the Unity simulator (CloudRendering: a GPU with Vulkan) and network access for its build")
@@ -212,8 +211,6 @@ def main(argv=None) -> int:
     if emb is not None:
         ns.write_embeddings(out / ns.EMBEDDINGS_FILE, emb)
     elif not (out / ns.EMBEDDINGS_FILE).is_file():
-        from src.envs.nav_generator import ALL_CLASSES, make_embeddings
-
         make_embeddings(out / ns.EMBEDDINGS_FILE, classes=sorted(classes | set(ALL_CLASSES)))
         print(f"note: no --embeddings given: wrote seeded random unit vectors (not GloVe) to "
               f"{out / ns.EMBEDDINGS_FILE}", file=sys.stderr)

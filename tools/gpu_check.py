@@ -30,6 +30,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import mlflow
+import torch
+
+from src.config import load_config
+from src.models.build import build_agent
 from tools.cli import ArgumentParser, one_line_errors
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -64,11 +69,6 @@ def accelerator(device: str) -> str:
 
 def forward_parity(device: str, check: Checks) -> None:
     """The same agent and inputs on the CPU and on `device`."""
-    import torch
-
-    from src.config import load_config
-    from src.models.build import build_agent
-
     torch.manual_seed(0)
     cfg = load_config("coinrun_dynamic.yaml", ["trainer.precision=32-true"])
     cpu = build_agent(cfg).eval()
@@ -94,8 +94,6 @@ def forward_parity(device: str, check: Checks) -> None:
 
 def train_run(config: str, overrides: list, device: str, tmp: Path, name: str) -> dict:
     """A real `python -m src.train` run; returns its MLflow run (status, metrics) and wall time."""
-    import mlflow
-
     uri = f"sqlite:///{tmp}/{name}.db"
     cmd = [sys.executable, "-m", "src.train", "--config", config, *overrides, f"trainer.accelerator={accelerator(device)}",
            "trainer.progress_bar=false", f"logger.tracking_uri={uri}", f"output_dir={tmp}/{name}"]
@@ -165,8 +163,6 @@ def parse_args(argv):
 @one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
-    import torch
-
     if args.device != "cpu" and not torch.cuda.is_available():
         print(f"error: --device {args.device}: this machine has no CUDA device (use --device cpu for a dry check)",
               file=sys.stderr)

@@ -19,6 +19,7 @@ from types import SimpleNamespace
 
 
 from src.config.schema import NAV_ROOM_TYPES
+from src.envs.nav_generator import ensure_scenes
 from tools.cli import ArgumentParser, one_line_errors
 
 
@@ -44,8 +45,6 @@ def parse_args(argv):
 @one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from src.envs.nav_generator import ensure_scenes
-
     train, val, test = args.scenes_per_split
     nav = SimpleNamespace(room_types=args.room_types, train_scenes=train, val_scenes=val, test_scenes=test,
                           generate=True, generator_seed=args.seed, feature_channels=args.feature_channels)

@@ -14,6 +14,9 @@ import sys
 from pathlib import Path
 
 from src.errors import ConfigError
+from src.runtime.mlflow_view import view_url, write_headline_view
+from src.runtime.quiet import quiet_third_party
+from src.runtime.tracking import check_tracking_uri, tracking_uri
 from tools.cli import ArgumentParser, one_line_errors
 
 
@@ -29,11 +32,7 @@ def parse_args(argv):
 @one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
-    import mlflow
-
-    from src.runtime.mlflow_view import view_url, write_headline_view
-    from src.runtime.quiet import quiet_third_party
-    from src.runtime.tracking import check_tracking_uri, tracking_uri
+    import mlflow  # lazy: ~3 s, after the arguments are checked
 
     quiet_third_party()
     uri = args.tracking_uri or tracking_uri()

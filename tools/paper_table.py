@@ -30,6 +30,7 @@ from src.analysis.paper_tables import (PAPER, budget, load_runs, plot, select_mi
                                        table2_markdown, write_csv)
 from src.errors import ConfigError
 from tools.cli import ArgumentParser, one_line_errors
+from tools.compare_runs import open_client
 
 
 def parse_args(argv):
@@ -48,8 +49,6 @@ def parse_args(argv):
 @one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from tools.compare_runs import open_client
-
     client = open_client(args.tracking_uri)
     runs = load_runs(client, args.sweep)
     if args.select_best:

@@ -23,8 +23,10 @@ import sys
 from pathlib import Path
 
 from src import sweep
+from src.config import load_config
 from src.config.schema import GAMES, VARIANTS
 from src.errors import ConfigError
+from src.runtime.tracking import tracking_uri
 from tools.cli import ArgumentParser, add_launcher_arguments, launcher_options, one_line_errors, require_positive
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -68,9 +70,6 @@ def parse_args(argv):
 
 
 def definition(args) -> sweep.Sweep:
-    from src.config import load_config
-    from src.runtime.tracking import tracking_uri
-
     common = (f"trainer.total_steps={args.steps}", *args.overrides)
     if args.games is not None:
         cells = [sweep.Cell(f"{g}_{v}.yaml", (f"seed={s}", *common), (("game", g), ("variant", v), ("seed", s)))

@@ -26,6 +26,7 @@ from torchmetrics.functional import explained_variance
 
 from src.envs import env_spec
 from src.models.build import build_agent
+from src.rollout.datamodule import RolloutDataModule
 from src.rollout.rollout import Rollout
 from src.rollout.storage import replay_inputs
 from src.runtime.rng import rng_state, set_rng_state
@@ -119,8 +120,6 @@ class MinibatchModule(ActorCriticModule):
         """How many minibatches `minibatch_schedule` yields (the DataModule's epoch length)."""
 
     def make_datamodule(self):
-        from src.rollout.datamodule import RolloutDataModule
-
         return RolloutDataModule(self.cfg, self)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:

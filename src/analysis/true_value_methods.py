@@ -6,8 +6,16 @@ from __future__ import annotations
 import copy
 
 import numpy as np
+import torch
 
+from src.diagnostics.true_values import monte_carlo_q, sample_on_policy, snapshot_carry
+from src.envs import make_env
+from src.envs.multiscene import MultiSceneVecEnv
+from src.envs.procgen import ProcgenVecEnv
 from src.errors import ConfigError
+from src.rollout.returns import gae
+from src.rollout.runner import RecurrentRunner, policy_step
+from src.run.checkpoints import datamodule_state
 
 MAX_MC_ENVS = 4096  # Monte Carlo envs per batch (states x actions x rollouts)
 
@@ -21,11 +29,9 @@ def training_levels(cfg) -> tuple[int, int]:
 def level_env(cfg, level: int, num_envs: int, seed: int):
     """`num_envs` envs that play level `level` only."""
     if cfg.env.name == "multiscene":
-        from src.envs.multiscene import MultiSceneVecEnv
         m = cfg.env.multiscene
         return MultiSceneVecEnv(num_envs, (level, level + 1), m.num_clusters, m.horizon, m.obs_noise,
                                 m.cluster_gap, m.cluster_std, m.goal_reward, m.design_seed, seed=seed)
-    from src.envs.procgen import ProcgenVecEnv
     return ProcgenVecEnv(cfg.env.game, num_envs, 1, level, cfg.env.distribution_mode, seed=seed)
 
 
@@ -33,8 +39,6 @@ def reward_scale(cfg, ckpt) -> float:
     """sigma: the critic learned V of r / sigma (src/returns.RewardNormalizer, frozen at the checkpoint)."""
     if not cfg.algo.norm_reward:
         return 1.0
-    from src.run.checkpoints import datamodule_state
-
     rms = datamodule_state(ckpt).get("normalizer", {}).get("rms")
     if rms is None:
         raise ConfigError("checkpoint has algo.norm_reward=true but no saved reward normalizer")
@@ -58,11 +62,6 @@ class Features:
 # ---- sampling states ----------------------------------------------------------------------------
 def sample_states(agent, cfg, levels: np.ndarray, num_states: int, max_start: int, seed: int, feats):
     """K snapshots, state k in level levels[k % N], concatenated level by level, and their h_k."""
-    import torch
-
-    from src.diagnostics.true_values import sample_on_policy, snapshot_carry
-    from src.rollout.runner import policy_step
-
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
     horizon = cfg.env.multiscene.horizon if cfg.env.name == "multiscene" else max_start
@@ -96,10 +95,6 @@ def index_snapshot(snap: dict, idx, scene=None) -> dict:
 # ---- the paper's estimate: one fine-tuned critic head per level --------------------------------------
 def level_data(agent, env, steps: int, gen, feats) -> dict:
     """h_t, rewards and firsts of `steps` steps of pi on `env`, and h of the bootstrap observation."""
-    import torch
-
-    from src.rollout.runner import RecurrentRunner
-
     runner = RecurrentRunner(env, agent, generator=gen)
     h, rewards, firsts = [], [], []
     with torch.no_grad():
@@ -117,10 +112,6 @@ def level_data(agent, env, steps: int, gen, feats) -> dict:
 def finetune_head(critic, data: dict, scale: float, gamma: float, lam: float, epochs: int, lr: float,
                   gen, minibatches: int = 8):
     """A copy of `critic` fitted to lambda-returns of r / scale on `data` (value loss only)."""
-    import torch
-
-    from src.rollout.returns import gae
-
     head = copy.deepcopy(critic).train()
     head._forward_pre_hooks.clear()  # the copy would inherit the Features hook
     opt = torch.optim.Adam(head.parameters(), lr=lr)
@@ -144,8 +135,6 @@ def finetune_matrix(agent, cfg, levels, h_eval, scale, opts, feats, log=print) -
     """V[i, k] = a copy of the critic head fine-tuned on level levels[i] (paper §7.1), read at the
     sampled states' recurrent states h_eval (rescaled to raw reward units). `opts` carries seed,
     finetune_envs, finetune_steps, epochs and lr (true_value_matrix.Options)."""
-    import torch
-
     gen = torch.Generator().manual_seed(opts.seed + 1)
     V = np.zeros((len(levels), len(h_eval)))
     for i, level in enumerate(levels):
@@ -165,17 +154,12 @@ def finetune_matrix(agent, cfg, levels, h_eval, scale, opts, feats, log=print) -
 def mc_env(cfg, num_envs: int, seed: int):
     """An env of `num_envs` whose state is then overwritten by set_state_tiled."""
     if cfg.env.name == "multiscene":
-        from src.envs import make_env
         return make_env(cfg, "train", num_envs=num_envs, seed_offset=seed)
     return level_env(cfg, cfg.env.start_level, num_envs, seed)
 
 
 def rollout_values(agent, cfg, snap, levels, state_level, rollouts: int, seed: int):
     """(V [N, K], stderr [N, K]) by monte_carlo_q; Procgen fills only the own-level entries."""
-    import torch
-
-    from src.diagnostics.true_values import monte_carlo_q
-
     gen = torch.Generator().manual_seed(seed + 2)
     N, K = len(levels), len(state_level)
     A = agent.num_actions

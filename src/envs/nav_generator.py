@@ -22,7 +22,9 @@ Embeddings: seeded random unit vectors (300-d), one per class, standing in for G
 """
 from __future__ import annotations
 
+import multiprocessing
 import zlib
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -270,8 +272,8 @@ def view_images(room: Room, states: list, colours: dict) -> np.ndarray:
 
 def extract(images: np.ndarray, channels: int, seed: int) -> np.ndarray:
     """The fixed random conv extractor: [S, c, 14, 14] -> [S, channels, 7, 7] float16."""
-    import torch
-    import torch.nn.functional as tf
+    import torch  # lazy: only to extract features; make_nav_scenes' one-line errors come before torch loads
+    import torch.nn.functional as tf  # lazy, as torch
 
     gen = torch.Generator().manual_seed(int(seed))
     cin, hidden = images.shape[1], 32
@@ -366,9 +368,6 @@ def ensure_scenes(nav, data_dir=None, workers: int = 1, progress=None) -> list:
     if jobs and progress:
         progress(0, len(jobs))
     if workers > 1 and len(jobs) >= 8:  # spawning workers costs seconds each
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
         with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
             for n, _ in enumerate(pool.map(_make_if_missing, jobs), 1):
                 progress and progress(n, len(jobs))

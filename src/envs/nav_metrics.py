@@ -20,6 +20,8 @@ from __future__ import annotations
 import torch
 from torchmetrics import Metric
 
+from src.stats import mean_ci, wilson_interval
+
 
 class _EpisodeMean(Metric):
     full_state_update = False
@@ -87,8 +89,6 @@ def in_long_bucket(shortest_path: int, min_states: int = MIN_PATH_STATES) -> boo
 def interval(name: str, values) -> tuple[float, float]:
     """The 95% interval of the mean of per-episode `values`: Wilson's for success, else a
     percentile bootstrap (2,000 resamples, seed 0)."""
-    from src.stats import mean_ci, wilson_interval
-
     values = [float(v) for v in values]
     if name == "success":
         return wilson_interval(int(sum(values)), len(values))

@@ -7,6 +7,7 @@ camera horizon between 0 and 30 degrees (down is positive). A move without an ed
 """
 from __future__ import annotations
 
+import networkx as nx
 import numpy as np
 
 ACTIONS = ("MoveAhead", "RotateLeft", "RotateRight", "LookUp", "LookDown", "Done")
@@ -66,8 +67,6 @@ def motion_graph(points, grid_size: float = GRID_SIZE):
     """The DiGraph of every state at the reachable (x, z) `points` and its legal moves: turns and
     horizon changes always; MoveAhead when the cell ahead is reachable and, for a diagonal move,
     both cells beside the diagonal are too (no cutting past a blocked corner)."""
-    import networkx as nx
-
     reach = {(coord(x), coord(z)) for x, z in points}
     graph = nx.DiGraph()
     for x, z in sorted(reach, key=lambda p: (float(p[0]), float(p[1]))):

@@ -26,6 +26,8 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import h5py
+import networkx as nx
 import numpy as np
 
 from src.errors import ConfigError
@@ -179,8 +181,6 @@ def _check_visible(path: Path, vis, index: dict) -> dict:
 
 
 def _read_features(path: Path, states: list, shape: tuple, read: bool = True) -> np.ndarray | None:
-    import h5py
-
     if not path.is_file():
         raise NavSceneError(f"{path}: missing (a scene folder holds {', '.join(FILES)})")
     out = np.empty((len(states), *shape), dtype=np.float16)
@@ -244,16 +244,12 @@ def read_metadata(folder) -> dict:
 
 
 def embeddings_attrs(path) -> dict:
-    import h5py
-
     with h5py.File(path, "r") as f:
         return dict(f.attrs)
 
 
 def load_embeddings(path, classes=None) -> dict:
     """class name -> float32 [D] from an embeddings HDF5 file; every class in `classes` must be there."""
-    import h5py
-
     path = Path(path)
     if not path.is_file():
         raise NavSceneError(f"{path}: embeddings file missing (one dataset per object class)")
@@ -285,9 +281,6 @@ def write_scene(folder, *, grid: list, graph, visible: dict, features: dict, met
     is renamed into place. `graph`: a networkx DiGraph; `visible`: objectId -> states;
     `features`: state -> [C, H, W] array. If `folder` exists: FileExistsError unless `overwrite`
     (a concurrent writer that got there first leaves its scene in place)."""
-    import h5py
-    import networkx as nx
-
     folder = Path(folder)
     if folder.exists() and not overwrite:
         raise FileExistsError(f"{folder}: scene folder exists")
@@ -323,8 +316,6 @@ def write_scene(folder, *, grid: list, graph, visible: dict, features: dict, met
 def write_embeddings(path, embeddings: dict, attrs: dict | None = None) -> Path:
     """class name -> 1-D vector, written to a temp file and renamed over `path`; `attrs`: file
     attributes recording where the vectors come from."""
-    import h5py
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _temp_sibling(path)

@@ -27,6 +27,7 @@ per process (`scene_set`).
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,6 +36,8 @@ from omegaconf import DictConfig
 
 from src.machine import usable_cores
 from src.envs import nav_scenes as ns
+from src.envs.nav_episodes import split_episode_list
+from src.envs.nav_generator import ensure_scenes
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv, state_repeat
 
 SPLITS = ("train", "val", "test")
@@ -65,10 +68,6 @@ def split_scenes(nav, split: str) -> list:
 
 def prepare(nav) -> Path:
     """The data dir, generated first if env.navigation.generate and scenes are missing."""
-    import sys
-
-    from src.envs.nav_generator import ensure_scenes
-
     def progress(done, total):
         if done == 0:
             print(f"generating {total} synthetic navigation scenes into {ns.data_dir(nav)} (once)", file=sys.stderr)
@@ -238,8 +237,6 @@ class NavigationVecEnv(VecEnv):
     @classmethod
     def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int, render: bool = False):
         """`render` changes nothing: `view` draws from the state (src/diagnostics/pictures.py)."""
-        from src.envs.nav_episodes import split_episode_list
-
         nav = cfg.env.navigation
         root = prepare(nav)
         scenes = scene_set(split_scenes(nav, split), root / ns.EMBEDDINGS_FILE,

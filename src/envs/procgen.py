@@ -33,7 +33,7 @@ class ProcgenVecEnv(VecEnv):
 
     def __init__(self, game: str, num_envs: int, num_levels: int, start_level: int,
                  distribution_mode: str, seed: int, num_threads: int = 0, render: bool = False):
-        from procgen import ProcgenGym3Env
+        from procgen import ProcgenGym3Env  # lazy: procgen and gym load only for a Procgen run
 
         self.num_envs = num_envs
         self.levels = (start_level, start_level + num_levels)

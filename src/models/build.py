@@ -6,6 +6,8 @@ from omegaconf import DictConfig, OmegaConf
 from src.config.algorithms import algo_spec
 from src.envs import env_spec
 from src.models.agent import ActorCritic
+from src.models.nav_agent import NavigationAgent
+from src.models.savn import SAVNAgent
 
 
 def build_agent(cfg: DictConfig):
@@ -13,10 +15,8 @@ def build_agent(cfg: DictConfig):
     spec = env_spec(cfg)
     m = cfg.model
     if cfg.env.name == "navigation":
-        from src.models.nav_agent import NavigationAgent
         shape = (spec.num_actions, tuple(spec.obs_shape["features"]), spec.obs_shape["target"][0])
         if algo_spec(cfg).adapts:
-            from src.models.savn import SAVNAgent
             s = cfg.algo.savn
             return SAVNAgent(*shape, critic=m.critic, num_basis=m.num_basis, hidden_size=m.hidden_size,
                              dropout=m.dropout, adapt_every=s.adapt_every, gradient_limit=s.gradient_limit,

@@ -21,6 +21,7 @@ import torch
 from omegaconf import DictConfig
 
 from src.envs import env_seed, eval_splits, make_env
+from src.envs.nav_metrics import navigation_metrics
 from src.rollout.runner import RecurrentRunner
 
 
@@ -129,8 +130,6 @@ def evaluate_agent(agent, cfg: DictConfig, split: str, num_episodes: int, num_en
 def split_metrics(cfg: DictConfig, split: str, episodes: list) -> dict:
     """eval/{train,test}_levels/* (navigation: eval/{val,test}/*) from a split's finished episodes."""
     if cfg.env.name == "navigation":
-        from src.envs.nav_metrics import navigation_metrics
-
         return {f"eval/{split}/{k}": float(v) for k, v in navigation_metrics(episodes).items()}
     return {f"eval/{split}_levels/{k}": v for k, v in episode_summary(episodes).items()}
 

@@ -19,6 +19,8 @@ naming the rank and the phase (`PhaseProfiler`), the run FAILED and no rank left
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -29,6 +31,8 @@ import numpy as np
 import torch
 from lightning.pytorch import Callback
 from lightning.pytorch.profilers import Profiler
+from lightning.pytorch.strategies import DDPStrategy
+from lightning.pytorch.utilities.rank_zero import rank_zero_only
 from torch import nn
 from torchmetrics import MaxMetric, MeanMetric, MinMetric, SumMetric
 
@@ -209,10 +213,6 @@ def ddp_strategy(timeout_s: float, accelerator: str = "cpu"):
     raise in the thread that called it, in its own phase, so the one-line CollectiveFailure path
     (exit 4) holds on GPUs as on gloo. Set here, before the launcher starts the other ranks (they
     inherit the environment) and before any process group exists; a value the user set is kept."""
-    import os
-
-    from lightning.pytorch.strategies import DDPStrategy
-
     if on_cuda(accelerator):
         for key, value in NCCL_ENV.items():
             os.environ.setdefault(key, value)
@@ -222,9 +222,6 @@ def ddp_strategy(timeout_s: float, accelerator: str = "cpu"):
 def stop_launched_ranks(trainer, grace_s: float = 0.0) -> None:
     """Rank zero under Lightning's own launcher: end the rank processes it started, after `grace_s`
     seconds to finish on their own (0 after a failure or a stop), so none is left behind."""
-    import signal
-    import subprocess
-
     procs = getattr(getattr(getattr(trainer, "strategy", None), "launcher", None), "procs", None) or []
     deadline = time.monotonic() + grace_s
     for proc in procs:
@@ -247,8 +244,6 @@ def wait_for_rank_zero(limit_s: float = 60.0, stop=lambda: False) -> None:
     non-zero, and rank zero must first mark the MLflow run. Rank zero (or torchrun) ends this
     process meanwhile; on rank zero, or in a single process, this returns at once."""
     global _waited
-    from lightning.pytorch.utilities.rank_zero import rank_zero_only
-
     if rank_zero_only.rank == 0 or _waited:
         return
     _waited = True

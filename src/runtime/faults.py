@@ -19,6 +19,7 @@ import threading
 from pathlib import Path
 
 import lightning as L
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 import torch
 
 
@@ -100,7 +101,6 @@ class FaultCallback(L.Callback):
         self.guard.trainer = trainer
         self.guard.request_stop()
         if trainer.received_sigterm:
-            from lightning.pytorch.utilities.exceptions import SIGTERMException
             raise SIGTERMException
 
     def on_train_epoch_start(self, trainer, pl_module) -> None:

@@ -40,7 +40,7 @@ def quiet_third_party() -> None:
 def quiet_gym_notice() -> None:
     """gym prints gym_notices' entry for its version at import: drop the entries before it looks."""
     try:
-        import gym_notices.notices as notices
+        import gym_notices.notices as notices  # lazy and optional: only with gym installed
     except ImportError:
         return
     notices.notices.clear()

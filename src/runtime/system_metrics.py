@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 
 import lightning as L
+from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
 
 
 class SystemMetricsCallback(L.Callback):
@@ -22,7 +23,6 @@ class SystemMetricsCallback(L.Callback):
         logger = trainer.logger
         if not trainer.is_global_zero or not hasattr(logger, "run_id") or self.monitor is not None:
             return
-        from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
 
         logging.getLogger("mlflow.system_metrics").setLevel(logging.ERROR)  # its start/stop INFO lines
         self.monitor = SystemMetricsMonitor(logger.run_id, sampling_interval=self.every_s, resume_logging=True,

@@ -3,13 +3,19 @@ from __future__ import annotations
 
 import os
 import sqlite3
+import time
 from contextlib import contextmanager
+from typing import TYPE_CHECKING
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
 from src.errors import ConfigError
 from src.config.schema import flat_tags
+from src.runtime.mlflow_view import write_headline_view
+
+if TYPE_CHECKING:
+    from lightning.pytorch.loggers import MLFlowLogger
 
 DEFAULT_TRACKING_URI = "sqlite:///mlruns/mlflow.db"
 
@@ -115,7 +121,7 @@ def check_tracking_uri(uri: str, timeout: int = 5) -> None:
     if uri.startswith("file:") or "://" not in uri:
         folder = uri[len("file://"):] if uri.startswith("file://") else uri.removeprefix("file:")
         return _check_folder(uri, Path(folder))
-    from mlflow.tracking import MlflowClient
+    from mlflow.tracking import MlflowClient  # lazy: mlflow loads ~3 s; src.train imports this module before the config is checked
 
     try:
         with _http_limits(timeout):
@@ -144,8 +150,6 @@ def make_logger(cfg: DictConfig, run_id: str | None = None, uri: str | None = No
 def default_run_name(cfg: DictConfig, now: float | None = None) -> str:
     """<game>_<critic>[_<algo> on navigation]_s<seed>_<MMDD-HHMMSS>: the critic and seed readable in
     MLflow's runs list, and two runs of one config told apart by their start time."""
-    import time
-
     algo = f"_{cfg.algo.name}" if cfg.env.name == "navigation" else ""
     stamp = time.strftime("%m%d-%H%M%S", time.localtime(now))
     return f"{cfg.env.game}_{cfg.model.critic}{algo}_s{cfg.seed}_{stamp}"
@@ -154,8 +158,6 @@ def default_run_name(cfg: DictConfig, now: float | None = None) -> str:
 def log_config(logger: "MLFlowLogger", cfg: DictConfig) -> None:
     """Params are the whole resolved config; the YAML itself is kept as an artifact; the experiment
     gets its headline runs view (src/runtime/mlflow_view.py)."""
-    from src.runtime.mlflow_view import write_headline_view
-
     logger.log_hyperparams(flat_params(cfg))
     logger.experiment.log_text(logger.run_id, OmegaConf.to_yaml(cfg, resolve=True), "config.yaml")
     write_headline_view(logger.experiment, logger.experiment_id, cfg.env.name)
@@ -165,7 +167,7 @@ def log_config(logger: "MLFlowLogger", cfg: DictConfig) -> None:
 def tool_run(uri: str, experiment: str, run_name: str, tags: dict):
     """A new MLflow run for an analysis tool's outputs: yields (client, run_id); the run ends
     FINISHED when the block completes and FAILED on any error (which is re-raised)."""
-    import mlflow
+    import mlflow  # lazy, as in check_tracking_uri
 
     prepare_store(uri)
     client = mlflow.MlflowClient(uri)
