@@ -12,8 +12,8 @@ from src.cli import ArgumentParser
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ["src.train", "src.evaluate"] + sorted(
-    f"tools.{p.stem}" for p in (ROOT / "tools").glob("*.py")
-    if p.stem not in ("__init__", "cli", "mutation", "planted_bugs")
+    ".".join(p.relative_to(ROOT).with_suffix("").parts) for p in (ROOT / "tools").rglob("*.py")
+    if p.stem not in ("__init__", "cli") and p.parent.name != "quality"  # mutmut's CLI; planted bugs' argv
     and "ArgumentParser(" in p.read_text())
 
 

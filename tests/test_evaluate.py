@@ -72,6 +72,7 @@ def test_bad_episode_count_exits_2(tmp_path, capsys):
     assert "--episodes must be > 0" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # ~20-35 s of subprocess start-up; main() itself is tested in-process above
 def test_cli_runs_as_a_module(trained):
     tmp, result = trained
     proc = subprocess.run([sys.executable, "-m", "src.evaluate", "--checkpoint",

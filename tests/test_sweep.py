@@ -42,6 +42,7 @@ def _alive(pattern: str) -> list:
     return [p for p in out if int(p) != os.getpid()]
 
 
+@pytest.mark.slow  # ~35-60 s of real cells; test_regime_map's and the sweep tools' slow tests resume too
 def test_signal_stops_the_sweep_and_the_rerun_resumes_the_killed_cell(tmp_path, mlflow_uri):
     argv = _argv(tmp_path, mlflow_uri, 2048)
     proc = subprocess.Popen([sys.executable, "-m", "tools.sweep", *argv], cwd=ROOT, text=True,
@@ -206,6 +207,7 @@ def test_a_killed_cell_with_a_truncated_checkpoint_is_rerun_from_scratch(tmp_pat
     assert "cell 0: not resumable (checkpoint" in err and "cannot be read" in err and "rerunning it from scratch" in err
 
 
+@pytest.mark.slow  # ~20-35 s: a real cell stopped by SIGUSR2 and requeued
 @pytest.mark.timeout(600)
 def test_slurms_time_limit_signal_stops_the_cell_and_its_resubmission_resumes_it(tmp_path, mlflow_uri):
     """CellJob.checkpoint (submitit's hook for SLURM's time-limit signal): the running training

@@ -31,10 +31,13 @@ import torch
 from torch.distributions import Categorical
 
 from src.config import load_config
+from src.config.schema import VARIANTS
 from src.envs import make_env
+from src.errors import ConfigError
 from src.models.build import build_agent
 from src.rollout.runner import RecurrentRunner
 from tools.cli import ArgumentParser
+from tools.benchmarks.loop import run, table
 
 # A CPU-only 2-core machine is the floor this project must stay usable on.
 TARGETS = {"update_frames_per_s_min": 600.0, "rollout_sps_min": 300.0}
@@ -93,8 +96,6 @@ def bench_critic_overhead(cfg, device: str, T: int, B: int, rounds: int) -> dict
     """Seconds per minibatch update of each critic, the variants interleaved round by round, so
     that a drift in machine speed (a shared host, turbo, thermals) hits all of them alike; the
     overhead is the ratio of medians. bf16 + channels_last, the default."""
-    from src.config.schema import VARIANTS
-
     steps = {}
     for variant in VARIANTS:
         torch.manual_seed(0)
@@ -197,10 +198,6 @@ def main(argv=None) -> int:
 
 
 def loop_main(args) -> int:
-    from src.config.schema import VARIANTS
-    from src.errors import ConfigError
-    from tools.loop_benchmark import run, table
-
     variants = [v for v in args.variants.split(",") if v]
     bad = [v for v in variants if v not in VARIANTS]
     if bad or not variants or args.updates < 1:

@@ -113,6 +113,7 @@ def test_sigterm_leaves_a_checkpoint_a_killed_run_and_no_worker_and_resume_conti
         assert m["savn/inner_steps"] > 0 and m["savn/learned_loss"] > 0
 
 
+@pytest.mark.slow  # ~20-35 s; the pool's failure path also: test_a_worker_killed_while_paused_...
 def test_a_failing_worker_stops_the_run_with_one_line_and_a_failed_run(tmp_path, mlflow_uri, capsys):
     write_tiny_data_dir(tmp_path / "scenes")
     (tmp_path / "scenes" / "FloorPlan1" / "features.hdf5").write_bytes(b"not an hdf5 file")  # the train scene

@@ -128,6 +128,7 @@ def test_the_readme_ddp_command_finishes(tmp_path, mlflow_uri):
     assert not _processes_mentioning(str(tmp_path))
 
 
+@pytest.mark.slow  # ~40-65 s: it waits out a 40 s collective timeout on two real ranks
 def test_a_collective_mismatch_fails_within_the_timeout(tmp_path, mlflow_uri):
     """Rank zero alone enters an extra collective after update 1 (tests/helpers/ddp_mismatch.py):
     the run ends within trainer.collective_timeout_s with a one-line error naming the rank and the

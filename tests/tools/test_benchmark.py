@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from src.config import load_config
-from tools.loop_benchmark import LOOP_TARGETS, check_targets, summarize
+from tools.benchmarks.loop import LOOP_TARGETS, check_targets, summarize
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ["env.num_envs=4", "algo.num_steps=16", "algo.num_minibatches=2", "algo.update_epochs=1",
@@ -87,16 +87,16 @@ def test_the_timer_puts_planted_delays_in_their_own_parts(tmp_path, monkeypatch)
 
     import src.rollout.datamodule
     import src.rollout.runner
-    import tools.loop_benchmark
+    import tools.benchmarks.loop
     from src.config import load_config
     from src.envs.multiscene import MultiSceneVecEnv
     from src.train import train
-    from tools.loop_benchmark import make_timer
+    from tools.benchmarks.loop import make_timer
 
     ENV_S, BATCH_S, END_S, T, BATCHES = 0.01, 0.15, 0.4, 16, 2
     clock = SimpleNamespace(now=0.0)
     fake_time = SimpleNamespace(perf_counter=lambda: clock.now)
-    for module in (src.rollout.runner, src.rollout.datamodule, tools.loop_benchmark):
+    for module in (src.rollout.runner, src.rollout.datamodule, tools.benchmarks.loop):
         monkeypatch.setattr(module, "time", fake_time)
 
     def delay(seconds: float) -> None:

@@ -85,6 +85,7 @@ def test_sweep_resumes_after_a_child_is_killed(tmp_path, mlflow_uri):
         assert len(values) == 32 and abs(sum(values) / len(values) - c["mean_advantage_variance"]) < 1e-9
 
 
+@pytest.mark.slow  # ~20-40 s: a real sweep of three training runs
 def test_a_failed_child_is_reported_and_the_others_finish(tmp_path, mlflow_uri, capsys):
     # a planted NaN (tests/helpers/faults.py) in the cell with 3 scenes: it fails at update 1 (exit 3,
     # run FAILED), the cell with 50 scenes finishes

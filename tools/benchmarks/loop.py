@@ -1,6 +1,6 @@
 """The training-loop benchmark behind `tools/benchmark.py --config`: time the real Trainer loop.
 
-Each variant runs in its own subprocess (`python tools/loop_benchmark.py --worker ...`), which
+Each variant runs in its own subprocess (`python tools/benchmarks/loop.py --worker ...`), which
 writes one JSON record; the parent collects them, computes the overheads and the targets.
 """
 from __future__ import annotations
@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from tools.cli import ArgumentParser
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]  # tools/<package>/this file
 
 # The issue's targets for the full loop (64 envs x 256 steps, 3 epochs, 8 minibatches).
 LOOP_TARGETS = {
@@ -28,7 +28,7 @@ PARTS = ("env", "inference", "update", "other")
 
 
 def make_timer():
-    import lightning as L
+    import lightning as L  # lazy: in the worker process only; the parent launches and times workers
 
     class LoopTimer(L.Callback):
         """Wall time of each update (epoch start to the next epoch start, or to the end of
@@ -73,6 +73,7 @@ def make_timer():
 
 
 def worker(config: str, variant: str, overrides: list, updates: int, out: Path) -> None:
+    # lazy: in the worker process only (as make_timer)
     import torch
 
     from src.config import load_config
@@ -148,7 +149,7 @@ def run(config: str, overrides: list, variants: list, updates: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="dve-bench-") as tmp:
         for variant in variants:
             out = Path(tmp) / f"{variant}.json"
-            cmd = [sys.executable, "-m", "tools.loop_benchmark", "--worker", "--config", config, "--variant", variant,
+            cmd = [sys.executable, "-m", "tools.benchmarks.loop", "--worker", "--config", config, "--variant", variant,
                    "--updates", str(updates), "--record", str(out), *overrides]
             proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
             if proc.returncode != 0 or not out.is_file():
@@ -184,7 +185,7 @@ def table(results: dict) -> str:
 
 
 def main(argv=None) -> int:
-    p = ArgumentParser(prog="python -m tools.loop_benchmark",
+    p = ArgumentParser(prog="python -m tools.benchmarks.loop",
                        description="one variant of the training-loop benchmark (internal)")
     p.add_argument("--worker", action="store_true", help="run one variant here (tools.benchmark starts these)")
     p.add_argument("--config", required=True, help="config to time")

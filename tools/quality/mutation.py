@@ -1,9 +1,9 @@
 """Mutation testing of the core modules: mutmut 3.10, patched for our layout (a package named `src`).
 
-    python -m tools.mutation                  # = mutmut run --max-children 1 (config: [tool.mutmut] in pyproject.toml)
-    python -m tools.mutation results          # any other mutmut sub-command, e.g. show <mutant>, browse
-    python -m tools.mutation run "src.losses.x_normalize*"   # only some mutants
-    python -m tools.mutation report OUT_DIR   # OUT_DIR/summary.md + OUT_DIR/<module>.survivors.txt (diffs)
+    python -m tools.quality.mutation                  # = mutmut run --max-children 1 (config: [tool.mutmut] in pyproject.toml)
+    python -m tools.quality.mutation results          # any other mutmut sub-command, e.g. show <mutant>, browse
+    python -m tools.quality.mutation run "src.losses.x_normalize*"   # only some mutants
+    python -m tools.quality.mutation report OUT_DIR   # OUT_DIR/summary.md + OUT_DIR/<module>.survivors.txt (diffs)
 
 Why not plain `mutmut run`: our package is literally named `src` and the code imports `src.losses`
 etc. mutmut 3 assumes `src/` is a source root (a "src layout") and names mutants without the prefix
@@ -36,9 +36,27 @@ import json
 import os
 import sys
 import textwrap
+from collections import Counter
 from pathlib import Path
 
-import mutmut
+try:  # an optional dependency (the [mutation] extra): without it, one line and exit 2
+    import mutmut
+    import mutmut.__main__ as mutmut_main
+    import mutmut.mutation.file_mutation as file_mutation
+    import mutmut.stats as stats
+    import mutmut.utils.file_utils as file_utils
+    import mutmut.utils.format_utils as format_utils
+    import mutmut.workers.spawn_worker as spawn_worker
+    from mutmut.__main__ import cli
+    from mutmut.configuration import get_mutants_dir
+    from mutmut.mutation.diff_apply import get_diff_for_mutant
+    from mutmut.mutation.file_mutation import MutationVisitor
+    from mutmut.stats import status_by_exit_code
+    from mutmut.utils.file_utils import walk_mutatable_files
+    from mutmut.utils.format_utils import mangled_name_from_mutant_name
+except ImportError:
+    print("error: python -m tools.quality.mutation needs mutmut 3.10.0: pip install -e '.[mutation]'", file=sys.stderr)
+    sys.exit(2)
 
 EXPECTED_MUTMUT = "3.10.0"
 DEFAULT_ARGS = ["run", "--max-children", "1"]  # one worker: the machine is shared
@@ -51,27 +69,23 @@ def _get_mutant_name(relative_source_path: Path, mutant_method_name: str) -> str
 
 
 def _drop_src_assertion() -> None:
-    import mutmut.stats as stats
-
     func = stats.record_trampoline_hit
     source = textwrap.dedent(inspect.getsource(func))
     lines = source.splitlines(keepends=True)
     kept = [line for line in lines if not (line.strip().startswith("assert") and '"src."' in line)]
     if len(kept) != len(lines) - 1:
-        raise SystemExit(f"tools.mutation: cannot find the `src.` assertion in record_trampoline_hit (mutmut {mutmut.__version__})")
+        raise SystemExit(f"tools.quality.mutation: cannot find the `src.` assertion in record_trampoline_hit (mutmut {mutmut.__version__})")
     namespace: dict = {}
     exec(compile("".join(kept), inspect.getsourcefile(func), "exec"), stats.__dict__, namespace)
     func.__code__ = namespace[func.__name__].__code__
 
 
 def _mutate_no_grad_functions() -> None:
-    from mutmut.mutation.file_mutation import MutationVisitor
-
     func = MutationVisitor._skip_node_and_children
     lines = textwrap.dedent(inspect.getsource(func)).splitlines(keepends=True)
     rule = [i for i, line in enumerate(lines) if line.strip() == "if isinstance(node, cst.FunctionDef) and len(node.decorators):"]
     if len(rule) != 1:
-        raise SystemExit(f"tools.mutation: cannot find the decorator rule in MutationVisitor (mutmut {mutmut.__version__})")
+        raise SystemExit(f"tools.quality.mutation: cannot find the decorator rule in MutationVisitor (mutmut {mutmut.__version__})")
     indent = lines[rule[0]][: len(lines[rule[0]]) - len(lines[rule[0]].lstrip())]
     lines[rule[0]:rule[0]] = [
         f"{indent}if isinstance(node, cst.FunctionDef) and node.decorators and all(m.matches(d.decorator, "
@@ -79,16 +93,12 @@ def _mutate_no_grad_functions() -> None:
         f"{indent}    return False\n",
     ]
     source = "".join(lines)
-    import mutmut.mutation.file_mutation as file_mutation
-
     namespace: dict = {}
     exec(compile(source, inspect.getsourcefile(func), "exec"), file_mutation.__dict__, namespace)
     func.__code__ = namespace[func.__name__].__code__
 
 
 def _patch_source_paths() -> None:
-    import mutmut.utils.file_utils as file_utils
-
     # in place: mutated_source_paths / setup_source_paths read the module global
     file_utils.SOURCE_CODE_PATHS[:] = [p for p in file_utils.SOURCE_CODE_PATHS if p != Path("src")]
     original_setup = file_utils.setup_source_paths
@@ -99,24 +109,17 @@ def _patch_source_paths() -> None:
         spec = importlib.util.find_spec("src")
         origin = Path(spec.origin).resolve() if spec and spec.origin else None
         if origin is None or mutants_dir not in origin.parents:
-            raise SystemExit(f"tools.mutation: `import src` would load {origin}, not the mutated copy in {mutants_dir}")
+            raise SystemExit(f"tools.quality.mutation: `import src` would load {origin}, not the mutated copy in {mutants_dir}")
 
     file_utils.setup_source_paths = setup_source_paths
-    import mutmut.__main__ as main
-    import mutmut.workers.spawn_worker as spawn_worker
-
-    main.setup_source_paths = setup_source_paths
+    mutmut_main.setup_source_paths = setup_source_paths
     spawn_worker.setup_source_paths = setup_source_paths
 
 
 def patch_mutmut() -> None:
     if mutmut.__version__ != EXPECTED_MUTMUT:
-        raise SystemExit(f"tools.mutation patches mutmut {EXPECTED_MUTMUT}; found {mutmut.__version__}")
-    import mutmut.__main__ as main
-    import mutmut.mutation.file_mutation as file_mutation
-    import mutmut.utils.format_utils as format_utils
-
-    for module in (format_utils, main, file_mutation):
+        raise SystemExit(f"tools.quality.mutation patches mutmut {EXPECTED_MUTMUT}; found {mutmut.__version__}")
+    for module in (format_utils, mutmut_main, file_mutation):
         module.get_mutant_name = _get_mutant_name
     _drop_src_assertion()
     _patch_source_paths()
@@ -125,14 +128,6 @@ def patch_mutmut() -> None:
 
 def report(out_dir: Path) -> None:
     """Per module: mutant counts by status and scores (summary.md); survivors' diffs (<module>.survivors.txt)."""
-    from collections import Counter
-
-    from mutmut.configuration import get_mutants_dir
-    from mutmut.mutation.diff_apply import get_diff_for_mutant
-    from mutmut.stats import status_by_exit_code
-    from mutmut.utils.file_utils import walk_mutatable_files
-    from mutmut.utils.format_utils import mangled_name_from_mutant_name
-
     mutants_dir = get_mutants_dir()
     stats = json.loads((mutants_dir / "mutmut-stats.json").read_text())
     tests_by_function = stats["tests_by_mangled_function_name"]
@@ -185,9 +180,7 @@ def main(argv: list[str] | None = None) -> None:
     if argv[0] == "report":
         report(Path(argv[1] if len(argv) > 1 else "mutation-report"))
         return
-    from mutmut.__main__ import cli
-
-    cli.main(args=argv, prog_name="python -m tools.mutation")
+    cli.main(args=argv, prog_name="python -m tools.quality.mutation")
 
 
 if __name__ == "__main__":

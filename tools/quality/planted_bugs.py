@@ -1,6 +1,6 @@
 """Planted bugs: apply each one to the source, run the test meant to catch it, and revert.
 
-`python -m tools.planted_bugs [INDEX ...]` prints one line per bug, "caught" when its test fails,
+`python -m tools.quality.planted_bugs [INDEX ...]` prints one line per bug, "caught" when its test fails,
 and exits 1 if any bug was not caught (docs/testing.md lists them). It edits files in place and
 restores each one afterwards (also on Ctrl+C): run it on a clean checkout.
 """
@@ -10,7 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]  # tools/<package>/this file
 
 # (what the bug is, file, exact text, replacement, the test that must fail)
 BUGS = [
@@ -55,7 +55,7 @@ BUGS = [
  ("5 prediction error against Q instead of V", "src/diagnostics/true_values.py",
   'variance_decomposition(q_t, est["v"], est["v_hat"])', 'variance_decomposition(q_t, q_t, est["v_hat"])',
   "tests/diagnostics/test_true_values.py::test_measurement_matches_an_independent_recomputation"),
- ("5 benchmark counts the env step as inference", "tools/loop_benchmark.py",
+ ("5 benchmark counts the env step as inference", "tools/benchmarks/loop.py",
   'self.updates.append({"wall": wall, "env": rollout.env_seconds,', 'self.updates.append({"wall": wall, "env": 0.0,',
   "tests/tools/test_benchmark.py::test_the_timer_puts_planted_delays_in_their_own_parts"),
  ("6 weights not loaded (strict=False into a fresh agent, keys renamed)", "src/run/checkpoints.py",

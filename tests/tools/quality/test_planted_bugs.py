@@ -1,14 +1,14 @@
-"""Every planted bug (tools/planted_bugs.py) still applies: its text occurs exactly once in its file,
-and the test meant to catch it exists. (Running them all is `python -m tools.planted_bugs`.)"""
+"""Every planted bug (tools/quality/planted_bugs.py) still applies: its text occurs exactly once in its file,
+and the test meant to catch it exists. (Running them all is `python -m tools.quality.planted_bugs`.)"""
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
 
-from tools.planted_bugs import BUGS
+from tools.quality.planted_bugs import BUGS
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 @pytest.mark.parametrize("bug", BUGS, ids=[b[0] for b in BUGS])
