@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import lightning as L
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 import torch
 from omegaconf import DictConfig
 
@@ -71,5 +72,4 @@ class EvaluationCallback(L.Callback):
         """The final evaluation; a signal during it (or before it) ends the run KILLED, not FINISHED."""
         if self.cfg.eval.every_n_updates and (trainer.received_sigterm or
                                               not self._evaluate(trainer, pl_module, final=True)):
-            from lightning.pytorch.utilities.exceptions import SIGTERMException
             raise SIGTERMException
