@@ -42,7 +42,7 @@ def _alive(pattern: str) -> list:
     return [p for p in out if int(p) != os.getpid()]
 
 
-@pytest.mark.slow  # ~35-60 s of real cells; test_regime_map's and the sweep tools' slow tests resume too
+@pytest.mark.slow  # ~35-60 s of real cells; the regime map's and variance_saturation's slow tests resume too
 def test_signal_stops_the_sweep_and_the_rerun_resumes_the_killed_cell(tmp_path, mlflow_uri):
     argv = _argv(tmp_path, mlflow_uri, 2048)
     proc = subprocess.Popen([sys.executable, "-m", "tools.sweep", *argv], cwd=ROOT, text=True,

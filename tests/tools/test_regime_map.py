@@ -1,8 +1,12 @@
-"""tools/regime_map.py: the fixed grid loads for every critic, the command line, and a tiny real
-sweep end to end (the library: tests/analysis/test_regime.py)."""
+"""tools/regime_map.py: the fixed grid loads for every critic, the command line, a tiny real
+sweep end to end, and one stopped by SIGTERM that the same command resumes (the library:
+tests/analysis/test_regime.py)."""
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import mlflow
@@ -71,3 +75,52 @@ def test_a_tiny_real_regime_map_writes_its_table_figure_and_parent_artifacts(tmp
     controls = [r for r in wider["runs"] if r["critic"] == "control"]
     assert len(controls) == 2 and all(r["run_id"] and r["parent_run_id"] == wider["parent_run_id"] for r in controls)
     assert "| shared_goal | control | 1 |" in (docs / "regime_map.md").read_text()
+
+
+@pytest.mark.slow  # ~1-2 min: two real tiny cells, the second stopped by SIGTERM and resumed
+def test_a_sigterm_stops_the_regime_map_and_the_same_command_resumes_it(tmp_path, mlflow_uri):
+    docs, out = tmp_path / "docs", tmp_path / "sweep"
+    argv = ["--settings", "default", "--seeds", "1", "--steps", "2048", "--tracking-uri", mlflow_uri, "--out",
+            str(out), "--docs", str(docs), "--jobs", "1", "env.num_envs=8", "algo.num_steps=32",
+            "algo.num_minibatches=2", "algo.update_epochs=1", "eval.every_n_updates=0",
+            "diagnostics.true_values_states=4", "diagnostics.true_values_final_states=4",
+            "diagnostics.true_values_rollouts=2", "trainer.torch_threads=1", f"output_dir={tmp_path}/ck"]
+    client = mlflow.MlflowClient(mlflow_uri)
+
+    def children():
+        exp = client.get_experiment_by_name("multiscene")
+        runs = client.search_runs([exp.experiment_id], "tags.sweep_cell != ''") if exp else []
+        return {r.data.tags["sweep_cell"]: r for r in runs}
+
+    proc = subprocess.Popen([sys.executable, "-m", "tools.regime_map", *argv], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 400
+    while True:  # cell 0 (baseline) has finished and cell 1 (dynamic) has logged an update
+        assert time.time() < deadline and proc.poll() is None, "cell 1 never got going"
+        runs = children()
+        if (out / "cell1.pid").exists() and "1" in runs and "losses/policy" in runs["1"].data.metrics:
+            break
+        time.sleep(0.5)
+    train_pid = int((out / "cell1.pid").read_text())
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 143, err[-3000:]
+    with pytest.raises(ProcessLookupError):
+        os.kill(train_pid, 0)
+    runs = children()
+    assert runs["0"].info.status == "FINISHED" and runs["1"].info.status == "KILLED" and len(runs) == 2
+    first = json.loads((docs / "regime_map.json").read_text())  # what had finished, the parent KILLED
+    assert client.get_run(first["parent_run_id"]).info.status == "KILLED"
+    assert {r["critic"]: r["run_id"] for r in first["runs"]} == {"baseline": runs["0"].info.run_id, "dynamic": None}
+
+    proc = subprocess.run([sys.executable, "-m", "tools.regime_map", *argv], cwd=ROOT, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = children()
+    assert len(runs) == 2 and all(r.info.status == "FINISHED" for r in runs.values())
+    assert runs["1"].data.tags["resumes"] == "1"
+    result = json.loads((docs / "regime_map.json").read_text())
+    assert {(r["critic"], r["run_id"]) for r in result["runs"]} == {("baseline", runs["0"].info.run_id),
+                                                                     ("dynamic", runs["1"].info.run_id)}
+    assert result["parent_run_id"] == first["parent_run_id"]
+    assert client.get_run(result["parent_run_id"]).info.status == "FINISHED"
