@@ -113,6 +113,23 @@ def test_keep_graph_hands_back_outputs_with_their_graph_and_stores_detached_valu
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.parameters())
 
 
+def test_without_keep_graph_the_agent_acts_with_autograd_off(monkeypatch):
+    """PPO's, A2C's and A3C's segments build no graph (SAVN's keep_graph is the one exception):
+    every act of the agent runs under no_grad, so a long rollout holds no activations."""
+    agent, env, runner, storage = _setup(2, 6)
+    act, grad_enabled = runner.act, []
+
+    def spy(*args, **kwargs):
+        grad_enabled.append(torch.is_grad_enabled())
+        return act(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "act", spy)
+    collect_segment(runner, storage, GAMMA, LAM)
+    assert len(grad_enabled) == 6 and not any(grad_enabled)
+    collect_segment(runner, storage, GAMMA, LAM, keep_graph=True)
+    assert grad_enabled[6:] == [True] * 6
+
+
 def test_the_injected_hooks_tick_each_step_and_a_stop_abandons_the_segment():
     agent, env, runner, storage = _setup(2, 6)
     ticks = []
