@@ -1,9 +1,10 @@
-"""Speed benchmarks on this machine's CPU (or a GPU with --device cuda): the full training loop,
-and the hot paths on their own.
+"""Speed benchmarks on this machine's CPU (or a GPU with --device cuda): the training loop, the hot paths.
 
-    python tools/benchmark.py --config coinrun_baseline.yaml [key=value ...]
+    python -m tools.benchmark --config coinrun_baseline.yaml [key=value ...]
         [--variants baseline,dynamic,control] [--updates 2] [--out bench.json]
-    python tools/benchmark.py --micro [--quick] [--device cpu] [--modes fp32,channels_last,bf16]
+    python -m tools.benchmark --micro [--quick] [--device cpu] [--modes fp32,channels_last,bf16]
+
+The training loop is benchmarks/loop.py's; the hot paths are timed here.
 
 --config (the training loop): for each critic variant, in a fresh subprocess (so that peak
 memory is its own), the real `src.train.train` on the config with the overrides, evaluation off
