@@ -32,7 +32,6 @@ CURVES = {"charts/episode_return": "training episode return", "variance/predicti
           "diagnostics/advantage_variance": "E[psi^2]", "diagnostics/kl_old_new": "KL(old || new)"}
 
 
-
 def cluster_summary(rows: list, num_clusters: int) -> dict:
     """From a contribution table's rows ({level_seed, episodes, rho_0..}): per cluster the mean rho
     per basis, the basis it leans on most and that basis' share of the row."""
@@ -53,6 +52,8 @@ def gather(client, done: dict, grid: regime.Grid, names: list) -> dict:
     `done` ({cell: [run, ...]}): the CURVES, and for dynamic runs the cluster summary of their final
     contribution table and the final confusion."""
     out = {g: {c: [] for c in grid.critics} for g in names}
+    clusters = {g: load_config("multiscene_dynamic.yaml", list(regime.SETTINGS[g][0])).env.multiscene.num_clusters
+                for g in names}
     with tempfile.TemporaryDirectory() as tmp:
         for i, (g, critic, seed) in enumerate(grid.cells):
             if g not in out or i not in done:
@@ -66,8 +67,7 @@ def gather(client, done: dict, grid: regime.Grid, names: list) -> dict:
                                                  f"{tmp}/{i}")
                 with open(path) as f:
                     rows = list(csv.DictReader(f))
-                k = load_config("multiscene_dynamic.yaml", list(regime.SETTINGS[g][0])).env.multiscene.num_clusters
-                rec["clusters"] = cluster_summary(rows, k)
+                rec["clusters"] = cluster_summary(rows, clusters[g])
                 confusion = metric_history(client, run.info.run_id, "diagnostics/confusion")
                 rec["final_confusion"] = confusion[-1].value if confusion else None
             out[g][critic].append(rec)

@@ -58,7 +58,6 @@ PAPER_RETURN_EFFECT = {"CoinRun": 0.182, "CaveFlyer": 0.323}
 Z_POWER = 1.959964 + 0.841621  # two-sided 5% test, 80% power
 
 
-
 @dataclass(frozen=True)
 class Grid:
     """Which settings, critics (baseline first), seeds 0..seeds-1, steps a run and overrides of

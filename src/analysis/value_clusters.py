@@ -1,24 +1,8 @@
 """GMM clustering of scene-specific values V(s, M) and an AIC choice of N_b (paper §3.1 Fig. 2, §7.2
-Fig. 7): the library of tools/cluster_values.py.
-
-FILE is the npz of tools/estimate_true_values.py: `values` [N levels x K states] (rows: levels;
---key rollout_values clusters the Monte Carlo matrix of a multiscene `--method both` file instead).
-  * Per state (Fig. 2): a 1-D GaussianMixture over the N values {V(s_k, M_i)}, with 1..min(5, N-1)
-    components chosen by AIC (one k-means init each); states_gmm.png shows the --plot-states states
-    whose values spread most across levels: histogram, fitted mixture density and its components;
-    clusters.json counts the chosen components over --per-state random states.
-  * Over states (Fig. 7): the N levels are the samples, each a K-dim vector V(., M_i). K is often
-    larger than N (the paper: N=50 or 500, K=1000), where a K-dim Gaussian per component has more
-    parameters than data; so the rows are first projected on the fewest principal components that
-    keep --pca-variance of the variance across levels (at most --pca-max and N-1), then
-    GaussianMixture(C, covariance_type=--covariance) is fitted for C = 1..--max-components (C <= N)
-    with --n-init restarts. Default 'tied' (one covariance shared by the components): with 'full' or
-    'diag' a component can collapse onto one or two levels, its likelihood grows without bound and
-    the AIC keeps falling with C (measured: C=10 chosen on one-cluster data with N=64).
-    aic.png plots AIC / N against C (one curve per file); the best C is the AIC minimum (the BIC
-    minimum is reported too: AIC over-estimates C when the clusters hold few levels each).
-The config it writes for N_b: `_base_` a dynamic config and model.num_basis = C, checked by load_config.
-"""
+Fig. 7): the library of tools/cluster_values.py, whose docstring describes the two fits (1-D
+mixtures per state; mixtures over levels after a PCA projection, AIC/BIC against C) and their
+outputs. The config it writes for N_b: `_base_` a dynamic config and model.num_basis = C, checked
+by load_config."""
 from __future__ import annotations
 
 import json
