@@ -52,7 +52,6 @@ from src.runtime.quiet import quiet_third_party
 from src.runtime.tracking import tracking_uri
 from src.config.schema import final_episodes
 
-__all__ = ["load_checkpoint", "evaluate_checkpoint", "select_best", "main"]  # load_checkpoint lives in src.run.checkpoints
 SEED_OFFSET = 20_000
 
 

@@ -67,7 +67,7 @@ class CodedFrameEnv(VecEnv):
 def make_rl2_datamodule(monkeypatch, B=3, T=7, precision=None):
     from lightning.pytorch.plugins.precision import MixedPrecision
 
-    from src.models import ActorCritic
+    from src.models.agent import ActorCritic
 
     env = CodedFrameEnv(B)
     monkeypatch.setattr(src.rollout.datamodule, "env_spec", lambda cfg: FRAME_SPEC)

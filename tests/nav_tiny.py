@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from src.envs import nav_moves as nm
 from src.envs import nav_scenes as ns
 
 POSITIONS = [(x, z) for x in (0.0, 0.25, 0.5) for z in (0.0, 0.25, 0.5) if (x, z) != (0.5, 0.5)]
@@ -19,10 +20,10 @@ EMBED_DIM = 6
 
 
 def tiny_scene_data(name: str = "FloorPlan1", room_type: str = "kitchen") -> dict:
-    graph = ns.motion_graph(POSITIONS)
+    graph = nm.motion_graph(POSITIONS)
     states = list(graph.nodes)
-    visible = {TOASTER: [ns.state_key(0.5, 0.0, 90, h) for h in ns.HORIZONS],
-               FRIDGE: [ns.state_key(0.0, 0.5, 270, 30)]}
+    visible = {TOASTER: [nm.state_key(0.5, 0.0, 90, h) for h in nm.HORIZONS],
+               FRIDGE: [nm.state_key(0.0, 0.5, 270, 30)]}
     features = {s: np.full(FEATURE_SHAPE, i, dtype=np.float16) for i, s in enumerate(states)}
     meta = {"scene_name": name, "room_type": room_type, "source": "synthetic",
             "feature_shape": list(FEATURE_SHAPE), "generator": {"name": "tests/nav_tiny.py"}}
@@ -40,7 +41,7 @@ def tiny_embeddings() -> dict:
 
 def write_tiny_data_dir(root, room_type: str = "kitchen", count: int = 3) -> list:
     """FloorPlan{offset+1..count} (all the hand-built scene) and the embeddings, under root."""
-    folders = [write_tiny_scene(root / ns.scene_name(room_type, i), ns.scene_name(room_type, i), room_type)
+    folders = [write_tiny_scene(root / nm.scene_name(room_type, i), nm.scene_name(room_type, i), room_type)
                for i in range(1, count + 1)]
     ns.write_embeddings(root / ns.EMBEDDINGS_FILE, tiny_embeddings())
     return folders

@@ -128,3 +128,34 @@ def test_test_files_have_distinct_names():
     name in different folders stop the whole collection ("import file mismatch")."""
     names = [p.name for p in (ROOT / "tests").rglob("test_*.py")]
     assert not sorted({n for n in names if names.count(n) > 1})
+
+
+def _all_names(tree: ast.Module) -> list:
+    """The strings of a module's `__all__` (listing a name there hands it on, too)."""
+    return [e.value for node in tree.body if isinstance(node, ast.Assign)
+            and any(isinstance(t, ast.Name) and t.id == "__all__" for t in node.targets)
+            for e in getattr(node.value, "elts", []) if isinstance(e, ast.Constant)]
+
+
+def _unused_project_imports(path: Path) -> list:
+    """Names a file imports from src/ or tools/ and never uses, or lists in `__all__`: re-exports
+    (a second import path for one name)."""
+    tree = ast.parse(path.read_text())
+    used = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}
+    used |= {n.value.id for n in ast.walk(tree) if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name)}
+    listed, out = set(_all_names(tree)), []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] in ("src", "tools"):
+            out += [f"{path.relative_to(ROOT)}:{node.lineno}: {a.name}" for a in node.names
+                    if (a.asname or a.name) not in used or (a.asname or a.name) in listed]
+    return out
+
+
+def test_every_name_has_one_import_path():
+    """No module imports a project name only to hand it on (a re-export, or `import *`): each name
+    is imported from the module that defines it."""
+    files = [p for base in ("src", "tools") for p in sorted((ROOT / base).rglob("*.py"))]
+    stars = [f"{p.relative_to(ROOT)}" for p in files if re.search(r"^\s*from \S+ import \*", p.read_text(), re.M)]
+    assert not stars, stars
+    unused = [hit for p in files for hit in _unused_project_imports(p)]
+    assert not unused, unused

@@ -24,8 +24,9 @@ import time
 from pathlib import Path
 
 from src.analysis.runs import metric_history
+from src.cli import ArgumentParser
 from src.errors import ConfigError
-from tools.cli import ArgumentParser, one_line_errors
+from tools.cli import one_line_errors
 
 SMALL_NAV = ("env.navigation.room_types=[kitchen]", "env.navigation.train_scenes=2", "env.navigation.val_scenes=1",
              "env.navigation.test_scenes=1", "env.navigation.targets={kitchen: [Bowl]}",

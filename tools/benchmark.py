@@ -31,13 +31,13 @@ from pathlib import Path
 import torch
 from torch.distributions import Categorical
 
+from src.cli import ArgumentParser
 from src.config import load_config
 from src.config.schema import VARIANTS
 from src.envs import make_env
 from src.errors import ConfigError
 from src.models.build import build_agent
 from src.rollout.runner import RecurrentRunner
-from tools.cli import ArgumentParser
 from tools.benchmarks.loop import run, table
 
 # A CPU-only 2-core machine is the floor this project must stay usable on.

@@ -23,8 +23,9 @@ import time
 import urllib.request
 from pathlib import Path
 
+from src.cli import ArgumentParser
 from src.errors import ConfigError
-from tools.cli import ArgumentParser, one_line_errors
+from tools.cli import one_line_errors
 
 PORT = 9333
 

@@ -1,5 +1,5 @@
-"""What every tool's command line shares (`python -m tools.NAME`): src/cli.py's parser (defaults in
---help, one-line usage errors), the project's ConfigError as one `error:` line with exit code 2
+"""What every tool's command line shares (`python -m tools.NAME`) beside src/cli.py's parser (defaults
+in --help, one-line usage errors): the project's ConfigError as one `error:` line with exit code 2
 instead of a traceback, and the sweep launcher's options."""
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import functools
 import sys
 
 from src import sweep
-from src.cli import ArgumentParser  # noqa: F401  (the tools' parser)
 from src.errors import ConfigError
 
 

@@ -40,9 +40,10 @@ import numpy as np
 
 from src.analysis import value_clusters as vc
 from src.analysis.outputs import publish
+from src.cli import ArgumentParser
 from src.errors import ConfigError
 from src.runtime.tracking import tool_run, tracking_uri
-from tools.cli import ArgumentParser, one_line_errors, require_positive
+from tools.cli import one_line_errors, require_positive
 
 EXPERIMENT = "analysis"
 

@@ -25,8 +25,9 @@ from src.analysis import comparison
 from src.analysis.comparison import Refusal
 from src.analysis.outputs import publish
 from src.analysis.runs import open_store
+from src.cli import ArgumentParser
 from src.runtime.tracking import tool_run, tracking_uri
-from tools.cli import ArgumentParser, one_line_errors
+from tools.cli import one_line_errors
 
 
 def parse_args(argv):

@@ -26,14 +26,16 @@ from pathlib import Path
 import networkx as nx
 import numpy as np
 
+from src.cli import ArgumentParser
 from src.config.schema import NAV_ROOM_TYPES
-from src.errors import ConfigError
+from src.envs import nav_moves as nm
 from src.envs import nav_scenes as ns
 from src.envs.nav_generator import ALL_CLASSES, make_embeddings
-from tools.cli import ArgumentParser, one_line_errors
+from src.errors import ConfigError
+from tools.cli import one_line_errors
 
 FRAME = 300
-CONTROLLER = dict(gridSize=ns.GRID_SIZE, rotateStepDegrees=45, visibilityDistance=1.5, fieldOfView=90,
+CONTROLLER = dict(gridSize=nm.GRID_SIZE, rotateStepDegrees=45, visibilityDistance=1.5, fieldOfView=90,
                   width=FRAME, height=FRAME, snapToGrid=True)
 
 
@@ -46,7 +48,7 @@ def state_of_event(event) -> str:
     """The state string of where an event's agent stands (position on the grid, rotation, horizon)."""
     agent = event.metadata["agent"]
     rot = int(round(agent["rotation"]["y"])) % 360
-    return ns.state_key(agent["position"]["x"], agent["position"]["z"], rot, int(round(agent["cameraHorizon"])))
+    return nm.state_key(agent["position"]["x"], agent["position"]["z"], rot, int(round(agent["cameraHorizon"])))
 
 
 def records_to_scene(folder, scene_name: str, reachable: list, records: list, extractor: str = "resnet18-imagenet",
@@ -55,7 +57,7 @@ def records_to_scene(folder, scene_name: str, reachable: list, records: list, ex
     {x, y, z}; `records` a list of (event, features [C, H, W]) with THOR-like events (.metadata
     with "agent" {"position", "rotation", "cameraHorizon"} and "objects" [{"objectId", "visible"}]),
     one per state of the motion graph. NavSceneError if a record is off the graph or a state has none."""
-    graph = ns.motion_graph([(p["x"], p["z"]) for p in reachable])
+    graph = nm.motion_graph([(p["x"], p["z"]) for p in reachable])
     features, visible = {}, {}
     for event, feats in records:
         state = state_of_event(event)
@@ -70,9 +72,9 @@ def records_to_scene(folder, scene_name: str, reachable: list, records: list, ex
         raise ns.NavSceneError(f"{scene_name}: no record for state {missing[0]} ({len(missing)} of "
                                f"{graph.number_of_nodes()} states missing)")
     shape = next(iter(features.values())).shape
-    number = ns.scene_number(scene_name)
-    meta = {"scene_name": scene_name, "room_type": ns.room_type_of(number), "source": "ai2thor",
-            "feature_shape": list(shape), "feature_dtype": "float16", "grid_size": ns.GRID_SIZE,
+    number = nm.scene_number(scene_name)
+    meta = {"scene_name": scene_name, "room_type": nm.room_type_of(number), "source": "ai2thor",
+            "feature_shape": list(shape), "feature_dtype": "float16", "grid_size": nm.GRID_SIZE,
             "visibility_distance": CONTROLLER["visibilityDistance"],
             "generator": {"name": "tools/dump_thor_scenes.py", "extractor": extractor, **CONTROLLER}}
     grid = [{"x": float(p["x"]), "y": float(p.get("y", 0.0)), "z": float(p["z"])} for p in reachable]
@@ -126,14 +128,14 @@ def dump_scene(controller, extract, scene_name: str, out: Path, batch: int = 64)
     event = controller.step(action="GetReachablePositions")
     reachable = event.metadata["actionReturn"]
     y = float(reachable[0]["y"])
-    graph = ns.motion_graph([(p["x"], p["z"]) for p in reachable])
+    graph = nm.motion_graph([(p["x"], p["z"]) for p in reachable])
     start = next(iter(graph.nodes))
     order = list(nx.bfs_tree(graph, start))
     reached = set(order)
     order += [s for s in graph.nodes if s not in reached]  # positions the grid does not connect
     records, pending = [], []
     for state in order:
-        x, z, rot, hor = ns.parse_state(state)
+        x, z, rot, hor = nm.parse_state(state)
         ev = controller.step(action="Teleport", position=dict(x=x, y=y, z=z), rotation=dict(x=0, y=rot, z=0),
                              horizon=hor, standing=True)
         if not ev.metadata["lastActionSuccess"]:
@@ -171,10 +173,10 @@ def parse_args(argv):
         total = sum(args.scenes_per_split)
         if min(args.scenes_per_split) < 1 or total > 99:
             p.error("--scenes-per-split: each >= 1, sum <= 99")
-        args.scenes = [ns.scene_name(rt, i) for rt in args.room_types for i in range(1, total + 1)]
+        args.scenes = [nm.scene_name(rt, i) for rt in args.room_types for i in range(1, total + 1)]
     for name in args.scenes:
         try:
-            ns.room_type_of(ns.scene_number(name))
+            nm.room_type_of(nm.scene_number(name))
         except ValueError:
             p.error(f"--scenes {name}: expected a THOR name FloorPlan<n>, n in 1-99, 201-299, 301-399 or 401-499")
     if args.start_timeout < 1 or args.batch < 1:

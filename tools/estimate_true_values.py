@@ -50,9 +50,10 @@ from pathlib import Path
 
 from src.analysis import true_value_matrix as tvm
 from src.analysis.outputs import publish, save_figure
+from src.cli import ArgumentParser
 from src.errors import ConfigError
 from src.runtime.tracking import tool_run, tracking_uri
-from tools.cli import ArgumentParser, one_line_errors, require_positive
+from tools.cli import one_line_errors, require_positive
 
 EXPERIMENT = "analysis"
 

@@ -33,9 +33,10 @@ from pathlib import Path
 import mlflow
 import torch
 
+from src.cli import ArgumentParser
 from src.config import load_config
 from src.models.build import build_agent
-from tools.cli import ArgumentParser, one_line_errors
+from tools.cli import one_line_errors
 
 ROOT = Path(__file__).resolve().parent.parent
 FP32_TOL, BF16_TOL = 1e-3, 5e-2        # max |device - cpu| of the values and logits (fp32; bf16 autocast)

@@ -17,10 +17,10 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
-
+from src.cli import ArgumentParser
 from src.config.schema import NAV_ROOM_TYPES
 from src.envs.nav_generator import ensure_scenes
-from tools.cli import ArgumentParser, one_line_errors
+from tools.cli import one_line_errors
 
 
 def parse_args(argv):

@@ -13,11 +13,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from src.cli import ArgumentParser
 from src.errors import ConfigError
 from src.runtime.mlflow_view import view_url, write_headline_view
 from src.runtime.quiet import quiet_third_party
 from src.runtime.tracking import check_tracking_uri, tracking_uri
-from tools.cli import ArgumentParser, one_line_errors
+from tools.cli import one_line_errors
 
 
 def parse_args(argv):

@@ -33,8 +33,8 @@ from src.analysis.outputs import publish
 from src.config.schema import VARIANTS
 from src.errors import ConfigError
 from src.runtime.tracking import tracking_uri
+from src.cli import ArgumentParser
 from tools.cli import (
-    ArgumentParser,
     add_launcher_arguments,
     add_sweep_modes,
     one_line_errors,

@@ -28,8 +28,9 @@ from omegaconf import OmegaConf
 from src.analysis.outputs import publish
 from src.analysis.paper_tables import (PAPER, budget, load_runs, plot, select_missing, table1, table1_markdown, table2,
                                        table2_markdown, write_csv)
+from src.cli import ArgumentParser
 from src.errors import ConfigError
-from tools.cli import ArgumentParser, one_line_errors
+from tools.cli import one_line_errors
 from tools.compare_runs import open_client
 
 

@@ -28,8 +28,8 @@ from src.analysis.outputs import publish
 from src.config import load_config
 from src.errors import ConfigError
 from src.runtime.tracking import experiment_name, tracking_uri
+from src.cli import ArgumentParser
 from tools.cli import (
-    ArgumentParser,
     add_launcher_arguments,
     add_sweep_modes,
     one_line_errors,

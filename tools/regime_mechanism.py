@@ -19,10 +19,11 @@ from pathlib import Path
 
 from src import sweep
 from src.analysis import mechanism, regime
+from src.cli import ArgumentParser
 from src.errors import ConfigError
 from src.runtime.quiet import quiet_third_party
 from tools import regime_map
-from tools.cli import ArgumentParser, one_line_errors
+from tools.cli import one_line_errors
 
 
 def parse_args(argv):

@@ -23,11 +23,12 @@ import sys
 from pathlib import Path
 
 from src import sweep
+from src.cli import ArgumentParser
 from src.config import load_config
 from src.config.schema import GAMES, VARIANTS
 from src.errors import ConfigError
 from src.runtime.tracking import tracking_uri
-from tools.cli import ArgumentParser, add_launcher_arguments, launcher_options, one_line_errors, require_positive
+from tools.cli import add_launcher_arguments, launcher_options, one_line_errors, require_positive
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

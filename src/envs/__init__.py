@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from importlib import import_module
 
-from src.envs.base import EnvSpec, StepResult, VecEnv
+from src.envs.base import EnvSpec, VecEnv
 
 # env.name -> (module, VecEnv class, its splits)
 FAMILIES = {
@@ -18,8 +18,6 @@ FAMILIES = {
     "navigation": ("src.envs.navigation", "NavigationVecEnv", ("train", "val", "test")),
 }
 SPLIT_SEEDS = {"train": 0, "val": 300, "test": 500}
-
-__all__ = ["EnvSpec", "StepResult", "VecEnv", "FAMILIES", "env_seed", "env_spec", "make_env", "eval_splits"]
 
 
 def _family(cfg):

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from src.envs import nav_moves as nm
 from src.envs import nav_scenes as ns
 
 FORMAT_VERSION = 1
@@ -52,7 +53,7 @@ def list_path(nav, settings: dict) -> Path:
 def draw_list(scenes, room_type: str, split: str, count: int, seed: int) -> list:
     """`count` episodes of `room_type` in a split's SceneSet, as dicts of names (scene, state,
     target, shortest_path), from a generator of (seed, room type, split)."""
-    rng = np.random.default_rng([seed, ns.ROOM_OFFSETS[room_type], {"val": 1, "test": 2}[split]])
+    rng = np.random.default_rng([seed, nm.ROOM_OFFSETS[room_type], {"val": 1, "test": 2}[split]])
     pool = scenes.scenes_of(room_type)
     out = []
     for _ in range(count):

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from src.envs import nav_moves as nm
 from src.envs import nav_scenes as ns
 from src.envs.nav_catalogue import ALL_CLASSES, CATALOGUE, SURFACES, F, W
 
@@ -58,7 +59,7 @@ class Room:
         out = []
         for b, (cls, _) in enumerate(self.boxes):
             x0, x1, y0, y1, z0, z1 = self.box_metres(b)
-            out.append(ns.object_id(cls, (x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2))
+            out.append(nm.object_id(cls, (x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2))
         return out
 
     def sample_points(self, b: int, limit: int = 24) -> np.ndarray:
@@ -149,8 +150,8 @@ def _wall_box(rng, nx, nz, w, layers):
 def _reachable(room: Room) -> list:
     """The largest 4-connected set of grid positions whose agent disc touches no floor box."""
     Lx, Lz = room.size
-    xs = [ns.GRID_SIZE * i for i in range(1, round(Lx / ns.GRID_SIZE))]
-    zs = [ns.GRID_SIZE * j for j in range(1, round(Lz / ns.GRID_SIZE))]
+    xs = [nm.GRID_SIZE * i for i in range(1, round(Lx / nm.GRID_SIZE))]
+    zs = [nm.GRID_SIZE * j for j in range(1, round(Lz / nm.GRID_SIZE))]
     floor = [room.box_metres(b) for b, (_, box) in enumerate(room.boxes) if box[2] == 0]
     ok = set()
     for x in xs:
@@ -169,7 +170,7 @@ def _reachable(room: Room) -> list:
                 continue
             comp.add(q)
             for dx, dz in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-                n = (round(q[0] + dx * ns.GRID_SIZE, 2), round(q[1] + dz * ns.GRID_SIZE, 2))
+                n = (round(q[0] + dx * nm.GRID_SIZE, 2), round(q[1] + dz * nm.GRID_SIZE, 2))
                 if n in ok and n not in comp:
                     stack.append(n)
         seen |= comp
@@ -180,7 +181,7 @@ def _reachable(room: Room) -> list:
 
 # ---- visibility and features -------------------------------------------------------------------
 def state_arrays(states: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    x, z, rot, hor = (np.array(v, dtype=np.float64) for v in zip(*(ns.parse_state(s) for s in states)))
+    x, z, rot, hor = (np.array(v, dtype=np.float64) for v in zip(*(nm.parse_state(s) for s in states)))
     return x, z, rot, hor
 
 
@@ -287,19 +288,19 @@ def extract(images: np.ndarray, channels: int, seed: int) -> np.ndarray:
 
 def room_for(room_type: str, index: int, seed: int = 0) -> Room:
     """The room of scene `index` of `room_type`: a function of (seed, FloorPlan number) alone."""
-    return build_room(room_type, np.random.default_rng([seed, ns.scene_number(ns.scene_name(room_type, index))]))
+    return build_room(room_type, np.random.default_rng([seed, nm.scene_number(nm.scene_name(room_type, index))]))
 
 
 def make_scene(out_dir, room_type: str, index: int, seed: int = 0, channels: int = 32) -> Path:
     """Generate scene `index` (1-based) of `room_type` into out_dir/FloorPlan{n}, through write_scene."""
-    name = ns.scene_name(room_type, index)
+    name = nm.scene_name(room_type, index)
     room = room_for(room_type, index, seed)
-    graph = ns.motion_graph(room.positions)
+    graph = nm.motion_graph(room.positions)
     states = list(graph.nodes)
     feats = extract(view_images(room, states, class_colours(seed)), channels, seed)
     meta = {"scene_name": name, "room_type": room_type, "source": "synthetic",
             "feature_shape": list(feats.shape[1:]), "feature_dtype": "float16",
-            "grid_size": ns.GRID_SIZE, "visibility_distance": VISIBILITY_DISTANCE,
+            "grid_size": nm.GRID_SIZE, "visibility_distance": VISIBILITY_DISTANCE,
             "generator": {"name": GENERATOR_NAME, "version": GENERATOR_VERSION, "seed": int(seed),
                           "feature_channels": int(channels), "room_size_m": list(room.size)}}
     grid = [{"x": x, "y": 0.9, "z": z} for x, z in room.positions]
@@ -318,7 +319,7 @@ def make_embeddings(path, seed: int = 0, classes=ALL_CLASSES, dim: int = EMBEDDI
 
 def _make_if_missing(job: tuple) -> None:
     root, room_type, index, seed, channels = job
-    folder = Path(root) / ns.scene_name(room_type, index)
+    folder = Path(root) / nm.scene_name(room_type, index)
     try:
         make_scene(root, room_type, index, seed, channels)
     except OSError:  # FileExistsError, or the rename lost a race: fine if the winner's scene is there
@@ -341,7 +342,7 @@ def ensure_scenes(nav, data_dir=None, workers: int = 1, progress=None) -> list:
     when existing synthetic scenes were made with other generator settings."""
     root = Path(data_dir if data_dir is not None else nav.data_dir)
     total = nav.train_scenes + nav.val_scenes + nav.test_scenes
-    scenes = [(rt, i, root / ns.scene_name(rt, i)) for rt in nav.room_types for i in range(1, total + 1)]
+    scenes = [(rt, i, root / nm.scene_name(rt, i)) for rt in nav.room_types for i in range(1, total + 1)]
     want = generator_settings(nav)
     missing = []
     for rt, i, f in scenes:

@@ -14,7 +14,7 @@ A data dir holds `embeddings.hdf5` (one dataset per object class: its word embed
 Both the synthetic generator (src/envs/nav_generator.py) and the THOR dump tool write through
 `write_scene` (validated, then written to a temp folder and renamed); `load_scene` checks every
 file and raises NavSceneError (a ConfigError: one line naming the file and what is wrong).
-States, moves and THOR names live in src/envs/nav_moves.py (re-exported here).
+States, moves and THOR names live in src/envs/nav_moves.py.
 """
 from __future__ import annotations
 
@@ -31,9 +31,8 @@ import networkx as nx
 import numpy as np
 
 from src.errors import ConfigError
-from src.envs.nav_moves import (ACTIONS, DONE, GRID_SIZE, HORIZONS, MOVES, ROOM_OFFSETS, ROTATIONS,  # noqa: F401
-                                ahead, apply_action, coord, motion_graph, object_class, object_id,
-                                parse_state, room_type_of, scene_name, scene_number, state_key)
+from src.envs.nav_moves import (ACTIONS, DONE, GRID_SIZE, MOVES, ROOM_OFFSETS, apply_action, coord, object_class,
+                                parse_state, scene_number)
 
 SOURCES = ("synthetic", "ai2thor")
 FORMAT_VERSION = 1

@@ -35,6 +35,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from src.machine import usable_cores
+from src.envs import nav_moves as nm
 from src.envs import nav_scenes as ns
 from src.envs.nav_episodes import split_episode_list
 from src.envs.nav_generator import ensure_scenes
@@ -63,7 +64,7 @@ def split_indices(nav, split: str) -> list:
 def split_scenes(nav, split: str) -> list:
     """Scene folders of a split, room type by room type (see `split_indices`)."""
     root = ns.data_dir(nav)
-    return [root / ns.scene_name(rt, i) for rt in nav.room_types for i in split_indices(nav, split)]
+    return [root / nm.scene_name(rt, i) for rt in nav.room_types for i in split_indices(nav, split)]
 
 
 def prepare(nav) -> Path:
@@ -94,7 +95,7 @@ def navigation_spec(nav) -> EnvSpec:
     if not emb:
         raise ns.NavSceneError(f"{root / ns.EMBEDDINGS_FILE}: holds no embeddings")
     dim = next(iter(emb.values())).shape[0]
-    return EnvSpec(num_actions=len(ns.ACTIONS),
+    return EnvSpec(num_actions=len(nm.ACTIONS),
                    obs_shape={"features": tuple(shape), "target": (int(dim),)},
                    obs_dtype={"features": "float16", "target": "float32"}, supports_cloning=True,
                    episode_fields=("success",))
@@ -139,7 +140,7 @@ class SceneSet:
         visible = np.zeros((offsets[-1], len(classes)), dtype=bool)
         starts, distances, instances, objects = {}, {}, [], []
         for s, (sc, usable) in enumerate(zip(scenes, per_scene)):
-            level = np.array([ns.parse_state(key)[3] == 0 for key in sc.states])
+            level = np.array([nm.parse_state(key)[3] == 0 for key in sc.states])
             drawn = []
             for c in usable:
                 k = k_of[c]
@@ -150,13 +151,13 @@ class SceneSet:
                 if len(idx):
                     starts[(s, k)] = (offsets[s] + idx, dist[idx])
                     drawn += [k] * sum(1 for oid, where in sc.objects.items()
-                                       if ns.object_class(oid) == c and len(where))
+                                       if nm.object_class(oid) == c and len(where))
             if not drawn:
                 limit = f" with L <= {max_shortest_path} (env.navigation.max_shortest_path)" if max_shortest_path else ""
                 raise ns.NavSceneError(f"{sc.name}: no start state at horizon 0{limit} for any of its targets")
             instances.append(np.array(drawn, dtype=np.int64))
             objects.append({k_of[c]: np.array([[float(v) for v in oid.split("|")[1:4:2]] for oid in sc.objects
-                                               if ns.object_class(oid) == c], dtype=np.float64).reshape(-1, 2)
+                                               if nm.object_class(oid) == c], dtype=np.float64).reshape(-1, 2)
                             for c in usable})
         return cls([sc.name for sc in scenes], np.array([sc.number for sc in scenes], dtype=np.int64),
                    [sc.room_type for sc in scenes], offsets, [key for sc in scenes for key in sc.states],
@@ -209,7 +210,7 @@ class NavigationVecEnv(VecEnv):
         self.set, self.num_envs = scenes, int(num_envs)
         self.caps = np.broadcast_to(np.asarray(max_steps, dtype=np.int64), (len(scenes.names),)).copy()
         self.step_reward, self.success_reward = float(step_reward), float(success_reward)
-        self.spec = EnvSpec(num_actions=len(ns.ACTIONS),
+        self.spec = EnvSpec(num_actions=len(nm.ACTIONS),
                             obs_shape={"features": scenes.features.shape[1:], "target": scenes.embeddings.shape[1:]},
                             obs_dtype={"features": "float16", "target": "float32"}, supports_cloning=True,
                             episode_fields=("success",))
@@ -293,9 +294,9 @@ class NavigationVecEnv(VecEnv):
 
     def step(self, actions: np.ndarray) -> StepResult:
         a = np.asarray(actions, dtype=np.int64)
-        if a.shape != (self.num_envs,) or a.min() < 0 or a.max() >= len(ns.ACTIONS):
-            raise ValueError(f"actions must be {self.num_envs} ints in [0, {len(ns.ACTIONS)}), got {a!r}")
-        done_action = a == ns.DONE
+        if a.shape != (self.num_envs,) or a.min() < 0 or a.max() >= len(nm.ACTIONS):
+            raise ValueError(f"actions must be {self.num_envs} ints in [0, {len(nm.ACTIONS)}), got {a!r}")
+        done_action = a == nm.DONE
         success = done_action & self.set.visible[self.state, self.target]
         self.state = self.set.transitions[self.state, a]
         self.t += 1
@@ -315,7 +316,7 @@ class NavigationVecEnv(VecEnv):
         """What a picture of env i's current state is drawn from (src/diagnostics/pictures.py): the
         agent's (x, z), rotation and camera horizon, the scene and target, whether the target is in
         view, the episode's L, and the scene's map for this target (`layout`)."""
-        x, z, rotation, horizon = ns.parse_state(self.set.states[self.state[i]])
+        x, z, rotation, horizon = nm.parse_state(self.set.states[self.state[i]])
         s, k = int(self.scene[i]), int(self.target[i])
         return {"x": x, "z": z, "rotation": rotation, "horizon": horizon, "t": int(self.t[i]),
                 "level_seed": int(self.set.numbers[s]), "scene": self.set.names[s], "target": self.set.classes[k],
@@ -328,7 +329,7 @@ class NavigationVecEnv(VecEnv):
         cache = self.__dict__.setdefault("_layouts", {})
         if (s, k) not in cache:
             lo, hi = self.set.offsets[s], self.set.offsets[s + 1]
-            xz = np.array([ns.parse_state(key)[:2] for key in self.set.states[lo:hi]], dtype=np.float64)
+            xz = np.array([nm.parse_state(key)[:2] for key in self.set.states[lo:hi]], dtype=np.float64)
             cache[(s, k)] = {"points": np.unique(xz, axis=0), "seen_from": np.unique(xz[self.set.visible[lo:hi, k]], axis=0),
                              "targets": self.set.objects[s].get(k, np.zeros((0, 2)))}
         return cache[(s, k)]

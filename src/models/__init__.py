@@ -1,5 +1,2 @@
-"""Networks: the IMPALA-CNN trunk, the three critics, and the recurrent actor-critic agent."""
-from src.models.agent import ActorCritic
-from src.models.critics import BaselineCritic, ControlCritic, DynamicCritic, make_critic
-
-__all__ = ["ActorCritic", "BaselineCritic", "ControlCritic", "DynamicCritic", "make_critic"]
+"""Networks: the IMPALA-CNN trunk (impala.py), the three critics (critics.py), the recurrent
+actor-critic agent (agent.py), the navigation and SAVN agents, and `build_agent` (build.py)."""

@@ -14,7 +14,7 @@ from src.diagnostics.true_values import (TrueValueCallback, measure_true_values,
                                          variance_decomposition)
 from src.envs import make_env
 from src.envs.multiscene import CENTER, GRID, MOVES
-from src.models import ActorCritic
+from src.models.agent import ActorCritic
 
 CFG = load_config("multiscene_dynamic.yaml")
 GAMMA, H = CFG.algo.gamma, CFG.env.multiscene.horizon
@@ -205,7 +205,7 @@ def test_navigation_clones_give_exact_q_for_the_done_action(tmp_path):
     """On navigation snapshots, Done ends the episode at once: Q(s, Done) is the success reward
     where the target is visible and the step penalty elsewhere, exactly, whatever the policy."""
     from nav_tiny import tiny_overrides, write_tiny_data_dir
-    from src.envs import nav_scenes as ns
+    from src.envs import nav_moves as nm
     from src.models.build import build_agent
 
     write_tiny_data_dir(tmp_path)
@@ -223,8 +223,8 @@ def test_navigation_clones_give_exact_q_for_the_done_action(tmp_path):
     est = monte_carlo_q(agent, snap, mc_env, K, cfg.algo.gamma, torch.Generator().manual_seed(1))
     visible = env.set.visible[es["state"], es["target"]]
     expected = np.where(visible, cfg.env.navigation.success_reward, cfg.env.navigation.step_reward)
-    np.testing.assert_allclose(est["q"][:, ns.DONE].numpy(), expected, rtol=1e-6)
-    assert est["q_se"][:, ns.DONE].abs().max() == 0
+    np.testing.assert_allclose(est["q"][:, nm.DONE].numpy(), expected, rtol=1e-6)
+    assert est["q_se"][:, nm.DONE].abs().max() == 0
     assert visible.any() and not visible.all()  # both kinds of state were sampled
     assert torch.isfinite(est["v"]).all() and (est["pi"].sum(-1) - 1).abs().max() < 1e-6
 

@@ -10,11 +10,12 @@ import torch
 from nav_tiny import tiny_overrides, write_tiny_data_dir
 from src.config import load_config
 from src.envs import make_env
+from src.envs import nav_moves as nm
 from src.envs import nav_scenes as ns
 from src.envs.nav_episodes import FOLDER
 from src.rollout.evaluation import split_episodes
 
-DONE = ns.DONE
+DONE = nm.DONE
 
 
 @pytest.fixture

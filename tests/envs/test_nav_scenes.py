@@ -8,6 +8,7 @@ import pytest
 
 from nav_tiny import POSITIONS, tiny_embeddings, tiny_scene_data, write_tiny_scene
 from src.errors import ConfigError
+from src.envs import nav_moves as nm
 from src.envs import nav_scenes as ns
 from src.envs.navigation import SceneSet
 
@@ -155,7 +156,7 @@ def test_loaded_scene_matches_what_was_written(tmp_path):
     assert scene.states == list(data["graph"].nodes) and scene.features.dtype == np.float16
     for i, s in enumerate(scene.states):
         assert (scene.features[i] == data["features"][s]).all()
-        for a, action in enumerate(ns.ACTIONS):
+        for a, action in enumerate(nm.ACTIONS):
             nxt = scene.states[scene.transitions[i, a]]
             if data["graph"].has_edge(s, nxt) and data["graph"].edges[s, nxt]["action"] == action:
                 continue
@@ -164,17 +165,17 @@ def test_loaded_scene_matches_what_was_written(tmp_path):
 
 
 def test_moves_and_state_strings():
-    assert ns.state_key(-0.0, 1.254, 45, 30) == "0.00|1.25|45|30"
-    assert ns.parse_state("-1.25|0.50|315|0") == (-1.25, 0.5, 315, 0)
+    assert nm.state_key(-0.0, 1.254, 45, 30) == "0.00|1.25|45|30"
+    assert nm.parse_state("-1.25|0.50|315|0") == (-1.25, 0.5, 315, 0)
     with pytest.raises(ValueError):
-        ns.parse_state("0.00|0.00|30|0")
-    assert [ns.ahead(r) for r in ns.ROTATIONS] == [(0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1)]
-    assert ns.apply_action("0.00|0.00|315|0", "RotateRight") == "0.00|0.00|0|0"
-    assert ns.apply_action("0.00|0.00|0|0", "RotateLeft") == "0.00|0.00|315|0"
-    assert ns.apply_action("0.00|0.00|0|0", "LookUp") is None and ns.apply_action("0.00|0.00|0|30", "LookDown") is None
-    assert ns.apply_action("0.25|0.25|225|0", "MoveAhead") == "0.00|0.00|225|0"
-    assert ns.scene_name("bathroom", 26) == "FloorPlan426" and ns.scene_number("FloorPlan426") == 426
-    g = ns.motion_graph(POSITIONS)
+        nm.parse_state("0.00|0.00|30|0")
+    assert [nm.ahead(r) for r in nm.ROTATIONS] == [(0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1)]
+    assert nm.apply_action("0.00|0.00|315|0", "RotateRight") == "0.00|0.00|0|0"
+    assert nm.apply_action("0.00|0.00|0|0", "RotateLeft") == "0.00|0.00|315|0"
+    assert nm.apply_action("0.00|0.00|0|0", "LookUp") is None and nm.apply_action("0.00|0.00|0|30", "LookDown") is None
+    assert nm.apply_action("0.25|0.25|225|0", "MoveAhead") == "0.00|0.00|225|0"
+    assert nm.scene_name("bathroom", 26) == "FloorPlan426" and nm.scene_number("FloorPlan426") == 426
+    g = nm.motion_graph(POSITIONS)
     assert g.number_of_nodes() == len(POSITIONS) * 16
     # corner cutting past the missing (0.5, 0.5) is blocked, the open diagonal is not
     assert not g.has_edge("0.50|0.25|315|0", "0.25|0.50|315|0")

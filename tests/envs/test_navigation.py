@@ -7,6 +7,7 @@ import pytest
 from nav_tiny import FEATURE_SHAPE, POSITIONS, tiny_embeddings, tiny_overrides, tiny_scene_data, write_tiny_data_dir
 from src.config import load_config
 from src.envs import env_spec, make_env
+from src.envs import nav_moves as nm
 from src.envs import nav_scenes as ns
 from src.envs.navigation import NavigationVecEnv, SceneSet
 
@@ -25,7 +26,7 @@ def tiny_env(data, num_envs=8, max_steps=30, seed=0, targets=("Toaster",)):
     return NavigationVecEnv(scenes, num_envs, max_steps=max_steps, seed=seed)
 
 
-STATES = list(ns.motion_graph(POSITIONS).nodes)  # graph order = the value in each feature map
+STATES = list(nm.motion_graph(POSITIONS).nodes)  # graph order = the value in each feature map
 
 
 def state_id(env, key):
@@ -47,12 +48,12 @@ def put(env, keys):
 
 def test_move_ahead_along_each_of_the_8_rotations(data):
     env = tiny_env(data)
-    put(env, [ns.state_key(0.25, 0.25, r, 0) for r in ns.ROTATIONS])
+    put(env, [nm.state_key(0.25, 0.25, r, 0) for r in nm.ROTATIONS])
     res = env.step(np.full(8, MOVE))
     expected = {0: (0.25, 0.5), 45: (0.25, 0.25), 90: (0.5, 0.25), 135: (0.5, 0.0), 180: (0.25, 0.0),
                 225: (0.0, 0.0), 270: (0.0, 0.25), 315: (0.0, 0.5)}  # 45: (0.5, 0.5) is not reachable
-    for i, r in enumerate(ns.ROTATIONS):
-        assert key_of(env, i) == ns.state_key(*expected[r], r, 0), r
+    for i, r in enumerate(nm.ROTATIONS):
+        assert key_of(env, i) == nm.state_key(*expected[r], r, 0), r
     assert (res.reward == np.float32(-0.01)).all() and not res.first.any() and res.episodes == []
     # the observation is the new state's feature map
     assert (res.obs["features"][:, 0, 0, 0] == [STATES.index(key_of(env, i)) for i in range(8)]).all()
@@ -60,20 +61,20 @@ def test_move_ahead_along_each_of_the_8_rotations(data):
 
 def test_rotations_wrap_and_horizons_stop_at_0_and_30(data):
     env = tiny_env(data, num_envs=4)
-    put(env, [ns.state_key(0, 0, 315, 0), ns.state_key(0, 0, 0, 0), ns.state_key(0, 0, 0, 0),
-              ns.state_key(0, 0, 0, 30)])
+    put(env, [nm.state_key(0, 0, 315, 0), nm.state_key(0, 0, 0, 0), nm.state_key(0, 0, 0, 0),
+              nm.state_key(0, 0, 0, 30)])
     env.step(np.array([RIGHT, LEFT, UP, DOWN]))
-    assert [key_of(env, i) for i in range(4)] == [ns.state_key(0, 0, 0, 0), ns.state_key(0, 0, 315, 0),
-                                                  ns.state_key(0, 0, 0, 0), ns.state_key(0, 0, 0, 30)]
+    assert [key_of(env, i) for i in range(4)] == [nm.state_key(0, 0, 0, 0), nm.state_key(0, 0, 315, 0),
+                                                  nm.state_key(0, 0, 0, 0), nm.state_key(0, 0, 0, 30)]
     env.step(np.array([RIGHT, LEFT, DOWN, UP]))
-    assert [key_of(env, i) for i in range(4)] == [ns.state_key(0, 0, 45, 0), ns.state_key(0, 0, 270, 0),
-                                                  ns.state_key(0, 0, 0, 30), ns.state_key(0, 0, 0, 0)]
+    assert [key_of(env, i) for i in range(4)] == [nm.state_key(0, 0, 45, 0), nm.state_key(0, 0, 270, 0),
+                                                  nm.state_key(0, 0, 0, 30), nm.state_key(0, 0, 0, 0)]
 
 
 def test_blocked_moves_keep_the_state_and_count_as_steps(data):
     env = tiny_env(data, num_envs=3)
     # into the missing cell, out of the grid, and cutting past the missing corner
-    keys = [ns.state_key(0.25, 0.5, 90, 0), ns.state_key(0, 0, 180, 30), ns.state_key(0.5, 0.25, 315, 0)]
+    keys = [nm.state_key(0.25, 0.5, 90, 0), nm.state_key(0, 0, 180, 30), nm.state_key(0.5, 0.25, 315, 0)]
     put(env, keys)
     res = env.step(np.full(3, MOVE))
     assert [key_of(env, i) for i in range(3)] == keys
@@ -82,7 +83,7 @@ def test_blocked_moves_keep_the_state_and_count_as_steps(data):
 
 def test_done_with_the_target_visible_is_a_success_and_resets(data):
     env = tiny_env(data, num_envs=3)
-    put(env, [ns.state_key(0.5, 0, 90, 30), ns.state_key(0.5, 0, 0, 0), ns.state_key(0, 0, 90, 0)])
+    put(env, [nm.state_key(0.5, 0, 90, 30), nm.state_key(0.5, 0, 0, 0), nm.state_key(0, 0, 90, 0)])
     env.step(np.array([LEFT, RIGHT, MOVE]))    # env 0 turns away from the toaster; env 2 walks towards it
     env.step(np.array([RIGHT, RIGHT, MOVE]))   # env 0 back; env 1 now faces it; env 2 arrives
     res = env.step(np.array([DONE, DONE, DONE]))
@@ -98,7 +99,7 @@ def test_done_with_the_target_visible_is_a_success_and_resets(data):
 
 def test_done_without_the_target_ends_without_success(data):
     env = tiny_env(data, num_envs=2)
-    put(env, [ns.state_key(0.5, 0, 0, 0), ns.state_key(0.25, 0, 90, 0)])  # next to it, not facing / not there
+    put(env, [nm.state_key(0.5, 0, 0, 0), nm.state_key(0.25, 0, 90, 0)])  # next to it, not facing / not there
     res = env.step(np.array([DONE, DONE]))
     assert res.first.all() and res.reward.tolist() == pytest.approx([-0.01, -0.01])
     assert [e["success"] for e in res.episodes] == [False, False]
@@ -107,7 +108,7 @@ def test_done_without_the_target_ends_without_success(data):
 
 def test_visibility_needs_the_target_class_and_the_horizon(data):
     env = tiny_env(data, num_envs=2, targets=("Toaster", "Fridge"))
-    put(env, [ns.state_key(0, 0.5, 270, 0), ns.state_key(0, 0.5, 270, 0)])
+    put(env, [nm.state_key(0, 0.5, 270, 0), nm.state_key(0, 0.5, 270, 0)])
     fridge = env.set.classes.index("Fridge")
     env.target[:] = fridge
     res = env.step(np.array([DONE, DOWN]))     # the fridge is seen only looking down
@@ -119,7 +120,7 @@ def test_visibility_needs_the_target_class_and_the_horizon(data):
 
 def test_max_steps_ends_the_episode(data):
     env = tiny_env(data, num_envs=2, max_steps=30)
-    put(env, [ns.state_key(0, 0, 0, 0)] * 2)
+    put(env, [nm.state_key(0, 0, 0, 0)] * 2)
     for t in range(1, 31):
         res = env.step(np.array([LEFT, UP]))
         assert res.first.all() == (t == 30) and res.first.any() == (t == 30)
@@ -131,7 +132,7 @@ def test_max_steps_ends_the_episode(data):
 def test_shortest_paths_are_bfs_distances_to_seeing_states(data):
     scene = ns.load_scene(data / "FloorPlan1")
     dist = scene.distances("Toaster")
-    at = lambda *s: int(dist[scene.states.index(ns.state_key(*s))])  # noqa: E731
+    at = lambda *s: int(dist[scene.states.index(nm.state_key(*s))])  # noqa: E731
     assert at(0.5, 0, 90, 30) == 0 and at(0, 0, 90, 0) == 2 and at(0.5, 0, 0, 0) == 2
     assert at(0.25, 0, 270, 30) == 5 and at(0.25, 0.25, 135, 0) == 2
     env = tiny_env(data, num_envs=16, seed=3)
@@ -143,7 +144,7 @@ def test_shortest_paths_are_bfs_distances_to_seeing_states(data):
         starts.update(key_of(env, i) for i in range(16))
     level = {k for k in STATES if k.endswith("|0")}
     assert starts == level  # every horizon-0 state, the one already seeing the toaster (L = 0) included
-    assert at(0.5, 0, 90, 0) == 0 and ns.state_key(0.5, 0, 90, 0) in starts
+    assert at(0.5, 0, 90, 0) == 0 and nm.state_key(0.5, 0, 90, 0) in starts
 
 
 def test_episode_dicts_and_seeded_rng(data):

@@ -13,7 +13,7 @@ from src.algos import build_module
 from src.algos.a3c import WorkerRollouts
 from src.algos.savn import SAVNRollouts
 from src.config import load_config
-from src.models import ActorCritic
+from src.models.agent import ActorCritic
 from src.rollout.collector import collect_segment
 from src.rollout.returns import RewardNormalizer
 from src.rollout.runner import RecurrentRunner

@@ -11,7 +11,7 @@ from src.config import load_config
 from src.envs import make_env
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
 from src.rollout.evaluation import episode_summary, run_episodes, split_episodes
-from src.models import ActorCritic
+from src.models.agent import ActorCritic
 
 FRAME = (8, 8, 3)
 

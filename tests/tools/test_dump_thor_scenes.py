@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from src.envs import nav_moves as nm
 from src.envs import nav_scenes as ns
 from tools import dump_thor_scenes as dump
 
@@ -31,10 +32,10 @@ def fake_records(shape=(8, 7, 7), skip=None):
     """One (event, features) per state, as the BFS would record them; the apple is visible facing
     -x (270) from x = -1.25, the sink facing +z from z = 1.0 looking down."""
     records = []
-    for i, state in enumerate(ns.motion_graph([(p["x"], p["z"]) for p in REACHABLE]).nodes):
+    for i, state in enumerate(nm.motion_graph([(p["x"], p["z"]) for p in REACHABLE]).nodes):
         if state == skip:
             continue
-        x, z, rot, hor = ns.parse_state(state)
+        x, z, rot, hor = nm.parse_state(state)
         seen = ({APPLE} if (x == -1.25 and rot == 270) else set()) | ({SINK} if (z == 1.0 and rot == 0 and hor == 30) else set())
         records.append((FakeEvent(x, z, rot, hor, seen), np.full(shape, i / 10, dtype=np.float32)))
     return records
@@ -48,18 +49,18 @@ def test_bfs_records_become_a_loadable_scene(tmp_path):
     assert scene.metadata["generator"]["gridSize"] == 0.25 and scene.metadata["generator"]["rotateStepDegrees"] == 45
     assert set(scene.objects) == {APPLE, SINK} and set(scene.visible) == {"Apple", "Sink"}
     apple = {scene.states[i] for i in scene.objects[APPLE]}
-    assert apple == {ns.state_key(-1.25, z, 270, h) for z in (0.5, 0.75, 1.0) for h in ns.HORIZONS}
-    assert {scene.states[i] for i in scene.visible["Sink"]} == {ns.state_key(x, 1.0, 0, 30) for x in (-1.25, -1.0)}
+    assert apple == {nm.state_key(-1.25, z, 270, h) for z in (0.5, 0.75, 1.0) for h in nm.HORIZONS}
+    assert {scene.states[i] for i in scene.visible["Sink"]} == {nm.state_key(x, 1.0, 0, 30) for x in (-1.25, -1.0)}
     # features were matched to their states, not to record order
-    order = list(ns.motion_graph([(p["x"], p["z"]) for p in REACHABLE]).nodes)
+    order = list(nm.motion_graph([(p["x"], p["z"]) for p in REACHABLE]).nodes)
     for i, s in enumerate(scene.states):
         assert scene.features[i, 0, 0, 0] == np.float16(order.index(s) / 10)
     # the rounding of THOR's float rotations and horizons lands on the grid's states
-    assert scene.distances("Apple")[scene.states.index(ns.state_key(-1.0, 0.5, 270, 0))] == 1
+    assert scene.distances("Apple")[scene.states.index(nm.state_key(-1.0, 0.5, 270, 0))] == 1
 
 
 def test_records_off_the_grid_or_missing_are_refused(tmp_path):
-    missing = ns.state_key(-1.0, 0.75, 90, 30)
+    missing = nm.state_key(-1.0, 0.75, 90, 30)
     with pytest.raises(ns.NavSceneError, match=rf"FloorPlan27: no record for state {missing}"):
         dump.records_to_scene(tmp_path / "FloorPlan27", "FloorPlan27", REACHABLE, fake_records(skip=missing))
     stray = fake_records() + [(FakeEvent(3.0, 3.0, 0, 0, set()), np.zeros((8, 7, 7)))]

@@ -12,6 +12,7 @@ from src.config.schema import NAV_TARGETS
 from src.config import load_config
 from src.envs import env_spec, make_env
 from src.envs import nav_generator as gen
+from src.envs import nav_moves as nm
 from src.envs import nav_scenes as ns
 from tools import make_nav_scenes
 
@@ -22,7 +23,7 @@ C = 8  # feature channels in these tests
 def scenes(tmp_path_factory):
     """Scene 1 of each room type, generated once for the module."""
     root = tmp_path_factory.mktemp("nav")
-    return {rt: gen.make_scene(root, rt, 1, seed=0, channels=C) for rt in ns.ROOM_OFFSETS}
+    return {rt: gen.make_scene(root, rt, 1, seed=0, channels=C) for rt in nm.ROOM_OFFSETS}
 
 
 def test_output_loads_back_with_the_targets(scenes):
@@ -52,7 +53,7 @@ def test_every_edge_is_a_legal_move_and_every_legal_move_an_edge(scenes):
         edges = {(e["source"], e["action"]): e["target"] for e in graph["links"]}
         assert len(edges) == len(graph["links"])
         for node in (n["id"] for n in graph["nodes"]):
-            x, z, rot, hor = ns.parse_state(node)
+            x, z, rot, hor = nm.parse_state(node)
             step = 0.25
             dx = round(np.sin(np.deg2rad(rot)))
             dz = round(np.cos(np.deg2rad(rot)))
@@ -71,7 +72,7 @@ def test_every_edge_is_a_legal_move_and_every_legal_move_an_edge(scenes):
 def _view(state, point):
     """Independent geometry: (distance from the camera, horizontal angle off the facing direction,
     vertical angle off the view centre) of a point from a state."""
-    x, z, rot, hor = ns.parse_state(state)
+    x, z, rot, hor = nm.parse_state(state)
     v = np.array(point) - np.array([x, gen.CAMERA_HEIGHT, z])
     dist = np.linalg.norm(v)
     facing = np.array([np.sin(np.deg2rad(rot)), np.cos(np.deg2rad(rot))])
@@ -109,13 +110,13 @@ def test_visibility_distance_view_cone_horizon_and_occlusion_by_construction():
     # a 0.25 m cube at x in [1.0, 1.25], z in [2.0, 2.25], y in [1.3, 1.5]: seen from (1.0+, ...) facing +z
     cube = ("Microwave", (8, 10, 13, 15, 16, 18))
     room = _room_with([cube])
-    states = [ns.state_key(1.0, 1.0, 0, 0),    # ~1.0 m ahead: visible
-              ns.state_key(1.0, 0.25, 0, 0),   # ~1.75 m ahead: out of range
-              ns.state_key(1.0, 1.0, 180, 0),  # facing away
-              ns.state_key(1.0, 1.0, 90, 0),   # 90 degrees off: outside the 90 degree cone
-              ns.state_key(1.0, 1.0, 45, 0),   # 45 degrees off: on the cone's edge, the nearest corner inside
-              ns.state_key(1.0, 1.75, 0, 0),   # close below eye level, horizon 0: steep, still within 45
-              ns.state_key(1.0, 1.75, 0, 30)]  # same place looking down 30: the cube's top at the edge
+    states = [nm.state_key(1.0, 1.0, 0, 0),    # ~1.0 m ahead: visible
+              nm.state_key(1.0, 0.25, 0, 0),   # ~1.75 m ahead: out of range
+              nm.state_key(1.0, 1.0, 180, 0),  # facing away
+              nm.state_key(1.0, 1.0, 90, 0),   # 90 degrees off: outside the 90 degree cone
+              nm.state_key(1.0, 1.0, 45, 0),   # 45 degrees off: on the cone's edge, the nearest corner inside
+              nm.state_key(1.0, 1.75, 0, 0),   # close below eye level, horizon 0: steep, still within 45
+              nm.state_key(1.0, 1.75, 0, 30)]  # same place looking down 30: the cube's top at the edge
     vis = gen.visibility(room, states)
     seen = set(vis[room.object_ids()[0]])
     assert states[0] in seen and states[1] not in seen and states[2] not in seen and states[3] not in seen
@@ -128,7 +129,7 @@ def test_visibility_distance_view_cone_horizon_and_occlusion_by_construction():
     assert states[0] in set(gen.visibility(low, states)[low.object_ids()[0]])
     # a floor object right in front is only seen looking down
     can = _room_with([("GarbageCan", (7, 9, 0, 3, 9, 11))])
-    near = [ns.state_key(1.0, 0.75, 0, 0), ns.state_key(1.0, 0.75, 0, 30)]
+    near = [nm.state_key(1.0, 0.75, 0, 0), nm.state_key(1.0, 0.75, 0, 30)]
     assert gen.visibility(can, near)[can.object_ids()[0]] == [near[1]]
 
 
@@ -223,12 +224,12 @@ def test_a_shortest_path_policy_solves_every_generated_episode(scenes, tmp_path)
             if c in loaded[s].visible}
     episodes = []
     for _ in range(200):
-        actions = np.full(8, ns.DONE)
+        actions = np.full(8, nm.DONE)
         for i in range(8):
             s, k, g = int(env.scene[i]), int(env.target[i]), int(env.state[i])
             d, off = dist[(s, k)], env.set.offsets[s]
             if d[g - off] > 0:
-                actions[i] = next(a for a in range(ns.DONE) if d[env.set.transitions[g, a] - off] == d[g - off] - 1)
+                actions[i] = next(a for a in range(nm.DONE) if d[env.set.transitions[g, a] - off] == d[g - off] - 1)
         episodes += env.step(actions).episodes
     assert len(episodes) > 80 and all(e["success"] and e["length"] == e["shortest_path"] + 1 for e in episodes)
     assert all(e["return"] == pytest.approx(5.0 - 0.01 * e["shortest_path"], abs=1e-4) for e in episodes)

@@ -12,7 +12,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from tools.cli import ArgumentParser
+
+from src.cli import ArgumentParser
 
 ROOT = Path(__file__).resolve().parents[2]  # tools/<package>/this file
 
