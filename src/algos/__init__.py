@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from importlib import import_module
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from src.config.algorithms import ALGORITHMS
 
@@ -17,4 +17,4 @@ def module_class(name: str):
 
 def build_module(cfg: DictConfig):
     """The LightningModule of cfg.algo.name (PPO; A2C, the synchronous A3C), from a validated config."""
-    return module_class(cfg.algo.name)(OmegaConf.to_container(cfg, resolve=True))
+    return module_class(cfg.algo.name)(cfg)

@@ -18,6 +18,7 @@ optimization: the workers optimize); it logs, evaluates and checkpoints like any
 from __future__ import annotations
 
 import torch
+from omegaconf import DictConfig
 from torch.distributions import Categorical
 
 from src.algos.base import ActorCriticModule
@@ -36,7 +37,7 @@ from src.runtime.faults import NonFiniteError
 class A3CModule(ActorCriticModule):
     LOSS_TERMS = ("policy", "value", "entropy")
 
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg: DictConfig):
         super().__init__(cfg)
         self.automatic_optimization = False  # the workers step the shared optimizer
         self.agent.share_memory()

@@ -18,7 +18,7 @@ from typing import Iterator, Optional
 
 import lightning as L
 import torch
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torch.distributions import Categorical
 from torchmetrics import MeanMetric
@@ -35,16 +35,18 @@ from src.runtime.distributed import EpisodeMetrics, reseed_per_rank, world_size
 class ActorCriticModule(L.LightningModule, ABC):
     LOSS_TERMS: tuple = ()  # logged as losses/<term>, means over the update's minibatches
 
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg: DictConfig):
         super().__init__()
-        self.save_hyperparameters({"cfg": cfg}, logger=False)
-        self.cfg = OmegaConf.create(cfg)
+        # the checkpoint keeps the config as plain data (torch.load(weights_only=True) reads it back;
+        # src/run/checkpoints.py merges it into the schema again); the module reads the run's own cfg
+        self.save_hyperparameters({"cfg": OmegaConf.to_container(cfg, resolve=True)}, logger=False)
+        self.cfg = cfg
         self.agent = build_agent(self.cfg)
         self.rollout: Optional[Rollout] = None
         self._fit_start = None
         self._steps_at_start = None
         # episode means (return, length, and the env family's own fields), synced across ranks
-        self.episode_metrics = EpisodeMetrics(fields=env_spec(self.cfg).episode_fields)
+        self.episode_metrics = EpisodeMetrics(fields=env_spec(self.cfg.env).episode_fields)
         # (torchmetrics' NaN check syncs with the device every minibatch, but its nan_strategy="disable"
         # drops the weights in torchmetrics 1.9, so the check stays)
         self.loss_means = nn.ModuleDict({k: MeanMetric() for k in self.LOSS_TERMS})

@@ -19,6 +19,7 @@ savn/learned_loss (mean over the update's inner steps).
 from __future__ import annotations
 
 import torch
+from omegaconf import DictConfig
 from torch.distributions import Categorical
 from torchmetrics import MeanMetric
 
@@ -29,7 +30,7 @@ from src.rollout.workers import WorkerDataModule
 
 
 class SAVNModule(A3CModule):
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg: DictConfig):
         super().__init__(cfg)
         self.savn_means = torch.nn.ModuleDict({"inner_steps": MeanMetric(), "learned_loss": MeanMetric()})
 

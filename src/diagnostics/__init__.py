@@ -26,7 +26,7 @@ def make_diagnostics(cfg: DictConfig) -> list:
     if d.clusters and cfg.model.critic == "dynamic":
         callbacks.append(ClusterCallback(cfg.model.num_basis, d.figures_every_n_updates, d.sample_episodes))
     if d.true_values:
-        if not env_spec(cfg).supports_cloning:
+        if not env_spec(cfg.env).supports_cloning:
             raise ConfigError(f"diagnostics.true_values=true needs an env family that can clone its state; "
                               f"env.name={cfg.env.name} cannot")
         callbacks.append(TrueValueCallback(cfg, d.true_values_every_n_updates, d.true_values_states,

@@ -1,13 +1,16 @@
 """Vectorized multi-scene environments behind one interface (`VecEnv` in base.py), and their registry.
 
-Each env family is a module with `spec(cfg) -> EnvSpec` and a VecEnv class with
-`from_config(cfg, split, num_envs, seed[, render])` and `view(i)` (what a picture of env i's
+Each env family is a module with `spec(env) -> EnvSpec` and a VecEnv class with
+`from_config(env, split, num_envs, seed, render, local_ranks)` and `view(i)` (what a picture of env i's
 state is drawn from: src/diagnostics/pictures.py). `make_env` is the one place that picks the family,
-checks the split, fills the default env count and derives the seed (`env_seed`).
+checks the split, fills the default env count and derives the seed (`env_seed`); a family sees
+only the run's `env` section.
 """
 from __future__ import annotations
 
 from importlib import import_module
+
+from omegaconf import OmegaConf
 
 from src.envs.base import EnvSpec, VecEnv
 
@@ -20,11 +23,11 @@ FAMILIES = {
 SPLIT_SEEDS = {"train": 0, "val": 300, "test": 500}
 
 
-def _family(cfg):
-    if cfg.env.name not in FAMILIES:
-        raise ValueError(f"env.name={cfg.env.name!r} is not a known environment family; "
+def _family(env):
+    if env.name not in FAMILIES:
+        raise ValueError(f"env.name={env.name!r} is not a known environment family; "
                          f"choose one of: {', '.join(FAMILIES)}")
-    return FAMILIES[cfg.env.name]
+    return FAMILIES[env.name]
 
 
 def env_seed(cfg, split: str, seed_offset: int = 0) -> int:
@@ -34,13 +37,15 @@ def env_seed(cfg, split: str, seed_offset: int = 0) -> int:
     return cfg.seed * 1000 + seed_offset + SPLIT_SEEDS[split]
 
 
-def env_spec(cfg) -> EnvSpec:
-    return import_module(_family(cfg)[0]).spec(cfg)
+def env_spec(env) -> EnvSpec:
+    """The spec (actions, observations, episode fields, cloning) of the env family of `env` (a run's
+    `env` section)."""
+    return import_module(_family(env)[0]).spec(env)
 
 
 def eval_splits(cfg) -> tuple:
     """The splits evaluation reports: val and test where the family has a val split, else train and test."""
-    splits = _family(cfg)[2]
+    splits = _family(cfg.env)[2]
     return ("val", "test") if "val" in splits else ("train", "test")
 
 
@@ -50,10 +55,11 @@ def make_env(cfg, split: str = "train", num_envs: int | None = None, seed_offset
     'val' where the family has one (navigation). num_envs defaults to env.num_envs for training
     and eval.num_envs otherwise. `render`: the env's `view` shows its large picture (Procgen's
     512x512 render; the other families draw theirs from the state, so it changes nothing there)."""
-    module, cls, splits = _family(cfg)
+    module, cls, splits = _family(cfg.env)
     if split not in splits:
         raise ValueError(f"split={split!r}: choose {', '.join(splits[:-1])} or {splits[-1]}")
     if num_envs is None:
         num_envs = cfg.env.num_envs if split == "train" else cfg.eval.num_envs
-    return getattr(import_module(module), cls).from_config(cfg, split, num_envs, env_seed(cfg, split, seed_offset),
-                                                           render=render)
+    family = getattr(import_module(module), cls)
+    return family.from_config(cfg.env, split, num_envs, env_seed(cfg, split, seed_offset), render=render,
+                              local_ranks=OmegaConf.select(cfg, "trainer.devices", default=1))

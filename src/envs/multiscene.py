@@ -39,7 +39,7 @@ GOAL_CELLS = CENTER + np.array([[-2, 0], [2, 0], [0, -2], [0, 2], [-1, -1], [1, 
 MULTISCENE_SPEC = EnvSpec(num_actions=len(MOVES), obs_shape=(IMG, IMG, 3), supports_cloning=True)
 
 
-def spec(cfg) -> EnvSpec:
+def spec(env) -> EnvSpec:
     return MULTISCENE_SPEC
 STATE_KEYS = ("pos", "scene", "t", "obs", "cue")
 CUES = ("start", "always", "delayed", "none")
@@ -97,9 +97,11 @@ class MultiSceneVecEnv(VecEnv):
         self.obs = self.render(self.pos, self.t, self.scene, cue=self.cue)
 
     @classmethod
-    def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int, render: bool = False):
-        """`render` changes nothing: `view` draws from the state (src/diagnostics/pictures.py)."""
-        m = cfg.env.multiscene
+    def from_config(cls, env: DictConfig, split: str, num_envs: int, seed: int, render: bool = False,
+                    local_ranks: int = 1):
+        """From the run's `env` section. `render` changes nothing (`view` draws from the state:
+        src/diagnostics/pictures.py); neither does `local_ranks` (the envs step in this process)."""
+        m = env.multiscene
         lo = 0 if split == "train" else m.num_scenes
         hi = m.num_scenes if split == "train" else m.num_scenes + m.test_num_scenes
         return cls(num_envs, (lo, hi), m.num_clusters, m.horizon, m.obs_noise,

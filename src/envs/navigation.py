@@ -77,8 +77,8 @@ def prepare(nav) -> Path:
     return ns.data_dir(nav)
 
 
-def spec(cfg) -> EnvSpec:
-    return navigation_spec(cfg.env.navigation)
+def spec(env) -> EnvSpec:
+    return navigation_spec(env.navigation)
 
 
 def navigation_spec(nav) -> EnvSpec:
@@ -236,9 +236,11 @@ class NavigationVecEnv(VecEnv):
                 self._reset(i)
 
     @classmethod
-    def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int, render: bool = False):
-        """`render` changes nothing: `view` draws from the state (src/diagnostics/pictures.py)."""
-        nav = cfg.env.navigation
+    def from_config(cls, env: DictConfig, split: str, num_envs: int, seed: int, render: bool = False,
+                    local_ranks: int = 1):
+        """From the run's `env` section. `render` changes nothing (`view` draws from the state:
+        src/diagnostics/pictures.py); neither does `local_ranks` (the envs step in this process)."""
+        nav = env.navigation
         root = prepare(nav)
         scenes = scene_set(split_scenes(nav, split), root / ns.EMBEDDINGS_FILE,
                            {k: list(v) for k, v in nav.targets.items()}, nav.max_shortest_path)

@@ -16,7 +16,7 @@ from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
 PROCGEN_SPEC = EnvSpec(num_actions=15, obs_shape=(64, 64, 3), supports_cloning=True)
 
 
-def spec(cfg) -> EnvSpec:
+def spec(env) -> EnvSpec:
     return PROCGEN_SPEC
 
 
@@ -48,8 +48,9 @@ class ProcgenVecEnv(VecEnv):
         self._level = self._levels()
 
     @classmethod
-    def from_config(cls, cfg: DictConfig, split: str, num_envs: int, seed: int, render: bool = False):
-        env = cfg.env
+    def from_config(cls, env: DictConfig, split: str, num_envs: int, seed: int, render: bool = False,
+                    local_ranks: int = 1):
+        """From the run's `env` section; `local_ranks` (the DDP ranks on this machine) share its cores."""
         if split == "train":
             start, count = env.start_level, env.num_levels
         else:
@@ -57,8 +58,8 @@ class ProcgenVecEnv(VecEnv):
                 else env.start_level + env.num_levels
             count = env.test_num_levels
         return cls(env.game, num_envs, count, start, env.distribution_mode, seed=seed,
-                   num_threads=OmegaConf.select(cfg, "env.num_threads", default=0)
-                   or default_env_threads(OmegaConf.select(cfg, "trainer.devices", default=1)), render=render)
+                   num_threads=OmegaConf.select(env, "num_threads", default=0) or default_env_threads(local_ranks),
+                   render=render)
 
     def _levels(self) -> np.ndarray:
         return np.fromiter((i["level_seed"] for i in self._env.get_info()), np.int64, self.num_envs)

@@ -12,7 +12,7 @@ from src.models.savn import SAVNAgent
 
 def build_agent(cfg: DictConfig):
     """The agent for cfg's env family: SAVN's navigation model, else the IMPALA-LSTM ActorCritic."""
-    spec = env_spec(cfg)
+    spec = env_spec(cfg.env)
     m = cfg.model
     if cfg.env.name == "navigation":
         shape = (spec.num_actions, tuple(spec.obs_shape["features"]), spec.obs_shape["target"][0])

@@ -53,7 +53,7 @@ class RolloutDataModule(L.LightningDataModule):
         super().__init__()
         self.cfg = cfg
         self.learner = learner
-        self.spec = env_spec(cfg)
+        self.spec = env_spec(cfg.env)
         self.env = None
         self.storage = None
         self.rollout: Rollout | None = None

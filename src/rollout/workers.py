@@ -28,7 +28,7 @@ import time
 import lightning as L
 import torch
 import torch.multiprocessing as mp
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from torch.utils.data import DataLoader, IterableDataset
 
@@ -49,7 +49,7 @@ class WorkerFailure(RuntimeError):
 
 
 # ---- the worker process ----------------------------------------------------------------------
-def worker_main(rank: int, cfg: dict, work, shared_agent, optimizer, reports, running, stop, parent: int) -> None:
+def worker_main(rank: int, cfg: DictConfig, work, shared_agent, optimizer, reports, running, stop, parent: int) -> None:
     """One worker: `work(cfg, rank, shared_agent, optimizer).rollout_and_update()` (e.g. A3C's
     WorkerRollouts) over and over while `running.value`, until `stop.value` (or until the main
     process is gone)."""
@@ -57,7 +57,6 @@ def worker_main(rank: int, cfg: dict, work, shared_agent, optimizer, reports, ru
         signal.signal(s, signal.SIG_IGN)  # the main process decides; it stops us through `stop`
     reports.cancel_join_thread()  # never block this process's exit on unread reports
     try:
-        cfg = OmegaConf.create(cfg)
         torch.set_num_threads(cfg.algo.worker_threads)
         work = work(cfg, rank, shared_agent, optimizer)
         while not stop.value and os.getppid() == parent:
@@ -81,9 +80,9 @@ class WorkerPool:
         ctx = mp.get_context("spawn")
         self.reports = ctx.Queue()
         self.running, self.stop_flag = ctx.RawValue("b", 0), ctx.RawValue("b", 0)
-        container = OmegaConf.to_container(cfg, resolve=True)
+        # the run's DictConfig itself (it pickles, schema and read-only flag included)
         self.procs = [ctx.Process(target=worker_main, name=f"a3c-worker-{i}", daemon=True,
-                                  args=(i, container, work, shared_agent, optimizer, self.reports, self.running,
+                                  args=(i, cfg, work, shared_agent, optimizer, self.reports, self.running,
                                         self.stop_flag, os.getpid()))
                       for i in range(cfg.algo.num_workers)]
         for p in self.procs:

@@ -117,7 +117,7 @@ def warmup(cfg: DictConfig, device: str = "cpu") -> dict:
         env.close()
     batch = envs if a3c else max(1, envs // cfg.algo.num_minibatches)
     T = min(WARMUP_STEPS, cfg.algo.num_steps)
-    spec = env_spec(cfg)
+    spec = env_spec(cfg.env)
     obs = map_obs(lambda x: x.to(device), allocate_obs((T, batch), spec.obs_shape, spec.obs_dtype))
     zeros = torch.zeros((T, batch), device=device)
     half = {"bf16-mixed": torch.bfloat16, "16-mixed": torch.float16}.get(cfg.trainer.precision)

@@ -94,7 +94,7 @@ GPU_RANK_HOST_BYTES = int(2.0e9)  # a rank process on the host with torch's CUDA
 
 def estimate(cfg: DictConfig) -> dict:
     """{part: (bytes per machine, what dominates it)} and the parameter count, without allocating."""
-    spec = env_spec(cfg)
+    spec = env_spec(cfg.env)
     T, B = cfg.algo.num_steps, rollout_envs(cfg)
     ranks = cfg.trainer.devices  # the local ranks: one process (and on a GPU run one device) each
     agent = meta_agent(cfg)

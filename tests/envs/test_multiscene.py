@@ -11,7 +11,7 @@ CFG = load_config("multiscene_dynamic.yaml")
 
 
 def test_spec_shapes_and_level_seeds():
-    spec = env_spec(CFG)
+    spec = env_spec(CFG.env)
     assert spec.num_actions == 4 and spec.obs_shape == (16, 16, 3) and spec.supports_cloning
     env = make_env(CFG, "train", num_envs=64)
     obs = env.observe()

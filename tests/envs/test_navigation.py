@@ -179,7 +179,7 @@ def test_clone_restore_reproduces_the_future(data):
 
 def test_config_splits_and_spec(data):
     cfg = load_config(None, tiny_overrides(data))
-    spec = env_spec(cfg)
+    spec = env_spec(cfg.env)
     assert spec.num_actions == 6 and spec.supports_cloning and spec.episode_fields == ("success",)
     assert spec.obs_shape == {"features": FEATURE_SHAPE, "target": (6,)}
     assert spec.obs_dtype == {"features": "float16", "target": "float32"}
@@ -203,7 +203,7 @@ def test_config_splits_and_spec(data):
     odd["metadata"]["feature_shape"] = [4, 2, 2]
     ns.write_scene(data / "FloorPlan3", **odd, overwrite=True)
     with pytest.raises(ns.NavSceneError, match=r"FloorPlan3: feature_shape \[4, 2, 2\], but FloorPlan1 has"):
-        env_spec(cfg)
+        env_spec(cfg.env)
 
 
 def test_targets_are_drawn_by_instance_and_room_types_in_turn(tmp_path):

@@ -24,7 +24,7 @@ def test_storage_and_parameters_match_what_a_run_allocates(name):
     est = memory.estimate(cfg)
     agent = build_agent(cfg)
     assert est["parameters"] == agent.num_parameters()
-    spec = env_spec(cfg)
+    spec = env_spec(cfg.env)
     B, T = (cfg.algo.num_workers if cfg.algo.name == "a2c" else cfg.env.num_envs), cfg.algo.num_steps
     s = RolloutStorage(T, B, spec.obs_shape, obs_dtype=spec.obs_dtype, initial_state=agent.initial_state(B))
     s.store_extra("logits", 0, torch.zeros(B, spec.num_actions))

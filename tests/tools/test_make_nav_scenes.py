@@ -150,7 +150,7 @@ def test_auto_generation_through_the_config(tmp_path):
             "env.navigation.train_scenes=1", "env.navigation.val_scenes=1", "env.navigation.test_scenes=1",
             f"env.navigation.feature_channels={C}"]
     cfg = load_config(None, over)
-    spec = env_spec(cfg)  # generates the 3 scenes and the embeddings first
+    spec = env_spec(cfg.env)  # generates the 3 scenes and the embeddings first
     assert spec.obs_shape == {"features": (C, 7, 7), "target": (300,)}
     assert sorted(p.name for p in root.iterdir()) == ["FloorPlan401", "FloorPlan402", "FloorPlan403", "embeddings.hdf5"]
     emb = ns.load_embeddings(root / ns.EMBEDDINGS_FILE)
@@ -159,16 +159,16 @@ def test_auto_generation_through_the_config(tmp_path):
     assert (env.observe().level_seed == 403).all()
     # other generator settings on the same folder: a clear error, nothing regenerated
     with pytest.raises(ns.NavSceneError, match="made with generator settings"):
-        env_spec(load_config(None, over[:-1] + ["env.navigation.feature_channels=16"]))
+        env_spec(load_config(None, over[:-1] + ["env.navigation.feature_channels=16"]).env)
     assert ns.embeddings_attrs(root / ns.EMBEDDINGS_FILE)["seed"] == 0
     other = tmp_path / "other"
     gen.make_embeddings(other / ns.EMBEDDINGS_FILE, seed=1)
     with pytest.raises(ns.NavSceneError, match="random embeddings of generator seed 1, the config asks for 0"):
-        env_spec(load_config(None, over + [f"env.navigation.data_dir={other}"]))
+        env_spec(load_config(None, over + [f"env.navigation.data_dir={other}"]).env)
     assert sorted(p.name for p in other.iterdir()) == ["embeddings.hdf5"]  # refused before generating
     # generation off and a scene missing: a clear error naming it
     with pytest.raises(ns.NavSceneError, match=r"FloorPlan404: missing and env.navigation.generate=false"):
-        env_spec(load_config(None, over + ["env.navigation.generate=false", "env.navigation.test_scenes=2"]))
+        env_spec(load_config(None, over + ["env.navigation.generate=false", "env.navigation.test_scenes=2"]).env)
 
 
 def test_racing_generators_publish_each_scene_once(tmp_path):
