@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 from torch.distributions import Categorical
 
 from nav_tiny import tiny_overrides, write_tiny_data_dir
@@ -226,3 +227,15 @@ def test_navigation_modules_track_episode_success(tmp_path):
     write_tiny_data_dir(tmp_path / "scenes")
     module = build_module(load_config("navigation_a2c.yaml", tiny_overrides(tmp_path / "scenes")))
     assert "success" in module.episode_metrics.keys
+
+
+def test_the_module_reads_the_runs_own_config_and_checkpoints_it_as_plain_data(tmp_path):
+    """No rebuild of the config inside the module: it keeps train()'s typed, read-only DictConfig;
+    the checkpoint's record of it is plain data that torch.load(weights_only=True) reads back."""
+    cfg = load_config("coinrun_dynamic.yaml", SMALL)
+    module = build_module(cfg)
+    assert module.cfg is cfg and OmegaConf.is_readonly(module.cfg)
+    saved = module.hparams["cfg"]
+    assert type(saved) is dict and saved == OmegaConf.to_container(cfg, resolve=True)
+    torch.save({"cfg": saved}, tmp_path / "h.pt")
+    assert torch.load(tmp_path / "h.pt", weights_only=True)["cfg"] == saved

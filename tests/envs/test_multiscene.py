@@ -1,10 +1,11 @@
 """The multi-scene benchmark env: interface, horizon, designed value clusters, hidden scene, cloning."""
 import numpy as np
 import pytest
+from omegaconf import OmegaConf
 
 from src.errors import ConfigError
 from src.config import load_config
-from src.envs import env_spec, make_env
+from src.envs import env_seed, env_spec, make_env
 from src.envs.multiscene import CENTER, MultiSceneVecEnv, index_state, tile_state
 
 CFG = load_config("multiscene_dynamic.yaml")
@@ -228,3 +229,16 @@ def test_bad_knob_values_are_refused_in_one_line(override, says):
     with pytest.raises(ConfigError) as info:
         load_config("multiscene_dynamic.yaml", [override])
     assert says in str(info.value) and "\n" not in str(info.value)
+
+
+def test_the_family_is_built_from_the_env_section_alone():
+    """from_config sees only the run's env section (here detached from the rest of the config):
+    the same envs as make_env's, given make_env's seed."""
+    alone = OmegaConf.create(OmegaConf.to_container(CFG.env, resolve=True))
+    env = MultiSceneVecEnv.from_config(alone, "test", 6, seed=env_seed(CFG, "test"))
+    ref = make_env(CFG, "test", num_envs=6)
+    actions = np.random.default_rng(3).integers(0, 4, (20, 6))
+    for a in actions:
+        got, want = env.step(a), ref.step(a)
+        assert (got.obs == want.obs).all() and (got.reward == want.reward).all()
+        assert (got.level_seed == want.level_seed).all()
