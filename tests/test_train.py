@@ -14,7 +14,8 @@ from tiny import fresh_store
 
 TINY = ["trainer.total_steps=256", "env.num_envs=4", "algo.num_steps=32", "algo.num_minibatches=2",
         "algo.update_epochs=2", "eval.every_n_updates=1", "eval.num_episodes=2", "eval.num_envs=2",
-        "eval.max_steps=64", "trainer.checkpoint_every_n_updates=1", "trainer.progress_bar=false"]
+        "eval.max_steps=64", "trainer.checkpoint_every_n_updates=1", "trainer.progress_bar=false",
+        "eval.video_episodes=0", "diagnostics.frame_figures=false"]  # media: tests/diagnostics/test_media.py
 
 EXPECTED_METRICS = {"charts/SPS", "charts/env_steps", "losses/policy", "losses/value", "losses/entropy",
                     "losses/approx_kl", "losses/clipfrac", "losses/explained_variance",

@@ -236,7 +236,7 @@ def view_images(room: Room, states: list, colours: dict) -> np.ndarray:
     channels: class colour x lighting, height of what is seen, inside the room)."""
     x, z, rot, hor = state_arrays(states)
     nx, ny, nz = room.voxels.shape
-    S, B = len(states), MAP_BINS
+    B = MAP_BINS  # the shapes below: S states, B bins
     ang = np.deg2rad(rot[:, None] + (np.arange(B) + 0.5) / B * FOV - FOV / 2)      # [S, B]
     d = (np.arange(B) + 0.5) / B * MAP_RANGE                                       # [B]
     px = x[:, None, None] + d[None, :, None] * np.sin(ang)[:, None, :]            # [S, B(d), B(a)]

@@ -63,7 +63,9 @@ def test_a_rollout_is_one_episode_whose_meta_update_trains_the_learned_loss(tmp_
 def test_a_savn_run_finishes_with_its_inner_step_metrics_evaluation_and_diagnostics(tmp_path, mlflow_uri):
     write_tiny_data_dir(tmp_path / "scenes")
     total = 120
-    result = train(load_config("navigation_dynamic_savn.yaml", _overrides(tmp_path / "scenes", tmp_path, mlflow_uri, total)))
+    media = ["eval.video_episodes=1", "diagnostics.frame_levels=2"]  # one GIF per split, frames of two scenes
+    result = train(load_config("navigation_dynamic_savn.yaml", _overrides(tmp_path / "scenes", tmp_path, mlflow_uri, total)
+                               + media))
     assert result["env_steps"] >= total and count_runs(mlflow_uri) == 1
     client = mlflow.MlflowClient(mlflow_uri)
     run = client.get_run(result["run_id"])
@@ -74,6 +76,9 @@ def test_a_savn_run_finishes_with_its_inner_step_metrics_evaluation_and_diagnost
     assert 0 < m["savn/inner_steps"] <= cfg_limit() and m["savn/learned_loss"] > 0
     assert sum(m[f"diagnostics/alpha/{i}"] for i in range(3)) == pytest.approx(1.0, abs=1e-4)
     assert metric_steps(mlflow_uri, "savn/inner_steps") == metric_steps(mlflow_uri)
+    files = {a.path for d in ("videos/final", "figures") for a in client.list_artifacts(run.info.run_id, d)}
+    assert sum(f.endswith(".gif") for f in files) == 2 and m["eval/video_frames"] > 0
+    assert {"figures/confusion_frames_final.png", "figures/contribution_frames_final.png"} <= files
 
 
 def cfg_limit() -> int:

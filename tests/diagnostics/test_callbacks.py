@@ -12,7 +12,8 @@ from tools import compare_runs
 TINY = ["trainer.total_steps=512", "env.num_envs=4", "algo.num_steps=64", "algo.num_minibatches=2",
         "algo.update_epochs=1", "eval.every_n_updates=2", "eval.num_episodes=2", "eval.num_envs=2",
         "eval.max_steps=64", "trainer.progress_bar=false", "diagnostics.figures_every_n_updates=1",
-        "diagnostics.kl_envs=2", "model.num_basis=3"]
+        "diagnostics.kl_envs=2", "model.num_basis=3",
+        "eval.video_episodes=0", "diagnostics.frame_figures=false"]  # media: test_media.py
 COMMON = {"diagnostics/kl_old_new", "diagnostics/advantage_variance", "diagnostics/value_error",
           "diagnostics/overhead_fraction", "losses/approx_kl"}
 DYNAMIC = {"diagnostics/alpha/0", "diagnostics/alpha/1", "diagnostics/alpha/2", "diagnostics/alpha_entropy",
