@@ -141,8 +141,7 @@ def _unused_project_imports(path: Path) -> list:
     """Names a file imports from src/ or tools/ and never uses, or lists in `__all__`: re-exports
     (a second import path for one name)."""
     tree = ast.parse(path.read_text())
-    used = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}
-    used |= {n.value.id for n in ast.walk(tree) if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name)}
+    used = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}  # `ns.x` too: its `ns` is a Name
     listed, out = set(_all_names(tree)), []
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] in ("src", "tools"):
