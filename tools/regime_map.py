@@ -1,7 +1,7 @@
 """When does the dynamic critic help? A resumable regime-map sweep on the multi-scene benchmark.
 
     python -m tools.regime_map [--settings default,no_cue,...] [--critics baseline,dynamic]
-        [--seeds 10] [--steps 40960] [--launcher local --jobs 2 | --launcher slurm ...]
+        [--seeds 10] [--first-seed 0] [--steps 40960] [--launcher local --jobs 2 | --launcher slurm ...]
         [--name NAME] [--tracking-uri URI] [--out DIR] [--docs DIR] [overrides key=value ...]
     ... --init | --cell INDEX | --collect     as tools/variance_saturation.py
     ... --list                                the fixed grid, one setting a line
@@ -50,7 +50,8 @@ def parse_args(argv):
     p = ArgumentParser(prog="python -m tools.regime_map", description=__doc__.split("\n")[0])
     p.add_argument("--settings", default=",".join(regime.SETTINGS), help="comma-separated names from --list")
     p.add_argument("--critics", default="baseline,dynamic", help="baseline first, then those compared with it")
-    p.add_argument("--seeds", type=int, default=10, help="seeds 0..S-1 per setting and critic")
+    p.add_argument("--seeds", type=int, default=10, help="seeds F..F+S-1 per setting and critic")
+    p.add_argument("--first-seed", type=int, default=0, help="F, the first seed (a replication takes new seeds)")
     p.add_argument("--steps", type=int, default=40960, help="trainer.total_steps of every run")
     p.add_argument("--name", default=None, help="parent run name (default regime_map)")
     p.add_argument("--tracking-uri", default=None, help="MLflow store (default: the config's)")
@@ -75,8 +76,10 @@ def parse_args(argv):
             len(args.critic_names) or not set(args.critic_names) <= set(regime.CRITICS)):
         raise ConfigError(f"--critics {args.critics!r}: baseline first, then distinct ones of dynamic, control")
     require_positive(args, "steps", "seeds", "jobs")
+    if args.first_seed < 0:
+        raise ConfigError(f"--first-seed must be >= 0, got {args.first_seed}")
     args.grid = regime.Grid(tuple(args.setting_names), tuple(args.critic_names), args.seeds, args.steps,
-                            tuple(args.overrides))
+                            tuple(args.overrides), args.first_seed)
     args.cells = sweep_cells(args, args.grid.cells)
     return args
 
@@ -91,7 +94,7 @@ def definition(args) -> "sweep.Sweep":
              for g, critic, seed in args.cells]
     key = args.grid.key
     params = {"settings": ",".join(args.setting_names), "critics": ",".join(args.critic_names), "seeds": args.seeds,
-              "steps": args.steps, "overrides": " ".join(args.overrides)}
+              "first_seed": args.first_seed, "steps": args.steps, "overrides": " ".join(args.overrides)}
     return sweep.Sweep(KIND, args.name or "regime_map", experiment_name(cfg), args.tracking_uri or tracking_uri(cfg),
                        cells, out=args.out or Path("outputs/regime_map") / key, params=params, key=key)
 

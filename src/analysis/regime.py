@@ -60,23 +60,29 @@ Z_POWER = 1.959964 + 0.841621  # two-sided 5% test, 80% power
 
 @dataclass(frozen=True)
 class Grid:
-    """Which settings, critics (baseline first), seeds 0..seeds-1, steps a run and overrides of
-    every run; a cell is (setting, critic, seed), in this order."""
+    """Which settings, critics (baseline first), seeds first_seed..first_seed+seeds-1, steps a run
+    and overrides of every run; a cell is (setting, critic, seed), in this order."""
     settings: tuple
     critics: tuple
     seeds: int
     steps: int
     overrides: tuple = ()
+    first_seed: int = 0
+
+    @property
+    def seed_list(self) -> list:
+        return list(range(self.first_seed, self.first_seed + self.seeds))
 
     @property
     def cells(self) -> list:
-        return [(g, c, s) for g in self.settings for c in self.critics for s in range(self.seeds)]
+        return [(g, c, s) for g in self.settings for c in self.critics for s in self.seed_list]
 
     @property
     def key(self) -> str:
-        """The sweep's key (its parent run's sweep_key tag)."""
-        return hashlib.sha1(json.dumps([list(self.settings), list(self.critics), self.seeds, self.steps,
-                                        sorted(self.overrides)]).encode()).hexdigest()[:16]
+        """The sweep's key (its parent run's sweep_key tag); a grid from seed 0 keeps the key it had
+        before first_seed existed, so earlier stores still name their sweeps."""
+        spec = [list(self.settings), list(self.critics), self.seeds, self.steps, sorted(self.overrides)]
+        return hashlib.sha1(json.dumps(spec + ([self.first_seed] if self.first_seed else [])).encode()).hexdigest()[:16]
 
 
 def run_measures(client, run) -> dict:
@@ -164,6 +170,7 @@ def collect(grid: Grid, client, done: dict, parent: str, previous: list = ()) ->
                                                 {s: r[m] for s, r in by[c].items()}) for m in MEASURES}
         settings.append(row)
     return {"parent_run_id": parent, "key": grid.key, "steps": grid.steps, "seeds": grid.seeds,
+            "first_seed": grid.first_seed,
             "critics": list(grid.critics), "overrides": list(grid.overrides), "runs": runs, "settings": settings, "paper_return_effect": PAPER_RETURN_EFFECT}
 
 

@@ -23,6 +23,15 @@ def test_the_grid_orders_its_cells_setting_critic_seed_and_its_key_names_the_who
     # the key of the grid recorded in docs/ (its parent run carries it): the formula must not drift
     full = regime.Grid(tuple(regime.SETTINGS), ("baseline", "dynamic"), 10, 40960, ("trainer.torch_threads=1",))
     assert full.key == "bd0458c289086b8d"
+    assert regime.Grid(tuple(regime.SETTINGS), ("baseline", "dynamic"), 10, 40960, ("trainer.torch_threads=1",),
+                       first_seed=0).key == full.key
+
+
+def test_a_replication_grid_takes_new_seeds_and_names_another_sweep():
+    grid = regime.Grid(("small_net",), ("baseline", "dynamic"), 3, 4096, first_seed=100)
+    assert grid.seed_list == [100, 101, 102]
+    assert grid.cells == [("small_net", c, s) for c in ("baseline", "dynamic") for s in (100, 101, 102)]
+    assert grid.key != regime.Grid(("small_net",), ("baseline", "dynamic"), 3, 4096).key
 
 
 def test_measures_and_the_paired_comparison_against_a_hand_computation(tmp_path):

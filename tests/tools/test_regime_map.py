@@ -32,8 +32,12 @@ def test_every_setting_of_the_fixed_grid_loads_for_every_critic_and_cells_are_or
                                                                                     ("critic", "dynamic"), ("seed", 0))
     assert "env.multiscene.cue=none" in d.cells[0].overrides and "trainer.total_steps=40960" in d.cells[0].overrides
     assert "env.multiscene.goal_layout=shared" in d.cells[6].overrides
+    later = rm.definition(rm.parse_args(["--settings", "small_net", "--seeds", "2", "--first-seed", "100",
+                                         "--tracking-uri", "sqlite:///x.db"]))
+    assert [c.labels[2] for c in later.cells] == [("seed", 100), ("seed", 101)] * 2
+    assert "seed=101" in later.cells[3].overrides and later.key != d.key
     for bad, says in [(["--settings", "nope"], "--settings"), (["--critics", "dynamic"], "--critics"),
-                      (["--seeds", "0"], "--seeds"), (["--cell", "99", "--settings", "default"], "--cell 99")]:
+                      (["--seeds", "0"], "--seeds"), (["--first-seed", "-1"], "--first-seed"), (["--cell", "99", "--settings", "default"], "--cell 99")]:
         with pytest.raises(ConfigError, match=says):
             rm.parse_args(bad)
 
