@@ -1,15 +1,22 @@
-"""Few-seed statistics for comparing RL variants (Agarwal et al. 2021, "Deep RL at the Edge of the
-Statistical Precipice"; the `rliable` library).
+"""Few-seed statistics for comparing RL variants.
 
-Scores are grouped by task (a game, one MLflow experiment): ``{task: 1-D array of per-run scores}``.
-Confidence intervals are percentile intervals of a *stratified* bootstrap: runs are resampled with
-replacement independently within each task, never across tasks. Pure numpy.
+One sample of seeds (a mean, a paired difference): the t-interval and, for paired differences, the
+t-test and the exact sign-flip (permutation) test, whose coverage and size hold at 5-10 seeds
+(tests/test_stats.py simulates it; a percentile bootstrap of 10 values covers only about 90%).
+A table of many tests: Holm's family-wise and Benjamini-Hochberg's false-discovery adjustments
+(statsmodels). Aggregates over tasks (Agarwal et al. 2021, "Deep RL at the Edge of the Statistical
+Precipice"; the `rliable` library): scores grouped by task (a game, one MLflow experiment),
+``{task: 1-D array of per-run scores}``, with percentile intervals of a *stratified* bootstrap
+(runs resampled within each task, never across tasks).
 """
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
+from scipy import stats as sps
+from statsmodels.stats.multitest import multipletests
 
 Scores = Mapping[str, np.ndarray]
 
@@ -86,16 +93,105 @@ def stratified_bootstrap(scores, statistic: Callable[[Scores], float], reps: int
     return float(statistic(scores)), float(lo), float(hi)
 
 
-def mean_ci(x, reps: int = 2000, alpha: float = 0.05, seed: int = 0) -> tuple[float, float, float]:
-    """(mean, low, high) of one task's scores, percentile bootstrap of the mean."""
+def _one_sample(x, what: str) -> np.ndarray:
     x = _as_tasks(x)
     if len(x) != 1:
-        raise ValueError("mean_ci takes one task; use stratified_bootstrap for several")
+        raise ValueError(f"{what} takes one task; use stratified_bootstrap for several")
     (x,) = x.values()
+    return x
+
+
+def mean_ci(x, alpha: float = 0.05) -> tuple[float, float, float]:
+    """(mean, low, high): the mean of one sample (seeds) and its (1-alpha) Student t-interval
+    (scipy.stats.ttest_1samp); NaN bounds for one value, (x, x) for identical values."""
+    x = _one_sample(x, "mean_ci")
+    if x.size < 2:
+        return float(x.mean()), float("nan"), float("nan")
+    if np.all(x == x[0]):
+        return float(x[0]), float(x[0]), float(x[0])
+    ci = sps.ttest_1samp(x, 0.0).confidence_interval(1 - alpha)
+    return float(x.mean()), float(ci.low), float(ci.high)
+
+
+def bootstrap_mean_ci(x, reps: int = 2000, alpha: float = 0.05, seed: int = 0) -> tuple[float, float, float]:
+    """(mean, low, high): percentile bootstrap of the mean. For large samples (hundreds of
+    episodes); at a few seeds it is too narrow (mean_ci is the interval to use there)."""
+    x = _one_sample(x, "bootstrap_mean_ci")
     rng = np.random.default_rng(seed)
     boots = x[rng.integers(0, x.size, (reps, x.size))].mean(axis=1)
     lo, hi = _percentiles(boots, alpha)
     return float(x.mean()), float(lo), float(hi)
+
+
+@dataclass(frozen=True)
+class Test:
+    """One comparison of a and b: n (pairs; unpaired: the smaller group), the mean difference a - b
+    with its (1-alpha) t-interval, the median difference (unpaired: of the medians), the two-sided
+    t-test p (paired, or Welch's) and the two-sided permutation p (paired: sign flips; unpaired:
+    label shuffles), exact while all patterns fit in `resamples`, Monte Carlo beyond."""
+    n: int
+    mean: float
+    median: float
+    ci_low: float
+    ci_high: float
+    p_t: float
+    p_perm: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _mean_diff(x, y, axis=-1):
+    return np.mean(x, axis=axis) - np.mean(y, axis=axis)
+
+
+def paired_test(diffs, alpha: float = 0.05, resamples: int = 200_000, seed: int = 0) -> Test:
+    """The paired test of H0: E[d] = 0 on the differences d = a - b (one per seed)."""
+    d = _one_sample(diffs, "paired_test")
+    mean, lo, hi = mean_ci(d, alpha)
+    if d.size < 2:
+        p_t = p_perm = float("nan")
+    elif np.all(d == 0):
+        p_t = p_perm = 1.0
+    else:  # identical non-zero differences: no t-test (sd 0), the sign-flip test still holds
+        p_t = float(sps.ttest_1samp(d, 0.0).pvalue) if np.ptp(d) > 0 else float("nan")
+        p_perm = float(sps.permutation_test((d,), np.mean, permutation_type="samples", vectorized=True,
+                                            n_resamples=resamples, alternative="two-sided", random_state=seed).pvalue)
+    return Test(int(d.size), mean, float(np.median(d)), lo, hi, p_t, p_perm)
+
+
+def unpaired_test(a, b, alpha: float = 0.05, resamples: int = 200_000, seed: int = 0) -> Test:
+    """Two independent groups of seeds: Welch's t-test and interval of mean(a) - mean(b), and the
+    label-permutation test of the same difference."""
+    a, b = _one_sample(a, "unpaired_test"), _one_sample(b, "unpaired_test")
+    mean, median, n = float(a.mean() - b.mean()), float(np.median(a) - np.median(b)), int(min(a.size, b.size))
+    if n < 2 or (np.ptp(a) == 0 and np.ptp(b) == 0):
+        return Test(n, mean, median, float("nan"), float("nan"), float("nan"), float("nan"))
+    welch = sps.ttest_ind(a, b, equal_var=False)
+    ci = welch.confidence_interval(1 - alpha)
+    p_perm = sps.permutation_test((a, b), _mean_diff, permutation_type="independent", vectorized=True,
+                                  n_resamples=resamples, alternative="two-sided", random_state=seed).pvalue
+    return Test(n, mean, median, float(ci.low), float(ci.high), float(welch.pvalue), float(p_perm))
+
+
+def adjust(pvalues: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """(Holm-adjusted p, Benjamini-Hochberg q) of one family of tests (statsmodels' multipletests);
+    NaN p-values (too few pairs) stay NaN and do not count in the family."""
+    p = np.asarray(pvalues, dtype=float)
+    holm, bh = np.full(p.shape, np.nan), np.full(p.shape, np.nan)
+    ok = np.isfinite(p)
+    if ok.any():
+        holm[ok] = multipletests(p[ok], method="holm")[1]
+        bh[ok] = multipletests(p[ok], method="fdr_bh")[1]
+    return holm, bh
+
+
+def adjust_family(tests: list, key: str = "p_t") -> list:
+    """Each test dict of one family gets "p_holm" and "q_bh" (adjust) from its `key`; returned."""
+    holm, q = adjust([t[key] for t in tests])
+    for t, h, qq in zip(tests, holm, q):
+        t["p_holm"], t["q_bh"] = float(h), float(qq)
+    return tests
 
 
 def _p_greater(x: np.ndarray, y: np.ndarray) -> np.ndarray:

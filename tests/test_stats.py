@@ -1,17 +1,64 @@
 import numpy as np
 import pytest
-from scipy.stats import trim_mean
+from scipy.stats import t as t_dist, trim_mean, ttest_1samp, ttest_ind
 
 from src import stats
 
 
-def test_mean_ci_matches_normal_theory():
+def test_bootstrap_mean_ci_matches_normal_theory_on_a_large_sample():
     x = np.random.default_rng(1).normal(3.0, 2.0, 2000)
-    point, lo, hi = stats.mean_ci(x, reps=2000)
+    point, lo, hi = stats.bootstrap_mean_ci(x, reps=2000)
     half = 1.96 * x.std(ddof=1) / np.sqrt(x.size)
     assert point == pytest.approx(x.mean())
     assert (hi - lo) / 2 == pytest.approx(half, rel=0.15)
     assert (lo + hi) / 2 == pytest.approx(x.mean(), abs=0.15 * half)
+
+
+def test_mean_ci_is_the_t_interval():
+    x = np.array([0.3, -0.1, 0.4, 0.25, 0.05])
+    point, lo, hi = stats.mean_ci(x)
+    half = t_dist.ppf(0.975, 4) * x.std(ddof=1) / np.sqrt(5)
+    assert point == pytest.approx(x.mean()) and (lo, hi) == pytest.approx((x.mean() - half, x.mean() + half))
+    assert stats.mean_ci([2.0, 2.0, 2.0]) == (2.0, 2.0, 2.0)
+    assert np.isnan(stats.mean_ci([1.0])[1])
+
+
+@pytest.mark.parametrize("dist", ["normal", "t3"])
+@pytest.mark.parametrize("n", [10, 5])
+def test_coverage_at_the_seed_counts_we_run(dist, n):
+    """Paired differences with a true mean of 0: the t-interval covers 0 in 93-97% of samples at
+    n = 10 and n = 5 (normal and heavy-tailed t_3 differences); the percentile bootstrap it
+    replaces covers less than 93%."""
+    rng = np.random.default_rng(n)
+    x = rng.normal(size=(3000, n)) if dist == "normal" else rng.standard_t(3, size=(3000, n))
+    covers = [lo <= 0 <= hi for _, lo, hi in map(stats.mean_ci, x)]
+    assert 0.93 <= np.mean(covers) <= 0.97
+    old = [lo <= 0 <= hi for _, lo, hi in (stats.bootstrap_mean_ci(row, seed=i) for i, row in enumerate(x[:1500]))]
+    assert np.mean(old) < 0.93
+
+
+def test_the_sign_flip_test_is_exact_at_10_pairs_and_holds_its_size():
+    d = np.array([0.5, 0.2, 0.9, 0.1, 0.3, 0.7, 0.4, 0.6, 0.8, 1.0])
+    t = stats.paired_test(d)
+    assert t.p_perm == pytest.approx(2 / 2 ** 10)  # all positive: the most extreme of 1,024 patterns
+    assert t.p_t == pytest.approx(ttest_1samp(d, 0).pvalue) and t.median == pytest.approx(0.55)
+    flipped = d * np.array([1, -1] + [1] * 8)  # sum 4.8 of 5.5: hand count of patterns at least as extreme
+    signs = np.array(np.meshgrid(*[[-1, 1]] * 10)).reshape(10, -1).T
+    extreme = np.mean(np.abs(signs @ d) >= abs(flipped.sum()) - 1e-12)
+    assert stats.paired_test(flipped).p_perm == pytest.approx(extreme)
+    rng = np.random.default_rng(3)
+    rejections = np.mean([stats.paired_test(rng.standard_t(3, 10)).p_perm < 0.05 for _ in range(400)])
+    assert rejections <= 0.05 + 3 * np.sqrt(0.05 * 0.95 / 400)
+    assert np.isnan(stats.paired_test([0.3]).p_t) and stats.paired_test([0.0, 0.0]).p_perm == 1.0
+
+
+def test_holm_and_benjamini_hochberg_by_hand():
+    p = [0.01, 0.04, 0.03, float("nan"), 0.005]
+    holm, bh = stats.adjust(p)
+    # Holm over the 4 finite p: sorted 0.005, 0.01, 0.03, 0.04 times 4, 3, 2, 1, running maximum
+    assert holm[[4, 0, 2, 1]] == pytest.approx([0.02, 0.03, 0.06, 0.06]) and np.isnan(holm[3])
+    # BH: p * 4 / rank, running minimum from the top: 0.04, 0.04, 0.02, 0.02
+    assert bh[[1, 2, 0, 4]] == pytest.approx([0.04, 0.04, 0.02, 0.02]) and np.isnan(bh[3])
 
 
 def test_stratified_bootstrap_one_task_matches_normal_theory():
@@ -105,3 +152,13 @@ def test_too_few_seeds():
     assert "dynamic" in msg and "2 seeds" in msg and "at least 3" in msg and "baseline" not in msg
     assert err.value.short == [("dynamic", "coinrun", 2)] and err.value.min_seeds == 3
     assert isinstance(err.value, ValueError)
+
+
+def test_unpaired_test_is_welch_and_an_exact_label_permutation():
+    a, b = np.array([3.0, 4.0, 5.0]), np.array([0.0, 1.0, 2.0])
+    t = stats.unpaired_test(a, b)
+    assert t.mean == 3.0 and t.n == 3 and t.p_t == pytest.approx(ttest_ind(a, b, equal_var=False).pvalue)
+    assert t.p_perm == pytest.approx(2 / 20)  # of the 20 splits of 6 values into 3 + 3, only these two reach |3|
+    ci = ttest_ind(a, b, equal_var=False).confidence_interval()
+    assert (t.ci_low, t.ci_high) == pytest.approx((ci.low, ci.high))
+    assert np.isnan(stats.unpaired_test([1.0], [2.0, 3.0]).p_t)

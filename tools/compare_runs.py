@@ -60,7 +60,8 @@ def main(argv=None) -> int:
     except stats.TooFewSeeds as exc:
         raise Refusal(str(exc)) from None
     rows, poi = comparison.summarize(runs, experiments, args.min_seeds, args.reps)
-    md = comparison.markdown(runs, rows, poi, experiments, tags, args.reps, args.min_seeds)
+    md = comparison.markdown(runs, rows, poi, experiments, tags, args.reps, args.min_seeds,
+                             comparison.tests(runs, experiments, args.min_seeds))
     out = Path(args.out or Path("outputs/compare") / "+".join(experiments))
     out.mkdir(parents=True, exist_ok=True)
     files = [out / "learning_curves.png", out / "final_returns.md", out / "final_returns.csv"]

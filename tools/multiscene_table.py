@@ -7,7 +7,7 @@
 For each seed and variant, a run of configs/multiscene_{variant}.yaml as a cell of a sweep on the
 sweep engine (src/sweep.py: one MLflow parent in experiment 'multiscene', nested children,
 finished cells skipped, killed ones resumed; cell index = 3 x seed + variant). Then, from MLflow:
-  * multiscene_table.md / .csv: per variant, mean and 95% bootstrap CI over seeds (src/analysis/multiscene.py)
+  * multiscene_table.md / .csv: per variant, mean and 95% t-interval over seeds (src/analysis/multiscene.py)
     of the final return (last evaluation, train and test scenes) and of the variance terms of
     Eq. 5 at the last update (variance/prediction_error, minimal, total, residual, mc_stderr);
   * prediction_error.png: variance/prediction_error against env steps, per variant (mean over
@@ -59,7 +59,7 @@ def parse_args(argv):
     p.add_argument("--tracking-uri", default=None, help="default: $MLFLOW_TRACKING_URI or sqlite:///mlruns/mlflow.db")
     p.add_argument("--out", default="outputs/multiscene", help="folder of the table, figure and JSON")
     p.add_argument("--quick", action="store_true", help="tiny budget, for tests")
-    p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
+    p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples of the curve bands")
     add_launcher_arguments(p)
     add_sweep_modes(p)
     args = p.parse_args(argv)

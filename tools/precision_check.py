@@ -8,7 +8,7 @@ For each seed, one run with trainer.precision=32-true and one with bf16-mixed (t
 in bf16 autocast; the LSTM, the heads and PPO's ratios, advantages and losses stay fp32), as the
 cells of a sweep on the sweep engine (src/sweep.py: one MLflow parent, nested children, finished
 cells skipped, killed ones resumed; cell index = 2 x seed + (0 for fp32, 1 for bf16)). Reported per
-precision, with 95% bootstrap CIs over seeds (src/stats.py): the final evaluation returns, the
+precision, with 95% t-intervals over seeds (src/stats.py): the final evaluation returns, the
 final training return, and (where the env clones its state) the final value prediction error
 E[(V - V_hat)^2] of Eq. 5; the paired difference bf16 - fp32 by seed; P(bf16 > fp32) on the test
 return. Writes precision_check.md / .json to --out and logs them to the parent run. Exit 0 when
@@ -120,7 +120,7 @@ def markdown(rows: dict, args, parent: str) -> str:
     if "p_bf16_gt_fp32_test_return" in rows:
         r = rows["p_bf16_gt_fp32_test_return"]
         lines += ["", f"P(bf16 > fp32) on the test return: {r['p']:.2f} [{r['ci_low']:.2f}, {r['ci_high']:.2f}]"]
-    lines += ["", "Means over seeds with 95% bootstrap CIs; overrides: " + (" ".join(args.overrides) or "none")]
+    lines += ["", "Means over seeds with 95% t-intervals; overrides: " + (" ".join(args.overrides) or "none")]
     return "\n".join(lines) + "\n"
 
 

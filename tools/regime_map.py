@@ -5,6 +5,8 @@
         [--name NAME] [--tracking-uri URI] [--out DIR] [--docs DIR] [overrides key=value ...]
     ... --init | --cell INDEX | --collect     as tools/variance_saturation.py
     ... --list                                the fixed grid, one setting a line
+    ... --render docs/regime_map/regime_map.json   recompute a recorded map's comparisons and
+                                              rewrite it and its .md and .png beside it (no store)
     ... --collect --previous docs/regime_map/regime_map.json   also count runs measured in another store
 
 The grid (src/analysis/regime.py's SETTINGS) is fixed before any run: each setting is a set of
@@ -65,6 +67,9 @@ def parse_args(argv):
     add_launcher_arguments(p)
     mode = add_sweep_modes(p)
     mode.add_argument("--list", action="store_true", help="print the grid and exit")
+    mode.add_argument("--render", type=Path, default=None, metavar="JSON",
+                      help="recompute the comparisons of a recorded regime_map.json from its runs' measures with "
+                           "today's statistics, and rewrite it and its .md and .png beside it; reads no store")
     p.add_argument("overrides", nargs="*", help="key=value overrides for every run")
     args = p.parse_args(argv)
     args.setting_names = [s for s in args.settings.split(",") if s]
@@ -116,6 +121,21 @@ def finish(args, tracker, parent: str, out: Path, failures: list, status: str | 
     return 1 if missing else 0
 
 
+def render(path: Path) -> int:
+    """--render: the record's comparisons anew (src/analysis/regime.py's tabulate), written in place."""
+    try:
+        record = json.loads(path.read_text())
+        result = regime.rerender(record)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"--render {path}: not a readable regime_map.json ({type(e).__name__}: {e})") from None
+    path.write_text(json.dumps(result, indent=2))
+    md = regime.markdown(result, result.get("failures", []))
+    path.with_suffix(".md").write_text(md)
+    regime.plot(result, path.with_suffix(".png"))
+    print(md, end="")
+    return 0
+
+
 @one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
@@ -123,6 +143,8 @@ def main(argv=None) -> int:
         for name, (overrides, what) in regime.SETTINGS.items():
             print(f"{name}: {what} ({' '.join(overrides) or 'no overrides'})")
         return 0
+    if args.render:
+        return render(args.render)
     the_sweep = definition(args)
     args.elsewhere = sorted(regime.previous_runs(args.previous, args.grid))  # not run here
     return run_sweep_modes(args, the_sweep, finish)

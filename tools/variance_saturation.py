@@ -19,7 +19,7 @@ failed child does not stop the sweep: its exit code and log (<out>/cell<index>.l
 as one job array and the command returns; --collect afterwards makes the outputs.
 At the end (and with --collect): the mean of diagnostics/advantage_variance over each finished run's
 updates (E[psi^2] of the raw GAE advantages, in normalized-reward units; the paper averages over
-the first 5M steps of baseline PPO), per cell and per level count (mean and 95% bootstrap CI over
+the first 5M steps of baseline PPO), per cell and per level count (mean and 95% t-interval over
 seeds, src/analysis/saturation.py); printed as a table, written to <out>/variance_saturation.{json,md,png} (variance
 against level count, log x) and logged as artifacts of the parent. Exit 0 when every cell is
 finished, 1 when some failed or are missing (after the plot of the finished ones), 2 on bad arguments.

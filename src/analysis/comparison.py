@@ -2,7 +2,8 @@
 store (tools/compare_runs.py is its command line): each experiment (game) is a stratum of the
 bootstrap, runs are grouped by their `variant` tag, only FINISHED runs count and earlier comparison
 runs (tag kind=comparison) are skipped. The final returns (mean and IQM with 95% stratified-bootstrap
-intervals, Agarwal et al. 2021), P(dynamic > baseline) and P(dynamic > control), the learning
+intervals, Agarwal et al. 2021), P(dynamic > baseline) and P(dynamic > control), per task Welch's
+test of dynamic against each with Holm and Benjamini-Hochberg over the table, the learning
 curves."""
 from __future__ import annotations
 
@@ -113,13 +114,48 @@ def summarize(runs, experiments, min_seeds, reps):
     return rows, poi
 
 
+def tests(runs, experiments, min_seeds) -> list:
+    """Per pair of PAIRS, split and task with at least `min_seeds` runs on both sides: the unpaired
+    test of the final returns (src/stats.py), one family adjusted together (Holm, BH)."""
+    out = []
+    for a, b in PAIRS:
+        if a not in runs or b not in runs:
+            continue
+        for split in FINAL:
+            sa, sb = split_scores(runs, a, split), split_scores(runs, b, split)
+            for task in experiments:
+                x, y = sa.get(task, np.array([])), sb.get(task, np.array([]))
+                if min(x.size, y.size) >= max(min_seeds, 2):
+                    out.append({"comparison": f"{a} − {b}, {split}", "game": task,
+                                **stats.unpaired_test(x, y).as_dict()})
+    return stats.adjust_family(out)
+
+
+def tests_markdown(tests: list) -> list:
+    """The lines of a table's tests (one family): mean difference with Welch's 95% interval, the
+    Welch and label-permutation p, Holm's p and Benjamini-Hochberg's q; the finding rule."""
+    if not tests:
+        return []
+    lines = ["", f"Tests (one family of {len(tests)}: Welch's t-test per task and comparison, Holm and "
+             "Benjamini-Hochberg over the family; a finding needs Holm p < 0.05, a raw p < 0.05 alone is a lead):", "",
+             "| comparison | task | n | mean difference [95% interval] | Welch p | permutation p | Holm p | BH q |",
+             "|---|---|---|---|---|---|---|---|"]
+    for t in tests:
+        cell = f"{t['mean']:+.3g} [{t['ci_low']:+.3g}, {t['ci_high']:+.3g}]"
+        cell = f"**{cell}**" if t["p_holm"] < 0.05 else cell
+        lines.append(f"| {t['comparison']} | {t['game']} | {t['n']} | {cell} | {t['p_t']:.3g} | {t['p_perm']:.3g} | "
+                     f"{t['p_holm']:.3g} | {t['q_bh']:.3g} |")
+    return lines
+
+
 def fmt(point, lo, hi) -> str:
     """'point ± half-width [low, high]'."""
     return f"{point:.2f} ± {(hi - lo) / 2:.2f} [{lo:.2f}, {hi:.2f}]"
 
 
-def markdown(runs, rows, poi, experiments, tags, reps: int, min_seeds: int) -> str:
-    """The final-return table, the probabilities of improvement and the notes (fallbacks, n/a, strata)."""
+def markdown(runs, rows, poi, experiments, tags, reps: int, min_seeds: int, family: list = ()) -> str:
+    """The final-return table, the probabilities of improvement, the tests (`family`, from tests)
+    and the notes (fallbacks, n/a, strata)."""
     fallback = {v: sum(r["train_fallback"] for rs in runs[v].values() for r in rs) for v in rows}
     lines = [f"# Final returns: {', '.join(experiments)}", "",
              f"95% stratified-bootstrap CIs over seeds ({reps} resamples); IQM = interquartile mean "
@@ -140,6 +176,7 @@ def markdown(runs, rows, poi, experiments, tags, reps: int, min_seeds: int) -> s
         for label, cell in poi:
             lines.append(f"| {label} | " + " | ".join(
                 "n/a" if cell[s] is None else "{:.2f} [{:.2f}, {:.2f}]".format(*cell[s]) for s in FINAL) + " |")
+    lines += tests_markdown(list(family))
     notes = ["n_seeds is train / test, the fewest runs on any one task."]
     if any(fallback.values()):
         notes.append("† " + ", ".join(f"{v}: {n} run(s)" for v, n in fallback.items() if n) + f" had no {FINAL['train']};"

@@ -45,7 +45,7 @@ def gmm_scores(values: np.ndarray, max_components: int = MAX_COMPONENTS, n_init:
 
 
 def summarize(runs: list, reps: int) -> dict:
-    """Per variant, the mean and 95% bootstrap interval over seeds of each column's final value."""
+    """Per variant, the mean and 95% t-interval over seeds of each column's final value."""
     table = {}
     for v in VARIANTS:
         mine = [r for r in runs if r["variant"] == v]
@@ -53,7 +53,7 @@ def summarize(runs: list, reps: int) -> dict:
         for key, _, _ in COLUMNS:
             x = np.array([r["final"][key] for r in mine], dtype=float)
             x = x[np.isfinite(x)]
-            row[key] = stats.mean_ci(x, reps=reps) if x.size else (np.nan, np.nan, np.nan)
+            row[key] = stats.mean_ci(x) if x.size else (np.nan, np.nan, np.nan)
         table[v] = row
     return table
 
@@ -80,7 +80,7 @@ def markdown(table: dict, runs: list, seeds: int, quick: bool, wall: float) -> s
     how often the AIC and BIC find the designed number of clusters, and the summed training time."""
     designed = runs[0]["designed_clusters"]
     lines = [f"# Multi-scene benchmark: {seeds} seed(s) per variant", "",
-             "Mean ± half-width of the 95% bootstrap CI over seeds. Returns: last evaluation (undiscounted). "
+             "Mean ± half-width of the 95% t-interval over seeds. Returns: last evaluation (undiscounted). "
              "Variance terms (Eq. 5, raw reward units): Monte Carlo true values at the last update.", "",
              "| variant | n | " + " | ".join(label for _, _, label in COLUMNS) + " |",
              "|---|---|" + "---|" * len(COLUMNS)]

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from src import stats
+from src.analysis.comparison import tests_markdown
 from src.analysis.outputs import save_figure
 from src.analysis.runs import children_by_cell
 from src.errors import ConfigError
@@ -61,7 +62,7 @@ def ci_cell(x: np.ndarray, reps: int, scale: float = 1.0) -> dict:
     x = np.asarray(x, dtype=float) * scale
     if x.size == 0:
         return {"n": 0}
-    mean, lo, hi = stats.mean_ci(x, reps=reps)
+    mean, lo, hi = stats.mean_ci(x)
     return {"n": int(x.size), "mean": mean, "ci_low": lo, "ci_high": hi, "iqm": stats.iqm(x)}
 
 
@@ -99,13 +100,16 @@ def table1(runs: list, paper: dict, reps: int) -> dict:
             p, lo, hi = stats.probability_of_improvement_ci({g: np.array(scores[g]["dynamic"]) for g in use},
                                                              {g: np.array(scores[g][other]) for g in use}, reps=reps)
             poi.append({"comparison": f"P(dynamic > {other})", "game": task, "p": p, "ci_low": lo, "ci_high": hi})
-    return {"rows": rows, "variants": variants, "poi": poi, "fallback": fallback}
+    tests = [{"comparison": f"dynamic − {other}", "game": g,
+              **stats.unpaired_test(scores[g]["dynamic"], scores[g][other]).as_dict()}
+             for other in ("baseline", "control") for g in games if scores[g].get("dynamic") and scores[g].get(other)]
+    return {"rows": rows, "variants": variants, "poi": poi, "tests": stats.adjust_family(tests), "fallback": fallback}
 
 
 def table1_markdown(t: dict, runs: list, paper: dict) -> str:
     v = t["variants"]
     lines = ["# Table 1: final train-level return (Procgen)", "",
-             f"**Ours:** {budget(runs)}, {len(runs)} runs; mean [95% bootstrap CI over seeds] (n seeds). "
+             f"**Ours:** {budget(runs)}, {len(runs)} runs; mean [95% t-interval over seeds] (n seeds). "
              f"**Paper:** {paper['setup']}. {paper['source']}. Budgets this far apart are not comparable.", "",
              "| game | " + " | ".join(f"{x} (ours)" for x in v) + " | PPO (paper) | Dynamic PPO (paper) |",
              "|---|" + "---|" * (len(v) + 2)]
@@ -117,6 +121,7 @@ def table1_markdown(t: dict, runs: list, paper: dict) -> str:
         lines += ["", "| comparison | game | P | 95% CI |", "|---|---|---|---|"]
         lines += [f"| {p['comparison']} | {p['game']} | {p['p']:.2f} | [{p['ci_low']:.2f}, {p['ci_high']:.2f}] |"
                   for p in t["poi"]]
+    lines += tests_markdown(t.get("tests", []))
     if t["fallback"]:
         lines.append(f"\n† {t['fallback']} run(s) had no {TRAIN}: the last {CURVE} (training episodes) is used.")
     return "\n".join(lines) + "\n"
@@ -129,7 +134,7 @@ def system(tags: dict) -> str:
 def table2(runs: list, paper: dict, reps: int) -> dict:
     """Per system and split: SPL, success and reward of each run's model-selected checkpoint
     (best/<split>/*, from `python -m src.evaluate --best-of`), else of its final evaluation
-    (eval/<split>/*, counted in `fallback`). Over seeds: mean and bootstrap CI; one seed: its own
+    (eval/<split>/*, counted in `fallback`). Over seeds: mean and t-interval; one seed: its own
     95% interval over the episodes (the logged <key>_ci_low/high), marked `episodes`."""
     by, fallback = {}, set()
     for r in runs:
@@ -163,7 +168,7 @@ def table2_markdown(t: dict, runs: list, paper: dict) -> str:
     head = [f"{split} {m}" for split in SPLITS for m, _ in NAV]
     lines = ["# Table 2: visual navigation", "",
              f"**Ours:** {budget(runs)}, {len(runs)} runs; SPL and success in %, each run's checkpoint with the best "
-             f"val success (src.evaluate --best-of), mean [95% bootstrap CI over seeds] (n seeds; with one seed, ‡: "
+             f"val success (src.evaluate --best-of), mean [95% t-interval over seeds] (n seeds; with one seed, ‡: "
              f"the run's 95% interval over its episodes). **Paper:** {paper['setup']}. {paper['source']}.", "",
              "| system | " + " | ".join(head) + " | paper SPL | paper success | paper reward |",
              "|---|" + "---|" * (len(head) + 3)]

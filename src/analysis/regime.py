@@ -9,10 +9,14 @@ Measures, per run, from its MLflow history:
   pred_error_final its final measurement
   adv_var          diagnostics/advantage_variance = E[psi^2], averaged over the updates
   kl               diagnostics/kl_old_new, the mean KL between successive policies
-Per setting and measure: the paired difference (critic - baseline, paired by seed) with a 95%
-bootstrap interval (src/stats.py), P(critic > baseline) over (run, run) pairs, and the smallest
-paired difference the seeds could detect (two-sided 5%, power 80%: 2.80 x sd / sqrt(n)), next to
-the paper's return effect (CoinRun +18.2%, CaveFlyer +32.3%, in % of the baseline's mean).
+Per setting and measure: the paired difference (critic - baseline, paired by seed) with its 95%
+t-interval, the paired t-test p and the exact sign-flip p (src/stats.py), the median difference,
+P(critic > baseline) over (run, run) pairs, and the smallest paired difference the seeds could
+detect (two-sided 5%, power 80%: 2.80 x sd / sqrt(n)), next to the paper's return effect (CoinRun
++18.2%, CaveFlyer +32.3%, in % of the baseline's mean). The family of one table is every test in it
+(settings x compared critics x measures): each t-test p gets its Holm-adjusted p and its
+Benjamini-Hochberg q over that family, and only a Holm p below 0.05 is a finding; a raw p below
+0.05 that fails it is a lead.
 """
 from __future__ import annotations
 
@@ -95,18 +99,52 @@ def run_measures(client, run) -> dict:
     return out
 
 
-def compare(base: dict, other: dict, reps: int = 2000) -> dict:
-    """Per measure, `other` - `base` paired by seed ({seed: value}): mean, 95% bootstrap interval,
-    P(other > base) over all (run, run) pairs, and the smallest detectable paired difference."""
+def compare(base: dict, other: dict) -> dict:
+    """`other` - `base` paired by seed ({seed: value}): the paired test (mean, 95% t-interval,
+    median, t-test and sign-flip p), P(other > base) over all (run, run) pairs, and the smallest
+    detectable paired difference."""
     seeds = sorted(s for s in base if s in other and base[s] is not None and other[s] is not None)
     if not seeds:
         return {"pairs": 0}
     b, o = np.array([base[s] for s in seeds]), np.array([other[s] for s in seeds])
     d = o - b
-    mean, lo, hi = stats.mean_ci(d, reps=reps)
+    t = stats.paired_test(d)
     sd = float(d.std(ddof=1)) if len(d) > 1 else float("nan")
-    return {"pairs": len(seeds), "diff": mean, "ci_low": lo, "ci_high": hi, "base_mean": float(b.mean()),
+    return {"pairs": len(seeds), "diff": t.mean, "ci_low": t.ci_low, "ci_high": t.ci_high, "median": t.median,
+            "p_t": t.p_t, "p_signflip": t.p_perm, "base_mean": float(b.mean()),
             "p_greater": stats.probability_of_improvement(o, b), "detectable": Z_POWER * sd / np.sqrt(len(d))}
+
+
+def comparisons(row: dict) -> list:
+    """A setting's comparisons as (label, {measure: compare}): each critic - baseline, then
+    dynamic - control where both ran."""
+    return ([(f"{c} − baseline", per) for c, per in row["vs_baseline"].items()]
+            + [(f"{c} − control", per) for c, per in row.get("vs_control", {}).items()])
+
+
+def tabulate(runs: list, settings, critics) -> list:
+    """Per setting, each critic after the first against the first, and dynamic against control
+    where both ran (compare); then the family's Holm p and Benjamini-Hochberg q over every test of
+    the table (each comparison's p_t)."""
+    pairs = [(c, critics[0], "vs_baseline") for c in critics[1:]]
+    if {"dynamic", "control"} <= set(critics[1:]):
+        pairs.append(("dynamic", "control", "vs_control"))
+    rows = []
+    for g in settings:
+        by = {c: {r["seed"]: r for r in runs if r["setting"] == g and r["critic"] == c} for c in critics}
+        row = {"setting": g, "what": SETTINGS[g][1], "overrides": list(SETTINGS[g][0]), "vs_baseline": {}}
+        for a, b, key in pairs:
+            row.setdefault(key, {})[a] = {m: compare({s: r[m] for s, r in by[b].items()},
+                                                     {s: r[m] for s, r in by[a].items()}) for m in MEASURES}
+        rows.append(row)
+    stats.adjust_family([cmp for row in rows for _, per in comparisons(row) for cmp in per.values() if cmp.get("pairs")])
+    return rows
+
+
+def rerender(record: dict) -> dict:
+    """A recorded regime_map.json with its comparisons computed anew from its runs' measures."""
+    return {**record, "settings": tabulate(record["runs"], [r["setting"] for r in record["settings"]],
+                                           record["critics"])}
 
 
 def previous_runs(paths: list, grid: Grid) -> dict:
@@ -149,7 +187,7 @@ def _previous_file(path: Path, grid: Grid) -> dict:
 def collect(grid: Grid, client, done: dict, parent: str, previous: list = ()) -> dict:
     """The sweep's record: per cell its run and MEASURES (finished children `done` = {cell: [run,
     ...]} of `parent` first, then the `previous` files), per setting each critic against the
-    baseline (compare)."""
+    baseline, adjusted over the table (tabulate)."""
     earlier = previous_runs(list(previous), grid)
     runs = []
     for i, (g, critic, seed) in enumerate(grid.cells):
@@ -161,14 +199,7 @@ def collect(grid: Grid, client, done: dict, parent: str, previous: list = ()) ->
                      "parent_run_id": run and parent,
                      "wall_s": run and run.info.end_time and (run.info.end_time - run.info.start_time) / 1000,
                      **({k: None for k in MEASURES} if run is None else run_measures(client, run))})
-    settings = []
-    for g in grid.settings:
-        by = {c: {r["seed"]: r for r in runs if r["setting"] == g and r["critic"] == c} for c in grid.critics}
-        row = {"setting": g, "what": SETTINGS[g][1], "overrides": list(SETTINGS[g][0]), "vs_baseline": {}}
-        for c in grid.critics[1:]:
-            row["vs_baseline"][c] = {m: compare({s: r[m] for s, r in by["baseline"].items()},
-                                                {s: r[m] for s, r in by[c].items()}) for m in MEASURES}
-        settings.append(row)
+    settings = tabulate(runs, grid.settings, grid.critics)
     return {"parent_run_id": parent, "key": grid.key, "steps": grid.steps, "seeds": grid.seeds,
             "first_seed": grid.first_seed,
             "critics": list(grid.critics), "overrides": list(grid.overrides), "runs": runs, "settings": settings, "paper_return_effect": PAPER_RETURN_EFFECT}
@@ -177,28 +208,59 @@ def collect(grid: Grid, client, done: dict, parent: str, previous: list = ()) ->
 def _fmt(c: dict) -> str:
     if not c.get("pairs"):
         return "n/a"
-    return f"{c['diff']:+.3g} [{c['ci_low']:+.3g}, {c['ci_high']:+.3g}]"
+    cell = f"{c['diff']:+.3g} [{c['ci_low']:+.3g}, {c['ci_high']:+.3g}]"
+    return f"**{cell}**" if c.get("p_holm", 1.0) < 0.05 else cell
+
+
+def _p(x) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:.2g}" if x < 0.01 else f"{x:.3f}".rstrip("0").rstrip(".")
+
+
+def family_summary(result: dict) -> tuple[list, str]:
+    """The table's tests as (setting, critic, measure, comparison), and one line on the family:
+    its size, the raw p below 0.05 (t-test and sign flip), how many chance alone gives, the smallest
+    q, and what survives Holm."""
+    tests = [(row["setting"], label, m, cmp) for row in result["settings"] for label, per in comparisons(row)
+             for m, cmp in per.items() if cmp.get("pairs")]
+    if not tests:
+        return tests, "No tests."
+    p_t = [t[3]["p_t"] for t in tests]
+    finite = [p for p in p_t if np.isfinite(p)]
+    found = [t for t in tests if t[3].get("p_holm", 1.0) < 0.05]
+    return tests, (f"Family: {len(tests)} tests. Raw p < 0.05: {sum(p < 0.05 for p in finite)} by the t-test, "
+                   f"{sum(t[3]['p_signflip'] < 0.05 for t in tests)} by the sign flip; chance alone gives about "
+                   f"{0.05 * len(tests):.1f}. Smallest Benjamini-Hochberg q: {_p(min(t[3]['q_bh'] for t in tests))}. "
+                   f"Surviving Holm (family-wise 5%): {len(found)}"
+                   + (" (" + "; ".join(f"{g} {c} {m}" for g, c, m, _ in found) + ")." if found else "."))
 
 
 def markdown(result: dict, failures: list) -> str:
-    """The table: per setting and compared critic, each measure's paired difference, P(critic >
-    baseline) and the detectable return difference; the settings; where the runs were measured."""
-    critics = result["critics"][1:]
-    head = ("| setting | critic | pairs | " + " | ".join(MEASURES)
-            + " | P(critic > baseline), return AUC | detectable return AUC difference |")
+    """The table: per setting and comparison, each measure's paired difference (bold: it survives
+    Holm over the table), P(a > b) and the detectable return difference; the family's summary and
+    its leads; the settings; where the runs were measured."""
+    head = ("| setting | comparison | pairs | " + " | ".join(MEASURES)
+            + " | P(a > b), return AUC | detectable return AUC difference |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for row in result["settings"]:
-        for c in critics:
-            cmp = row["vs_baseline"][c]
+        for c, cmp in comparisons(row):
             auc = cmp["return_auc"]
             p = f"{auc['p_greater']:.2f}" if auc.get("pairs") else "n/a"
-            det = (f"{auc['detectable']:.3g} ({100 * auc['detectable'] / abs(auc['base_mean']):.0f}% of baseline)"
+            det = (f"{auc['detectable']:.3g} ({100 * auc['detectable'] / abs(auc['base_mean']):.0f}% of b)"
                    if auc.get("pairs", 0) > 1 and auc["base_mean"] else "n/a")
             cols = [row["setting"], c, str(auc.get("pairs", 0)), *(_fmt(cmp[m]) for m in MEASURES), p, det]
             lines.append("| " + " | ".join(cols) + " |")
-    lines += ["", "Differences are critic - baseline, paired by seed (mean and 95% bootstrap interval). The paper's "
-              "return effects: " + ", ".join(f"{k} {100 * v:+.1f}%" for k, v in PAPER_RETURN_EFFECT.items()) + ".",
-              "", "| setting | what it varies | overrides |", "|---|---|---|"]
+    tests, summary = family_summary(result)
+    lines += ["", "Differences a − b are paired by seed: mean and 95% t-interval; bold: its paired "
+              "t-test survives Holm's correction over the whole table. The paper's return effects: "
+              + ", ".join(f"{k} {100 * v:+.1f}%" for k, v in PAPER_RETURN_EFFECT.items()) + ".", "", summary]
+    leads = sorted((t for t in tests if min(t[3]["p_t"], t[3]["p_signflip"]) < 0.05), key=lambda t: t[3]["p_t"])
+    if leads:
+        lines += ["", "Raw p below 0.05 (leads, unless Holm's p is below 0.05 too):", "",
+                  "| setting | comparison | measure | mean [95% t-interval] | median | t-test p | sign-flip p | Holm p | BH q |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {g} | {c} | {m} | {_fmt(t)} | {t['median']:+.3g} | {_p(t['p_t'])} | {_p(t['p_signflip'])} | "
+                  f"{_p(t['p_holm'])} | {_p(t['q_bh'])} |" for g, c, m, t in leads]
+    lines += ["", "| setting | what it varies | overrides |", "|---|---|---|"]
     lines += [f"| {r['setting']} | {r['what']} | {' '.join(r['overrides']) or '(none)'} |" for r in result["settings"]]
     sources = {}
     for r in result["runs"]:
@@ -213,7 +275,8 @@ def markdown(result: dict, failures: list) -> str:
 
 def plot(result: dict, path: Path) -> None:
     """Small multiples: one panel per measure, the paired difference in % of the baseline's mean
-    per setting (95% interval), one colour per compared critic."""
+    per setting (95% t-interval; a filled marker: it survives Holm over the table), one colour per
+    compared critic."""
     names = [r["setting"] for r in result["settings"]]
     fig, axes = subplots(1, len(MEASURES), figsize=(3 * len(MEASURES), 0.35 * len(names) + 1.6), sharey=True)
     for ax, m in zip(axes, MEASURES):
@@ -226,7 +289,8 @@ def plot(result: dict, path: Path) -> None:
                 y = i + 0.2 * k
                 ax.errorbar(cmp["diff"] * scale, y, xerr=[[(cmp["diff"] - cmp["ci_low"]) * scale],
                                                           [(cmp["ci_high"] - cmp["diff"]) * scale]],
-                            fmt="o", ms=3, capsize=2, color=f"C{k}", label=c if i == 0 else None)
+                            fmt="o", ms=4, capsize=2, color=f"C{k}", label=c if i == 0 else None,
+                            mfc=f"C{k}" if cmp.get("p_holm", 1.0) < 0.05 else "white")
         ax.axvline(0, color="gray", lw=0.8)
         ax.set_title(m + (" (higher: better)" if MEASURES[m][2] else " (lower: better)"), fontsize=8)
         ax.set_xlabel("% of baseline", fontsize=8)
@@ -234,7 +298,8 @@ def plot(result: dict, path: Path) -> None:
     axes[0].set_yticks(range(len(names)), names, fontsize=8)
     axes[0].set_ylim(len(names) - 0.5, -0.5)  # the first setting on top, none on the frame
     axes[0].legend(fontsize=7)
-    fig.suptitle(f"critic - baseline, paired by seed ({result['seeds']} seeds, {result['steps']} env steps a run)",
+    fig.suptitle(f"critic - baseline, paired by seed ({result['seeds']} seeds, {result['steps']} env steps a run; "
+                 "95% t-intervals, filled: survives Holm over the table)",
                  fontsize=9)
     save_figure(fig, path)
 

@@ -1,7 +1,7 @@
 """Advantage variance against the number of training levels (paper App. B, Fig. 8): the library of
 tools/variance_saturation.py. Per run the mean of diagnostics/advantage_variance over its updates
 (E[psi^2] of the raw GAE advantages, in normalized-reward units); per level count the mean and 95%
-bootstrap interval over seeds (src/stats.py)."""
+t-interval over seeds (src/stats.py)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -18,7 +18,7 @@ METRIC = "diagnostics/advantage_variance"
 
 def collect(client, done: dict, cells: list, parent: str, config: str, steps: int) -> dict:
     """Per cell (levels, seed) the mean E[psi^2] over its run's updates (finished children `done` =
-    {cell: [run, ...]}), per level count the mean and 95% bootstrap interval over seeds."""
+    {cell: [run, ...]}), per level count the mean and 95% t-interval over seeds."""
     records = []
     for i, (L, seed) in enumerate(cells):
         if i not in done:
@@ -35,7 +35,7 @@ def collect(client, done: dict, cells: list, parent: str, config: str, steps: in
                       if c["levels"] == L and c["mean_advantage_variance"] is not None], dtype=float)
         row = {"levels": L, "seeds": int(x.size)}
         if x.size:
-            row["mean"], row["ci_low"], row["ci_high"] = stats.mean_ci(x, reps=2000)
+            row["mean"], row["ci_low"], row["ci_high"] = stats.mean_ci(x)
         per_level.append(row)
     return {"parent_run_id": parent, "config": config, "steps": steps, "cells": records,
             "per_level": per_level}

@@ -4,7 +4,7 @@ Each Metric sums over the episodes it is updated with and computes the mean over
 episodes its compute() is nan. `navigation_metrics` is nan-free: it reports the episode counts
 and leaves out the other keys of a group with no episodes; beside each mean it gives a 95%
 interval over the episodes (success: Wilson's binomial interval; SPL and reward: a percentile
-bootstrap of the mean, src.stats.mean_ci, seeded).
+bootstrap of the mean, src.stats.bootstrap_mean_ci, seeded).
 
 Counting follows allenai/savn, whose numbers the paper's Table 2 sits beside: its `compute_spl`
 (runners/train_util.py) returns best / eps_len, where `best` is `len(nx.shortest_path(...))` in
@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 from torchmetrics import Metric
 
-from src.stats import mean_ci, wilson_interval
+from src.stats import bootstrap_mean_ci, wilson_interval
 
 
 class _EpisodeMean(Metric):
@@ -92,7 +92,7 @@ def interval(name: str, values) -> tuple[float, float]:
     values = [float(v) for v in values]
     if name == "success":
         return wilson_interval(int(sum(values)), len(values))
-    return mean_ci(values)[1:]
+    return bootstrap_mean_ci(values)[1:]
 
 
 def navigation_metrics(episodes: list, min_states: int = MIN_PATH_STATES) -> dict:

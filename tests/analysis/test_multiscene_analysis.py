@@ -27,8 +27,8 @@ def test_summarize_is_each_variants_mean_and_interval_over_seeds():
     table = multiscene.summarize(runs, reps=500)
     for k, v in enumerate(VARIANTS):
         assert table[v]["n_seeds"] == 3
-        assert np.allclose(table[v]["return_train"], stats.mean_ci(np.array([0.0, 1, 2]) + k, reps=500))
-    assert np.allclose(table[VARIANTS[0]]["return_test"], stats.mean_ci(np.array([1.0, 2.0]), reps=500))
+        assert np.allclose(table[v]["return_train"], stats.mean_ci(np.array([0.0, 1, 2]) + k))
+    assert np.allclose(table[VARIANTS[0]]["return_test"], stats.mean_ci(np.array([1.0, 2.0])))
     assert multiscene.fmt((1.0, 0.5, 1.5)) == "1.000 ± 0.500" and multiscene.fmt((np.nan,) * 3) == "n/a"
 
 

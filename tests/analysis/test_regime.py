@@ -5,10 +5,12 @@ import json
 import mlflow
 import numpy as np
 import pytest
+from scipy.stats import t as t_dist, ttest_1samp
 
 from src.analysis import regime
 from src.analysis.runs import children_by_cell
 from src.errors import ConfigError
+from tools import regime_map
 
 
 def test_the_grid_orders_its_cells_setting_critic_seed_and_its_key_names_the_whole_grid():
@@ -64,13 +66,24 @@ def test_measures_and_the_paired_comparison_against_a_hand_computation(tmp_path)
         assert all(np.isclose(got[k][m], want[m]) for m in regime.MEASURES)
     cmp = result["settings"][0]["vs_baseline"]["dynamic"]["return_auc"]
     d = np.array([truth[("dynamic", s)]["return_auc"] - truth[("baseline", s)]["return_auc"] for s in range(3)])
-    assert cmp["pairs"] == 3 and np.isclose(cmp["diff"], d.mean()) and cmp["ci_low"] <= d.mean() <= cmp["ci_high"]
+    assert cmp["pairs"] == 3 and np.isclose(cmp["diff"], d.mean()) and np.isclose(cmp["median"], np.median(d))
+    half = t_dist.ppf(0.975, 2) * d.std(ddof=1) / np.sqrt(3)
+    assert np.allclose([cmp["ci_low"], cmp["ci_high"]], [d.mean() - half, d.mean() + half])
+    assert np.isclose(cmp["p_t"], ttest_1samp(d, 0).pvalue)
+    signs = np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T  # the 8 sign patterns, exactly
+    assert np.isclose(cmp["p_signflip"], np.mean(np.abs(signs @ d) >= abs(d.sum()) - 1e-12))
+    # the family is the table's 6 tests: Holm's smallest p is 6 x the smallest raw p
+    family = result["settings"][0]["vs_baseline"]["dynamic"]
+    raw = min(c["p_t"] for c in family.values())
+    assert np.isclose(min(c["p_holm"] for c in family.values()), min(1.0, 6 * raw))
+    assert all(c["q_bh"] <= c["p_holm"] + 1e-12 for c in family.values())
     assert np.isclose(cmp["detectable"], 2.801585 * d.std(ddof=1) / np.sqrt(3), rtol=1e-5)
     dyn = np.array([truth[("dynamic", s)]["return_auc"] for s in range(3)])
     base = np.array([truth[("baseline", s)]["return_auc"] for s in range(3)])
     assert np.isclose(cmp["p_greater"], np.mean([(a > b) + 0.5 * (a == b) for a in dyn for b in base]))
     md = regime.markdown(result, [])
-    assert "| default | dynamic | 3 | " in md and f"{cmp['p_greater']:.2f}" in md
+    assert "| default | dynamic − baseline | 3 | " in md and f"{cmp['p_greater']:.2f}" in md
+    assert "Family: 6 tests." in md and "Surviving Holm (family-wise 5%)" in md
     assert f"Runs finished: 7 of 8; by the parent run (store) they were measured in: {parent} 7." in md
     regime.plot(result, tmp_path / "map.png")
     assert (tmp_path / "map.png").stat().st_size > 10_000
@@ -110,3 +123,30 @@ def test_measures_and_the_paired_comparison_against_a_hand_computation(tmp_path)
     (tmp_path / "second.json").write_text(json.dumps(second))
     filled = regime.previous_runs([tmp_path / "prev.json", tmp_path / "second.json"], wider)
     assert sorted(filled) == [0, 7, 8 + 1] and filled[7]["run_id"] == "r3" and filled[9]["parent_run_id"] == "second"
+
+
+def test_a_table_with_control_compares_dynamic_with_control_too_and_adjusts_over_all_its_tests(tmp_path):
+    """rerender on a record: dynamic - baseline, control - baseline and dynamic - control per setting,
+    one family of 3 x 6 tests; a difference strong enough survives Holm and is bold, the rest not."""
+    rng = np.random.default_rng(1)
+    runs = []
+    for critic, shift in (("baseline", 0.0), ("dynamic", 3.0), ("control", 0.0)):
+        for seed in range(10):
+            runs.append({"setting": "default", "critic": critic, "seed": seed, "run_id": f"{critic}{seed}",
+                         "parent_run_id": "p", **{m: float(rng.normal()) for m in regime.MEASURES},
+                         "return_auc": float(seed + shift + 0.01 * rng.normal())})
+    record = {"critics": ["baseline", "dynamic", "control"], "seeds": 10, "steps": 1, "runs": runs,
+              "settings": [{"setting": "default"}]}
+    result = regime.rerender(record)
+    row = result["settings"][0]
+    assert set(row["vs_baseline"]) == {"dynamic", "control"} and set(row["vs_control"]) == {"dynamic"}
+    assert np.isclose(row["vs_control"]["dynamic"]["return_auc"]["diff"], 3.0, atol=0.02)
+    found = [(label, m) for label, per in regime.comparisons(row) for m, c in per.items() if c["p_holm"] < 0.05]
+    assert found == [("dynamic − baseline", "return_auc"), ("dynamic − control", "return_auc")]
+    md = regime.markdown(result, [])
+    assert "Family: 18 tests." in md and md.count("**") == 2 * 4  # two bold cells in the table, the same two in the leads
+    assert "Surviving Holm (family-wise 5%): 2 (default dynamic − baseline return_auc; default dynamic − control return_auc)." in md
+    (tmp_path / "map.json").write_text(json.dumps(record))
+    assert regime_map.main(["--render", str(tmp_path / "map.json")]) == 0
+    assert json.loads((tmp_path / "map.json").read_text())["settings"][0]["vs_control"]["dynamic"]["return_auc"]["p_holm"] < 0.05
+    assert (tmp_path / "map.md").read_text() == md and (tmp_path / "map.png").stat().st_size > 10_000

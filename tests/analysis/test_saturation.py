@@ -31,7 +31,7 @@ def test_collect_averages_each_run_then_each_level_count_and_reports_missing_cel
                for c in result["cells"][:5])
     rows = {r["levels"]: r for r in result["per_level"]}
     assert rows[10]["seeds"] == 3 and rows[50]["seeds"] == 2
-    want = stats.mean_ci(np.array([means[(50, 0)], means[(50, 1)]]), reps=2000)
+    want = stats.mean_ci(np.array([means[(50, 0)], means[(50, 1)]]))
     assert np.allclose([rows[50]["mean"], rows[50]["ci_low"], rows[50]["ci_high"]], want)
     md = saturation.markdown(result, [{"cell": 5, "levels": 50, "seed": 2, "exit_code": 1, "log": "cell5.log"}])
     assert "| 50 | 2 | missing |" in md and f"| 10 | 3 | {rows[10]['mean']:.4g} |" in md and "failed: cell 5" in md

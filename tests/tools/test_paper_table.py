@@ -5,6 +5,7 @@ import csv
 import mlflow
 import numpy as np
 import pytest
+from scipy.stats import ttest_ind
 
 from src import stats
 from src.analysis import paper_tables
@@ -64,7 +65,7 @@ def test_table1_numbers_and_paper_values(tmp_path, mlflow_uri, capsys):
     assert paper_table.main(["--sweep", parent, "--tracking-uri", mlflow_uri, "--out", str(out), "--reps", "500"]) == 0
     md = (out / "table1.md").read_text()
     coinrun = next(line for line in md.splitlines() if line.startswith("| coinrun |"))
-    base = stats.mean_ci(np.array(RETURNS["coinrun", "baseline"]), reps=500)
+    base = stats.mean_ci(np.array(RETURNS["coinrun", "baseline"]))
     assert f"{base[0]:.2f} [{base[1]:.2f}, {base[2]:.2f}] (n=2)" in coinrun  # the FAILED run is left out
     assert "9.00" in coinrun and "(n=3)" in coinrun and coinrun.rstrip().endswith("| 7.75 | 9.16 |")
     assert md.index("| coinrun |") < md.index("| bigfish |")  # the paper's game order
@@ -76,6 +77,16 @@ def test_table1_numbers_and_paper_values(tmp_path, mlflow_uri, capsys):
     assert f"| P(dynamic > baseline) | all games | {p_all:.2f} |" in md
     assert "| P(dynamic > control) | coinrun | 0.83 |" in md  # 5 of the 6 pairs and "bigfish | " not in md.split("P(dynamic > control)")[1]
     assert "2048 env steps per run" in md and "200M" in md
+    # the tests: dynamic - baseline on coinrun and bigfish, dynamic - control on coinrun; one family of 3
+    p = {("baseline", "coinrun"): ttest_ind([8.0, 9.0, 10.0], [5.0, 7.0], equal_var=False).pvalue,
+         ("baseline", "bigfish"): ttest_ind([1.5, 0.5], [1.0, 2.0], equal_var=False).pvalue,
+         ("control", "coinrun"): ttest_ind([8.0, 9.0, 10.0], [6.0, 8.5], equal_var=False).pvalue}
+    order = sorted(p, key=p.get)  # Holm by hand: p x (3, 2, 1) in ascending order, running maximum
+    holm = dict(zip(order, np.maximum.accumulate([min(1.0, (3 - i) * p[k]) for i, k in enumerate(order)])))
+    assert "Tests (one family of 3" in md
+    for (other, game), raw in p.items():
+        line = next(x for x in md.splitlines() if x.startswith(f"| dynamic − {other} | {game} |"))
+        assert f"| {raw:.3g} |" in line and f"| {holm[other, game]:.3g} |" in line
     rows = list(csv.DictReader(open(out / "table1.csv")))
     assert {"game": "bigfish", "column": "dynamic", "n": "2", "mean": "1.0"}.items() <= rows[
         [(r["game"], r["column"]) for r in rows].index(("bigfish", "dynamic"))].items()
