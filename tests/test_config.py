@@ -1,5 +1,6 @@
 """Config loading: base defaults, the 30 run files, overrides and one-line errors."""
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -262,3 +263,22 @@ def test_a_bad_command_line_fails_before_torch_lightning_or_mlflow_are_imported(
             "print(rc, sorted(m for m in ('torch', 'lightning', 'mlflow') if m in sys.modules))")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.stdout.split("\n")[0] == "2 []", (proc.stdout, proc.stderr[-2000:])
+
+
+@pytest.mark.parametrize("config,override,says", [
+    ("multiscene_dynamic.yaml", "model.alpha_temperature=0", "model.alpha_temperature=0.0 must be > 0"),
+    ("multiscene_dynamic.yaml", "model.alpha_init_gain=-1", "model.alpha_init_gain=-1.0 must be >= 0"),
+    ("multiscene_dynamic.yaml", "model.mu_bias_spread=nan", "model.mu_bias_spread=nan must be >= 0"),
+    ("multiscene_dynamic.yaml", "algo.critic_lr_scale=0", "algo.critic_lr_scale=0.0 must be > 0"),
+    ("multiscene_dynamic.yaml", "algo.balance_coef=-0.1", "algo.balance_coef=-0.1 must be >= 0"),
+    ("multiscene_baseline.yaml", "algo.balance_coef=0.1", "applies to the dynamic critic only; model.critic is 'baseline'"),
+    ("multiscene_control.yaml", "model.mu_bias_spread=1", "applies to the dynamic critic only"),
+    ("navigation_dynamic_a3c.yaml", "model.alpha_init_gain=1", "do not apply to the navigation agent"),
+    ("navigation_dynamic_a3c.yaml", "algo.critic_lr_scale=2", "algo.name=a3c takes neither"),
+])
+def test_the_dynamic_critics_open_choices_are_checked_where_they_apply(config, override, says):
+    with pytest.raises(ConfigError, match=re.escape(says)):
+        load_config(config, [override])
+    load_config("multiscene_dynamic.yaml", ["model.alpha_init_gain=1", "model.mu_bias_spread=0.5",
+                                            "model.alpha_temperature=2", "algo.critic_lr_scale=3", "algo.balance_coef=0.1"])
+    load_config("multiscene_baseline.yaml", ["algo.critic_lr_scale=3"])  # every critic head has its rate

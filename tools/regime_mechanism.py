@@ -1,14 +1,17 @@
 """The regime map's mechanism check: learning curves of the compared critics and what alpha does per cluster.
 
-    python -m tools.regime_mechanism --settings no_cue[,default,...] [--critics baseline,dynamic]
-        [--grid the map's --settings] [--seeds 10] [--steps 40960] [--tracking-uri URI] [--docs DIR]
-        [overrides key=value ...]
+    python -m tools.regime_mechanism [--settings no_cue,default,...] [--critics baseline,dynamic]
+        [--grid the map's --settings] [--seeds 10] [--first-seed 0] [--steps 40960] [--alpha-episodes 256]
+        [--tracking-uri URI] [--docs DIR] [overrides key=value ...]
 
 It reads the finished cells of tools/regime_map.py's sweep (the same --critics, --seeds, --steps
 and overrides name the same sweep) and, per setting, checks whether the dynamic critic works the
-way the paper says (alpha tracks the scene's cluster, Eq. 8-9):
-the curves and the cluster summaries of src/analysis/mechanism.py.
-Outputs <docs>/mechanism_<setting>.{md,json,png} (default docs/regime_map). Exit 0; 2 on bad
+way the paper says (alpha tracks the scene's cluster, Eq. 8-9): the curves, the trained alpha of
+each dynamic run's final checkpoint on fresh episodes (src/analysis/trained_alpha.py; a run whose
+checkpoint is gone is listed as such) and the contribution tables' cluster summaries
+(src/analysis/mechanism.py). --settings defaults to the whole --grid.
+Outputs <docs>/mechanism_<setting>.{md,json,png} and the trained alpha of every setting,
+<docs>/mechanism_alpha.md (default docs/regime_map). Exit 0; 2 on bad
 arguments or when the sweep or a setting's runs are missing.
 """
 from __future__ import annotations
@@ -28,22 +31,28 @@ from tools.cli import one_line_errors
 
 def parse_args(argv):
     p = ArgumentParser(prog="python -m tools.regime_mechanism", description=__doc__.split("\n")[0])
-    p.add_argument("--settings", required=True, help="comma-separated settings of the regime map (its --list)")
+    p.add_argument("--settings", default=None, help="comma-separated settings of the regime map (its --list); "
+                                                    "default: all of --grid")
     p.add_argument("--grid", default=",".join(regime.SETTINGS), help="the regime map's --settings (they name its sweep)")
     p.add_argument("--critics", default="baseline,dynamic", help="the regime map's --critics")
     p.add_argument("--seeds", type=int, default=10, help="the regime map's --seeds")
+    p.add_argument("--first-seed", type=int, default=0, help="the regime map's --first-seed")
+    p.add_argument("--alpha-episodes", type=int, default=256,
+                   help="fresh episodes per split for the trained-alpha measure (0: skip it)")
     p.add_argument("--steps", type=int, default=40960, help="the regime map's --steps")
     p.add_argument("--tracking-uri", default=None, help="the regime map's MLflow store (default: the config's)")
     p.add_argument("--docs", type=Path, default=Path("docs/regime_map"), help="where the outputs are written")
     p.add_argument("--reps", type=int, default=1000, help="bootstrap resamples of the curve bands")
     p.add_argument("overrides", nargs="*", help="the regime map's overrides (they name its sweep)")
     args = p.parse_args(argv)
-    names = [s for s in args.settings.split(",") if s]
+    names = [s for s in (args.settings or args.grid).split(",") if s]
     bad = [s for s in names if s not in regime.SETTINGS]
     if bad or not names or not set(names) <= set(args.grid.split(",")):
         raise ConfigError(f"--settings {args.settings!r}: names from --grid ({args.grid})")
+    if args.alpha_episodes < 0:
+        raise ConfigError(f"--alpha-episodes must be >= 0, got {args.alpha_episodes}")
     argv_map = ["--settings", args.grid, "--critics", args.critics, "--seeds", str(args.seeds),
-                "--steps", str(args.steps), *args.overrides]
+                "--first-seed", str(args.first_seed), "--steps", str(args.steps), *args.overrides]
     if args.tracking_uri:
         argv_map += ["--tracking-uri", args.tracking_uri]
     return args, names, regime_map.parse_args(argv_map)
@@ -62,15 +71,20 @@ def finished_runs(map_args) -> tuple:
 def main(argv=None) -> int:
     args, names, map_args = parse_args(argv)
     quiet_third_party()
-    runs = mechanism.gather(*finished_runs(map_args), map_args.grid, names)
+    runs = mechanism.gather(*finished_runs(map_args), map_args.grid, names, args.alpha_episodes)
     args.docs.mkdir(parents=True, exist_ok=True)
+    summaries = []
     for g in names:
         s = mechanism.summarize(g, runs[g], args.reps)
+        summaries.append(s)
         (args.docs / f"mechanism_{g}.json").write_text(json.dumps(s, indent=1))
         md = mechanism.markdown(s)
         (args.docs / f"mechanism_{g}.md").write_text(md)
         mechanism.plot(s, args.docs / f"mechanism_{g}.png")
         print(md)
+    overview = mechanism.alpha_overview(summaries)
+    (args.docs / "mechanism_alpha.md").write_text(overview)
+    print(overview)
     return 0
 
 

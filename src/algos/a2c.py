@@ -31,7 +31,7 @@ class A2CModule(MinibatchModule):
 
     def configure_optimizers(self):
         a = self.cfg.algo
-        return torch.optim.Adam(self.agent.parameters(), lr=a.lr, eps=a.adam_eps, amsgrad=a.amsgrad)
+        return torch.optim.Adam(self.optimizer_params(), lr=a.lr, eps=a.adam_eps, amsgrad=a.amsgrad)
 
     def loss(self, batch, out, dist) -> dict:
         a = self.cfg.algo

@@ -24,6 +24,7 @@ from torch.distributions import Categorical
 from torchmetrics import MeanMetric
 from torchmetrics.functional import explained_variance
 
+from src.algos.losses import balance_loss
 from src.envs import env_spec
 from src.models.build import build_agent
 from src.rollout.datamodule import RolloutDataModule
@@ -49,7 +50,21 @@ class ActorCriticModule(L.LightningModule, ABC):
         self.episode_metrics = EpisodeMetrics(fields=env_spec(self.cfg.env).episode_fields)
         # (torchmetrics' NaN check syncs with the device every minibatch, but its nan_strategy="disable"
         # drops the weights in torchmetrics 1.9, so the check stays)
-        self.loss_means = nn.ModuleDict({k: MeanMetric() for k in self.LOSS_TERMS})
+        self.loss_means = nn.ModuleDict({k: MeanMetric() for k in self.loss_terms()})
+
+    def loss_terms(self) -> tuple:
+        """LOSS_TERMS, and "balance" where algo.balance_coef adds the load-balancing term."""
+        return self.LOSS_TERMS + (("balance",) if self.cfg.algo.balance_coef else ())
+
+    def optimizer_params(self):
+        """The agent's parameters for its optimizer: one group, or with algo.critic_lr_scale != 1 the
+        critic head's in a group of its own at lr x the scale."""
+        a = self.cfg.algo
+        if a.critic_lr_scale == 1.0:
+            return self.agent.parameters()
+        head = {id(p) for p in self.agent.critic.parameters()}
+        return [{"params": [p for p in self.agent.parameters() if id(p) not in head]},
+                {"params": list(self.agent.critic.parameters()), "lr": a.lr * a.critic_lr_scale}]
 
     @abstractmethod
     def make_datamodule(self) -> L.LightningDataModule:
@@ -129,5 +144,8 @@ class MinibatchModule(ActorCriticModule):
                          batch.get("state"), **replay_inputs(batch))
         # no argument validation: it syncs with the device, and the NaN guard checks the update
         terms = self.loss(batch, out, Categorical(logits=out["logits"].float(), validate_args=False))
+        if self.cfg.algo.balance_coef:
+            terms["balance"] = balance_loss(out["alpha"])
+            terms["loss"] = terms["loss"] + self.cfg.algo.balance_coef * terms["balance"]
         self.track_losses(terms, batch["action"].numel())
         return terms["loss"]

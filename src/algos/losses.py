@@ -1,6 +1,8 @@
 """PPO's loss terms as pure functions (Schulman et al. 2017), on flat or [T, B] tensors."""
 from __future__ import annotations
 
+import math
+
 import torch
 
 
@@ -61,3 +63,12 @@ def a2c_loss(logprob, entropy, value, advantages, returns, ent_coef: float, vf_c
     v = per_worker(0.5 * (returns.detach() - value) ** 2)
     ent = per_worker(entropy)
     return {"loss": pg + vf_coef * v - ent_coef * ent, "policy": pg, "value": v, "entropy": ent}
+
+
+def balance_loss(alpha: torch.Tensor) -> torch.Tensor:
+    """KL(mean alpha || uniform) = log N_b - H(mean over the minibatch's steps of alpha): 0 when every
+    basis carries the same share of the steps on average, whatever alpha does in any one state. A
+    load-balancing term against unused bases, as mixture-of-experts models use against dead experts;
+    beyond the paper (algo.balance_coef, off by default)."""
+    mean = alpha.float().reshape(-1, alpha.shape[-1]).mean(0)
+    return math.log(alpha.shape[-1]) + (mean * torch.log(mean.clamp_min(1e-12))).sum()

@@ -17,7 +17,7 @@ class PPOModule(MinibatchModule):
 
     def configure_optimizers(self):
         a = self.cfg.algo
-        return torch.optim.Adam(self.agent.parameters(), lr=a.lr, eps=a.adam_eps)
+        return torch.optim.Adam(self.optimizer_params(), lr=a.lr, eps=a.adam_eps)
 
     def loss(self, batch, out, dist) -> dict:
         a = self.cfg.algo

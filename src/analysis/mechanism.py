@@ -4,13 +4,21 @@ critic work the way the paper says, alpha tracking the scene's cluster (Eq. 8-9)
   curves    charts/episode_return, variance/prediction_error, diagnostics/advantage_variance and
             diagnostics/kl_old_new against env steps: mean and 95% bootstrap band over seeds per
             critic (src/stats.curve_band)
+  alpha     from each dynamic run's final checkpoint (its checkpoint_dir tag), on fresh episodes of
+            the train and test scenes, alpha itself from the cue on, no weighting: each cluster's
+            mean alpha, argmax alpha's accuracy under the best basis -> cluster map beside the
+            largest cluster's share, the NMI of argmax alpha and the cluster, the clusters with a
+            basis of their own (src/analysis/trained_alpha.py). The primary measure; a run without
+            a checkpoint is listed as such.
   clusters  from each dynamic run's diagnostics/per_level/contribution_final.csv (rho_i, the share
             of basis i in the scene's value over its episodes, per training scene; a scene's
             cluster is its index mod K, src/envs/multiscene.py): each cluster's mean rho, the basis
             it leans on most and that basis' share (1/N_b: no preference, 1: one basis), how many
             clusters have a basis no other cluster leans on most, and the final confusion delta
-            (1: alpha uniform, 1/N_b: one basis). Bases are numbered per run, so runs are not averaged
-            basis by basis, only by these summaries.
+            (1: alpha uniform, 1/N_b: one basis). The table is weighted by confusion and, in runs
+            older than its window (diagnostics.contribution_window_updates), averaged over the
+            whole run: secondary to the alpha measure. Bases are numbered per run, so runs are not
+            averaged basis by basis, only by these summaries.
 """
 from __future__ import annotations
 
@@ -21,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from src import stats
-from src.analysis import regime
+from src.analysis import regime, trained_alpha
 from src.analysis.outputs import save_figure
 from src.analysis.runs import curve, metric_history
 from src.config import load_config
@@ -47,10 +55,18 @@ def cluster_summary(rows: list, num_clusters: int) -> dict:
             "clusters_with_own_basis": own, "num_bases": len(keys)}
 
 
-def gather(client, done: dict, grid: regime.Grid, names: list) -> dict:
+def checkpoint_of(run) -> Path | None:
+    """A run's last.ckpt from its checkpoint_dir tag, if it is still there."""
+    folder = run.data.tags.get("checkpoint_dir")
+    path = Path(folder) / "last.ckpt" if folder else None
+    return path if path is not None and path.exists() else None
+
+
+def gather(client, done: dict, grid: regime.Grid, names: list, alpha_episodes: int = 256) -> dict:
     """{setting: {critic: [run record]}} of `names` from a regime-map sweep's finished children
-    `done` ({cell: [run, ...]}): the CURVES, and for dynamic runs the cluster summary of their final
-    contribution table and the final confusion."""
+    `done` ({cell: [run, ...]}): the CURVES, and for dynamic runs the trained-alpha measure of their
+    final checkpoint (None without one; `alpha_episodes` = 0: not measured), the cluster summary of
+    their final contribution table and the final confusion."""
     out = {g: {c: [] for c in grid.critics} for g in names}
     clusters = {g: load_config("multiscene_dynamic.yaml", list(regime.SETTINGS[g][0])).env.multiscene.num_clusters
                 for g in names}
@@ -63,6 +79,8 @@ def gather(client, done: dict, grid: regime.Grid, names: list) -> dict:
             for metric in CURVES:
                 rec["curves"][metric] = curve(client, run.info.run_id, metric)
             if critic == "dynamic":
+                ckpt = checkpoint_of(run) if alpha_episodes else None
+                rec["alpha"] = ckpt and trained_alpha.measure_checkpoint(ckpt, alpha_episodes, seed=seed)
                 path = client.download_artifacts(run.info.run_id, "diagnostics/per_level/contribution_final.csv",
                                                  f"{tmp}/{i}")
                 with open(path) as f:
@@ -93,7 +111,7 @@ def summarize(g: str, by: dict, reps: int) -> dict:
     clusters = [r["clusters"] for r in dyn if "clusters" in r]
     return {"setting": g, "what": regime.SETTINGS[g][1], "curves": curves,
             "dynamic_runs": [{"seed": r["seed"], "run_id": r["run_id"], "final_confusion": r.get("final_confusion"),
-                              **r.get("clusters", {})} for r in dyn],
+                              "alpha": r.get("alpha"), **r.get("clusters", {})} for r in dyn],
             "own_basis_counts": [c["clusters_with_own_basis"] for c in clusters],
             "num_clusters": len(clusters[0]["top_basis"]) if clusters else None}
 
@@ -102,7 +120,8 @@ def markdown(s: dict) -> str:
     """Per dynamic run the clusters with a basis of their own, the top shares and the final
     confusion; the curves' final values."""
     k = s["num_clusters"]
-    lines = [f"# Mechanism check: {s['setting']} ({s['what']})", "",
+    lines = [f"# Mechanism check: {s['setting']} ({s['what']})", ""] + alpha_markdown(s["dynamic_runs"], k) + [
+             "", "## The run's contribution table (secondary: weighted by confusion, over the table's window)", "",
              "Per dynamic run: how many of the K clusters lean most on a basis no other cluster leans on most, "
              "the share of that basis in each cluster's value (1/N_b: no preference), and the final confusion δ "
              "(1: α uniform, 1/N_b: one basis).", "",
@@ -122,6 +141,51 @@ def markdown(s: dict) -> str:
         cells = [f"{c['mean'][-1]:.4g} [{c['low'][-1]:.4g}, {c['high'][-1]:.4g}] (n={c['n']})"
                  for c in s["curves"][metric].values()]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def alpha_markdown(runs: list, k) -> list:
+    """The trained-alpha table: per dynamic run and split, argmax alpha's accuracy against the
+    largest cluster's share, the NMI, the clusters with their own basis and each cluster's top
+    alpha; then the means over the runs measured."""
+    lines = ["## The trained alpha (final checkpoint, fresh episodes, from the cue on)", "",
+             f"| seed | split | steps | accuracy | largest cluster's share | NMI | clusters with their own basis (of {k}) "
+             "| top basis: mean α, per cluster |", "|---|---|---|---|---|---|---|---|"]
+    measured = [r for r in runs if r.get("alpha")]
+    for r in runs:
+        if not r.get("alpha"):
+            lines.append(f"| {r['seed']} | – | no checkpoint | | | | | |")
+            continue
+        for split in ("train", "test"):
+            a = r["alpha"][split]
+            tops = ", ".join(f"{b}: {x:.2f}" for b, x in zip(a["top_basis"], a["top_alpha"]))
+            lines.append(f"| {r['seed']} | {split} | {a['steps']} | {a['accuracy']:.2f} | {a['largest_share']:.2f} | "
+                         f"{a['nmi']:.2f} | {a['own_basis']} | {tops} |")
+    if measured:
+        for split in ("train", "test"):
+            get = lambda key: np.array([r["alpha"][split][key] for r in measured], dtype=float)  # noqa: E731
+            lines.append(f"\n{split}, mean over {len(measured)} runs: accuracy {get('accuracy').mean():.2f} against "
+                         f"{get('largest_share').mean():.2f} for the largest cluster, NMI {get('nmi').mean():.2f}, "
+                         f"clusters with their own basis {get('own_basis').mean():.2f} of {k} "
+                         f"(all {k} in {int((get('own_basis') == k).sum())} runs).")
+    return lines
+
+
+def alpha_overview(summaries: list) -> str:
+    """One row per setting: the trained-alpha measures averaged over its measured dynamic runs."""
+    lines = ["# The trained α per setting", "",
+             "Each dynamic run's final checkpoint on fresh episodes, α from the cue on, no weighting "
+             "(src/analysis/trained_alpha.py); means over the runs measured, train / test scenes.", "",
+             "| setting | runs measured | accuracy | largest cluster's share | NMI | clusters with their own basis |",
+             "|---|---|---|---|---|---|"]
+    for s in summaries:
+        runs = [r["alpha"] for r in s["dynamic_runs"] if r.get("alpha")]
+        if not runs:
+            lines.append(f"| {s['setting']} | 0 of {len(s['dynamic_runs'])} | | | | |")
+            continue
+        cell = lambda key: " / ".join(f"{np.mean([r[sp][key] for r in runs]):.2f}" for sp in ("train", "test"))  # noqa: E731
+        lines.append(f"| {s['setting']} | {len(runs)} of {len(s['dynamic_runs'])} | {cell('accuracy')} | "
+                     f"{cell('largest_share')} | {cell('nmi')} | {cell('own_basis')} of {s['num_clusters']} |")
     return "\n".join(lines) + "\n"
 
 

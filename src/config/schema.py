@@ -107,6 +107,10 @@ class ModelConfig:
     channels: list = field(default_factory=lambda: [16, 32, 32])
     hidden_size: int = 256
     dropout: float = 0.0             # navigation agent: dropout after both 1x1 convs (SAVN's --dropout_rate 0.25)
+    # The dynamic critic's choices the paper leaves open (docs/multiscene.md#the-dynamic-critics-open-choices):
+    alpha_init_gain: float = 0.01    # orthogonal-init gain of the alpha logits layer (0.01: alpha starts uniform)
+    mu_bias_spread: float = 0.0      # the mu biases start evenly spaced over [-spread, +spread] (0: all zero)
+    alpha_temperature: float = 1.0   # alpha = softmax(logits / temperature)
 
 
 @dataclass
@@ -141,6 +145,9 @@ class AlgoConfig:
     update_steps: int = 0            # a3c: env steps (all workers) per update, i.e. per Lightning epoch of
                                      # logging, diagnostics and eval/checkpoint cadence; 0: num_workers x num_steps
     amsgrad: bool = False            # Adam's AMSGrad variant (SAVN's A3C optimizer uses it)
+    critic_lr_scale: float = 1.0     # PPO, A2C: the critic head learns at lr x this (the rest of the agent at lr)
+    balance_coef: float = 0.0        # PPO, A2C, dynamic critic: + coef x KL(mean alpha || uniform), a load-balancing
+                                     # term that keeps every basis in use (beyond the paper; 0: off)
     savn: SAVNConfig = field(default_factory=SAVNConfig)
 
 

@@ -104,11 +104,37 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"env.multiscene.reward_noise={m.reward_noise!r} must be >= 0 (a standard deviation)")
     _validate_navigation(cfg.env.navigation)
     _validate_eval(cfg)
+    _validate_critic_choices(cfg)
     for key in ("env.start_level", "eval.every_n_updates", "diagnostics.figures_every_n_updates",
                 "diagnostics.true_values_every_n_updates", "eval.video_episodes", "eval.video_every_n_evals",
                 "logger.system_metrics_every_s"):
         if OmegaConf.select(cfg, key) < 0:
             raise ConfigError(f"{key}={OmegaConf.select(cfg, key)} must be >= 0")
+
+
+def _validate_critic_choices(cfg: DictConfig) -> None:
+    """The dynamic critic's open choices (model.alpha_*, mu_bias_spread, algo.balance_coef) and the
+    critic head's learning-rate scale: their ranges and where they apply."""
+    m, a = cfg.model, cfg.algo
+    for key, ok, allowed in (("model.alpha_init_gain", m.alpha_init_gain >= 0, ">= 0"),
+                             ("model.mu_bias_spread", m.mu_bias_spread >= 0, ">= 0"),
+                             ("model.alpha_temperature", m.alpha_temperature > 0, "> 0"),
+                             ("algo.critic_lr_scale", a.critic_lr_scale > 0, "> 0"),
+                             ("algo.balance_coef", a.balance_coef >= 0, ">= 0")):
+        if not ok:  # also rejects nan
+            raise ConfigError(f"{key}={OmegaConf.select(cfg, key)!r} must be {allowed}")
+    defaults = {"model.alpha_init_gain": 0.01, "model.mu_bias_spread": 0.0, "model.alpha_temperature": 1.0,
+                "algo.balance_coef": 0.0}
+    changed = [k for k, v in defaults.items() if OmegaConf.select(cfg, k) != v]
+    if changed and m.critic != "dynamic":
+        raise ConfigError(f"{changed[0]}={OmegaConf.select(cfg, changed[0])!r} applies to the dynamic critic only; "
+                          f"model.critic is {m.critic!r}")
+    if cfg.env.name == "navigation" and {"model.alpha_init_gain", "model.mu_bias_spread"} & set(changed):
+        raise ConfigError("model.alpha_init_gain and model.mu_bias_spread do not apply to the navigation agent, "
+                          "whose critic SAVN's initialisation sets (model.alpha_temperature does)")
+    if algo_spec(cfg).asynchronous and (a.balance_coef or a.critic_lr_scale != 1.0):
+        raise ConfigError(f"algo.balance_coef and algo.critic_lr_scale apply to PPO and A2C; "
+                          f"algo.name={a.name} takes neither (set 0 and 1)")
 
 
 def _validate_a3c(cfg: DictConfig) -> None:

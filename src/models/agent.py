@@ -21,7 +21,7 @@ State = Optional[tuple]  # (h, c), each [1, B, hidden]; None for the feed-forwar
 class ActorCritic(nn.Module):
     def __init__(self, num_actions: int, obs_shape=(64, 64, 3), critic: str = "dynamic",
                  num_basis: int = 6, recurrent: bool = True, rl2_inputs: bool = True,
-                 channels=(16, 32, 32), hidden_size: int = 256):
+                 channels=(16, 32, 32), hidden_size: int = 256, critic_options: dict | None = None):
         super().__init__()
         self.num_actions = num_actions
         self.recurrent = recurrent
@@ -39,7 +39,7 @@ class ActorCritic(nn.Module):
         self.actor = nn.Linear(hidden_size, num_actions)
         nn.init.orthogonal_(self.actor.weight, 0.01)
         nn.init.zeros_(self.actor.bias)
-        self.critic = make_critic(critic, hidden_size, num_basis)
+        self.critic = make_critic(critic, hidden_size, num_basis, **(critic_options or {}))
 
     def initial_state(self, batch_size: int, device=None) -> State:
         if not self.recurrent:

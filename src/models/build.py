@@ -20,12 +20,14 @@ def build_agent(cfg: DictConfig):
             s = cfg.algo.savn
             return SAVNAgent(*shape, critic=m.critic, num_basis=m.num_basis, hidden_size=m.hidden_size,
                              dropout=m.dropout, adapt_every=s.adapt_every, gradient_limit=s.gradient_limit,
-                             inner_lr=s.inner_lr)
+                             inner_lr=s.inner_lr, alpha_temperature=m.alpha_temperature)
         return NavigationAgent(*shape, critic=m.critic, num_basis=m.num_basis, hidden_size=m.hidden_size,
-                               dropout=m.dropout)
+                               dropout=m.dropout, alpha_temperature=m.alpha_temperature)
+    options = {"alpha_init_gain": m.alpha_init_gain, "mu_bias_spread": m.mu_bias_spread,
+               "alpha_temperature": m.alpha_temperature}  # the dynamic critic's; the others take none
     agent = ActorCritic(spec.num_actions, spec.obs_shape, critic=m.critic, num_basis=m.num_basis,
                         recurrent=m.recurrent, rl2_inputs=m.rl2_inputs, channels=tuple(m.channels),
-                        hidden_size=m.hidden_size)
+                        hidden_size=m.hidden_size, critic_options=options)
     agent.trunk.use_channels_last(cfg.trainer.channels_last)
     if OmegaConf.select(cfg, "trainer.compile", default=False):
         agent.trunk.compile()  # in place: state_dict keys stay those of the eager module

@@ -29,17 +29,26 @@ class BaselineCritic(nn.Module):
 class DynamicCritic(nn.Module):
     """Dynamic value estimation (Fig. 3b, Eq. 8-9).
 
-    alpha_i = softmax(FC(h))_i = P(M_{b_i} | s_t, tau^{t-}),  mu_i = FC(h)_i = V_hat(s_t, M_{b_i}),
+    alpha_i = softmax(FC(h) / T)_i = P(M_{b_i} | s_t, tau^{t-}),  mu_i = FC(h)_i = V_hat(s_t, M_{b_i}),
     V_hat(s_t, M) = sum_i alpha_i mu_i.
+    The paper leaves open the alpha layer's init gain (0.01 here, so alpha starts uniform), the mu
+    biases' start (all 0, or evenly spaced over [-mu_bias_spread, +mu_bias_spread]) and the
+    temperature T (1).
     """
 
-    def __init__(self, in_features: int = 256, num_basis: int = 6):
+    def __init__(self, in_features: int = 256, num_basis: int = 6, alpha_init_gain: float = 0.01,
+                 mu_bias_spread: float = 0.0, alpha_temperature: float = 1.0):
         super().__init__()
-        self.alpha_logits = _init(nn.Linear(in_features, num_basis), 0.01)
+        self.alpha_logits = _init(nn.Linear(in_features, num_basis), alpha_init_gain)
         self.mu = _init(nn.Linear(in_features, num_basis), 1.0)
+        if mu_bias_spread:
+            with torch.no_grad():
+                self.mu.bias.copy_(torch.linspace(-mu_bias_spread, mu_bias_spread, num_basis))
+        self.temperature = float(alpha_temperature)
 
     def forward(self, h: torch.Tensor) -> dict:
-        alpha = torch.softmax(self.alpha_logits(h), dim=-1)
+        logits = self.alpha_logits(h)
+        alpha = torch.softmax(logits if self.temperature == 1.0 else logits / self.temperature, dim=-1)
         mu = self.mu(h)
         return {"value": (alpha * mu).sum(-1), "alpha": alpha, "mu": mu}
 
@@ -56,11 +65,13 @@ class ControlCritic(nn.Module):
         return {"value": self.out(torch.relu(self.hidden(h))).squeeze(-1)}
 
 
-def make_critic(kind: str, in_features: int, num_basis: int) -> nn.Module:
+def make_critic(kind: str, in_features: int, num_basis: int, **dynamic_options) -> nn.Module:
+    """The critic head `kind`; `dynamic_options` (alpha_init_gain, mu_bias_spread,
+    alpha_temperature) go to the dynamic critic."""
     if kind == "baseline":
         return BaselineCritic(in_features)
     if kind == "dynamic":
-        return DynamicCritic(in_features, num_basis)
+        return DynamicCritic(in_features, num_basis, **dynamic_options)
     if kind == "control":
         return ControlCritic(in_features, num_basis)
     raise ValueError(f"model.critic={kind!r}: choose baseline, dynamic or control")

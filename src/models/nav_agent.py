@@ -44,7 +44,8 @@ def norm_col_init(weight: torch.Tensor, std: float) -> None:
 
 class NavigationAgent(nn.Module):
     def __init__(self, num_actions: int = 6, feature_shape=(512, 7, 7), target_dim: int = 300,
-                 critic: str = "baseline", num_basis: int = 6, hidden_size: int = 512, dropout: float = 0.0):
+                 critic: str = "baseline", num_basis: int = 6, hidden_size: int = 512, dropout: float = 0.0,
+                 alpha_temperature: float = 1.0):
         super().__init__()
         C, H, W = feature_shape
         self.num_actions, self.hidden_size, self.grid = num_actions, hidden_size, (H, W)
@@ -55,7 +56,9 @@ class NavigationAgent(nn.Module):
         self.pointwise = nn.Conv2d(64 + 64 + 10, 64, 1)
         self.lstm = nn.LSTMCell(64 * H * W, hidden_size)
         self.actor = nn.Linear(hidden_size, num_actions)
-        self.critic = make_critic(critic, hidden_size, num_basis)
+        # SAVN's initialisation below sets the critic's weights, so of the dynamic critic's open
+        # choices only the temperature applies here
+        self.critic = make_critic(critic, hidden_size, num_basis, alpha_temperature=alpha_temperature)
         self._savn_init()
         self.stepwise_grads = True  # StepwiseLSTM's one-matmul weight gradients (first order only)
 

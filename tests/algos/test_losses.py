@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from src.algos.losses import normalize, policy_loss, ppo_loss, value_loss
+from src.algos.losses import balance_loss, normalize, policy_loss, ppo_loss, value_loss
 
 CLIP = 0.2
 # ratios r = [1.0, 1.5, 0.5, 1.1]; |r-1| > 0.2 for samples 1 and 2 -> clipfrac = 0.5.
@@ -161,3 +161,16 @@ def test_a_ratio_exactly_at_the_clip_edge_is_not_counted_as_clipped():
     assert torch.exp(new_logprob)[0].item() == 2.0
     _, _, clipfrac = policy_loss(new_logprob, torch.zeros(2), torch.ones(2), 1.0)
     assert clipfrac.item() == 0.5
+
+
+def test_the_balance_term_is_the_kl_of_the_mean_alpha_from_uniform():
+    uniform = torch.full((4, 3, 5), 0.2)
+    assert balance_loss(uniform).item() == pytest.approx(0.0, abs=1e-7)
+    one_basis = torch.zeros(4, 3, 5)
+    one_basis[..., 2] = 1.0
+    assert balance_loss(one_basis).item() == pytest.approx(math.log(5), rel=1e-6)
+    # sharp per state but balanced over the steps: half on basis 0, half on basis 1 of 2 -> 0
+    split = torch.tensor([[1.0, 0.0], [0.0, 1.0]] * 3)
+    assert balance_loss(split).item() == pytest.approx(0.0, abs=1e-7)
+    skew = torch.tensor([[0.9, 0.1], [0.7, 0.3]])  # mean (0.8, 0.2)
+    assert balance_loss(skew).item() == pytest.approx(math.log(2) + 0.8 * math.log(0.8) + 0.2 * math.log(0.2), rel=1e-5)

@@ -10,6 +10,7 @@ from torch.distributions import Categorical
 
 from nav_tiny import tiny_overrides, write_tiny_data_dir
 from src.algos import build_module
+from src.algos.losses import balance_loss
 from src.config import load_config
 from src.run.trainer import build_trainer
 
@@ -239,3 +240,24 @@ def test_the_module_reads_the_runs_own_config_and_checkpoints_it_as_plain_data(t
     assert type(saved) is dict and saved == OmegaConf.to_container(cfg, resolve=True)
     torch.save({"cfg": saved}, tmp_path / "h.pt")
     assert torch.load(tmp_path / "h.pt", weights_only=True)["cfg"] == saved
+
+
+def test_the_balance_term_joins_the_loss_and_its_log_and_the_critic_can_learn_at_its_own_rate():
+    plain = _module("coinrun_dynamic.yaml", "model.alpha_init_gain=1")  # alpha away from uniform
+    balanced = _module("coinrun_dynamic.yaml", "model.alpha_init_gain=1", "algo.balance_coef=0.5")
+    batch = _ppo_batch(plain)
+    with torch.no_grad():
+        base = plain.training_step(batch, 0)
+        total = balanced.training_step(batch, 0)
+        out = balanced.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], batch["state"])
+    term = balance_loss(out["alpha"])
+    assert torch.allclose(total, base + 0.5 * term) and term > 0  # same seed: same weights, same PPO terms
+    assert balanced.loss_means["balance"].compute().item() == pytest.approx(term.item(), rel=1e-5)
+    assert "balance" not in plain.loss_means
+    scaled = _module("coinrun_dynamic.yaml", "algo.critic_lr_scale=4.0")
+    groups = scaled.configure_optimizers().param_groups
+    head = {id(p) for p in scaled.agent.critic.parameters()}
+    assert [g["lr"] for g in groups] == [5e-4, 2e-3]
+    assert {id(p) for p in groups[1]["params"]} == head and not head & {id(p) for p in groups[0]["params"]}
+    assert sum(len(g["params"]) for g in groups) == len(list(scaled.agent.parameters()))
+    assert len(plain.configure_optimizers().param_groups) == 1

@@ -5,7 +5,9 @@ import pytest
 import torch
 from torch import nn
 
+from src.config import load_config
 from src.models.agent import ActorCritic
+from src.models.build import build_agent
 from src.models.critics import BaselineCritic, ControlCritic, DynamicCritic, make_critic
 
 
@@ -168,3 +170,35 @@ def test_heads_start_orthogonal_with_their_gains_and_zero_bias(make, layers):
         singular = torch.linalg.svdvals(layer.weight.detach())
         torch.testing.assert_close(singular, torch.full_like(singular, gain), rtol=1e-4, atol=1e-6, msg=name)
         assert torch.equal(layer.bias, torch.zeros_like(layer.bias)), name
+
+
+# ---- the dynamic critic's open choices (model.alpha_init_gain, mu_bias_spread, alpha_temperature) ----
+
+def test_the_open_choices_default_to_the_heads_of_before_and_each_does_what_it_says():
+    torch.manual_seed(3)
+    default = DynamicCritic(16, 4)
+    torch.manual_seed(3)
+    alpha = nn.Linear(16, 4)
+    nn.init.orthogonal_(alpha.weight, 0.01)
+    mu = nn.Linear(16, 4)
+    nn.init.orthogonal_(mu.weight, 1.0)
+    assert torch.equal(default.alpha_logits.weight, alpha.weight) and torch.equal(default.mu.weight, mu.weight)
+    assert not default.alpha_logits.bias.any() and not default.mu.bias.any()
+    # orthogonal rows of norm = gain (4 rows of 16)
+    wide = DynamicCritic(16, 4, alpha_init_gain=1.0)
+    assert torch.allclose(wide.alpha_logits.weight.norm(dim=1), torch.ones(4), atol=1e-5)
+    spread = DynamicCritic(16, 4, mu_bias_spread=1.5)
+    assert torch.allclose(spread.mu.bias, torch.tensor([-1.5, -0.5, 0.5, 1.5]))
+    h = torch.randn(5, 16)
+    hot = DynamicCritic(16, 4, alpha_init_gain=1.0, alpha_temperature=0.25)
+    logits = hot.alpha_logits(h)
+    out = hot(h)
+    assert torch.allclose(out["alpha"], torch.softmax(logits / 0.25, -1))
+    assert torch.allclose(out["value"], (out["alpha"] * out["mu"]).sum(-1))
+
+
+def test_the_agent_builder_passes_the_open_choices_to_the_dynamic_critic_only():
+    cfg = load_config("multiscene_dynamic.yaml", ["model.mu_bias_spread=2.0", "model.alpha_temperature=0.5"])
+    critic = build_agent(cfg).critic
+    assert torch.allclose(critic.mu.bias, torch.tensor([-2.0, 0.0, 2.0])) and critic.temperature == 0.5
+    assert isinstance(build_agent(load_config("multiscene_baseline.yaml")).critic, BaselineCritic)

@@ -2,20 +2,30 @@
 contribution tables in a real MLflow store (the per-cluster summary: tests/analysis/test_mechanism.py)."""
 import csv
 import json
+from pathlib import Path
 
 import mlflow
 import numpy as np
 import pytest
 
 from src import sweep
-from src.analysis import mechanism
+from src.analysis import mechanism, trained_alpha
+from src.config import load_config
 from src.errors import ConfigError
+from src.train import train
 from tools import regime_map as rm
 from tools import regime_mechanism as mech
 
 
 def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
+    # a real checkpoint of a 2-cluster dynamic agent, which the seed-0 dynamic cell names as its own
+    trained = train(load_config("multiscene_dynamic.yaml", [
+        "env.multiscene.num_clusters=2", "trainer.total_steps=1024", "eval.every_n_updates=0",
+        "diagnostics.true_values=false", "logger.system_metrics_every_s=0", "eval.video_episodes=0",
+        "diagnostics.frame_figures=false", f"logger.tracking_uri=sqlite:///{tmp_path}/train.db",
+        f"output_dir={tmp_path}/out"]))
+    folder = mlflow.MlflowClient(f"sqlite:///{tmp_path}/train.db").get_run(trained["run_id"]).data.tags["checkpoint_dir"]
     map_args = rm.parse_args(["--settings", "clusters_2", "--seeds", "2", "--tracking-uri", uri])
     mlflow.MlflowClient(uri).create_experiment("multiscene", artifact_location=str(tmp_path / "artifacts"))
     tracker, parent = sweep.open_sweep(rm.definition(map_args))
@@ -35,17 +45,27 @@ def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_pa
                 for m in range(8):
                     w.writerow([m, 3, 0.6 if (m % 2 == 0 or seed == 1) else 0.1, 0.1, 0.6 if m % 2 and seed == 0 else 0.1])
             client.log_artifact(rid, str(table), "diagnostics/per_level")
+            if seed == 0:
+                client.set_tag(rid, "checkpoint_dir", folder)
         client.set_terminated(rid, "FINISHED")
     docs = tmp_path / "docs"
-    assert mech.main(["--settings", "clusters_2", "--grid", "clusters_2", "--seeds", "2", "--tracking-uri", uri,
-                      "--docs", str(docs), "--reps", "50"]) == 0
+    assert mech.main(["--grid", "clusters_2", "--seeds", "2", "--tracking-uri", uri,
+                      "--docs", str(docs), "--reps", "50", "--alpha-episodes", "16"]) == 0
     s = json.loads((docs / "mechanism_clusters_2.json").read_text())
+    alpha = s["dynamic_runs"][0]["alpha"]
+    want = trained_alpha.measure_checkpoint(Path(folder) / "last.ckpt", 16, seed=0)
+    assert alpha["env_steps"] == 1024 and alpha["train"] == want["train"] and alpha["test"] == want["test"]
+    assert alpha["train"]["steps"] == 32 * 16 and s["dynamic_runs"][1]["alpha"] is None  # seed 1: no checkpoint
     assert s["own_basis_counts"] == [2, 0] and s["num_clusters"] == 2
     assert [r["final_confusion"] for r in s["dynamic_runs"]] == [0.5, 0.5]
     ret = s["curves"]["charts/episode_return"]
     assert ret["baseline"]["n"] == 2 and np.isclose(ret["baseline"]["mean"][-1], 4.0)
     assert np.isclose(ret["dynamic"]["mean"][-1], 4.5)  # seeds 0 and 1: 4 + 0 and 4 + 1
     md = (docs / "mechanism_clusters_2.md").read_text()
+    a = alpha["test"]
+    assert f"| 0 | test | {a['steps']} | {a['accuracy']:.2f} | {a['largest_share']:.2f} | {a['nmi']:.2f} |" in md
+    assert "| 1 | – | no checkpoint |" in md
+    assert "| clusters_2 | 1 of 2 |" in (docs / "mechanism_alpha.md").read_text()
     assert "| 0 | 2 | 0.75, 0.75 | 0.500 |" in md and "mean 1.00 of 2 over 2 runs (all 2 in 1 runs)" in md
     assert (docs / "mechanism_clusters_2.png").stat().st_size > 10_000
     with pytest.raises(ConfigError, match="no regime-map sweep"):
