@@ -26,10 +26,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from omegaconf import OmegaConf
 
 from src import stats
 from src.analysis.outputs import save_figure
 from src.analysis.runs import curve
+from src.config import load_config
 from src.errors import ConfigError
 from src.runtime.figures import subplots
 
@@ -87,6 +89,16 @@ class Grid:
         before first_seed existed, so earlier stores still name their sweeps."""
         spec = [list(self.settings), list(self.critics), self.seeds, self.steps, sorted(self.overrides)]
         return hashlib.sha1(json.dumps(spec + ([self.first_seed] if self.first_seed else [])).encode()).hexdigest()[:16]
+
+
+def setting_of(cfg) -> str:
+    """The SETTINGS name whose overrides give cfg's multi-scene env and model sections, else "other"."""
+    want = (OmegaConf.to_container(cfg.env.multiscene), OmegaConf.to_container(cfg.model))
+    for name, (overrides, _) in SETTINGS.items():
+        ref = load_config(f"multiscene_{cfg.model.critic}.yaml", list(overrides))
+        if (OmegaConf.to_container(ref.env.multiscene), OmegaConf.to_container(ref.model)) == want:
+            return name
+    return "other"
 
 
 def run_measures(client, run) -> dict:

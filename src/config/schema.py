@@ -190,6 +190,8 @@ class DiagnosticsConfig:
     advantage_variance: bool = True  # diagnostics/advantage_variance, value_error, per-level table
     clusters: bool = True            # alpha, confusion, contribution (dynamic critic only)
     figures_every_n_updates: int = 50  # figures and per-level tables; 0: only at the end
+    contribution_window_updates: int = 10  # the contribution table and confusion histogram: the last N updates
+                                           # (0: all since the last table)
     sample_episodes: int = 4         # recent complete episodes kept for the alpha/confusion plots
     true_values: bool = False        # variance/* (Eq. 5) from Monte Carlo true values (on in the multiscene configs)
     true_values_every_n_updates: int = 5  # and at the last update; 0: only the last

@@ -106,6 +106,7 @@ def validate(cfg: DictConfig) -> None:
     _validate_eval(cfg)
     _validate_critic_choices(cfg)
     for key in ("env.start_level", "eval.every_n_updates", "diagnostics.figures_every_n_updates",
+                "diagnostics.contribution_window_updates",
                 "diagnostics.true_values_every_n_updates", "eval.video_episodes", "eval.video_every_n_evals",
                 "logger.system_metrics_every_s"):
         if OmegaConf.select(cfg, key) < 0:

@@ -24,7 +24,8 @@ def make_diagnostics(cfg: DictConfig) -> list:
     if d.advantage_variance:
         callbacks.append(AdvantageVarianceCallback(d.figures_every_n_updates))
     if d.clusters and cfg.model.critic == "dynamic":
-        callbacks.append(ClusterCallback(cfg.model.num_basis, d.figures_every_n_updates, d.sample_episodes))
+        callbacks.append(ClusterCallback(cfg.model.num_basis, d.figures_every_n_updates, d.sample_episodes,
+                                         d.contribution_window_updates))
     if d.true_values:
         if not env_spec(cfg.env).supports_cloning:
             raise ConfigError(f"diagnostics.true_values=true needs an env family that can clone its state; "

@@ -86,13 +86,19 @@ class EpisodeContributions:
 
 
 class ClusterCallback(DiagnosticCallback):
-    def __init__(self, num_basis: int, every_n_updates: int = 50, sample_episodes: int = 4):
+    """alpha, confusion and contribution metrics every update; the per-level contribution table and
+    the figures every `every_n_updates` updates and at the end. The table and the confusion
+    histogram cover the last `window` updates (0: every update since the last table), so a final
+    table describes the trained alpha, not the run's average."""
+
+    def __init__(self, num_basis: int, every_n_updates: int = 50, sample_episodes: int = 4, window: int = 10):
         super().__init__(every_n_updates)
         self.num_basis = num_basis
         self.sample_episodes = sample_episodes
         self.tracker = None
-        self.rho_levels = LevelAccumulator(tuple(f"rho_{i}" for i in range(num_basis)))
-        self.deltas = []
+        self.window = window
+        self.updates = deque(maxlen=window or None)  # per update: ((levels, rho) or None, deltas)
+        self.fresh = False  # updates measured since the last table
 
     def measure(self, trainer, pl_module) -> None:
         segments = pl_module.rollout.segments
@@ -115,19 +121,24 @@ class ClusterCallback(DiagnosticCallback):
         for seg in segments:
             s = seg.storage
             finished += self.tracker.update(s.extras["alpha"], s.first, s.next_first, s.level_seed, seg.lanes)
+        ended = None
         if finished:
             rho = torch.stack([r for _, r in finished])
             metrics.update({f"diagnostics/contribution/{i}": rho[:, i].mean() for i in range(self.num_basis)})
-            self.rho_levels.add(torch.tensor([lvl for lvl, _ in finished]),
-                                **{f"rho_{i}": rho[:, i] for i in range(self.num_basis)})
+            ended = (torch.tensor([lvl for lvl, _ in finished]), rho)
         self.log_metrics(pl_module, metrics)
-        self.deltas.append(delta.flatten().numpy())
+        self.updates.append((ended, delta.flatten().numpy()))
+        self.fresh = True
         if self.due(trainer):
             self.dump(trainer, pl_module)
 
     def dump(self, trainer, pl_module) -> None:
         tag = self.tag(trainer)
-        rows = self.rho_levels.rows()
+        levels = LevelAccumulator(tuple(f"rho_{i}" for i in range(self.num_basis)))
+        for ended, _ in self.updates:
+            if ended is not None:
+                levels.add(ended[0], **{f"rho_{i}": ended[1][:, i] for i in range(self.num_basis)})
+        rows = levels.rows()
         self.log_csv(trainer, rows, ["level_seed", "episodes"] + [f"rho_{i}" for i in range(self.num_basis)],
                      f"diagnostics/per_level/contribution_{tag}.csv")
         episodes = self.tracker.samples() if self.tracker else []
@@ -138,14 +149,15 @@ class ClusterCallback(DiagnosticCallback):
                       lambda: figures.confusion_over_time(episodes, confusion))]
         if rows:
             made.append((f"figures/contribution_per_level_{tag}.png", lambda: figures.contribution_bars(rows)))
-        if self.deltas:
-            deltas = np.concatenate(self.deltas)
+        if self.updates:
+            deltas = np.concatenate([d for _, d in self.updates])
             made.append((f"figures/confusion_histogram_{tag}.png",
                          lambda: figures.confusion_histogram(deltas, self.num_basis)))
         self.log_figures(trainer, made)
-        self.rho_levels.reset()
-        self.deltas = []
+        self.fresh = False
+        if not self.window:
+            self.updates.clear()
 
     def finish(self, trainer, pl_module) -> None:
-        if self.deltas or self.rho_levels.sums:
+        if self.fresh:
             self.dump(trainer, pl_module)

@@ -98,3 +98,24 @@ def test_compare_tool_on_runs_trained_here(tmp_path, capsys):
     assert "P(dynamic > baseline)" in rows
     assert (out / "learning_curves.png").stat().st_size > 1000
     assert "P(dynamic > baseline)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("window,episodes", [(1, (64, 64)), (0, (128, 128))])
+def test_the_contribution_table_covers_its_window_of_updates(tmp_path, window, episodes):
+    """Multi-scene: 32 envs x 32 steps and 16-step episodes end 64 episodes an update. Over 4 updates
+    with a table every 2: a window of 1 update counts 64 episodes in each table, no window (0) the
+    128 of the 2 updates since the last table."""
+    uri = fresh_store(tmp_path)
+    cfg = load_config("multiscene_dynamic.yaml", [
+        "trainer.total_steps=4096", "eval.every_n_updates=0", "diagnostics.true_values=false",
+        "diagnostics.kl=false", "diagnostics.figures_every_n_updates=2", f"diagnostics.contribution_window_updates={window}",
+        "logger.system_metrics_every_s=0", "eval.video_episodes=0", "diagnostics.frame_figures=false",
+        f"logger.tracking_uri={uri}", f"output_dir={tmp_path}/out"])
+    run_id = train(cfg)["run_id"]
+    client = mlflow.MlflowClient(uri)
+    counts = []
+    for tag in ("update00001", "final"):
+        path = client.download_artifacts(run_id, f"diagnostics/per_level/contribution_{tag}.csv", str(tmp_path / tag))
+        with open(path) as f:
+            counts.append(sum(int(r["episodes"]) for r in csv.DictReader(f)))
+    assert tuple(counts) == episodes
