@@ -1,0 +1,71 @@
+"""The trained alpha of multi-scene dynamic checkpoints: does argmax alpha name the scene's cluster?
+
+    python -m tools.trained_alpha CHECKPOINT_OR_FOLDER [...] [--episodes 256] [--threads 1] [--out FILE.json]
+
+Each checkpoint (a folder: every update<N>.ckpt and last.ckpt in it, in step order) plays fresh
+episodes of its train and test scenes; alpha is taken at every step from the cue on
+(src/analysis/trained_alpha.py). One line per checkpoint and split: env steps, steps measured,
+argmax alpha's accuracy beside the largest cluster's share, the NMI, the clusters with a basis of
+their own, and each cluster's top basis with its mean alpha. --out writes the whole record as
+JSON. Exit 0; 2 on bad arguments or a checkpoint that is not a multi-scene dynamic run's.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from src.analysis.trained_alpha import measure_checkpoint
+from src.cli import ArgumentParser
+from src.errors import ConfigError
+from src.evaluate import run_checkpoints
+from src.runtime.quiet import quiet_third_party
+from tools.cli import one_line_errors, require_positive
+
+
+def parse_args(argv):
+    p = ArgumentParser(prog="python -m tools.trained_alpha", description=__doc__.split("\n")[0])
+    p.add_argument("paths", nargs="+", type=Path, help="checkpoints, or run folders of checkpoints")
+    p.add_argument("--episodes", type=int, default=256, help="fresh episodes per split")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--out", type=Path, default=None, help="write the record as JSON here")
+    args = p.parse_args(argv)
+    require_positive(args, "episodes", "threads")
+    args.checkpoints = []
+    for path in args.paths:
+        if path.is_dir():
+            if not any(path.glob("update*.ckpt")) and not (path / "last.ckpt").exists():
+                raise ConfigError(f"{path}: a folder with no update*.ckpt or last.ckpt")
+            args.checkpoints += [c for _, c in run_checkpoints(path)]
+        elif path.is_file():
+            args.checkpoints.append(path)
+        else:
+            raise ConfigError(f"{path}: no such checkpoint or folder")
+    return args
+
+
+@one_line_errors
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    quiet_third_party()
+    torch.set_num_threads(args.threads)
+    records = []
+    print("| checkpoint | env steps | split | steps | accuracy | largest share | NMI | own basis | top basis: mean α |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for path in args.checkpoints:
+        rec = measure_checkpoint(path, args.episodes)
+        records.append(rec)
+        for split in ("train", "test"):
+            a = rec[split]
+            tops = ", ".join(f"{b}: {x:.2f}" for b, x in zip(a["top_basis"], a["top_alpha"]))
+            print(f"| {path} | {rec['env_steps']} | {split} | {a['steps']} | {a['accuracy']:.2f} | "
+                  f"{a['largest_share']:.2f} | {a['nmi']:.2f} | {a['own_basis']} | {tops} |")
+    if args.out:
+        args.out.write_text(json.dumps(records, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
