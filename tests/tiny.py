@@ -63,3 +63,18 @@ def snapshot(folder: Path) -> dict:
     """name -> (bytes, mtime_ns) of every file under `folder`, to prove nothing was overwritten."""
     return {str(p.relative_to(folder)): (p.read_bytes(), p.stat().st_mtime_ns)
             for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def tiny_multiscene_run(tmp_path: Path, *extra: str) -> Path:
+    """A real multi-scene dynamic run of 1,024 env steps (no evaluation, true values or media) in
+    its own store under `tmp_path`; its checkpoint folder."""
+    import mlflow
+
+    from src.train import train
+
+    uri = fresh_store(tmp_path / "tiny_store")
+    run = train(load_config("multiscene_dynamic.yaml", [
+        "trainer.total_steps=1024", "eval.every_n_updates=0", "diagnostics.true_values=false",
+        "logger.system_metrics_every_s=0", "eval.video_episodes=0", "diagnostics.frame_figures=false",
+        f"logger.tracking_uri={uri}", f"output_dir={tmp_path}/tiny_out", *extra]))
+    return Path(mlflow.MlflowClient(uri).get_run(run["run_id"]).data.tags["checkpoint_dir"])

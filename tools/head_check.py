@@ -64,7 +64,9 @@ def markdown(results: list, args) -> str:
              "cluster's share, NMI, clusters with a basis of their own).", ""]
     for r in results:
         lines += [f"## {r['setting']} (seed {r['seed']}, {r['env_steps']} env steps; {r['checkpoint']})", "",
-                  f"The trained head's own error on the held-out states: {r['check']['trained_head_error']:.3g}.", ""]
+                  f"The trained head's own error on the held-out states: {r['check']['trained_head_error']:.3g}. "
+                  f"A linear probe of the cluster on h (held out, from the cue on): accuracy "
+                  f"{r['check']['probe_accuracy']:.3f}.", ""]
         for target in ("true_value", "positive_control"):
             t = r["check"][target]
             lines += [f"**{target}** (variance of the target on the held-out states: {t['target_var']:.3g})", "",

@@ -17,12 +17,18 @@ and on a positive control target, y = a_{k(M)} . h + c_{k(M)} with a random line
 not linear in h, exactly what a dynamic head whose alpha names the cluster can fit. The first half
 of the states fits, the second half measures the prediction error E[(y - y_hat)^2] and, for the
 heads with an alpha, its separation of the clusters (src/analysis/trained_alpha.measures, over the
-held-out states from the cue on).
+held-out states from the cue on). A linear probe (multinomial logistic regression of the cluster on
+h, scikit-learn) says how well h encodes the cluster at all: where the probe names the cluster and
+the dynamic head's alpha does not, the head's fit is what fails; where the probe fails too, the
+features do.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
+from sklearn.linear_model import LogisticRegression
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
 from torch import nn
 
 from src.analysis.trained_alpha import measures
@@ -141,4 +147,14 @@ def check(data: dict, num_clusters: int, num_basis: int, cue_from: int, restarts
                 results.append(rec)
             out[name]["heads"][kind] = results
     out["trained_head_error"] = float(((data["v_hat"][test_idx] - data["v"][test_idx]) ** 2).mean())
+    out["probe_accuracy"] = probe_accuracy(data["h"], data["cluster"], fit_idx[data["t"][fit_idx] >= cue_from], after_cue)
     return out
+
+
+def probe_accuracy(h: np.ndarray, cluster: np.ndarray, fit_idx: np.ndarray, test_idx: np.ndarray) -> float:
+    """Held-out accuracy of a linear probe of the cluster on h (standardised; logistic regression)."""
+    if len(set(cluster[fit_idx])) < 2:
+        return float(np.mean(cluster[test_idx] == cluster[fit_idx][0])) if len(fit_idx) else float("nan")
+    probe = make_pipeline(StandardScaler(), LogisticRegression(max_iter=2000))
+    probe.fit(h[fit_idx], cluster[fit_idx])
+    return float(probe.score(h[test_idx], cluster[test_idx]))

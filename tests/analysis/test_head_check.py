@@ -48,3 +48,6 @@ def test_the_check_shows_a_head_separating_where_the_features_name_the_cluster()
     assert pos["dynamic_spread"]["accuracy"] > 0.9 and pos["dynamic_spread"]["own_basis"] == 3
     assert pos["oracle"]["pred_error"] < 0.05 * pos["linear"]["pred_error"] and "accuracy" not in pos["oracle"]
     assert out["trained_head_error"] == pytest.approx(np.mean(data["v"][300:] ** 2))
+    assert out["probe_accuracy"] == 1.0  # the cluster is written into h
+    noise = {**data, "h": rng.normal(size=(n, 8)).astype(np.float32)}
+    assert head_check.probe_accuracy(noise["h"], cluster, np.arange(300), np.arange(300, n)) < 0.5

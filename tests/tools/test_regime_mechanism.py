@@ -10,9 +10,8 @@ import pytest
 
 from src import sweep
 from src.analysis import mechanism, trained_alpha
-from src.config import load_config
 from src.errors import ConfigError
-from src.train import train
+from tiny import tiny_multiscene_run
 from tools import regime_map as rm
 from tools import regime_mechanism as mech
 
@@ -20,12 +19,7 @@ from tools import regime_mechanism as mech
 def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     # a real checkpoint of a 2-cluster dynamic agent, which the seed-0 dynamic cell names as its own
-    trained = train(load_config("multiscene_dynamic.yaml", [
-        "env.multiscene.num_clusters=2", "trainer.total_steps=1024", "eval.every_n_updates=0",
-        "diagnostics.true_values=false", "logger.system_metrics_every_s=0", "eval.video_episodes=0",
-        "diagnostics.frame_figures=false", f"logger.tracking_uri=sqlite:///{tmp_path}/train.db",
-        f"output_dir={tmp_path}/out"]))
-    folder = mlflow.MlflowClient(f"sqlite:///{tmp_path}/train.db").get_run(trained["run_id"]).data.tags["checkpoint_dir"]
+    folder = str(tiny_multiscene_run(tmp_path, "env.multiscene.num_clusters=2"))
     map_args = rm.parse_args(["--settings", "clusters_2", "--seeds", "2", "--tracking-uri", uri])
     mlflow.MlflowClient(uri).create_experiment("multiscene", artifact_location=str(tmp_path / "artifacts"))
     tracker, parent = sweep.open_sweep(rm.definition(map_args))

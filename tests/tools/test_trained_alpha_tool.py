@@ -2,23 +2,16 @@
 measures it, and the refusals."""
 import json
 
-import mlflow
 import pytest
 
 from src.analysis.trained_alpha import measure_checkpoint
-from src.config import load_config
 from src.errors import ConfigError
-from src.train import train
+from tiny import tiny_multiscene_run
 from tools import trained_alpha
 
 
 def test_every_checkpoint_of_a_run_folder_in_step_order(tmp_path, capsys):
-    run = train(load_config("multiscene_dynamic.yaml", [
-        "trainer.total_steps=2048", "trainer.checkpoint_every_n_updates=1", "eval.every_n_updates=0",
-        "diagnostics.true_values=false", "logger.system_metrics_every_s=0", "eval.video_episodes=0",
-        "diagnostics.frame_figures=false", f"logger.tracking_uri=sqlite:///{tmp_path}/mlflow.db",
-        f"output_dir={tmp_path}/out"]))
-    folder = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db").get_run(run["run_id"]).data.tags["checkpoint_dir"]
+    folder = str(tiny_multiscene_run(tmp_path, "trainer.total_steps=2048", "trainer.checkpoint_every_n_updates=1"))
     assert trained_alpha.main([folder, "--episodes", "8", "--out", str(tmp_path / "a.json")]) == 0
     records = json.loads((tmp_path / "a.json").read_text())
     assert [r["env_steps"] for r in records] == [1024, 2048]

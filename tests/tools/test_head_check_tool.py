@@ -1,22 +1,15 @@
 """tools/head_check.py on a real (tiny) multi-scene checkpoint: the written table and its refusals."""
 import json
 
-import mlflow
 import pytest
 
-from src.config import load_config
 from src.errors import ConfigError
-from src.train import train
+from tiny import tiny_multiscene_run
 from tools import head_check
 
 
 def test_the_check_on_a_real_checkpoint_and_what_it_refuses(tmp_path, capsys):
-    run = train(load_config("multiscene_dynamic.yaml", [
-        "trainer.total_steps=1024", "eval.every_n_updates=0", "diagnostics.true_values=false",
-        "logger.system_metrics_every_s=0", "eval.video_episodes=0", "diagnostics.frame_figures=false",
-        f"logger.tracking_uri=sqlite:///{tmp_path}/mlflow.db", f"output_dir={tmp_path}/out"]))
-    ckpt = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db").get_run(run["run_id"]).data.tags["checkpoint_dir"]
-    ckpt = f"{ckpt}/last.ckpt"
+    ckpt = str(tiny_multiscene_run(tmp_path) / "last.ckpt")
     out = tmp_path / "check"
     assert head_check.main([ckpt, "--states", "16", "--rollouts", "1", "--restarts", "2", "--steps", "5",
                             "--out", str(out)]) == 0
