@@ -1,0 +1,42 @@
+"""tools/replication.py and src/analysis/replication.py: the plan's test on hand-made records."""
+import json
+
+import numpy as np
+import pytest
+from scipy.stats import ttest_1samp
+
+from src.errors import ConfigError
+from tools import replication as tool
+
+
+def _record(setting, seeds, shift, rng, drop=()):
+    runs = []
+    for s in seeds:
+        base = float(rng.normal(2.0, 0.3))
+        runs.append({"setting": setting, "critic": "baseline", "seed": s, "return_auc": base})
+        runs.append({"setting": setting, "critic": "dynamic", "seed": s,
+                     "return_auc": None if s in drop else base + shift + float(rng.normal(0, 0.2))})
+    return {"runs": runs}
+
+
+def test_the_plans_test_holm_over_two_and_the_verdict(tmp_path):
+    rng = np.random.default_rng(0)
+    original = {"runs": _record("small_net", range(10), 0.2, rng)["runs"] + _record("delayed_cue", range(10), 0.2, rng)["runs"]}
+    small = _record("small_net", range(100, 120), 0.4, rng, drop=(105,))
+    delayed = _record("delayed_cue", range(100, 130), 0.0, rng)
+    for name, rec in (("orig", original), ("small", small), ("delayed", delayed)):
+        (tmp_path / f"{name}.json").write_text(json.dumps(rec))
+    argv = ["--original", str(tmp_path / "orig.json"), "--new", f"small_net={tmp_path}/small.json",
+            "--new", f"delayed_cue={tmp_path}/delayed.json", "--out", str(tmp_path / "out")]
+    assert tool.main(argv) == 0
+    rows = {r["setting"]: r for r in json.loads((tmp_path / "out" / "replication.json").read_text())}
+    d = [r["return_auc"] for r in small["runs"] if r["critic"] == "dynamic" and r["return_auc"] is not None]
+    b = [r["return_auc"] for r in small["runs"] if r["critic"] == "baseline" and r["seed"] != 105]
+    p = ttest_1samp(np.array(d) - np.array(b), 0).pvalue
+    s = rows["small_net"]
+    assert s["pairs"] == 19 and s["left_out"] == 1 and s["seeds"] == [100, 119]
+    assert s["p_ttest_rel"] == pytest.approx(p) and s["p_holm"] == pytest.approx(min(1, 2 * p)) and s["replicated"]
+    assert not rows["delayed_cue"]["replicated"] and rows["delayed_cue"]["pooled"]["n"] == 40
+    assert "| small_net | return_auc |" in (tmp_path / "out" / "replication.md").read_text()
+    with pytest.raises(ConfigError, match="one record for each"):
+        tool.parse_args(argv[:4])
