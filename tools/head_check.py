@@ -1,7 +1,7 @@
 """The supervised check of the critic heads on frozen features (the paper's §6.1 protocol, in small).
 
     python -m tools.head_check CHECKPOINT [CHECKPOINT ...] [--states 2048] [--rollouts 8]
-        [--restarts 5] [--steps 2000] [--threads 1] [--out outputs/head_check]
+        [--restarts 5] [--steps 2000] [--heads linear,dynamic,...] [--threads 1] [--out outputs/head_check]
 
 For each multi-scene dynamic checkpoint (a run's last.ckpt): on-policy states of its train scenes,
 the LSTM features h_t, the scenes' clusters and the Monte Carlo true values V(s, M); then only a
@@ -38,12 +38,16 @@ def parse_args(argv):
     p.add_argument("--rollouts", type=int, default=8, help="Monte Carlo rollouts per state and first action")
     p.add_argument("--restarts", type=int, default=5, help="initialisations per head")
     p.add_argument("--steps", type=int, default=2000, help="full-batch Adam steps per fit")
+    p.add_argument("--heads", default=",".join(head_check.HEADS), help="comma-separated heads to fit")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--out", type=Path, default=Path("outputs/head_check"), help="where head_check.{json,md} go")
     args = p.parse_args(argv)
     require_positive(args, "states", "rollouts", "restarts", "steps", "threads")
     if args.states < 4:
         raise ConfigError(f"--states must be >= 4 (half fit, half test), got {args.states}")
+    args.head_names = [h for h in args.heads.split(",") if h]
+    if not args.head_names or not set(args.head_names) <= set(head_check.HEADS):
+        raise ConfigError(f"--heads {args.heads!r}: names from {', '.join(head_check.HEADS)}")
     missing = [str(c) for c in args.checkpoints if not c.is_file()]
     if missing:
         raise ConfigError(f"no checkpoint file at {', '.join(missing)}")
@@ -92,7 +96,7 @@ def main(argv=None) -> int:
             raise ConfigError(f"{path}: a {cfg.env.name} {cfg.model.critic} run; the check takes multi-scene dynamic runs")
         data = head_check.record(agent, cfg, args.states, args.rollouts, seed=int(cfg.seed))
         check = head_check.check(data, int(cfg.env.multiscene.num_clusters), int(cfg.model.num_basis),
-                                 cue_start(cfg.env), args.restarts, args.steps)
+                                 cue_start(cfg.env), args.restarts, args.steps, args.head_names)
         results.append({"checkpoint": str(path), "setting": regime.setting_of(cfg), "seed": int(cfg.seed),
                         "env_steps": int(datamodule_state(ckpt).get("env_steps", 0)), "check": check,
                         "seconds": time.perf_counter() - start})

@@ -1,7 +1,7 @@
 """The pre-registered replication's test (docs/multiscene/replication_plan.md), on the recorded maps.
 
     python -m tools.replication --new small_net=RECORD.json --new delayed_cue=RECORD.json
-        [--original docs/regime_map/regime_map.json] [--out docs/multiscene]
+        [--original docs/regime_map/regime_map.json] [--out outputs/replication]
 
 Each --new is the regime_map.json of one replication sweep (tools.regime_map --first-seed 100 ...);
 --original the map whose leads are tested. The analysis is the plan's (src/analysis/replication.py):
@@ -32,8 +32,9 @@ def parse_args(argv):
     p = ArgumentParser(prog="python -m tools.replication", description=__doc__.split("\n")[0])
     p.add_argument("--new", action="append", default=[], metavar="SETTING=FILE",
                    help="a replication sweep's regime_map.json, per hypothesis' setting")
-    p.add_argument("--original", type=Path, default=Path("docs/regime_map/regime_map.json"))
-    p.add_argument("--out", type=Path, default=Path("docs/multiscene"))
+    p.add_argument("--original", type=Path, default=Path("docs/regime_map/regime_map.json"),
+                   help="the regime map whose leads are tested")
+    p.add_argument("--out", type=Path, default=Path("outputs/replication"), help="where replication.{md,json} go")
     args = p.parse_args(argv)
     args.records = {}
     for item in args.new:

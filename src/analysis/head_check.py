@@ -121,7 +121,7 @@ def positive_target(h: np.ndarray, cluster: np.ndarray, num_clusters: int, scale
 
 
 def check(data: dict, num_clusters: int, num_basis: int, cue_from: int, restarts: int = 5,
-          steps: int = 2000) -> dict:
+          steps: int = 2000, heads=HEADS) -> dict:
     """{target: {head: [per restart {pred_error, (alpha measures)}]}} for the true value and the
     positive control, fitted on the first half of the states and measured on the second."""
     n = len(data["v"])
@@ -135,7 +135,7 @@ def check(data: dict, num_clusters: int, num_basis: int, cue_from: int, restarts
     for name, y in targets.items():
         y = torch.as_tensor(y, dtype=torch.float32)
         out[name] = {"target_var": float(y[test_idx].var()), "heads": {}}
-        for kind in HEADS:
+        for kind in heads:
             results = []
             for r in range(restarts):
                 head = fit(kind, h[fit_idx], y[fit_idx], cluster[fit_idx], num_basis, seed=r, steps=steps)

@@ -20,6 +20,7 @@ def test_the_check_on_a_real_checkpoint_and_what_it_refuses(tmp_path, capsys):
     assert "accuracy" in heads["dynamic"][0] and "accuracy" not in heads["linear"][0]
     md = (out / "head_check.md").read_text()
     assert "## default (seed 0, 1024 env steps" in md and "| oracle |" in md
-    for argv, says in [([str(tmp_path / "none.ckpt")], "no checkpoint file"), ([ckpt, "--states", "2"], "--states")]:
+    for argv, says in [([str(tmp_path / "none.ckpt")], "no checkpoint file"), ([ckpt, "--states", "2"], "--states"),
+                       ([ckpt, "--heads", "linear,nope"], "--heads")]:
         with pytest.raises(ConfigError, match=says):
             head_check.parse_args(argv)
