@@ -8,7 +8,8 @@ from tiny import tiny_multiscene_run
 from tools import head_check
 
 
-def test_the_check_on_a_real_checkpoint_and_what_it_refuses(tmp_path, capsys):
+@pytest.mark.slow  # ~15-30 s: a tiny training run and Monte Carlo values (the library: tests/analysis/test_head_check.py)
+def test_the_check_on_a_real_checkpoint(tmp_path):
     ckpt = str(tiny_multiscene_run(tmp_path) / "last.ckpt")
     out = tmp_path / "check"
     assert head_check.main([ckpt, "--states", "16", "--rollouts", "1", "--restarts", "2", "--steps", "5",
@@ -20,7 +21,12 @@ def test_the_check_on_a_real_checkpoint_and_what_it_refuses(tmp_path, capsys):
     assert "accuracy" in heads["dynamic"][0] and "accuracy" not in heads["linear"][0]
     md = (out / "head_check.md").read_text()
     assert "## default (seed 0, 1024 env steps" in md and "| oracle |" in md
-    for argv, says in [([str(tmp_path / "none.ckpt")], "no checkpoint file"), ([ckpt, "--states", "2"], "--states"),
-                       ([ckpt, "--heads", "linear,nope"], "--heads")]:
+
+
+def test_what_the_command_line_refuses(tmp_path):
+    ckpt = tmp_path / "last.ckpt"
+    ckpt.write_bytes(b"")  # the file's contents are read only after the command line is checked
+    for argv, says in [([str(tmp_path / "none.ckpt")], "no checkpoint file"), ([str(ckpt), "--states", "2"], "--states"),
+                       ([str(ckpt), "--heads", "linear,nope"], "--heads"), ([str(ckpt), "--restarts", "0"], "--restarts")]:
         with pytest.raises(ConfigError, match=says):
             head_check.parse_args(argv)
