@@ -21,6 +21,8 @@ import json
 import sys
 from pathlib import Path
 
+import torch
+
 from src import sweep
 from src.analysis import ablation, regime
 from src.analysis.outputs import publish
@@ -40,6 +42,7 @@ def parse_args(argv):
     p.add_argument("--seeds", type=int, default=5, help="seeds 0..S-1 per setting and variant")
     p.add_argument("--steps", type=int, default=40960, help="trainer.total_steps of every run")
     p.add_argument("--alpha-episodes", type=int, default=256, help="fresh episodes per split for the trained alpha")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the collect's trained-alpha measure")
     p.add_argument("--tracking-uri", default=None, help="MLflow store (default: the config's)")
     p.add_argument("--out", type=Path, default=None, help="default outputs/ablation/<sweep_key>")
     add_launcher_arguments(p)
@@ -55,7 +58,7 @@ def parse_args(argv):
     if len(args.variant_names) < 2 or not set(args.variant_names) <= set(ablation.VARIANTS) \
             or len(set(args.variant_names)) != len(args.variant_names):
         raise ConfigError(f"--variants {args.variants!r}: two or more distinct names from {', '.join(ablation.VARIANTS)}")
-    require_positive(args, "steps", "seeds", "jobs")
+    require_positive(args, "steps", "seeds", "jobs", "threads")
     if args.alpha_episodes < 0:
         raise ConfigError(f"--alpha-episodes must be >= 0, got {args.alpha_episodes}")
     args.grid = ablation.Grid(tuple(args.setting_names), tuple(args.variant_names), args.seeds, args.steps,
@@ -76,6 +79,7 @@ def definition(args) -> "sweep.Sweep":
 
 
 def finish(args, tracker, parent: str, out: Path, failures: list, status: str | None = None) -> int:
+    torch.set_num_threads(args.threads)  # one thread: torch's default pool spins on a shared 2-core machine
     result = ablation.collect(args.grid, tracker.client, tracker.children(parent, "FINISHED"), parent,
                               args.alpha_episodes)
     result["failures"] = failures

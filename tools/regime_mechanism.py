@@ -20,13 +20,15 @@ import json
 import sys
 from pathlib import Path
 
+import torch
+
 from src import sweep
 from src.analysis import mechanism, regime
 from src.cli import ArgumentParser
 from src.errors import ConfigError
 from src.runtime.quiet import quiet_third_party
 from tools import regime_map
-from tools.cli import one_line_errors
+from tools.cli import one_line_errors, require_positive
 
 
 def parse_args(argv):
@@ -43,12 +45,14 @@ def parse_args(argv):
     p.add_argument("--tracking-uri", default=None, help="the regime map's MLflow store (default: the config's)")
     p.add_argument("--docs", type=Path, default=Path("docs/regime_map"), help="where the outputs are written")
     p.add_argument("--reps", type=int, default=1000, help="bootstrap resamples of the curve bands")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the trained-alpha measure")
     p.add_argument("overrides", nargs="*", help="the regime map's overrides (they name its sweep)")
     args = p.parse_args(argv)
     names = [s for s in (args.settings or args.grid).split(",") if s]
     bad = [s for s in names if s not in regime.SETTINGS]
     if bad or not names or not set(names) <= set(args.grid.split(",")):
         raise ConfigError(f"--settings {args.settings!r}: names from --grid ({args.grid})")
+    require_positive(args, "threads")
     if args.alpha_episodes < 0:
         raise ConfigError(f"--alpha-episodes must be >= 0, got {args.alpha_episodes}")
     argv_map = ["--settings", args.grid, "--critics", args.critics, "--seeds", str(args.seeds),
@@ -71,6 +75,7 @@ def finished_runs(map_args) -> tuple:
 def main(argv=None) -> int:
     args, names, map_args = parse_args(argv)
     quiet_third_party()
+    torch.set_num_threads(args.threads)  # one thread: torch's default pool spins on a shared 2-core machine
     runs = mechanism.gather(*finished_runs(map_args), map_args.grid, names, args.alpha_episodes)
     args.docs.mkdir(parents=True, exist_ok=True)
     summaries = []
