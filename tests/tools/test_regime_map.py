@@ -61,7 +61,7 @@ def test_a_tiny_real_regime_map_writes_its_table_figure_and_parent_artifacts(tmp
     assert parent.info.status == "FINISHED"
     assert {a.path for a in client.list_artifacts(parent.info.run_id)} >= {"regime_map.md", "regime_map.png",
                                                                             "regime_map.json"}
-    assert (docs / "regime_map.png").exists() and "| shared_goal | dynamic | 1 |" in (docs / "regime_map.md").read_text()
+    assert (docs / "regime_map.png").exists() and "| shared_goal | dynamic − baseline | 1 |" in (docs / "regime_map.md").read_text()
 
     # control added later: the baseline and dynamic runs come from the first sweep's record, only control runs
     argv_control = [*argv[:2], "--critics", "baseline,dynamic,control", "--previous", str(docs / "regime_map.json"),
@@ -78,7 +78,7 @@ def test_a_tiny_real_regime_map_writes_its_table_figure_and_parent_artifacts(tmp
                for k in first)
     controls = [r for r in wider["runs"] if r["critic"] == "control"]
     assert len(controls) == 2 and all(r["run_id"] and r["parent_run_id"] == wider["parent_run_id"] for r in controls)
-    assert "| shared_goal | control | 1 |" in (docs / "regime_map.md").read_text()
+    assert "| shared_goal | control − baseline | 1 |" in (docs / "regime_map.md").read_text()
 
 
 @pytest.mark.slow  # ~1-2 min: two real tiny cells, the second stopped by SIGTERM and resumed
