@@ -20,10 +20,13 @@ videos/evaluate_step<env steps>/.
 --best-of is SAVN's model selection (allenai/savn evaluates its checkpoints on val and reports
 test for the one with the best val success): every checkpoint of a run's folder (update*.ckpt
 and last.ckpt; one per env-step count) is evaluated on val, the one with the highest val success
-(then SPL, then the later one) on test, all on the same fixed episodes. It logs select/val/* per
-checkpoint at its env step, best/val/* and best/test/* at the chosen one's, and the tags
-best_checkpoint and best_env_steps; tools/paper_table.py reports Table 2 from best/*. Families
-without a val split (Procgen, multi-scene) are refused in one line.
+on test, all on the same fixed episodes. Ties go as in SAVN's full_eval.py (a strict > over the
+checkpoints in step order): the earliest of the tied checkpoints. When every val success is 0,
+SAVN's selection picks none; this says so in one line and reports the last checkpoint, tagged
+best_selected=false. It logs select/val/* per checkpoint at its env step, best/val/* and
+best/test/* at the chosen one's, and the tags best_checkpoint, best_env_steps and best_selected;
+tools/paper_table.py reports Table 2 from best/*. Families without a val split (Procgen,
+multi-scene) are refused in one line.
 
 --untrained evaluates a config's initial weights (seeded by its `seed`) on the same splits and
 episodes, printing the metrics and logging nothing: the untrained reference row of a table.
@@ -151,7 +154,16 @@ def select_best(folder: Path, episodes: int | None, num_envs: int, max_steps: in
         first = first or (cfg, ckpt, n)
         print(f"{path.name} ({env_steps} env steps): val success {val['eval/val/success']:.3f}, "
               f"SPL {val['eval/val/spl']:.3f}", file=sys.stderr)
-    best = max(candidates, key=lambda c: (c["val"]["eval/val/success"], c["val"]["eval/val/spl"], c["env_steps"]))
+    best = None
+    for c in candidates:  # step order, strict >: the earliest of tied checkpoints, none if all are 0 (as SAVN)
+        if c["val"]["eval/val/success"] > (best["val"]["eval/val/success"] if best else 0.0):
+            best = c
+    selected = best is not None
+    if not selected:
+        best = candidates[-1]
+        print(f"--best-of {folder}: every checkpoint's val success is 0, so SAVN's selection picks none; "
+              f"reporting the last checkpoint, {best['path'].name} ({best['env_steps']} env steps), "
+              "tagged best_selected=false", file=sys.stderr)
     cfg, agent, _ = load_checkpoint(best["path"])
     test = evaluate_splits(agent, cfg, first[2], num_envs, max_steps, SEED_OFFSET, splits=("test",))
     run, client = _client(first[1], first[0], uri)
@@ -165,7 +177,9 @@ def select_best(folder: Path, episodes: int | None, num_envs: int, max_steps: in
             client.log_metric(run["run_id"], key, float(value), step=best["env_steps"])
         client.set_tag(run["run_id"], "best_checkpoint", str(best["path"].resolve()))
         client.set_tag(run["run_id"], "best_env_steps", str(best["env_steps"]))
+        client.set_tag(run["run_id"], "best_selected", str(selected).lower())
     return {"run_id": run and run["run_id"], "best_checkpoint": str(best["path"]), "env_steps": best["env_steps"],
+            "selected": selected,
             "episodes": first[2], "candidates": [{"checkpoint": str(c["path"]), "env_steps": c["env_steps"],
                                                   "val_success": c["val"]["eval/val/success"],
                                                   "val_spl": c["val"]["eval/val/spl"]} for c in candidates],

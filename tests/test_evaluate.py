@@ -91,12 +91,12 @@ def test_best_of_refuses_a_family_without_a_val_split(trained, capsys):
     assert "not a folder" in capsys.readouterr().err
 
 
-def test_best_of_picks_the_best_val_checkpoint_and_reports_it_on_test(tmp_path, mlflow_uri, monkeypatch):
+def test_best_of_picks_the_best_val_checkpoint_and_reports_it_on_test(tmp_path, mlflow_uri, monkeypatch, capsys):
     """A 3-update navigation run with a checkpoint per update: each is evaluated on the same fixed
-    val episodes, the one with the best val success (then SPL, then the later) on test; the run
-    gets select/val/* per checkpoint and best/* at the chosen one's step. The val successes are
-    planted (update 1's best, update 0's and 2's tied below it on success, 2 ahead on SPL), the
-    test numbers are the real ones of the chosen checkpoint."""
+    val episodes, the one with the best val success on test (SAVN's strict >: the earliest of
+    ties, none when all are 0); the run gets select/val/* per checkpoint and best/* at the chosen
+    one's step. The val successes are planted (update 1's best, update 0's and 2's tied below it
+    on success, 2 ahead on SPL), the test numbers are the real ones of the chosen checkpoint."""
     import src.evaluate as evaluate
     from nav_tiny import tiny_overrides, write_tiny_data_dir
 
@@ -138,10 +138,17 @@ def test_best_of_picks_the_best_val_checkpoint_and_reports_it_on_test(tmp_path, 
     assert [(m.step, m.value) for m in client.get_metric_history(result["run_id"], "select/val/success")] == \
         [(16, 0.2), (32, 0.5), (48, 0.2)]
     assert [m.step for m in client.get_metric_history(result["run_id"], "best/test/success")] == [32]
-    planted[48] = (0.5, 0.0)  # a tie on success and SPL: the later checkpoint
+    assert run.data.tags["best_selected"] == "true" and out["selected"]
     monkeypatch.setattr(evaluate, "load_checkpoint", load)
     monkeypatch.setattr(evaluate, "evaluate_splits", splits)
-    assert evaluate.select_best(result["checkpoint_dir"], None, 4, 1000, log=False)["env_steps"] == 48
+    planted[48] = (0.5, 0.9)  # tied on success, ahead on SPL, later: SAVN keeps the earliest
+    assert evaluate.select_best(result["checkpoint_dir"], None, 4, 1000, log=False)["env_steps"] == 32
+    planted.update({16: (0.0, 0.0), 32: (0.0, 0.0), 48: (0.0, 0.4)})  # no val success: SAVN selects none
+    capsys.readouterr()
+    none = evaluate.select_best(result["checkpoint_dir"], None, 4, 1000, uri=mlflow_uri)
+    assert (none["env_steps"], none["selected"]) == (48, False) and none["best_checkpoint"].endswith("update00002.ckpt")
+    assert "every checkpoint's val success is 0, so SAVN's selection picks none" in capsys.readouterr().err
+    assert client.get_run(result["run_id"]).data.tags["best_selected"] == "false"
 
 
 def test_run_id_finds_the_runs_last_checkpoint_through_mlflow(trained, capsys):

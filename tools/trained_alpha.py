@@ -1,13 +1,16 @@
 """The trained alpha of multi-scene dynamic checkpoints: does argmax alpha name the scene's cluster?
 
     python -m tools.trained_alpha CHECKPOINT_OR_FOLDER [...] [--episodes 256] [--threads 1] [--out FILE.json]
+        [--curve FILE.md]
 
 Each checkpoint (a folder: every update<N>.ckpt and last.ckpt in it, in step order) plays fresh
 episodes of its train and test scenes; alpha is taken at every step from the cue on
 (src/analysis/trained_alpha.py). One line per checkpoint and split: env steps, steps measured,
 argmax alpha's accuracy beside the largest cluster's share, the NMI, the clusters with a basis of
 their own, and each cluster's top basis with its mean alpha. --out writes the whole record as
-JSON. Exit 0; 2 on bad arguments or a checkpoint that is not a multi-scene dynamic run's.
+JSON. --curve summarises the checkpoints along training (several runs' folders: the runs' mean and
+t-interval per env-step count, test and train splits) as a markdown table, with the curve beside
+it as FILE.png. Exit 0; 2 on bad arguments or a checkpoint that is not a multi-scene dynamic run's.
 """
 from __future__ import annotations
 
@@ -15,9 +18,10 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from src.analysis.trained_alpha import measure_checkpoint
+from src.analysis.trained_alpha import curve, curve_markdown, measure_checkpoint
 from src.cli import ArgumentParser
 from src.errors import ConfigError
 from src.evaluate import run_checkpoints
@@ -31,8 +35,11 @@ def parse_args(argv):
     p.add_argument("--episodes", type=int, default=256, help="fresh episodes per split")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--out", type=Path, default=None, help="write the record as JSON here")
+    p.add_argument("--curve", type=Path, default=None, help="write the measures along training here (.md, and .png)")
     args = p.parse_args(argv)
     require_positive(args, "episodes", "threads")
+    if args.curve is not None and args.curve.suffix != ".md":
+        raise ConfigError(f"--curve {args.curve}: a .md file (the figure goes beside it as .png)")
     args.checkpoints = []
     for path in args.paths:
         if path.is_dir():
@@ -64,7 +71,35 @@ def main(argv=None) -> int:
                   f"{a['largest_share']:.2f} | {a['nmi']:.2f} | {a['own_basis']} | {tops} |")
     if args.out:
         args.out.write_text(json.dumps(records, indent=1))
+    if args.curve:
+        write_curve(records, args.curve)
     return 0
+
+
+def write_curve(records: list, path: Path) -> None:
+    """The measures along training as markdown (test, then train) and a figure beside it."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = {split: curve(records, split) for split in ("test", "train")}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n\n".join(f"{split} scenes:\n\n{curve_markdown(r, split)}" for split, r in rows.items()) + "\n")
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    for ax, measure, label in [(axes[0], "accuracy", "argmax-α accuracy"), (axes[1], "nmi", "NMI")]:
+        for split, r in rows.items():
+            x = [row["env_steps"] for row in r]
+            mean, low, high = (np.array([row[measure][i] for row in r]) for i in range(3))
+            ax.plot(x, mean, marker="o", label=split)
+            ax.fill_between(x, low, high, alpha=0.2)
+        if measure == "accuracy":
+            ax.plot(x, [row["largest_share"][0] for row in rows["test"]], "k--", lw=1, label="largest share")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(label)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path.with_suffix(".png"), dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

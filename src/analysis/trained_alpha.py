@@ -15,6 +15,9 @@ cluster k(M) = M mod K; no weighting by confusion or by value. Per split:
   own_basis          how many clusters have a basis of their own: a top basis (largest mean alpha)
                      no other cluster shares
   top_basis, top_alpha  per cluster its top basis and that basis' mean alpha
+
+curve() summarises several runs' checkpoints along training: each measure's mean over the runs
+per env-step count, with its t-interval.
 """
 from __future__ import annotations
 
@@ -29,6 +32,7 @@ from src.errors import ConfigError
 from src.rollout.evaluation import acting
 from src.rollout.runner import RecurrentRunner
 from src.run.checkpoints import datamodule_state, load_checkpoint
+from src.stats import mean_ci
 
 SEED_OFFSET = 7_919  # the measure's env seeds, apart from training's and the evaluation's
 
@@ -94,3 +98,29 @@ def measure_checkpoint(path: Path, episodes: int = 256, num_envs: int = 32, seed
     cfg, agent, ckpt = load_checkpoint(Path(path))
     return {"checkpoint": str(path), "env_steps": int(datamodule_state(ckpt).get("env_steps", 0)),
             **measure_agent(agent, cfg, episodes, num_envs, seed)}
+
+
+CURVE_MEASURES = ("accuracy", "largest_share", "nmi", "own_basis")
+
+
+def curve(records: list, split: str = "test") -> list:
+    """The measures along training: one row per env-step count of `records` (measure_checkpoint's,
+    several runs' checkpoints), with each measure's mean over the runs and its Student t-interval
+    (src/stats.py's mean_ci) as {measure: (mean, low, high)}, and n, the runs at that count."""
+    by_steps = {}
+    for rec in records:
+        by_steps.setdefault(int(rec["env_steps"]), []).append(rec[split])
+    return [{"env_steps": steps, "n": len(rows),
+             **{m: mean_ci([r[m] for r in rows]) for m in CURVE_MEASURES}}
+            for steps, rows in sorted(by_steps.items())]
+
+
+def curve_markdown(rows: list, split: str = "test") -> str:
+    """curve()'s rows as a markdown table: mean [95% t-interval] over the runs per env-step count."""
+    def cell(v):
+        mean, low, high = v
+        return f"{mean:.2f}" if not np.isfinite(low) else f"{mean:.2f} [{low:.2f}, {high:.2f}]"
+    head = (f"| env steps | runs | accuracy ({split}) | largest share | NMI | clusters with a basis of their own |\n"
+            "|---|---|---|---|---|---|")
+    return "\n".join([head, *(f"| {r['env_steps']:,} | {r['n']} | " + " | ".join(cell(r[m]) for m in CURVE_MEASURES)
+                              + " |" for r in rows)])

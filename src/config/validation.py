@@ -12,7 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from src.config.algorithms import ALGORITHMS, algo_spec
 from src.errors import ConfigError
-from src.config.schema import (ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES, PROCGEN_MODE_GAMES, TRACKING_SCHEMES, VARIANTS, flat_tags, rollout_envs)
+from src.config.schema import (ADAM_EPS_PLACEMENTS, ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES, PROCGEN_MODE_GAMES, TRACKING_SCHEMES, VARIANTS, flat_tags, rollout_envs)
 
 _CHOICES = {
     "env.name": ("procgen", "multiscene", "navigation"),
@@ -24,6 +24,7 @@ _CHOICES = {
     "trainer.precision": ("auto", "32-true", "bf16-mixed", "16-mixed"),
     "env.multiscene.cue": ("start", "always", "delayed", "none"),
     "env.multiscene.goal_layout": ("per_cluster", "shared"),
+    "algo.adam_eps_placement": ADAM_EPS_PLACEMENTS,
 }
 _POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_size",
              "algo.num_steps", "algo.update_epochs", "algo.num_minibatches", "algo.lr",
@@ -105,6 +106,7 @@ def validate(cfg: DictConfig) -> None:
     _validate_navigation(cfg.env.navigation)
     _validate_eval(cfg)
     _validate_critic_choices(cfg)
+    _validate_eps_placement(cfg)
     for key in ("env.start_level", "eval.every_n_updates", "diagnostics.figures_every_n_updates",
                 "diagnostics.contribution_window_updates",
                 "diagnostics.true_values_every_n_updates", "eval.video_episodes", "eval.video_every_n_evals",
@@ -149,6 +151,14 @@ def _validate_a3c(cfg: DictConfig) -> None:
         raise ConfigError(f"algo.name={name} trains on raw rewards (as SAVN): set algo.norm_reward=false")
     if a.update_steps < 0:
         raise ConfigError(f"algo.update_steps={a.update_steps} must be >= 0 (0: algo.num_workers x algo.num_steps)")
+
+
+def _validate_eps_placement(cfg: DictConfig) -> None:
+    """SAVN's eps placement is the shared Adam's (asynchronous algorithms); the others use torch's Adam."""
+    if cfg.algo.adam_eps_placement == "savn" and not algo_spec(cfg).asynchronous:
+        raise ConfigError(f"algo.adam_eps_placement=savn applies to the shared Adam of "
+                          f"{', '.join(n for n, s in ALGORITHMS.items() if s.asynchronous)}; algo.name={cfg.algo.name} "
+                          "uses torch's Adam: set algo.adam_eps_placement=torch")
 
 
 def _validate_savn(cfg: DictConfig) -> None:

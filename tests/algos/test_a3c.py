@@ -67,7 +67,7 @@ def _hand_update(ref, ref_opt, report, carry, cfg):
     """One worker update written out from the reported segment: SAVN's returns (gamma, tau = 1:
     R_t = r_t + gamma R_{t+1}, from V_hat of the observation after the segment where it was cut,
     computed here from the worker's carry, 0 where the episode ended), its loss (sums over the
-    segment), the clip, one torch Adam step."""
+    segment), the clip, one Adam step with SAVN's eps placement."""
     a = cfg.algo
     seg = report.storage
     f = {k: torch.from_numpy(v) if not isinstance(v, dict) else {n: torch.from_numpy(x) for n, x in v.items()}
@@ -98,13 +98,18 @@ def _hand_update(ref, ref_opt, report, carry, cfg):
     scale = min(1.0, a.max_grad_norm / (float(norm) + 1e-6))
     for g in grads:
         g.mul_(scale)
+    # SAVN's shared_adam.py adds eps to sqrt(v) before the bias correction: torch's Adam does the
+    # same with eps / sqrt(1 - beta2^t) (src/algos/shared_adam.py; written out by hand in test_shared_adam.py)
+    group = ref_opt.param_groups[0]
+    group["steps_taken"] = group.get("steps_taken", 0) + 1
+    group["eps"] = 1e-3 / (1 - group["betas"][1] ** group["steps_taken"]) ** 0.5
     ref_opt.step()
     return {"returns": returns, "advantages": advantages, "ended": ended, "norm": float(norm), "scale": scale}
 
 
 def test_a_worker_update_equals_a_hand_computation(tmp_path):
     """Three updates of one worker against their hand computation on a copy of the shared agent
-    with its own torch.optim.Adam(lr, eps=1e-3, amsgrad=True): returns, advantages (one segment
+    with its own torch.optim.Adam(lr, eps=1e-3 on SAVN's placement, amsgrad=True): returns, advantages (one segment
     cut mid-episode, so its bootstrap value counts), the loss coefficients, the clip (set low
     here so that it binds) and the optimizer must all agree for the shared weights to match; the
     reported returns and advantages are checked too. Dropout off, so that the bootstrap value is
@@ -118,6 +123,7 @@ def test_a_worker_update_equals_a_hand_computation(tmp_path):
         .configure_optimizers()
     group = opt.param_groups[0]
     assert (group["lr"], group["eps"], group["amsgrad"], group["betas"], group["fused"]) == (1e-4, 1e-3, True, (0.9, 0.999), True)
+    assert opt.eps_placement == "savn"
     assert (base.algo.gamma, base.algo.gae_lambda, base.algo.ent_coef, base.algo.vf_coef, base.algo.max_grad_norm) == \
         (0.99, 1.0, 0.01, 0.5, 100.0)
     for seed in range(8):  # a seed whose three rollouts include one cut mid-episode

@@ -40,3 +40,19 @@ def test_the_steps_played_are_those_from_the_cue_on_with_the_scenes_clusters():
     with pytest.raises(ConfigError, match="only the dynamic critic"):
         trained_alpha.play(build_agent(load_config("multiscene_baseline.yaml")), load_config("multiscene_baseline.yaml"),
                            "train", 8, 8)
+
+
+def test_the_curve_averages_the_runs_per_env_step_count():
+    def rec(steps, acc, nmi, own):
+        m = {"accuracy": acc, "largest_share": 0.4, "nmi": nmi, "own_basis": own}
+        return {"env_steps": steps, "test": m, "train": {**m, "accuracy": acc / 2}}
+    records = [rec(200, 0.6, 0.3, 2), rec(100, 0.4, 0.1, 1), rec(100, 0.5, 0.2, 1), rec(200, 0.8, 0.5, 3)]
+    rows = trained_alpha.curve(records)
+    assert [(r["env_steps"], r["n"]) for r in rows] == [(100, 2), (200, 2)]
+    mean, low, high = rows[1]["accuracy"]
+    half = 12.706 * 0.1  # t_{0.975, 1} x s / sqrt(n), s = 0.1414, n = 2
+    assert mean == pytest.approx(0.7) and (low, high) == pytest.approx((0.7 - half, 0.7 + half), rel=1e-4)
+    assert rows[0]["own_basis"] == (1.0, 1.0, 1.0) and rows[0]["largest_share"][0] == pytest.approx(0.4)
+    assert trained_alpha.curve(records, "train")[1]["accuracy"][0] == pytest.approx(0.35)
+    table = trained_alpha.curve_markdown(rows).splitlines()
+    assert len(table) == 4 and table[2].startswith("| 100 | 2 | 0.45 [")

@@ -132,3 +132,32 @@ def test_split_episodes_plays_exactly_the_first_n_to_their_end(data):
     assert sorted(e["shortest_path"] for e in fast) == sorted(int(row[3]) for row in listed)
     halves = [split_episodes(_Agent(done=True), cfg, "val", 10, 4, 5, part=r, parts=2) for r in (0, 1)]
     assert sorted(e["shortest_path"] for h in halves for e in h) == sorted(int(row[3]) for row in listed)
+
+
+def test_the_default_targets_are_savns_effective_classes_on_generated_scenes(tmp_path):
+    """SAVN's episode files never ask for CoffeeMaker (THOR names it CoffeeMachine) or LightSwitch:
+    the generated scenes' lists hold neither by default, and the override adds them back."""
+    effective = {"kitchen": {"Toaster", "Microwave", "Fridge", "GarbageCan", "Bowl"},
+                 "living_room": {"Pillow", "Laptop", "Television", "GarbageCan", "Bowl"},
+                 "bedroom": {"HousePlant", "Lamp", "Book", "AlarmClock"},
+                 "bathroom": {"Sink", "ToiletPaper", "SoapBottle"}}
+    small = [f"env.navigation.data_dir={tmp_path}", "env.navigation.train_scenes=1", "env.navigation.val_scenes=1",
+             "env.navigation.test_scenes=1", "env.navigation.feature_channels=8",
+             "env.navigation.eval_episodes_per_room=100"]
+
+    def targets(*extra):
+        make_env(load_config("navigation_a3c.yaml", small + list(extra)), "val", num_envs=2)
+        lists = [json.loads(p.read_text()) for p in (tmp_path / FOLDER).glob("*_val_*.json")]
+        return {payload["room_type"]: {e["target"] for e in payload["episodes"]} for payload in lists}
+
+    drawn = targets()
+    assert set(drawn) == set(effective)
+    for room, classes in drawn.items():
+        visible = set(ns.load_scene(tmp_path / json.loads(
+            next((tmp_path / FOLDER).glob(f"{room}_val_*.json")).read_text())["scenes"][0]["name"]).visible)
+        assert classes == {c for c in effective[room] if c in visible}, room
+    assert "CoffeeMachine" in ns.load_scene(tmp_path / "FloorPlan2").visible  # the room has one; no episode asks for it
+    for path in (tmp_path / FOLDER).glob("*.json"):
+        path.unlink()
+    listed = targets("env.navigation.targets.kitchen=[Toaster,Microwave,Fridge,CoffeeMachine,GarbageCan,Bowl]")
+    assert "CoffeeMachine" in listed["kitchen"] and listed["bathroom"] == drawn["bathroom"]

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from src.analysis.trained_alpha import measure_checkpoint
+from src.analysis.trained_alpha import curve as curve_of, curve_markdown, measure_checkpoint
 from src.errors import ConfigError
 from tiny import tiny_multiscene_run
 from tools import trained_alpha
@@ -12,12 +12,16 @@ from tools import trained_alpha
 
 def test_every_checkpoint_of_a_run_folder_in_step_order(tmp_path, capsys):
     folder = str(tiny_multiscene_run(tmp_path, "trainer.total_steps=2048", "trainer.checkpoint_every_n_updates=1"))
-    assert trained_alpha.main([folder, "--episodes", "8", "--out", str(tmp_path / "a.json")]) == 0
+    curve = tmp_path / "curve" / "budget.md"
+    assert trained_alpha.main([folder, "--episodes", "8", "--out", str(tmp_path / "a.json"), "--curve", str(curve)]) == 0
     records = json.loads((tmp_path / "a.json").read_text())
+    assert curve.read_text().startswith("test scenes:\n\n" + curve_markdown(curve_of(records), "test"))
+    assert "train scenes:" in curve.read_text() and curve.with_suffix(".png").stat().st_size > 1000
     assert [r["env_steps"] for r in records] == [1024, 2048]
     assert records[-1]["test"] == measure_checkpoint(records[-1]["checkpoint"], 8)["test"]
     assert capsys.readouterr().out.count("| test |") == 2
     (tmp_path / "empty").mkdir()
-    for path, says in [(tmp_path / "empty", "no update"), (tmp_path / "nope.ckpt", "no such checkpoint")]:
+    for argv, says in [([str(tmp_path / "empty")], "no update"), ([str(tmp_path / "nope.ckpt")], "no such checkpoint"),
+                       ([folder, "--curve", "c.txt"], "a .md file")]:
         with pytest.raises(ConfigError, match=says):
-            trained_alpha.parse_args([str(path)])
+            trained_alpha.parse_args(argv)
