@@ -3,4 +3,4 @@
 _base_: navigation_base.yaml
 algo:
   name: a2c
-  adam_eps_placement: torch  # A2C steps torch's Adam (SAVN's eps placement is its shared Adam's)
+  adam_eps_placement: after_correction  # A2C steps torch's Adam (SAVN's eps placement is its shared Adam's)

@@ -24,7 +24,7 @@ algo:
   lr: 1.0e-4
   adam_eps: 1.0e-3          # SAVN's SharedAdam
   amsgrad: true
-  adam_eps_placement: savn  # eps on sqrt(v) before the bias correction, as SAVN's SharedAdam
+  adam_eps_placement: before_correction  # eps on sqrt(v) before the bias correction, as SAVN's SharedAdam
   gamma: 0.99
   gae_lambda: 1.0           # SAVN's tau
   ent_coef: 0.01            # SAVN's beta

@@ -36,6 +36,7 @@ from src.sweep_cell import STOP_GRACE_S, CellJob
 
 POLL_S = 0.5
 LOCAL_TIMEOUT_MIN = 60 * 24 * 30  # submitit's local default (2 min) would kill any real cell
+MAX_REQUEUES = 1000  # time-limit requeues of one SLURM cell (submitit's default, 3, would end a long cell)
 
 
 @dataclass(frozen=True)
@@ -231,6 +232,21 @@ def _result(spec: dict, job) -> dict:
         return {"cell": spec["index"], "exit_code": None, "log": spec["log"], "resumed": False, "error": line}
 
 
+def slurm_tasks(sweep: Sweep) -> dict:
+    """One SLURM task per device: the cells' trainer.devices as tasks per node and trainer.num_nodes
+    as nodes, which Lightning's SLURM environment joins into one DDP run; one shape per array."""
+    shapes = {}
+    for i, cell in enumerate(sweep.cells):
+        t = load_config(cell.config, sweep.overrides(i, "0" * 32)).trainer
+        shapes.setdefault((int(t.devices), int(t.num_nodes)), i)
+    if len(shapes) > 1:
+        (a, i), (b, j) = list(shapes.items())[:2]
+        raise ConfigError(f"--launcher slurm: cells {i} and {j} ask for trainer.devices x num_nodes {a[0]} x {a[1]} "
+                          f"and {b[0]} x {b[1]}; one job array has one shape: sweep them separately")
+    (devices, nodes), = shapes
+    return {"ntasks_per_node": devices, "nodes": nodes}
+
+
 def slurm_executor(sweep: Sweep, slurm: dict, jobs: int):
     """submitit's SlurmExecutor with the sweep's parameters; a ConfigError off a SLURM login node."""
     import submitit  # lazy, as in run_local
@@ -239,10 +255,25 @@ def slurm_executor(sweep: Sweep, slurm: dict, jobs: int):
     if missing:
         raise ConfigError(f"--launcher slurm: {' and '.join(missing)} not found on PATH; run it on a SLURM "
                           "login node (or --launcher local)")
-    executor = submitit.SlurmExecutor(folder=sweep.out / "submitit")
-    executor.update_parameters(array_parallelism=jobs, job_name=f"{sweep.kind}-{sweep.key}",
+    # every requeue resumes the cell from its checkpoint, so the time limit bounds a job, not a cell
+    executor = submitit.SlurmExecutor(folder=sweep.out / "submitit", max_num_timeout=MAX_REQUEUES)
+    executor.update_parameters(array_parallelism=jobs, job_name=f"{sweep.kind}-{sweep.key}", **slurm_tasks(sweep),
                                **{k: v for k, v in slurm.items() if v is not None})
     return executor
+
+
+def _submission_refused(exc: BaseException) -> str:
+    """sbatch's own message of a refused submission, in one line."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    said = [line for line in lines if "error" in line.lower()] or lines or [type(exc).__name__]
+    return " ".join(said)[:400]
+
+
+def submitit_errors() -> tuple:
+    """What submitit raises when sbatch refuses a submission."""
+    from submitit.core.utils import FailedJobError, FailedSubmissionError  # lazy, as in run_local
+
+    return FailedJobError, FailedSubmissionError
 
 
 def submit_slurm(sweep: Sweep, tracker: Tracker, parent: str, todo: list, executor) -> list:
@@ -277,7 +308,9 @@ def run(sweep: Sweep, launcher: str = "local", jobs: int = 1, slurm: dict | None
     if launcher not in ("local", "slurm"):
         raise ConfigError(f"--launcher {launcher!r}: expected local or slurm")
     executor = slurm_executor(sweep, slurm or {}, jobs) if launcher == "slurm" and only is None else None
+    created = not sweep.out.exists()
     tracker, parent = open_sweep(sweep)
+    created = created and not tracker.children(parent)
     print(f"sweep {sweep.key}: parent run {parent}, {len(sweep.cells)} cells, experiment {sweep.experiment}",
           file=sys.stderr)
     done = tracker.children(parent, "FINISHED")
@@ -292,10 +325,17 @@ def run(sweep: Sweep, launcher: str = "local", jobs: int = 1, slurm: dict | None
     if only is not None:
         out["results"] = [_report(sweep, CellJob()(cell_spec(sweep, tracker, parent, i))) for i in todo]
         return out
+    if launcher == "slurm" and todo:
+        try:
+            out["submitted"] = submit_slurm(sweep, tracker, parent, todo, executor)
+        except (submitit_errors() + (OSError,)) as exc:
+            if created:  # nothing half-created: the parent and its folder go again
+                tracker.client.delete_run(parent)
+                shutil.rmtree(sweep.out, ignore_errors=True)
+            raise ConfigError(f"--launcher slurm: sbatch refused the array: {_submission_refused(exc)}") from None
     if todo:
         tracker.client.update_run(parent, "RUNNING")
     if launcher == "slurm":
-        out["submitted"] = submit_slurm(sweep, tracker, parent, todo, executor) if todo else []
         print(f"submitted {len(todo)} cell(s) as SLURM array job(s) {sorted(set(j.split('_')[0] for j in out['submitted']))}; "
               "when they are done, run the same command with --collect", file=sys.stderr)
     else:

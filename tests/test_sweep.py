@@ -14,6 +14,7 @@ import mlflow
 import pytest
 
 from src import sweep
+from src.errors import ConfigError
 from tools import sweep as sweep_tool
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -144,12 +145,24 @@ def test_bad_arguments_create_nothing(tmp_path, mlflow_uri, capsys, monkeypatch)
                 ["--games", "coinrun,coinrun", *base], ["--configs", "nothere", *base],
                 ["--games", "coinrun", "--seeds", "0", *base], ["--games", "coinrun", "--partition", "gpu", *base],
                 ["--games", "coinrun", "--jobs", "0", *base], ["--games", "coinrun", *base, "no.such.key=1"],
-                ["--games", "coinrun", "--collect", *base], ["--games", "coinrun", "--launcher", "slurm", *base]):
+                ["--games", "coinrun", "--collect", *base], ["--games", "coinrun", "--launcher", "slurm", *base],
+                ["--games", "coinrun", "--launcher", "slurm", "--time", "60", *base]):
         assert sweep_tool.main(bad) == 2, bad
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: "), (bad, err)
     assert not (tmp_path / "sweep").exists()
     assert _children(mlflow_uri) == {}
+
+
+def test_a_slurm_cell_is_one_task_per_device_and_an_array_has_one_shape(capsys):
+    """trainer.devices x num_nodes become the array's tasks per node and nodes; --time is required."""
+    two = sweep.Sweep("sweep", "t", "e", "sqlite:///x.db", [sweep.Cell("multiscene_baseline.yaml", ("trainer.devices=2",))])
+    assert sweep.slurm_tasks(two) == {"ntasks_per_node": 2, "nodes": 1}
+    mixed = sweep.Sweep("sweep", "t", "e", "sqlite:///x.db", [sweep.Cell("multiscene_baseline.yaml"), *two.cells])
+    with pytest.raises(ConfigError, match="cells 0 and 1 ask for trainer.devices x num_nodes 1 x 1 and 2 x 1"):
+        sweep.slurm_tasks(mixed)
+    assert sweep_tool.main(["--games", "coinrun", "--steps", "64", "--launcher", "slurm"]) == 2
+    assert "--launcher slurm needs --time MINUTES" in capsys.readouterr().err
 
 
 def test_cells_sharing_a_machine_split_its_cores_exactly(monkeypatch):

@@ -50,8 +50,8 @@ def add_launcher_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--gpus-per-task", type=int, default=None, help="slurm GPUs per cell (default: submitit's)")
     g.add_argument("--cpus-per-task", type=int, default=None, help="slurm CPUs per cell (default: submitit's)")
     g.add_argument("--mem", default=None, help="slurm --mem, e.g. 32G")
-    g.add_argument("--time", type=int, default=None, help="slurm time limit per cell in minutes "
-                   "(a cell that reaches it is checkpointed and requeued)")
+    g.add_argument("--time", type=int, default=None, help="slurm: each job's time limit in minutes, required "
+                   "(a cell that reaches it is checkpointed, requeued and resumed, as often as it takes)")
     g.add_argument("--account", default=None, help="slurm account to charge")
     g.add_argument("--qos", default=None, help="slurm quality of service")
     g.add_argument("--setup", action="append", default=None,
@@ -74,6 +74,11 @@ def launcher_options(args) -> dict:
     if args.launcher == "local" and any(getattr(args, k) is not None for k in SLURM_ONLY):
         given = [f"--{k.replace('_', '-')}" for k in SLURM_ONLY if getattr(args, k) is not None]
         raise ConfigError(f"{', '.join(given)} only apply to --launcher slurm")
+    if args.launcher == "slurm" and args.time is None:
+        raise ConfigError("--launcher slurm needs --time MINUTES, each job's time limit (at the limit a cell is "
+                          "checkpointed and requeued, and resumes); it must fit the partition's MaxTime (sinfo -o %l)")
+    if args.time is not None and args.time < 1:
+        raise ConfigError(f"--time {args.time}: minutes, >= 1")
     return {k: getattr(args, k) for k in SLURM_ONLY}
 
 

@@ -18,10 +18,9 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from src.analysis.trained_alpha import curve, curve_markdown, measure_checkpoint
+from src.analysis.trained_alpha import measure_checkpoint, write_curve
 from src.cli import ArgumentParser
 from src.errors import ConfigError
 from src.evaluate import run_checkpoints
@@ -74,32 +73,6 @@ def main(argv=None) -> int:
     if args.curve:
         write_curve(records, args.curve)
     return 0
-
-
-def write_curve(records: list, path: Path) -> None:
-    """The measures along training as markdown (test, then train) and a figure beside it."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = {split: curve(records, split) for split in ("test", "train")}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n\n".join(f"{split} scenes:\n\n{curve_markdown(r, split)}" for split, r in rows.items()) + "\n")
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    for ax, measure, label in [(axes[0], "accuracy", "argmax-α accuracy"), (axes[1], "nmi", "NMI")]:
-        for split, r in rows.items():
-            x = [row["env_steps"] for row in r]
-            mean, low, high = (np.array([row[measure][i] for row in r]) for i in range(3))
-            ax.plot(x, mean, marker="o", label=split)
-            ax.fill_between(x, low, high, alpha=0.2)
-        if measure == "accuracy":
-            ax.plot(x, [row["largest_share"][0] for row in rows["test"]], "k--", lw=1, label="largest share")
-        ax.set_xlabel("env steps")
-        ax.set_ylabel(label)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path.with_suffix(".png"), dpi=110)
-    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -6,10 +6,10 @@ process; each worker copies its gradients onto the shared parameters and calls `
 locks (Recht et al. 2011).
 
 Where eps enters (`eps_placement`):
-  savn   SAVN's optimizers/shared_adam.py: p -= lr sqrt(1-b2^t)/(1-b1^t) * m / (sqrt(v) + eps),
-         eps added to sqrt(v) before the bias correction.
-  torch  torch's Adam: p -= lr/(1-b1^t) * m / (sqrt(v)/sqrt(1-b2^t) + eps).
-The two agree once eps' = eps / sqrt(1 - b2^t) replaces eps in torch's rule, so the savn placement
+  before_correction  SAVN's optimizers/shared_adam.py: p -= lr sqrt(1-b2^t)/(1-b1^t) * m / (sqrt(v) + eps),
+                     eps added to sqrt(v) before the bias correction.
+  after_correction   torch's Adam: p -= lr/(1-b1^t) * m / (sqrt(v)/sqrt(1-b2^t) + eps).
+The two agree once eps' = eps / sqrt(1 - b2^t) replaces eps in torch's rule, so before_correction
 sets each group's eps to that before every fused step, from the shared step count t (the same
 count for every parameter, since every step updates them all). With eps = 1e-3 and gradients of
 1e-4..1e-3, SAVN's first steps are 16-29x smaller than torch's; the two match from t ~ 5,000.
@@ -25,7 +25,7 @@ from src.config.schema import ADAM_EPS_PLACEMENTS
 
 
 class SharedAdam(torch.optim.Adam):
-    def __init__(self, params, lr: float, eps: float, amsgrad: bool, eps_placement: str = "torch"):
+    def __init__(self, params, lr: float, eps: float, amsgrad: bool, eps_placement: str = "after_correction"):
         if eps_placement not in ADAM_EPS_PLACEMENTS:
             raise ValueError(f"eps_placement={eps_placement!r}: choose one of {', '.join(ADAM_EPS_PLACEMENTS)}")
         # fused: one pass over each parameter, in place on the shared tensors (on this CPU 16 ms
@@ -45,7 +45,7 @@ class SharedAdam(torch.optim.Adam):
 
     @torch.no_grad()
     def step(self, closure=None):
-        if self.eps_placement == "savn":
+        if self.eps_placement == "before_correction":
             for group in self.param_groups:
                 t = float(self.state[group["params"][0]]["step"]) + 1  # the count this step will reach
                 group["eps"] = self.eps / math.sqrt(1.0 - group["betas"][1] ** t)

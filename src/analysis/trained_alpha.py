@@ -17,21 +17,28 @@ cluster k(M) = M mod K; no weighting by confusion or by value. Per split:
   top_basis, top_alpha  per cluster its top basis and that basis' mean alpha
 
 curve() summarises several runs' checkpoints along training: each measure's mean over the runs
-per env-step count, with its t-interval.
+per env-step count, with its t-interval, beside the return and prediction error the runs logged
+by then.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
+import mlflow
 import numpy as np
 import torch
+from mlflow.exceptions import MlflowException
 from sklearn.metrics import normalized_mutual_info_score
 
+from src.analysis.outputs import save_figure
+from src.analysis.runs import metric_history
 from src.envs import make_env
 from src.errors import ConfigError
 from src.rollout.evaluation import acting
 from src.rollout.runner import RecurrentRunner
 from src.run.checkpoints import datamodule_state, load_checkpoint
+from src.runtime.figures import subplots
+from src.runtime.tracking import tracking_uri
 from src.stats import mean_ci
 
 SEED_OFFSET = 7_919  # the measure's env seeds, apart from training's and the evaluation's
@@ -93,10 +100,28 @@ def measure_agent(agent, cfg, episodes: int = 256, num_envs: int = 32, seed: int
             for split in ("train", "test")}
 
 
+LOGGED = {"return": "eval/train_levels/episode_return", "pred_error": "variance/prediction_error"}
+
+
+def logged_at(ckpt: dict, cfg, env_steps: int) -> dict:
+    """What the checkpoint's own run logged up to its env steps (LOGGED: the last value at a step
+    <= env_steps, None where nothing was logged), from its MLflow store; {} if the store or the run
+    is not there."""
+    run = ckpt.get("mlflow") or {}
+    try:
+        client = mlflow.MlflowClient(run.get("tracking_uri") or tracking_uri(cfg))
+        hist = {k: metric_history(client, run["run_id"], m) for k, m in LOGGED.items()}
+    except (KeyError, MlflowException):
+        return {}
+    return {k: next((m.value for m in reversed(h) if m.step <= env_steps), None) for k, h in hist.items()}
+
+
 def measure_checkpoint(path: Path, episodes: int = 256, num_envs: int = 32, seed: int = 0) -> dict:
-    """measure_agent on a checkpoint's agent, with the env steps it was taken at."""
+    """measure_agent on a checkpoint's agent, with the env steps it was taken at and what its run
+    logged by then (logged_at)."""
     cfg, agent, ckpt = load_checkpoint(Path(path))
-    return {"checkpoint": str(path), "env_steps": int(datamodule_state(ckpt).get("env_steps", 0)),
+    env_steps = int(datamodule_state(ckpt).get("env_steps", 0))
+    return {"checkpoint": str(path), "env_steps": env_steps, "logged": logged_at(ckpt, cfg, env_steps),
             **measure_agent(agent, cfg, episodes, num_envs, seed)}
 
 
@@ -106,21 +131,50 @@ CURVE_MEASURES = ("accuracy", "largest_share", "nmi", "own_basis")
 def curve(records: list, split: str = "test") -> list:
     """The measures along training: one row per env-step count of `records` (measure_checkpoint's,
     several runs' checkpoints), with each measure's mean over the runs and its Student t-interval
-    (src/stats.py's mean_ci) as {measure: (mean, low, high)}, and n, the runs at that count."""
+    (src/stats.py's mean_ci) as {measure: (mean, low, high)}, and n, the runs at that count; the
+    runs' LOGGED values too, where every run at that count has one (else None)."""
     by_steps = {}
     for rec in records:
-        by_steps.setdefault(int(rec["env_steps"]), []).append(rec[split])
-    return [{"env_steps": steps, "n": len(rows),
-             **{m: mean_ci([r[m] for r in rows]) for m in CURVE_MEASURES}}
-            for steps, rows in sorted(by_steps.items())]
+        by_steps.setdefault(int(rec["env_steps"]), []).append(rec)
+    rows = []
+    for steps, recs in sorted(by_steps.items()):
+        row = {"env_steps": steps, "n": len(recs), **{m: mean_ci([r[split][m] for r in recs]) for m in CURVE_MEASURES}}
+        for k in LOGGED:
+            values = [(r.get("logged") or {}).get(k) for r in recs]
+            row[k] = mean_ci(values) if all(v is not None for v in values) else None
+        rows.append(row)
+    return rows
 
 
 def curve_markdown(rows: list, split: str = "test") -> str:
     """curve()'s rows as a markdown table: mean [95% t-interval] over the runs per env-step count."""
-    def cell(v):
+    def cell(v, digits=2):
+        if v is None:
+            return "–"
         mean, low, high = v
-        return f"{mean:.2f}" if not np.isfinite(low) else f"{mean:.2f} [{low:.2f}, {high:.2f}]"
-    head = (f"| env steps | runs | accuracy ({split}) | largest share | NMI | clusters with a basis of their own |\n"
-            "|---|---|---|---|---|---|")
+        return f"{mean:.{digits}f}" if not np.isfinite(low) else f"{mean:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+    head = (f"| env steps | runs | accuracy ({split}) | largest share | NMI | clusters with a basis of their own "
+            "| return (the run's last evaluation, train scenes) | prediction error (the run's last) |\n"
+            "|---|---|---|---|---|---|---|---|")
     return "\n".join([head, *(f"| {r['env_steps']:,} | {r['n']} | " + " | ".join(cell(r[m]) for m in CURVE_MEASURES)
-                              + " |" for r in rows)])
+                              + f" | {cell(r['return'])} | {cell(r['pred_error'], 3)} |" for r in rows)])
+
+
+def write_curve(records: list, path: Path) -> None:
+    """The curve as markdown at `path` (test scenes, then train) and a figure beside it (.png):
+    argmax-alpha accuracy against the largest cluster's share, and the NMI, per split."""
+    rows = {split: curve(records, split) for split in ("test", "train")}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n\n".join(f"{split} scenes:\n\n{curve_markdown(r, split)}" for split, r in rows.items()) + "\n")
+    fig, axes = subplots(1, 2, figsize=(9, 3.2))
+    for ax, measure, label in [(axes[0], "accuracy", "argmax-α accuracy"), (axes[1], "nmi", "NMI")]:
+        for split, r in rows.items():
+            x = [row["env_steps"] for row in r]
+            mean, low, high = (np.array([row[measure][i] for row in r]) for i in range(3))
+            ax.plot(x, mean, marker="o", label=split)
+            ax.fill_between(x, low, high, alpha=0.2)
+        if measure == "accuracy":
+            ax.plot(x, [row["largest_share"][0] for row in rows["test"]], "k--", lw=1, label="largest share")
+        ax.set(xlabel="env steps", ylabel=label)
+        ax.legend(fontsize=8)
+    save_figure(fig, path.with_suffix(".png"), dpi=110)

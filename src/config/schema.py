@@ -50,7 +50,7 @@ class MultiSceneConfig:
     goal_layout: str = "per_cluster"  # per_cluster: a goal cell per cluster; shared: one for all (only V differs)
 
 
-ADAM_EPS_PLACEMENTS = ("savn", "torch")  # where the shared Adam adds eps (src/algos/shared_adam.py)
+ADAM_EPS_PLACEMENTS = ("before_correction", "after_correction")  # where the shared Adam adds eps (src/algos/shared_adam.py)
 NAV_ROOM_TYPES = ("kitchen", "living_room", "bedroom", "bathroom")
 NAV_TARGETS = {  # SAVN's effective target classes per room type: those its episodes ever ask for
     "kitchen": ["Toaster", "Microwave", "Fridge", "GarbageCan", "Bowl"],
@@ -149,8 +149,9 @@ class AlgoConfig:
     update_steps: int = 0            # a3c: env steps (all workers) per update, i.e. per Lightning epoch of
                                      # logging, diagnostics and eval/checkpoint cadence; 0: num_workers x num_steps
     amsgrad: bool = False            # Adam's AMSGrad variant (SAVN's A3C optimizer uses it)
-    adam_eps_placement: str = "torch"  # a3c, savn (the shared Adam): savn adds eps to sqrt(v) before the bias
-                                     # correction, as SAVN's shared_adam.py; torch after it (src/algos/shared_adam.py)
+    adam_eps_placement: str = "after_correction"  # a3c, savn (the shared Adam): before_correction adds eps to
+                                     # sqrt(v) before the bias correction, as SAVN's shared_adam.py; after_correction
+                                     # as torch's Adam (src/algos/shared_adam.py)
     critic_lr_scale: float = 1.0     # PPO, A2C: the critic head learns at lr x this (the rest of the agent at lr)
     balance_coef: float = 0.0        # PPO, A2C, dynamic critic: + coef x KL(mean alpha || uniform), a load-balancing
                                      # term that keeps every basis in use (beyond the paper; 0: off)

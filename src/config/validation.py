@@ -155,10 +155,10 @@ def _validate_a3c(cfg: DictConfig) -> None:
 
 def _validate_eps_placement(cfg: DictConfig) -> None:
     """SAVN's eps placement is the shared Adam's (asynchronous algorithms); the others use torch's Adam."""
-    if cfg.algo.adam_eps_placement == "savn" and not algo_spec(cfg).asynchronous:
-        raise ConfigError(f"algo.adam_eps_placement=savn applies to the shared Adam of "
+    if cfg.algo.adam_eps_placement == "before_correction" and not algo_spec(cfg).asynchronous:
+        raise ConfigError(f"algo.adam_eps_placement=before_correction applies to the shared Adam of "
                           f"{', '.join(n for n, s in ALGORITHMS.items() if s.asynchronous)}; algo.name={cfg.algo.name} "
-                          "uses torch's Adam: set algo.adam_eps_placement=torch")
+                          "uses torch's Adam: set algo.adam_eps_placement=after_correction")
 
 
 def _validate_savn(cfg: DictConfig) -> None:

@@ -123,7 +123,7 @@ def test_a_worker_update_equals_a_hand_computation(tmp_path):
         .configure_optimizers()
     group = opt.param_groups[0]
     assert (group["lr"], group["eps"], group["amsgrad"], group["betas"], group["fused"]) == (1e-4, 1e-3, True, (0.9, 0.999), True)
-    assert opt.eps_placement == "savn"
+    assert opt.eps_placement == "before_correction"
     assert (base.algo.gamma, base.algo.gae_lambda, base.algo.ent_coef, base.algo.vf_coef, base.algo.max_grad_norm) == \
         (0.99, 1.0, 0.01, 0.5, 100.0)
     for seed in range(8):  # a seed whose three rollouts include one cut mid-episode

@@ -40,7 +40,7 @@ def by_hand(placement: str) -> torch.Tensor:
         v = B2 * v + (1 - B2) * g * g
         vmax = torch.maximum(vmax, v)
         bc1, bc2 = 1 - B1 ** t, 1 - B2 ** t
-        if placement == "savn":
+        if placement == "before_correction":
             p = p - LR * math.sqrt(bc2) / bc1 * m / (vmax.sqrt() + EPS)
         else:
             p = p - LR / bc1 * m / (vmax.sqrt() / math.sqrt(bc2) + EPS)
@@ -50,7 +50,7 @@ def by_hand(placement: str) -> torch.Tensor:
 def test_two_workers_stepping_the_shared_state_follow_savns_formula():
     params = [torch.nn.Parameter(torch.zeros(6)) for _ in range(2)]
     optimizers = [SharedAdam([p], lr=LR, eps=EPS, amsgrad=True, eps_placement=where)
-                  for p, where in zip(params, ("savn", "torch"))]
+                  for p, where in zip(params, ("before_correction", "after_correction"))]
     for p in params:
         p.data.share_memory_()
     ctx = mp.get_context("spawn")
@@ -62,7 +62,7 @@ def test_two_workers_stepping_the_shared_state_follow_savns_formula():
         proc.join(timeout=120)
     assert [proc.exitcode for proc in procs] == [0, 0]
     assert [opt.steps for opt in optimizers] == [STEPS, STEPS]  # both workers' steps, on one shared count
-    savn, torch_rule = by_hand("savn"), by_hand("torch")
+    savn, torch_rule = by_hand("before_correction"), by_hand("after_correction")
     assert torch.allclose(params[0].data.double(), savn, rtol=1e-5, atol=0)
     assert torch.allclose(params[1].data.double(), torch_rule, rtol=1e-5, atol=0)
     # torch's placement moves these parameters 2-6x further in 10 steps: it would fail SAVN's formula
@@ -71,12 +71,12 @@ def test_two_workers_stepping_the_shared_state_follow_savns_formula():
 
 
 def test_the_placement_is_a_choice_of_the_shared_adam():
-    assert load_config("navigation_a3c.yaml").algo.adam_eps_placement == "savn"
-    assert load_config("navigation_savn.yaml").algo.adam_eps_placement == "savn"
-    assert load_config("navigation_a2c.yaml").algo.adam_eps_placement == "torch"
+    assert load_config("navigation_a3c.yaml").algo.adam_eps_placement == "before_correction"
+    assert load_config("navigation_savn.yaml").algo.adam_eps_placement == "before_correction"
+    assert load_config("navigation_a2c.yaml").algo.adam_eps_placement == "after_correction"
     with pytest.raises(ConfigError, match="applies to the shared Adam of a3c, savn; algo.name=a2c"):
-        load_config("navigation_a2c.yaml", ["algo.adam_eps_placement=savn"])
-    with pytest.raises(ConfigError, match="algo.adam_eps_placement='before' is not allowed; choose one of: savn, torch"):
+        load_config("navigation_a2c.yaml", ["algo.adam_eps_placement=before_correction"])
+    with pytest.raises(ConfigError, match="algo.adam_eps_placement='before' is not allowed; choose one of: before_correction, after_correction"):
         load_config("navigation_a3c.yaml", ["algo.adam_eps_placement=before"])
     with pytest.raises(ValueError, match="eps_placement='x'"):
         SharedAdam([torch.nn.Parameter(torch.zeros(1))], lr=LR, eps=EPS, amsgrad=True, eps_placement="x")

@@ -54,5 +54,10 @@ def test_the_curve_averages_the_runs_per_env_step_count():
     assert mean == pytest.approx(0.7) and (low, high) == pytest.approx((0.7 - half, 0.7 + half), rel=1e-4)
     assert rows[0]["own_basis"] == (1.0, 1.0, 1.0) and rows[0]["largest_share"][0] == pytest.approx(0.4)
     assert trained_alpha.curve(records, "train")[1]["accuracy"][0] == pytest.approx(0.35)
+    assert rows[0]["return"] is None  # no run logged anything
+    records[1]["logged"], records[2]["logged"] = {"return": 3.0, "pred_error": 0.2}, {"return": 5.0, "pred_error": 0.2}
+    rows = trained_alpha.curve(records)
+    assert rows[0]["return"][0] == 4.0 and rows[0]["pred_error"] == (0.2, 0.2, 0.2) and rows[1]["return"] is None
     table = trained_alpha.curve_markdown(rows).splitlines()
-    assert len(table) == 4 and table[2].startswith("| 100 | 2 | 0.45 [")
+    assert len(table) == 4 and table[2].startswith("| 100 | 2 | 0.45 [") and table[2].endswith("| 0.200 [0.200, 0.200] |")
+    assert table[3].endswith("| – | – |")

@@ -2,12 +2,20 @@
 measures it, and the refusals."""
 import json
 
+import mlflow
 import pytest
 
 from src.analysis.trained_alpha import curve as curve_of, curve_markdown, measure_checkpoint
 from src.errors import ConfigError
+from src.run.checkpoints import load_checkpoint
+from src.runtime.tracking import tracking_uri
 from tiny import tiny_multiscene_run
 from tools import trained_alpha
+
+
+def trained_alpha_uri(checkpoint):
+    cfg, _, ckpt = load_checkpoint(checkpoint)
+    return ckpt["mlflow"].get("tracking_uri") or tracking_uri(cfg)
 
 
 def test_every_checkpoint_of_a_run_folder_in_step_order(tmp_path, capsys):
@@ -18,6 +26,10 @@ def test_every_checkpoint_of_a_run_folder_in_step_order(tmp_path, capsys):
     assert curve.read_text().startswith("test scenes:\n\n" + curve_markdown(curve_of(records), "test"))
     assert "train scenes:" in curve.read_text() and curve.with_suffix(".png").stat().st_size > 1000
     assert [r["env_steps"] for r in records] == [1024, 2048]
+    client = mlflow.MlflowClient(trained_alpha_uri(records[-1]["checkpoint"]))
+    run_id = load_checkpoint(records[-1]["checkpoint"])[2]["mlflow"]["run_id"]
+    logged = [m for m in client.get_metric_history(run_id, "variance/prediction_error") if m.step <= 1024]
+    assert records[0]["logged"]["pred_error"] == (max(logged, key=lambda m: m.step).value if logged else None)
     assert records[-1]["test"] == measure_checkpoint(records[-1]["checkpoint"], 8)["test"]
     assert capsys.readouterr().out.count("| test |") == 2
     (tmp_path / "empty").mkdir()
