@@ -2,14 +2,16 @@
 
     python -m tools.regime_mechanism [--settings no_cue,default,...] [--critics baseline,dynamic]
         [--grid the map's --settings] [--seeds 10] [--first-seed 0] [--steps 40960] [--alpha-episodes 256]
-        [--tracking-uri URI] [--docs DIR] [overrides key=value ...]
+        [--tracking-uri URI] [--docs DIR] [--same-as regime_map.json] [overrides key=value ...]
 
 It reads the finished cells of tools/regime_map.py's sweep (the same --critics, --seeds, --steps
 and overrides name the same sweep) and, per setting, checks whether the dynamic critic works the
 way the paper says (alpha tracks the scene's cluster, Eq. 8-9): the curves, the trained alpha of
 each dynamic run's final checkpoint on fresh episodes (src/analysis/trained_alpha.py; a run whose
 checkpoint is gone is listed as such) and the contribution tables' cluster summaries
-(src/analysis/mechanism.py). --settings defaults to the whole --grid.
+(src/analysis/mechanism.py). --settings defaults to the whole --grid. --same-as checks that the
+runs are a recorded map's runs run again (for their checkpoints): each run's regime-map measures
+against the recorded run of the same setting, critic and seed.
 Outputs <docs>/mechanism_<setting>.{md,json,png} and the trained alpha of every setting,
 <docs>/mechanism_alpha.md (default docs/regime_map). Exit 0; 2 on bad
 arguments or when the sweep or a setting's runs are missing.
@@ -46,6 +48,8 @@ def parse_args(argv):
     p.add_argument("--docs", type=Path, default=Path("docs/regime_map"), help="where the outputs are written")
     p.add_argument("--reps", type=int, default=1000, help="bootstrap resamples of the curve bands")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the trained-alpha measure")
+    p.add_argument("--same-as", type=Path, default=None,
+                   help="a recorded regime_map.json: check that these runs are its runs run again (their measures)")
     p.add_argument("overrides", nargs="*", help="the regime map's overrides (they name its sweep)")
     args = p.parse_args(argv)
     names = [s for s in (args.settings or args.grid).split(",") if s]
@@ -53,6 +57,13 @@ def parse_args(argv):
     if bad or not names or not set(names) <= set(args.grid.split(",")):
         raise ConfigError(f"--settings {args.settings!r}: names from --grid ({args.grid})")
     require_positive(args, "threads")
+    args.record = None
+    if args.same_as is not None:
+        try:
+            args.record = json.loads(args.same_as.read_text())
+            args.record["runs"][0]["setting"]
+        except (OSError, ValueError, KeyError, IndexError, TypeError) as e:
+            raise ConfigError(f"--same-as {args.same_as}: not a readable regime_map.json ({type(e).__name__})") from None
     if args.alpha_episodes < 0:
         raise ConfigError(f"--alpha-episodes must be >= 0, got {args.alpha_episodes}")
     argv_map = ["--settings", args.grid, "--critics", args.critics, "--seeds", str(args.seeds),
@@ -88,6 +99,11 @@ def main(argv=None) -> int:
         mechanism.plot(s, args.docs / f"mechanism_{g}.png")
         print(md)
     overview = mechanism.alpha_overview(summaries)
+    if args.same_as:
+        check = mechanism.same_as(runs, args.record)
+        overview += (f"\nThe same runs as {args.same_as.name}: {check['identical']} of {check['compared']} runs have "
+                     f"identical regime-map measures (largest difference {check['max_abs_diff']:.3g})"
+                     + (f"; not in it: {check['missing']}" if check["missing"] else "") + ".\n")
     (args.docs / "mechanism_alpha.md").write_text(overview)
     print(overview)
     return 0

@@ -75,7 +75,7 @@ def gather(client, done: dict, grid: regime.Grid, names: list, alpha_episodes: i
             if g not in out or i not in done:
                 continue
             run = done[i][0]
-            rec = {"seed": seed, "run_id": run.info.run_id, "curves": {}}
+            rec = {"seed": seed, "run_id": run.info.run_id, "curves": {}, "measures": regime.run_measures(client, run)}
             for metric in CURVES:
                 rec["curves"][metric] = curve(client, run.info.run_id, metric)
             if critic == "dynamic":
@@ -93,6 +93,28 @@ def gather(client, done: dict, grid: regime.Grid, names: list, alpha_episodes: i
         if not all(by.values()):
             raise ConfigError(f"setting {g}: no finished runs of {[c for c, r in by.items() if not r]} in the sweep")
     return out
+
+
+def same_as(runs: dict, record: dict) -> dict:
+    """Are `runs` (gather's) the runs of a recorded regime map (its regime_map.json) run again? Each
+    run's regime-map measures against the recorded run of the same setting, critic and seed:
+    {compared, identical, max_abs_diff, missing (not in the record)}."""
+    recorded = {(r["setting"], r["critic"], r["seed"]): r for r in record["runs"]}
+    compared = identical = 0
+    worst, missing = 0.0, []
+    for g, by in runs.items():
+        for critic, recs in by.items():
+            for rec in recs:
+                old = recorded.get((g, critic, rec["seed"]))
+                if old is None:
+                    missing.append((g, critic, rec["seed"]))
+                    continue
+                pairs = [(rec["measures"][m], old.get(m)) for m in regime.MEASURES]
+                diffs = [abs(a - b) for a, b in pairs if a is not None and b is not None]
+                compared += 1
+                identical += all(a == b for a, b in pairs)
+                worst = max([worst, *diffs])
+    return {"compared": compared, "identical": identical, "max_abs_diff": worst, "missing": missing}
 
 
 def summarize(g: str, by: dict, reps: int) -> dict:

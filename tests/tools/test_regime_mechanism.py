@@ -55,6 +55,18 @@ def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_pa
     ret = s["curves"]["charts/episode_return"]
     assert ret["baseline"]["n"] == 2 and np.isclose(ret["baseline"]["mean"][-1], 4.0)
     assert np.isclose(ret["dynamic"]["mean"][-1], 4.5)  # seeds 0 and 1: 4 + 0 and 4 + 1
+    record = {"runs": [{"setting": "clusters_2", "critic": c, "seed": r["seed"], **r["measures"]}
+                       for c, recs in mechanism.gather(client, tracker.children(parent, "FINISHED"), map_args.grid,
+                                                       ["clusters_2"], 0)["clusters_2"].items() for r in recs]}
+    record["runs"][3]["return_auc"] += 0.5  # dynamic, seed 1: another run
+    (tmp_path / "map.json").write_text(json.dumps(record))
+    again = tmp_path / "again"
+    assert mech.main(["--grid", "clusters_2", "--seeds", "2", "--tracking-uri", uri, "--docs", str(again), "--reps", "50",
+                      "--alpha-episodes", "0", "--same-as", str(tmp_path / "map.json")]) == 0
+    assert "3 of 4 runs have identical regime-map measures (largest difference 0.5)" in \
+        (again / "mechanism_alpha.md").read_text()
+    with pytest.raises(ConfigError, match="--same-as .*: not a readable regime_map.json"):
+        mech.parse_args(["--grid", "clusters_2", "--same-as", str(tmp_path / "nothere.json")])
     md = (docs / "mechanism_clusters_2.md").read_text()
     a = alpha["test"]
     assert f"| 0 | test | {a['steps']} | {a['accuracy']:.2f} | {a['largest_share']:.2f} | {a['nmi']:.2f} |" in md
