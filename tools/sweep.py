@@ -1,7 +1,7 @@
 """Ablation sweeps on the sweep engine (src/sweep.py, launched through submitit).
 
     python -m tools.sweep --games coinrun,caveflyer --variants baseline,dynamic,control --seeds 4 \\
-        --steps 50000000 [--launcher local --jobs 2 | --launcher slurm --partition P --gpus-per-task 1 ...]
+        --steps 50000000 [--launcher local --jobs 2 | --launcher slurm --time MIN --partition P --gpus-per-task 1 ...]
         [--experiment NAME] [--name NAME] [--tracking-uri URI] [--out DIR] [overrides key=value ...]
     python -m tools.sweep --configs navigation_a3c.yaml,navigation_dynamic_a3c.yaml --seeds 3 --steps 6000000
     ... --collect       no training: the cells' status; the parent is marked FINISHED when all are

@@ -1,7 +1,7 @@
 """Advantage variance against the number of training levels (paper App. B, Fig. 8): a resumable sweep.
 
     python -m tools.variance_saturation --config coinrun_baseline.yaml --levels 10,50,100,500,1000
-        --steps 5000000 --seeds 3 [--launcher local --jobs 2 | --launcher slurm --partition P ...]
+        --steps 5000000 --seeds 3 [--launcher local --jobs 2 | --launcher slurm --time MIN --partition P ...]
         [--levels-key env.num_levels] [--name NAME] [--tracking-uri URI] [--out DIR] [overrides key=value ...]
     ... --init          create the sweep's parent run only (then run cells anywhere)
     ... --cell INDEX    run one cell in this process, skipped if already finished

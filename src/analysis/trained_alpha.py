@@ -162,7 +162,8 @@ def curve_markdown(rows: list, split: str = "test") -> str:
 
 def write_curve(records: list, path: Path) -> None:
     """The curve as markdown at `path` (test scenes, then train) and a figure beside it (.png):
-    argmax-alpha accuracy against the largest cluster's share, and the NMI, per split."""
+    argmax-alpha accuracy against the largest cluster's share, and the NMI: per split the mean and
+    its interval, and each run's test line (a run: the checkpoints of one folder)."""
     rows = {split: curve(records, split) for split in ("test", "train")}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n\n".join(f"{split} scenes:\n\n{curve_markdown(r, split)}" for split, r in rows.items()) + "\n")
@@ -173,6 +174,11 @@ def write_curve(records: list, path: Path) -> None:
             mean, low, high = (np.array([row[measure][i] for row in r]) for i in range(3))
             ax.plot(x, mean, marker="o", label=split)
             ax.fill_between(x, low, high, alpha=0.2)
+        runs = {}
+        for rec in records:  # each run's own test line (a run: the checkpoints of one folder)
+            runs.setdefault(str(Path(rec["checkpoint"]).parent), []).append((rec["env_steps"], rec["test"][measure]))
+        for i, line in enumerate(runs.values()):
+            ax.plot(*zip(*sorted(line)), color="grey", lw=0.8, alpha=0.6, label="each run (test)" if i == 0 else None)
         if measure == "accuracy":
             ax.plot(x, [row["largest_share"][0] for row in rows["test"]], "k--", lw=1, label="largest share")
         ax.set(xlabel="env steps", ylabel=label)
