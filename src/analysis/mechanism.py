@@ -64,9 +64,11 @@ def checkpoint_of(run) -> Path | None:
 
 def gather(client, done: dict, grid: regime.Grid, names: list, alpha_episodes: int = 256) -> dict:
     """{setting: {critic: [run record]}} of `names` from a regime-map sweep's finished children
-    `done` ({cell: [run, ...]}): the CURVES, and for dynamic runs the trained-alpha measure of their
-    final checkpoint (None without one; `alpha_episodes` = 0: not measured), the cluster summary of
-    their final contribution table and the final confusion."""
+    `done` ({cell: [run, ...]}): the CURVES and the regime-map measures, and for dynamic runs the
+    trained-alpha measure of their final checkpoint (None without one; `alpha_episodes` = 0: not
+    measured), the cluster summary of their final contribution table and the final confusion. A
+    critic with no finished runs (e.g. the dynamic cells rerun alone, for their checkpoints) has
+    an empty list; a setting without dynamic runs is an error."""
     out = {g: {c: [] for c in grid.critics} for g in names}
     clusters = {g: load_config("multiscene_dynamic.yaml", list(regime.SETTINGS[g][0])).env.multiscene.num_clusters
                 for g in names}
@@ -89,9 +91,9 @@ def gather(client, done: dict, grid: regime.Grid, names: list, alpha_episodes: i
                 confusion = metric_history(client, run.info.run_id, "diagnostics/confusion")
                 rec["final_confusion"] = confusion[-1].value if confusion else None
             out[g][critic].append(rec)
-    for g, by in out.items():
-        if not all(by.values()):
-            raise ConfigError(f"setting {g}: no finished runs of {[c for c, r in by.items() if not r]} in the sweep")
+    for g, by in out.items():  # the other critics' curves are context: a store of dynamic runs alone will do
+        if not by.get("dynamic"):
+            raise ConfigError(f"setting {g}: no finished dynamic runs in the sweep")
     return out
 
 

@@ -11,6 +11,9 @@ warning or error from these libraries still shows.
               pytree helper triggers
   Gym         the four-line "unmaintained" notice printed on import (procgen imports gym 0.26)
   MLflow      the "Downloading artifacts" bar of a tool that reads artifacts back
+  Lightning   the hint that `srun` is on PATH but not used, on any machine with SLURM installed: a
+              run started outside SLURM is not a SLURM run, and the sweep engine's SLURM cells start
+              their training inside an srun task (src/sweep_cell.py), where Lightning does not warn
 """
 from __future__ import annotations
 
@@ -19,7 +22,8 @@ import os
 import warnings
 
 INFO_LOGGERS = ("lightning.pytorch", "lightning.fabric", "mlflow", "alembic")
-WARNING_MESSAGES = (r"`isinstance\(treespec, LeafSpec\)` is deprecated",)
+WARNING_MESSAGES = (r"`isinstance\(treespec, LeafSpec\)` is deprecated",
+                    r"The `srun` command is available on your system but is not used")
 
 
 def quiet_third_party() -> None:

@@ -58,6 +58,11 @@ def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_pa
     record = {"runs": [{"setting": "clusters_2", "critic": c, "seed": r["seed"], **r["measures"]}
                        for c, recs in mechanism.gather(client, tracker.children(parent, "FINISHED"), map_args.grid,
                                                        ["clusters_2"], 0)["clusters_2"].items() for r in recs]}
+    dynamic_only = {i: runs for i, runs in tracker.children(parent, "FINISHED").items() if map_args.cells[i][1] == "dynamic"}
+    alone = mechanism.gather(client, dynamic_only, map_args.grid, ["clusters_2"], 0)["clusters_2"]
+    assert alone["baseline"] == [] and [r["seed"] for r in alone["dynamic"]] == [0, 1]  # the dynamic cells rerun alone
+    with pytest.raises(ConfigError, match="setting clusters_2: no finished dynamic runs"):
+        mechanism.gather(client, {}, map_args.grid, ["clusters_2"], 0)
     record["runs"][3]["return_auc"] += 0.5  # dynamic, seed 1: another run
     (tmp_path / "map.json").write_text(json.dumps(record))
     again = tmp_path / "again"
