@@ -241,7 +241,8 @@ def main(argv=None) -> int:
             continue
         f.write_text(text.replace(old, new))
         try:
-            proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", test],
+            # -m "": the named test runs even where it is marked slow (the default addopts deselect those)
+            proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-m", "", "-p", "no:cacheprovider", test],
                                   cwd=ROOT, capture_output=True, text=True, timeout=900)
         finally:
             f.write_text(text)
