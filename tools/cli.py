@@ -51,7 +51,7 @@ def add_launcher_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--cpus-per-task", type=int, default=None, help="slurm CPUs per cell (default: submitit's)")
     g.add_argument("--mem", default=None, help="slurm --mem, e.g. 32G")
     g.add_argument("--time", type=int, default=None, help="slurm: each job's time limit in minutes, required "
-                   "(a cell that reaches it is checkpointed, requeued and resumed, as often as it takes)")
+                   "(a cell that reaches it is checkpointed, requeued and resumed, up to 1,000 times)")
     g.add_argument("--account", default=None, help="slurm account to charge")
     g.add_argument("--qos", default=None, help="slurm quality of service")
     g.add_argument("--setup", action="append", default=None,
