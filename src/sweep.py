@@ -308,9 +308,8 @@ def run(sweep: Sweep, launcher: str = "local", jobs: int = 1, slurm: dict | None
     if launcher not in ("local", "slurm"):
         raise ConfigError(f"--launcher {launcher!r}: expected local or slurm")
     executor = slurm_executor(sweep, slurm or {}, jobs) if launcher == "slurm" and only is None else None
-    created = not sweep.out.exists()
+    fresh_out = not sweep.out.exists()
     tracker, parent = open_sweep(sweep)
-    created = created and not tracker.children(parent)
     print(f"sweep {sweep.key}: parent run {parent}, {len(sweep.cells)} cells, experiment {sweep.experiment}",
           file=sys.stderr)
     done = tracker.children(parent, "FINISHED")
@@ -329,7 +328,7 @@ def run(sweep: Sweep, launcher: str = "local", jobs: int = 1, slurm: dict | None
         try:
             out["submitted"] = submit_slurm(sweep, tracker, parent, todo, executor)
         except (submitit_errors() + (OSError,)) as exc:
-            if created:  # nothing half-created: the parent and its folder go again
+            if fresh_out and not tracker.children(parent):  # nothing half-created: the parent and folder go again
                 tracker.client.delete_run(parent)
                 shutil.rmtree(sweep.out, ignore_errors=True)
             raise ConfigError(f"--launcher slurm: sbatch refused the array: {_submission_refused(exc)}") from None

@@ -65,6 +65,14 @@ def _jobs(tmp_path) -> list:
     return sweep_tool.json.loads((tmp_path / "sweep" / "slurm_jobs.json").read_text())["job_ids"]
 
 
+def _submit(argv, tmp_path, capsys) -> tuple:
+    """Submit the sweep; (its parent run, its one array task's job id)."""
+    assert sweep_tool.main(argv) == 0
+    parent = capsys.readouterr().out.strip()
+    (job,) = _jobs(tmp_path)
+    return parent, job
+
+
 def _queued(job: str) -> list:
     out = subprocess.run(["squeue", "-h", "-j", job.split("_")[0], "-o", "%i %T"], capture_output=True, text=True)
     return out.stdout.split("\n")[:-1]
@@ -135,9 +143,7 @@ def test_the_time_limit_signal_checkpoints_requeues_and_resumes_the_same_run(clu
     scancel --signal, as it arrives): CellJob.checkpoint stops the training with its checkpoint and
     submitit requeues the task, which resumes the same MLflow run to the end."""
     argv = _sweep(tmp_path, "trainer.checkpoint_every_n_updates=1", steps=8192)
-    assert sweep_tool.main(argv) == 0
-    parent = capsys.readouterr().out.strip()
-    (job,) = _jobs(tmp_path)
+    parent, job = _submit(argv, tmp_path, capsys)
     first = _first_run(tmp_path, parent, "update00001.ckpt")
     subprocess.run(["scancel", "--signal=USR2", job], check=True)
     _wait_until(lambda: "DUE TO JOB REQUEUE" in "".join(p.read_text() for p in (tmp_path / "sweep" / "submitit")
@@ -154,9 +160,7 @@ def test_the_time_limit_signal_checkpoints_requeues_and_resumes_the_same_run(clu
 @pytest.mark.timeout(900)
 def test_scancel_leaves_the_cell_killed_and_no_process_and_the_sweep_resumes_it(cluster, tmp_path, capsys):
     argv = _sweep(tmp_path, "trainer.checkpoint_every_n_updates=1", steps=8192)
-    assert sweep_tool.main(argv) == 0
-    parent = capsys.readouterr().out.strip()
-    (job,) = _jobs(tmp_path)
+    parent, job = _submit(argv, tmp_path, capsys)
     first = _first_run(tmp_path, parent, "update00001.ckpt")
     subprocess.run(["scancel", job], check=True)
     _wait_until(lambda: not _queued(job), 120, "the cancelled task to end", cluster)
@@ -175,9 +179,7 @@ def test_scancel_leaves_the_cell_killed_and_no_process_and_the_sweep_resumes_it(
 @pytest.mark.timeout(900)
 def test_a_two_device_cell_runs_as_two_tasks_joined_into_one_ddp_run(cluster, tmp_path, capsys):
     argv = _sweep(tmp_path, "trainer.devices=2", steps=2048)
-    assert sweep_tool.main(argv) == 0
-    parent = capsys.readouterr().out.strip()
-    (job,) = _jobs(tmp_path)
+    parent, job = _submit(argv, tmp_path, capsys)
     script = next((tmp_path / "sweep" / "submitit").glob("*_submission.sh")).read_text()
     assert "#SBATCH --ntasks-per-node=2" in script and "#SBATCH --nodes=1" in script
     _wait_until(lambda: not _queued(job), 600, "the two-task cell to end", cluster)

@@ -8,8 +8,9 @@ loss of src.algos.losses.a2c_loss on that segment (bootstrapped from V_hat unles
 ended; gamma 0.99, SAVN's tau = gae_lambda 1.0, entropy 0.01, value coefficient 0.5); clips its
 gradient to `algo.max_grad_norm` (100); copies it onto the shared parameters and steps the shared
 optimizer (SharedAdam: lr 1e-4, AMSGrad, eps 1e-3 added before the bias correction, as SAVN's).
-The LSTM state is carried across rollouts of an episode and detached between them. So each worker makes one optimizer step per rollout of at
-most 50 steps: many more steps per env step than A2C's one per num_workers x num_steps.
+The LSTM state is carried across rollouts of an episode and detached between them. So each
+worker makes one optimizer step per rollout of at most 50 steps: many more steps per env step
+than A2C's one per num_workers x num_steps.
 
 `A3CModule` lives in the main process: it holds the shared agent and optimizer (which Lightning
 checkpoints and restores) and consumes the workers' reports in `training_step` (manual
