@@ -30,6 +30,7 @@ from src.analysis.runs import children_by_cell
 from src.config import load_config
 from src.config.validation import validate
 from src.machine import usable_cores
+from src.runtime.quiet import quiet_loggers
 from src.runtime.tracking import check_tracking_uri, prepare_store
 from src.errors import ConfigError
 from src.sweep_cell import STOP_GRACE_S, CellJob
@@ -89,6 +90,7 @@ class Tracker:
     def __init__(self, sweep: Sweep, create: bool = True):
         import mlflow  # lazy: ~3 s; the sweep tools' one-line errors come before any store is opened
 
+        quiet_loggers()  # a new store's migrations print INFO lines otherwise
         check_tracking_uri(sweep.uri)
         if create:
             prepare_store(sweep.uri)
@@ -346,7 +348,7 @@ def status_table(sweep: Sweep, tracker: Tracker, parent: str, failures: list) ->
     """Markdown: each cell's labels, newest run, its status and, for failures, the exit code and log."""
     runs = tracker.children(parent)
     failed = {f["cell"]: f for f in failures}
-    names = [k for k, _ in sweep.cells[0].labels] if sweep.cells else []
+    names = [k for k, _ in sweep.cells[0].labels if k != "config"] if sweep.cells else []  # config: its own column
     lines = ["| cell | config | " + " | ".join(names) + " | status | run | note |",
              "|---|---|" + "---|" * len(names) + "---|---|---|"]
     for i, cell in enumerate(sweep.cells):
@@ -355,6 +357,6 @@ def status_table(sweep: Sweep, tracker: Tracker, parent: str, failures: list) ->
         if i in failed:
             note = f"exit {failed[i]['exit_code']}, log {failed[i]['log']}" + (f" ({failed[i]['error']})"
                                                                                if failed[i].get("error") else "")
-        lines.append(f"| {i} | {cell.config} | " + " | ".join(str(v) for _, v in cell.labels) +
+        lines.append(f"| {i} | {cell.config} | " + " | ".join(str(v) for k, v in cell.labels if k != "config") +
                      f" | {run.info.status if run else 'not run'} | {run.info.run_id if run else ''} | {note} |")
     return "\n".join(lines) + "\n"

@@ -282,3 +282,12 @@ def test_the_dynamic_critics_open_choices_are_checked_where_they_apply(config, o
     load_config("multiscene_dynamic.yaml", ["model.alpha_init_gain=1", "model.mu_bias_spread=0.5",
                                             "model.alpha_temperature=2", "algo.critic_lr_scale=3", "algo.balance_coef=0.1"])
     load_config("multiscene_baseline.yaml", ["algo.critic_lr_scale=3"])  # every critic head has its rate
+
+
+def test_true_values_with_a_normalised_reward_are_refused_in_one_line():
+    # V-hat trained on r/sigma against Monte Carlo values of r would mix units in every variance/* metric
+    with pytest.raises(ConfigError, match="diagnostics.true_values=true .* set algo.norm_reward=false") as err:
+        load_config("coinrun_dynamic.yaml", ["diagnostics.true_values=true"])
+    assert "\n" not in str(err.value)
+    assert load_config("coinrun_dynamic.yaml", ["diagnostics.true_values=true", "algo.norm_reward=false"]).diagnostics.true_values
+    assert load_config("multiscene_dynamic.yaml").diagnostics.true_values  # multiscene trains on raw rewards

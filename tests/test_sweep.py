@@ -252,3 +252,18 @@ def test_slurms_time_limit_signal_stops_the_cell_and_its_resubmission_resumes_it
     (run,) = client.search_runs([spec["exp_id"]], "tags.sweep_cell = '0'")
     assert run.info.run_id == first.info.run_id and run.info.status == "FINISHED"
     assert int(run.data.metrics["charts/env_steps"]) == 1280
+
+
+def test_the_status_table_has_one_column_per_label_and_the_config_once():
+    from types import SimpleNamespace
+
+    cells = [sweep.Cell("coinrun_baseline.yaml", ("seed=0",), (("config", "coinrun_baseline.yaml"), ("seed", 0))),
+             sweep.Cell("coinrun_dynamic.yaml", ("seed=1",), (("config", "coinrun_dynamic.yaml"), ("seed", 1)))]
+    s = sweep.Sweep("sweep", "t", "e", "sqlite:///x.db", cells)
+    fake = SimpleNamespace(children=lambda parent: {})
+    table = sweep.status_table(s, fake, "parent", [{"cell": 1, "exit_code": -9, "log": "cell1.log"}])
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in table.splitlines()]
+    assert rows[0] == ["cell", "config", "seed", "status", "run", "note"]
+    assert rows[2] == ["0", "coinrun_baseline.yaml", "0", "not run", "", ""]
+    assert rows[3] == ["1", "coinrun_dynamic.yaml", "1", "not run", "", "exit -9, log cell1.log"]
+    assert {len(r) for r in rows} == {6}

@@ -16,8 +16,9 @@ in seeds]; the run is `python -m src.train --config multiscene_<critic>.yaml <se
 seed=S trainer.total_steps=X [overrides]` on the sweep engine (src/sweep.py: one MLflow parent,
 nested children, finished cells skipped, killed ones resumed from their checkpoint, local jobs or a
 SLURM array). The measures, the paired comparison and the power statement are src/analysis/regime.py's.
-Outputs: <out>/regime_map.{json,md,png}, logged to the parent run and copied to --docs (default
-docs/regime_map). Each run records the parent run (store) it was measured in: --previous takes an
+Outputs: <out>/regime_map.{json,md,png} (--out, default outputs/regime_map/<sweep key>), logged to
+the parent run; copied into --docs only when it is given (--docs docs/regime_map refreshes the
+published files; without it nothing under docs/ is written). Each run records the parent run (store) it was measured in: --previous takes an
 earlier regime_map.json of this sweep (another machine's store), or of another sweep with the same
 --steps and overrides (e.g. without control), for the cells this store has not finished; it may be
 given more than once (the first file that has a cell fills it). Exit 0 when every cell finished, 1
@@ -58,7 +59,9 @@ def parse_args(argv):
     p.add_argument("--name", default=None, help="parent run name (default regime_map)")
     p.add_argument("--tracking-uri", default=None, help="MLflow store (default: the config's)")
     p.add_argument("--out", type=Path, default=None, help="default outputs/regime_map/<sweep_key>")
-    p.add_argument("--docs", type=Path, default=Path("docs/regime_map"), help="where the figure and table are copied")
+    p.add_argument("--docs", type=Path, default=None, metavar="DIR",
+                   help="also copy regime_map.{json,md,png} here (docs/regime_map refreshes the published files); "
+                        "default: not copied, nothing under docs/ is written")
     p.add_argument("--previous", type=Path, action="append", default=[],
                    help="a regime_map.json written from another store, of this sweep or of one with the same --steps "
                         "and overrides: its runs fill the cells (setting, critic, seed) this store has not "

@@ -2,7 +2,7 @@
 
     python -m tools.regime_mechanism [--settings no_cue,default,...] [--critics baseline,dynamic]
         [--grid the map's --settings] [--seeds 10] [--first-seed 0] [--steps 40960] [--alpha-episodes 256]
-        [--tracking-uri URI] [--docs DIR] [--same-as regime_map.json] [overrides key=value ...]
+        [--tracking-uri URI] [--out DIR] [--docs DIR] [--same-as regime_map.json] [overrides key=value ...]
 
 It reads the finished cells of tools/regime_map.py's sweep (the same --critics, --seeds, --steps
 and overrides name the same sweep) and, per setting, checks whether the dynamic critic works the
@@ -12,9 +12,12 @@ checkpoint is gone is listed as such) and the contribution tables' cluster summa
 (src/analysis/mechanism.py). --settings defaults to the whole --grid. --same-as checks that the
 runs are a recorded map's runs run again (for their checkpoints): each run's regime-map measures
 against the recorded run of the same setting, critic and seed.
-Outputs <docs>/mechanism_<setting>.{md,json,png} and the trained alpha of every setting,
-<docs>/mechanism_alpha.md (default docs/regime_map). Exit 0; 2 on bad
-arguments or when the sweep or a setting's runs are missing.
+Outputs <out>/mechanism_<setting>.{md,json,png} and the trained alpha of every setting,
+<out>/mechanism_alpha.md (--out, default outputs/regime_mechanism/<the map's sweep key>), copied
+into --docs only when it is given (--docs docs/regime_map refreshes the published files; without it
+nothing under docs/ is written). Exit 0; 2 on bad arguments or when the sweep or a setting's runs
+are missing (the same --grid, --critics, --seeds, --first-seed, --steps and overrides as the map's
+run name its sweep).
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ import torch
 
 from src import sweep
 from src.analysis import mechanism, regime
+from src.analysis.outputs import publish
 from src.cli import ArgumentParser
 from src.errors import ConfigError
 from src.runtime.quiet import quiet_third_party
@@ -45,7 +49,11 @@ def parse_args(argv):
                    help="fresh episodes per split for the trained-alpha measure (0: skip it)")
     p.add_argument("--steps", type=int, default=40960, help="the regime map's --steps")
     p.add_argument("--tracking-uri", default=None, help="the regime map's MLflow store (default: the config's)")
-    p.add_argument("--docs", type=Path, default=Path("docs/regime_map"), help="where the outputs are written")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="where the outputs are written (default outputs/regime_mechanism/<the map's sweep key>)")
+    p.add_argument("--docs", type=Path, default=None, metavar="DIR",
+                   help="also copy the outputs here (docs/regime_map refreshes the published files); "
+                        "default: not copied, nothing under docs/ is written")
     p.add_argument("--reps", type=int, default=1000, help="bootstrap resamples of the curve bands")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the trained-alpha measure")
     p.add_argument("--same-as", type=Path, default=None,
@@ -88,15 +96,17 @@ def main(argv=None) -> int:
     quiet_third_party()
     torch.set_num_threads(args.threads)  # one thread: torch's default pool spins on a shared 2-core machine
     runs = mechanism.gather(*finished_runs(map_args), map_args.grid, names, args.alpha_episodes)
-    args.docs.mkdir(parents=True, exist_ok=True)
-    summaries = []
+    out = args.out or Path("outputs/regime_mechanism") / map_args.grid.key
+    out.mkdir(parents=True, exist_ok=True)
+    summaries, files = [], []
     for g in names:
         s = mechanism.summarize(g, runs[g], args.reps)
         summaries.append(s)
-        (args.docs / f"mechanism_{g}.json").write_text(json.dumps(s, indent=1))
+        (out / f"mechanism_{g}.json").write_text(json.dumps(s, indent=1))
         md = mechanism.markdown(s)
-        (args.docs / f"mechanism_{g}.md").write_text(md)
-        mechanism.plot(s, args.docs / f"mechanism_{g}.png")
+        (out / f"mechanism_{g}.md").write_text(md)
+        mechanism.plot(s, out / f"mechanism_{g}.png")
+        files += [out / f"mechanism_{g}.{ext}" for ext in ("json", "md", "png")]
         print(md)
     overview = mechanism.alpha_overview(summaries)
     if args.same_as:
@@ -104,7 +114,8 @@ def main(argv=None) -> int:
         overview += (f"\nThe same runs as {args.same_as.name}: {check['identical']} of {check['compared']} runs have "
                      f"identical regime-map measures (largest difference {check['max_abs_diff']:.3g})"
                      + (f"; not in it: {check['missing']}" if check["missing"] else "") + ".\n")
-    (args.docs / "mechanism_alpha.md").write_text(overview)
+    (out / "mechanism_alpha.md").write_text(overview)
+    publish([*files, out / "mechanism_alpha.md"], copy_to=args.docs)
     print(overview)
     return 0
 

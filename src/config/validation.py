@@ -81,6 +81,9 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"algo.reward_norm_gamma={cfg.algo.reward_norm_gamma!r} must lie in (0, 1]")
     if not 0.0 <= cfg.algo.gae_lambda <= 1.0:
         raise ConfigError(f"algo.gae_lambda={cfg.algo.gae_lambda!r} must lie in [0, 1]")
+    if cfg.diagnostics.true_values and cfg.algo.norm_reward:
+        raise ConfigError("diagnostics.true_values=true compares V-hat with Monte Carlo values of the raw rewards, "
+                          "but algo.norm_reward=true trains V-hat on normalised ones: set algo.norm_reward=false")
     for key in ("algo.ent_coef", "algo.vf_coef", "algo.max_grad_norm", "trainer.torch_threads", "env.num_threads"):
         if not OmegaConf.select(cfg, key) >= 0:  # also rejects nan
             raise ConfigError(f"{key}={OmegaConf.select(cfg, key)!r} must be >= 0")

@@ -1,4 +1,4 @@
-"""Advantage variance E[psi^2] and value error E[(R - V_hat)^2] over the rollout (Eq. 4-5), per level.
+"""Advantage variance E[psi^2] and value error E[(R - V_hat)^2] over the rollout (Eq. 3-5), per level.
 
 psi is the raw GAE advantage (before PPO's per-minibatch normalization). R is the empirical
 discounted return (GAE with lambda = 1, bootstrapped only where the rollout is cut): with the

@@ -170,8 +170,22 @@ def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -
             else OtherRankRun(plan.run_id)
         _set_status(logger, "RUNNING", strict=True, resumed_from=plan.checkpoint, resumed_at_env_steps=plan.env_steps,
                     resumes=plan.resumes + 1, **{"resume.total_steps": cfg.trainer.total_steps})
+        _clear_stop_tags(logger)
         return _fit(cfg, module, datamodule, logger, plan.checkpoint.parent, guard, callbacks,
                     ckpt_path=str(plan.checkpoint))
+
+
+STOP_TAGS = ("failure", "interrupted", "resume_checkpoint", "sweep_failure")  # why the last attempt stopped
+
+
+def _clear_stop_tags(logger) -> None:
+    """A resumed run drops the tags of its last attempt's stop (`resumes` and `resumed_from` keep the count),
+    so that a run that then finishes carries no stale failure."""
+    if not hasattr(logger, "experiment"):
+        return  # a non-zero DDP rank: rank zero owns the run
+    client = logger.experiment
+    for key in set(STOP_TAGS) & set(client.get_run(logger.run_id).data.tags):
+        client.delete_tag(logger.run_id, key)
 
 
 def exit_code(exc: BaseException) -> tuple[int, str] | None:

@@ -102,6 +102,10 @@ def plan_resume(target: str, config: str | None = None, overrides=()) -> ResumeP
         check_tracking_uri(uri)
     except TrackingError as exc:
         raise TrackingError(f"checkpoint '{path}' logs to run {run_id}, but: {exc}") from None
+    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
+        # a client would create an empty store there: a refused resume must leave nothing behind
+        raise CheckpointError(f"checkpoint '{path}' belongs to MLflow run {run_id} in {uri}, a store that does not "
+                              "exist (moved? put the store, or a link to it, back at that path)")
     client = MlflowClient(uri)
     try:
         run = client.get_run(run_id)

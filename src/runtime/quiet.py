@@ -23,7 +23,15 @@ import warnings
 
 INFO_LOGGERS = ("lightning.pytorch", "lightning.fabric", "mlflow", "alembic")
 WARNING_MESSAGES = (r"`isinstance\(treespec, LeafSpec\)` is deprecated",
-                    r"The `srun` command is available on your system but is not used")
+                    r"The `srun` command is available on your system but is not used",
+                    r"Encountered `nan` values in tensor")  # a NaN loss: the guard stops the run in one line
+
+
+def quiet_loggers() -> None:
+    """Only the INFO loggers (MLflow's and alembic's store migrations, Lightning's): for a tool that
+    opens a store without starting Lightning. Call after `import mlflow`, which sets its own level."""
+    for name in INFO_LOGGERS:
+        logging.getLogger(name).setLevel(logging.WARNING)
 
 
 def quiet_third_party() -> None:
@@ -32,8 +40,7 @@ def quiet_third_party() -> None:
     import lightning.pytorch  # noqa: F401
     import mlflow  # noqa: F401
 
-    for name in INFO_LOGGERS:
-        logging.getLogger(name).setLevel(logging.WARNING)
+    quiet_loggers()
     logging.getLogger("lightning.pytorch.loggers.mlflow").setLevel(logging.ERROR)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     for message in WARNING_MESSAGES:

@@ -113,13 +113,16 @@ def _check_sqlite(uri: str, path: Path) -> None:
 def check_tracking_uri(uri: str, timeout: int = 5) -> None:
     """Fail fast if the tracking store cannot be used: before any run is created, not hours later.
 
-    sqlite and file stores: the folder can be created and written (an existing sqlite file must be
-    a database); servers (http, https, databricks, database URIs): one short request, no retries.
+    sqlite stores: the folder can be created and written (an existing sqlite file must be a database);
+    file stores: refused as MLflow 3 refuses them, unless MLFLOW_ALLOW_FILE_STORE=true; servers (http, https, databricks, database URIs): one short request, no retries.
     """
     if uri.startswith("sqlite:///"):
         return _check_sqlite(uri, Path(uri[len("sqlite:///"):]))
     if uri.startswith("file:") or "://" not in uri:
         folder = uri[len("file://"):] if uri.startswith("file://") else uri.removeprefix("file:")
+        if os.environ.get("MLFLOW_ALLOW_FILE_STORE", "").lower() not in ("true", "1"):
+            raise TrackingError(f"MLflow tracking store {uri}: MLflow 3 refuses file stores (MLFLOW_ALLOW_FILE_STORE=true "
+                                f"allows one); use sqlite:///{Path(folder).as_posix().rstrip('/') or '.'}/mlflow.db")
         return _check_folder(uri, Path(folder))
     from mlflow.tracking import MlflowClient  # lazy: mlflow loads ~3 s; src.train imports this module before the config is checked
 

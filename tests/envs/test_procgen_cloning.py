@@ -49,5 +49,5 @@ def test_procgen_can_clone_and_its_runs_ask_for_monte_carlo_values_only_explicit
     assert PROCGEN_SPEC.supports_cloning is True  # an honest capability, as multiscene's and navigation's
     cfg = load_config("coinrun_dynamic.yaml")
     assert not cfg.diagnostics.true_values and not any(isinstance(c, TrueValueCallback) for c in make_diagnostics(cfg))
-    on = load_config("coinrun_dynamic.yaml", ["diagnostics.true_values=true"])
+    on = load_config("coinrun_dynamic.yaml", ["diagnostics.true_values=true", "algo.norm_reward=false"])
     assert any(isinstance(c, TrueValueCallback) for c in make_diagnostics(on))

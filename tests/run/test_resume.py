@@ -139,6 +139,9 @@ def test_resume_continues_the_same_run_without_gap_or_duplicate(interrupted, tmp
     client = mlflow.MlflowClient(uri)
     run = client.get_run(stop.run_id)
     assert run.info.status == "FINISHED" and run.data.tags["resumes"] == "1"
+    # the last attempt's stop tags went with the resume: a finished run carries no stale interruption
+    assert not {"interrupted", "resume_checkpoint", "failure"} & set(run.data.tags), run.data.tags
+    assert run.data.tags["resumed_from"] == str(stop.checkpoint)
     assert probe.precision[0] == saved_precision == run.data.params["trainer.precision"]
     assert probe.precision[1] == ("MixedPrecision" if saved_precision == "bf16-mixed" else "Precision")
     for key in ("losses/policy", "losses/value", "charts/env_steps", "charts/SPS"):
@@ -184,3 +187,30 @@ def test_second_sigint_interrupts_at_once():
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
     assert signal.getsignal(signal.SIGINT) is SIGINT_AT_START
+
+
+def test_a_checkpoint_whose_store_is_gone_is_refused_and_no_store_is_created(interrupted, tmp_path, capsys):
+    import torch
+
+    _, _, stop = interrupted
+    ckpt = torch.load(stop.checkpoint, map_location="cpu", weights_only=False)
+    gone = tmp_path / "moved" / "mlflow.db"
+    ckpt["mlflow"]["tracking_uri"] = f"sqlite:///{gone}"
+    moved = tmp_path / "last.ckpt"
+    torch.save(ckpt, moved)
+    assert main(["--resume", str(moved), "trainer.total_steps=99999"]) == 2  # a budget left, whatever ran before
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "a store that does not exist" in err[0], err
+    assert not gone.exists() and not gone.parent.exists()  # a client would have created an empty store
+
+
+def test_a_file_store_is_refused_before_anything_is_created(tmp_path, monkeypatch):
+    from src.runtime.tracking import TrackingError, check_tracking_uri
+
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
+    for uri in (str(tmp_path / "mlruns"), f"file://{tmp_path}/mlruns", "./mlruns"):
+        with pytest.raises(TrackingError, match="MLflow 3 refuses file stores .* use sqlite:///"):
+            check_tracking_uri(uri)
+    assert not (tmp_path / "mlruns").exists()
+    monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")  # MLflow's own opt-out
+    check_tracking_uri(f"file://{tmp_path}/mlruns")

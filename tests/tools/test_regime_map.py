@@ -42,6 +42,23 @@ def test_every_setting_of_the_fixed_grid_loads_for_every_critic_and_cells_are_or
             rm.parse_args(bad)
 
 
+def test_by_default_the_map_writes_under_outputs_and_nothing_under_docs(tmp_path, monkeypatch):
+    """Run from a clone's root (here tmp_path) as the docs show it: the outputs go to --out's default
+    under outputs/, and docs/ (the published files) is written only with an explicit --docs."""
+    monkeypatch.chdir(tmp_path)
+    argv = ["--settings", "default", "--seeds", "1", "--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db"]
+    args = rm.parse_args(argv)
+    assert args.docs is None and rm.definition(args).out == Path("outputs/regime_map") / args.grid.key
+    assert rm.main([*argv, "--init"]) == 0
+    assert rm.main([*argv, "--collect"]) == 1  # no cell has run: the map of nothing, its cells missing
+    out = tmp_path / "outputs" / "regime_map" / args.grid.key
+    assert sorted(p.name for p in out.iterdir()) == ["regime_map.json", "regime_map.md", "regime_map.png"]
+    assert not (tmp_path / "docs").exists()
+    assert rm.main([*argv, "--collect", "--docs", "published"]) == 1
+    assert sorted(p.name for p in (tmp_path / "published").iterdir()) == sorted(p.name for p in out.iterdir())
+    assert not (tmp_path / "docs").exists()
+
+
 @pytest.mark.slow  # ~2 min: four real tiny training runs
 def test_a_tiny_real_regime_map_writes_its_table_figure_and_parent_artifacts(tmp_path, mlflow_uri):
     docs = tmp_path / "docs"

@@ -16,7 +16,7 @@ from tools import regime_map as rm
 from tools import regime_mechanism as mech
 
 
-def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_path):
+def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_path, monkeypatch):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     # a real checkpoint of a 2-cluster dynamic agent, which the seed-0 dynamic cell names as its own
     folder = str(tiny_multiscene_run(tmp_path, "env.multiscene.num_clusters=2"))
@@ -42,9 +42,14 @@ def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_pa
             if seed == 0:
                 client.set_tag(rid, "checkpoint_dir", folder)
         client.set_terminated(rid, "FINISHED")
-    docs = tmp_path / "docs"
+    # the default run, from a clone's root (here tmp_path): its outputs under outputs/, nothing under docs/
+    monkeypatch.chdir(tmp_path)
     assert mech.main(["--grid", "clusters_2", "--seeds", "2", "--tracking-uri", uri,
-                      "--docs", str(docs), "--reps", "50", "--alpha-episodes", "16"]) == 0
+                      "--reps", "50", "--alpha-episodes", "16"]) == 0
+    docs = tmp_path / "outputs" / "regime_mechanism" / map_args.grid.key
+    assert not (tmp_path / "docs").exists()
+    assert sorted(p.name for p in docs.iterdir()) == ["mechanism_alpha.md", "mechanism_clusters_2.json",
+                                                       "mechanism_clusters_2.md", "mechanism_clusters_2.png"]
     s = json.loads((docs / "mechanism_clusters_2.json").read_text())
     alpha = s["dynamic_runs"][0]["alpha"]
     want = trained_alpha.measure_checkpoint(Path(folder) / "last.ckpt", 16, seed=0)
@@ -65,11 +70,14 @@ def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_pa
         mechanism.gather(client, {}, map_args.grid, ["clusters_2"], 0)
     record["runs"][3]["return_auc"] += 0.5  # dynamic, seed 1: another run
     (tmp_path / "map.json").write_text(json.dumps(record))
-    again = tmp_path / "again"
-    assert mech.main(["--grid", "clusters_2", "--seeds", "2", "--tracking-uri", uri, "--docs", str(again), "--reps", "50",
+    again, published = tmp_path / "again", tmp_path / "published"  # --out, and --docs: a copy of every output
+    assert mech.main(["--grid", "clusters_2", "--seeds", "2", "--tracking-uri", uri, "--out", str(again),
+                      "--docs", str(published), "--reps", "50",
                       "--alpha-episodes", "0", "--same-as", str(tmp_path / "map.json")]) == 0
     assert "3 of 4 runs have identical regime-map measures (largest difference 0.5)" in \
         (again / "mechanism_alpha.md").read_text()
+    assert sorted(p.name for p in published.iterdir()) == sorted(p.name for p in again.iterdir())
+    assert (published / "mechanism_alpha.md").read_text() == (again / "mechanism_alpha.md").read_text()
     with pytest.raises(ConfigError, match="--same-as .*: not a readable regime_map.json"):
         mech.parse_args(["--grid", "clusters_2", "--same-as", str(tmp_path / "nothere.json")])
     md = (docs / "mechanism_clusters_2.md").read_text()

@@ -1,0 +1,196 @@
+"""The user docs as a product: no history, no dead paths, and figures equal to the files they quote.
+
+The pages are the README, docs/*.md and docs/first_hour/README.md. The Markdown files under
+docs/<folder>/ (tables a tool wrote, the pre-registered plan, mutation records) are records, each
+with the run or commit it was made on, and are not checked for history.
+"""
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "docs" / "first_hour" / "README.md"]
+
+# What tells history rather than the current state, in prose (code, inline code and link targets removed).
+HISTORY = {
+    "a work period": r"\b(sittings?|work periods?)\b",
+    "an issue number": r"\bissues? #?\d+",
+    "a commit named as 'this commit'": r"\b(this|that|the last|an earlier|a later) commit\b",
+    "a change narrated": r"\bnow (also )?(is |are )?[a-z]+(s|ed)\b|\bno longer\b|\bwas fixed\b|\bused to\b"
+                         r"|\bpreviously\b|\bnot (yet|anymore)\b|\byet\b(?=[.,;:)])|\bnobody has\b|\bas before\b",
+    "a bare commit hash": r"(?<![\w/.#-])(?=[0-9a-f]*\d)(?=[0-9a-f]*[a-f])[0-9a-f]{7,40}(?![\w/.-])",
+    "a date": r"\b20\d\d-\d\d-\d\d\b",
+}
+
+
+def prose(text: str) -> str:
+    text = re.sub(r"```.*?```", "", text, flags=re.S)
+    text = re.sub(r"<!--.*?-->", "", text, flags=re.S)
+    text = re.sub(r"`[^`\n]*`", "", text)
+    return re.sub(r"\]\([^)]*\)", "]", text)
+
+
+def history_hits(text: str) -> list:
+    p = prose(text)
+    return [f"{name}: ...{p[max(0, m.start() - 40):m.end() + 20]}...".replace("\n", " ")
+            for name, pattern in HISTORY.items() for m in re.finditer(pattern, p)]
+
+
+def test_the_history_check_catches_each_kind_and_passes_the_present_tense():
+    for text in ["Measured in the third sitting.", "as issue 30 moved it", "passed at this commit",
+                 "the tool now reports it", "which now works", "it is no longer a lead", "Before this was fixed",
+                 "the code without it (a76faf9) was slower", "on 2026-12-22 at noon", "Nobody has run it yet.",
+                 "those rows are not rerun yet.", "(the same flags: as before)"]:
+        assert history_hits(text), text
+    for text in ["the record `behaviour_b7ce7ff.json`", "see [a](speed/gpu_ab_1.json)", "fits in the memory free now",
+                 "Yet the fitted head names it", "sweep `bd0458c289086b8d`", "256 episodes", "```\nabc1234f\n```"]:
+        assert not history_hits(text), text
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_user_docs_tell_the_current_state_not_its_history(page):
+    hits = history_hits(page.read_text())
+    assert not hits, f"{page.relative_to(ROOT)}: " + " | ".join(hits)
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_repository_path_a_page_names_exists(page):
+    named = re.findall(r"`((?:src|tests|tools|configs|docs)/[\w./-]+)`", page.read_text())
+    named += [m for m in re.findall(r"\]\(([\w./-]+\.\w+)(?:#[\w-]*)?\)", page.read_text()) if "://" not in m]
+    base = ROOT if page.name == "README.md" and page.parent == ROOT else page.parent
+    missing = [p for p in named if not (ROOT / p).exists() and not (base / p).exists() and not p.isupper()
+               and not re.search(r"[A-Z]{3,}", p)]
+    assert not missing, f"{page.relative_to(ROOT)} names paths that do not exist: {missing}"
+
+
+def test_the_planted_bugs_table_is_the_tools_own_list():
+    from tools.quality.planted_bugs import table
+
+    assert table() in (ROOT / "docs" / "testing.md").read_text(), \
+        "docs/testing.md's planted-bug table differs from `python -m tools.quality.planted_bugs --table`"
+
+
+def test_the_suite_sentence_counts_what_pytest_collects():
+    from tools.quality.suite_record import BEGIN, END
+
+    page = (ROOT / "docs" / "testing.md").read_text()
+    stated = page.split(BEGIN)[1].split(END)[0]
+    m = re.search(r"(\d+) tests, passed in .*; (\d+) more tests are marked `slow`", stated)
+    assert m, f"docs/testing.md's suite sentence is not tools.quality.suite_record's: {stated!r}"
+    counts = {}
+    for marker in ("not slow", "slow"):
+        out = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-m", marker, "-p",
+                              "no:cacheprovider"], cwd=ROOT, capture_output=True, text=True, timeout=600).stdout
+        counts[marker] = int(re.search(r"(\d+)(?:/\d+)? tests? (?:collected|selected)", out).group(1))
+    assert (int(m[1]), int(m[2])) == (counts["not slow"], counts["slow"]), (
+        f"docs/testing.md states {m[1]} tests and {m[2]} slow; pytest collects {counts['not slow']} and "
+        f"{counts['slow']}: run `python -m tools.quality.suite_record` to measure and restate them")
+    assert "tests in" not in prose((ROOT / "README.md").read_text()), "the README restates the suite's size"
+
+
+def test_the_suite_record_parses_pytests_closing_line_and_rewrites_only_its_sentence(tmp_path):
+    from tools.quality.suite_record import BEGIN, END, SUMMARY, sentence, write
+
+    m = SUMMARY.search("691 passed, 30 deselected, 3 warnings in 825.31s (0:13:45)")
+    assert (m["passed"], m["deselected"], m["seconds"], m["failed"]) == ("691", "30", "825.31", None)
+    assert SUMMARY.search("2 failed, 689 passed, 30 deselected in 800.00s")["failed"] == "2"
+    text = sentence(691, 30, 825.31, "2-core AMD EPYC (family 25)", "on a fresh clone")
+    assert text.startswith("**The default suite:** 691 tests, passed in 825 s (13 min 45 s) on a 2-core AMD EPYC")
+    page = tmp_path / "t.md"
+    page.write_text(f"before\n{BEGIN}\nold\n{END}\nafter\n")
+    write(page, text)
+    assert page.read_text() == f"before\n{BEGIN}\n{text}\n{END}\nafter\n"
+
+
+# --- the regime map: the figures the README and docs/multiscene.md quote are the record's ------------------
+
+def _family(path: str) -> tuple:
+    from src.analysis.regime import family_summary
+
+    tests, line = family_summary(json.loads((ROOT / path).read_text()))
+    return tests, line
+
+
+def _numbers(fragment: str) -> list:
+    return [float(x.replace("−", "-")) for x in re.findall(r"[−+-]?\d+\.\d+|[−+-]?\d+", fragment)]
+
+
+def _matches(value: float, printed: str) -> bool:
+    """`printed` is `value` rounded to the printed decimals (or, for 2 significant digits, within them)."""
+    x = float(printed.replace("−", "-"))
+    decimals = len(printed.split(".")[1]) if "." in printed else 0
+    return abs(value - x) <= 0.5 * 10 ** -decimals + 1e-12
+
+
+def test_the_regime_maps_family_figures_are_the_records():
+    page = (ROOT / "docs" / "multiscene.md").read_text()
+    readme = (ROOT / "README.md").read_text()
+    for path, anchor in [("docs/regime_map/regime_map.json", "What the map says"),
+                         ("docs/regime_map/control/regime_map_control.json", "**Control runs**")]:
+        tests, _ = _family(path)
+        section = page[page.index(anchor):][:2500]
+        n = len(tests)
+        raw_t = sum(t[3]["p_t"] < 0.05 for t in tests)
+        raw_sf = sum(t[3]["p_signflip"] < 0.05 for t in tests)
+        holm = sum(t[3].get("p_holm", 1.0) < 0.05 for t in tests)
+        q = min(t[3]["q_bh"] for t in tests)
+        assert f"{n} tests" in section, (path, n)
+        assert re.search(rf"\b{raw_t} have a raw t-test p below 0\.05", section), (path, raw_t)
+        assert re.search(rf"\b{raw_sf}\b[^.]*sign[- ]flip", section), (path, raw_sf)
+        assert holm == 0 and re.search(r"none survives\s+\**Holm", section), (path, holm)
+        printed_q = re.search(r"smallest (?:Benjamini-Hochberg )?q is (\d\.\d+)", section)[1]
+        assert _matches(q, printed_q), (path, q, printed_q)
+        assert f"0 of {n}" in readme, (path, n)
+
+
+def test_the_regime_maps_leads_quote_a_recorded_difference_and_interval():
+    """Every 'd [lo, hi]' in the regime map's section of docs/multiscene.md is some recorded comparison."""
+    records = [t[3] for path in ("docs/regime_map/regime_map.json", "docs/regime_map/control/regime_map_control.json")
+               for t in _family(path)[0]]
+    page = (ROOT / "docs" / "multiscene.md").read_text()
+    section = page[page.index("## The regime map"):page.index("## Is it the paper's mechanism")]
+    quoted = re.findall(r"([−+]?\d+\.\d+) \[([−+]?\d+\.\d+), ([−+]?\d+\.\d+)\]", section)
+    assert len(quoted) >= 8, quoted
+    for d, lo, hi in quoted:
+        assert any(_matches(c["diff"], d) and _matches(c["ci_low"], lo) and _matches(c["ci_high"], hi)
+                   for c in records), f"docs/multiscene.md quotes {d} [{lo}, {hi}], which no comparison of the map has"
+
+
+def test_the_dry_run_shown_in_running_md_is_the_recorded_output():
+    """docs/running.md shows the quick look's --dry-run as an excerpt of the file it links, line for line."""
+    page = (ROOT / "docs" / "running.md").read_text()
+    shown = page[page.index("```\n# parameters:") + 4:]
+    shown = shown[:shown.index("```")].strip("\n").splitlines()
+    recorded = (ROOT / "docs" / "first_hour" / "quick_look_dry_run.txt").read_text().splitlines()
+    start = recorded.index(shown[0])
+    assert recorded[start:start + len(shown)] == shown
+    assert any(line.strip().startswith("recording") for line in shown), "the quick look records videos: its line is missing"
+
+
+SPEED_FILES = [("feed-forward, bf16", "ff_bf16.json"), ("feed-forward, fp32 NCHW", "ff_fp32_nchw.json"),
+               ("feed-forward, fp32", "ff_fp32.json"), ("LSTM", "lstm_bf16.json")]
+
+
+def test_the_speed_table_is_the_benchmarks_record():
+    """docs/speed.md's loop table quotes tools.benchmark's JSON files in docs/speed/, cell by cell."""
+    page = (ROOT / "docs" / "speed.md").read_text()
+    table = page[page.index("| agent, precision | critic | env steps/s |"):].split("\n\n")[0].splitlines()[2:]
+    agent, checked = "", 0
+    for row in table:
+        cells = [c.strip().strip("*") for c in row.strip("|").split("|")]
+        agent = cells[0] or agent
+        name = next(f for label, f in SPEED_FILES if agent.startswith(label))
+        rec = json.loads((ROOT / "docs" / "speed" / name).read_text())["variants"][cells[1]]
+        s = rec["summary"]
+        assert _matches(s["sps"], cells[2]) and _matches(s["iteration_seconds"], cells[3]), (row, name)
+        for k, cell in zip(("env", "inference", "update", "other"), cells[4:8]):
+            assert _matches(100 * s["fraction"][k], cell.rstrip("%")), (row, k)
+        assert _matches(rec["record"]["peak_rss_mib"] / 1024, cells[8]), (row, "peak RSS in GiB")
+        checked += 1
+    assert checked == 7
