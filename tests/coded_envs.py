@@ -17,6 +17,7 @@ class StubLearner:
 
     from src.algos.ppo import PPOModule as _PPO
     minibatch_schedule = _PPO.minibatch_schedule
+    minibatches = _PPO.minibatches
     minibatches_per_update = _PPO.minibatches_per_update
     del _PPO
 

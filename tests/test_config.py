@@ -291,3 +291,23 @@ def test_true_values_with_a_normalised_reward_are_refused_in_one_line():
     assert "\n" not in str(err.value)
     assert load_config("coinrun_dynamic.yaml", ["diagnostics.true_values=true", "algo.norm_reward=false"]).diagnostics.true_values
     assert load_config("multiscene_dynamic.yaml").diagnostics.true_values  # multiscene trains on raw rewards
+
+
+def test_the_cleanrl_config_is_ppo_procgens_defaults():
+    # cleanrl 1.2.0's cleanrl/ppo_procgen.py: its argparse defaults, its ProcgenEnv(num_levels=0, start_level=0,
+    # distribution_mode="easy"), NormalizeReward(gamma=args.gamma), reward clip 10, Adam eps 1e-5, no lr annealing
+    cfg = load_config("starpilot_cleanrl.yaml")
+    e, a = cfg.env, cfg.algo
+    assert (e.game, e.distribution_mode, e.num_levels, e.start_level, e.num_envs) == ("starpilot", "easy", 0, 0, 64)
+    assert (cfg.model.recurrent, cfg.model.critic, cfg.model.channels) == (False, "baseline", [16, 32, 32])
+    assert (a.name, a.num_steps, a.update_epochs, a.num_minibatches, a.lr, a.adam_eps) == ("ppo", 256, 3, 8, 5e-4, 1e-5)
+    assert (a.gamma, a.gae_lambda, a.clip_coef, a.clip_vloss, a.ent_coef, a.vf_coef, a.max_grad_norm, a.norm_adv) == \
+        (0.999, 0.95, 0.2, True, 0.01, 0.5, 0.5, True)
+    assert (a.norm_reward, a.reward_norm_gamma) == (True, 0.999)
+    assert load_config("starpilot_cleanrl.yaml", ["model.recurrent=true", "model.critic=dynamic"]).model.rl2_inputs
+
+
+def test_zero_levels_is_procgens_unlimited_and_a_negative_count_is_refused():
+    assert load_config("coinrun_baseline.yaml", ["env.num_levels=0"]).env.num_levels == 0
+    with pytest.raises(ConfigError, match=r"env.num_levels=-1 must be >= 0 \(0: Procgen's unlimited levels\)"):
+        load_config("coinrun_baseline.yaml", ["env.num_levels=-1"])

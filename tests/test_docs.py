@@ -194,3 +194,55 @@ def test_the_speed_table_is_the_benchmarks_record():
         assert _matches(rec["record"]["peak_rss_mib"] / 1024, cells[8]), (row, "peak RSS in GiB")
         checked += 1
     assert checked == 7
+
+
+def _triples(cells: list) -> list:
+    return [re.match(r"([\d.]+) \[([\d.]+), ([\d.]+)\]", c.strip()).groups() for c in cells]
+
+
+def test_navigations_table_2_is_the_paper_tables_record():
+    """docs/navigation.md's Table 2 rows quote tools.paper_table's table2.md, every mean and interval."""
+    def rows(text, header):
+        block = text[text.index(header):].split("\n\n")[0].splitlines()[2:]
+        return {r.strip("|").split("|")[0].strip(): [c.strip() for c in r.strip("|").split("|")[1:]] for r in block}
+
+    record = rows((ROOT / "docs" / "navigation_results" / "table2.md").read_text(), "| system | val spl |")
+    page = rows((ROOT / "docs" / "navigation.md").read_text(), "| system | chosen checkpoint")
+    assert set(record) <= set(page), set(record) - set(page)
+    for system, cells in record.items():
+        for got, want in zip(_triples(page[system][1:7]), _triples(cells[:6])):
+            assert all(_matches(float(w), g) for g, w in zip(got, want)), (system, got, want)
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor for a heading: lower case, punctuation dropped (not - or _), spaces to hyphens."""
+    text = re.sub(r"[`*]", "", heading.strip().lower())
+    text = re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", text)
+    return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def _anchors(page: Path) -> set:
+    text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)
+    seen, out = {}, set()
+    for h in re.findall(r"^#+ (.+)$", text, flags=re.M):
+        s = _slug(h)
+        out.add(s if s not in seen else f"{s}-{seen[s]}")
+        seen[s] = seen.get(s, 0) + 1
+    return out
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_link_to_a_section_names_a_heading_that_exists(page):
+    text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)
+    broken = []
+    for target, anchor in re.findall(r"\]\(([\w./-]*\.md)?#([^)\s]+)\)", text):
+        linked = (page.parent / target) if target else page
+        if linked.exists() and anchor not in _anchors(linked):
+            broken.append(f"{target}#{anchor}")
+    assert not broken, f"{page.relative_to(ROOT)} links to sections that do not exist: {broken}"
+
+
+def test_the_slug_follows_githubs_rule():
+    assert _slug("Before a long run: `--dry-run` and the memory preflight") == "before-a-long-run---dry-run-and-the-memory-preflight"
+    assert _slug("Is it the paper's mechanism? The trained α") == "is-it-the-papers-mechanism-the-trained-α"
+    assert _slug("Differences from allenai/savn and from the paper") == "differences-from-allenaisavn-and-from-the-paper"

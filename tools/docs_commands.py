@@ -33,7 +33,6 @@ the docs, every test named exists, every module named exists, the --help ones ru
 """
 from __future__ import annotations
 
-import argparse
 import fnmatch
 import os
 import re
@@ -46,6 +45,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
+
+from src.cli import ArgumentParser
 
 ROOT = Path(__file__).resolve().parents[1]
 REGISTRY = ROOT / "tools" / "docs_commands.yaml"
@@ -190,7 +191,7 @@ def run_one(command: str, keep: Path | None, label: str) -> tuple[int, float, st
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.docs_commands", description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="python -m tools.docs_commands", description=__doc__.split("\n")[0])
     mode = p.add_mutually_exclusive_group(required=True)
     mode.add_argument("--list", action="store_true", help="print each command with its page and check")
     mode.add_argument("--run", action="store_true", help="run the `run` and `tiny` checks in fresh copies")

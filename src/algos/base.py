@@ -136,6 +136,12 @@ class MinibatchModule(ActorCriticModule):
     def minibatches_per_update(self) -> int:
         """How many minibatches `minibatch_schedule` yields (the DataModule's epoch length)."""
 
+    def minibatches(self, storage) -> Iterator[dict]:
+        """The batches of one update from the rollout's storage: whole env sequences, in the
+        order of `minibatch_schedule`."""
+        for env_idx in self.minibatch_schedule(storage.num_envs):
+            yield storage.minibatch(env_idx)
+
     def make_datamodule(self):
         return RolloutDataModule(self.cfg, self)
 

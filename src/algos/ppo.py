@@ -1,8 +1,9 @@
 """Recurrent PPO (Schulman et al. 2017) as the ActorCriticModule's PPO form.
 
 One update is `update_epochs` shuffled passes over the rollout, each split into `num_minibatches`
-minibatches of whole env sequences (each starting from its stored LSTM state); one Adam step per
-minibatch on the clipped objective of src.algos.losses.ppo_loss.
+minibatches: of whole env sequences, each starting from its stored LSTM state (recurrent), or of
+single steps (feed-forward, as cleanrl's ppo_procgen); one Adam step per minibatch on the clipped
+objective of src.algos.losses.ppo_loss.
 """
 from __future__ import annotations
 
@@ -27,6 +28,17 @@ class PPOModule(MinibatchModule):
     def minibatch_schedule(self, num_envs: int):
         for _ in range(self.cfg.algo.update_epochs):
             yield from torch.randperm(num_envs).chunk(self.cfg.algo.num_minibatches)
+
+    def minibatches(self, storage):
+        """Recurrent: minibatches of whole env sequences (`minibatch_schedule`). Feed-forward: each
+        epoch shuffles the rollout's T x B single steps and splits them into `num_minibatches`, as
+        cleanrl's ppo_procgen and baselines' ppo2 do for a feed-forward policy."""
+        if self.cfg.model.recurrent:
+            yield from MinibatchModule.minibatches(self, storage)
+            return
+        for _ in range(self.cfg.algo.update_epochs):
+            for step_idx in torch.randperm(storage.num_steps * storage.num_envs).chunk(self.cfg.algo.num_minibatches):
+                yield storage.step_minibatch(step_idx)
 
     def minibatches_per_update(self) -> int:
         return self.cfg.algo.update_epochs * self.cfg.algo.num_minibatches

@@ -89,7 +89,7 @@ class NavigationConfig:
 class EnvConfig:
     name: str = "procgen"
     game: str = "coinrun"
-    num_levels: int = 500
+    num_levels: int = 500            # 0: Procgen's unlimited levels (cleanrl's ppo_procgen); the test split is then not held out
     start_level: int = 0
     distribution_mode: str = "hard"
     num_envs: int = 64

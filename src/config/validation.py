@@ -26,7 +26,7 @@ _CHOICES = {
     "env.multiscene.goal_layout": ("per_cluster", "shared"),
     "algo.adam_eps_placement": ADAM_EPS_PLACEMENTS,
 }
-_POSITIVE = ("env.num_levels", "env.num_envs", "model.num_basis", "model.hidden_size",
+_POSITIVE = ("env.num_envs", "model.num_basis", "model.hidden_size",
              "algo.num_steps", "algo.update_epochs", "algo.num_minibatches", "algo.lr",
              "algo.clip_coef", "algo.adam_eps", "env.test_num_levels", "algo.num_workers", "algo.worker_threads",
              "trainer.total_steps", "trainer.devices", "trainer.num_nodes", "trainer.collective_timeout_s", "trainer.checkpoint_every_n_updates",
@@ -229,6 +229,8 @@ def _validate_run_limits(cfg: DictConfig) -> None:
     """Seeds, Procgen's level ranges and modes, paths and test hooks."""
     if not 0 <= cfg.seed <= MAX_SEED:
         raise ConfigError(f"seed={cfg.seed} must lie in [0, {MAX_SEED}]")
+    if not cfg.env.num_levels >= 0:
+        raise ConfigError(f"env.num_levels={cfg.env.num_levels!r} must be >= 0 (0: Procgen's unlimited levels)")
     if cfg.env.name == "procgen":
         e = cfg.env
         games = PROCGEN_MODE_GAMES[e.distribution_mode]

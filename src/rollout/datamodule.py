@@ -41,13 +41,12 @@ class _RolloutIterable(IterableDataset):
         dm = self.dm
         with dm.trainer.profiler.profile("rollout"):  # the phase a failed DDP collective names
             dm.learner.receive(dm.collect(dm.learner.agent))
-        for env_idx in dm.learner.minibatch_schedule(dm.storage.num_envs):
-            yield dm.storage.minibatch(env_idx)
+        yield from dm.learner.minibatches(dm.storage)
 
 
 class RolloutDataModule(L.LightningDataModule):
-    """`learner`: anything with `agent`, `minibatch_schedule(num_envs)`, `minibatches_per_update()`
-    and `receive(rollout)`; src.algos.base.MinibatchModule is one."""
+    """`learner`: anything with `agent`, `minibatches(storage)`, `minibatches_per_update()` and
+    `receive(rollout)`; src.algos.base.MinibatchModule is one."""
 
     def __init__(self, cfg: DictConfig, learner):
         super().__init__()

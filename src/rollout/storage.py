@@ -95,6 +95,18 @@ class RolloutStorage:
             batch["state"] = tuple(s[:, env_idx] for s in self.init_state)
         return batch
 
+    def step_minibatch(self, step_idx: torch.Tensor) -> dict:
+        """Single steps of the flattened [T x B] rollout (index t * B + b), as one batch of
+        sequences of length 1 ([1, len(step_idx), ...]): a feed-forward agent's minibatch, drawn
+        over steps as cleanrl's ppo_procgen and baselines' ppo2 draw theirs."""
+        if self.init_state is not None:
+            raise ValueError("step minibatches are for a feed-forward agent: this storage holds a recurrent state")
+        step_idx = step_idx.to(self.device)
+        pick = lambda x: x.reshape(-1, *x.shape[2:])[step_idx].unsqueeze(0)  # noqa: E731
+        batch = {k: map_obs(pick, getattr(self, k)) for k in self.SEQUENCE_KEYS}
+        batch.update({k: pick(self.extras[k]) for k in self.REPLAYED if k in self.extras})
+        return batch
+
     # ---- across processes (A3C workers report their segments as plain numpy arrays) ---------
     def to_arrays(self) -> dict:
         """Every buffer as numpy (pickled by value: no shared-memory handle per tensor)."""

@@ -261,3 +261,46 @@ def test_the_balance_term_joins_the_loss_and_its_log_and_the_critic_can_learn_at
     assert {id(p) for p in groups[1]["params"]} == head and not head & {id(p) for p in groups[0]["params"]}
     assert sum(len(g["params"]) for g in groups) == len(list(scaled.agent.parameters()))
     assert len(plain.configure_optimizers().param_groups) == 1
+
+
+def test_feed_forward_minibatches_are_single_steps_shuffled_over_the_rollout_and_recurrent_ones_whole_envs():
+    """cleanrl's ppo_procgen and baselines' ppo2 draw a feed-forward policy's minibatches over the
+    T x B steps; the recurrent agent's stay whole env sequences with their initial state."""
+    from src.rollout.storage import RolloutStorage
+
+    T, B, M = 6, 8, 4
+    ff = _module("coinrun_baseline.yaml", "model.recurrent=false", f"env.num_envs={B}", f"algo.num_steps={T}",
+                 f"algo.num_minibatches={M}", "algo.update_epochs=3")
+    storage = RolloutStorage(T, B, (64, 64, 3))
+    storage.value.copy_(torch.arange(T * B, dtype=torch.float).view(T, B))  # step (t, b) holds t * B + b
+    storage.action.copy_(torch.arange(T * B).view(T, B) % 15)
+    torch.manual_seed(0)
+    batches = list(ff.minibatches(storage))
+    assert len(batches) == ff.minibatches_per_update() == 3 * M
+    epochs = []
+    for e in range(3):
+        steps = [b["value"].long() for b in batches[e * M:(e + 1) * M]]
+        assert all(s.shape == (1, T * B // M) for s in steps)
+        flat = torch.cat([s[0] for s in steps])
+        assert sorted(flat.tolist()) == list(range(T * B))  # every step once per epoch
+        epochs.append(flat.tolist())
+    for b in batches:  # each field of a step travels with it
+        assert torch.equal(b["action"], b["value"].long() % 15) and b["obs"].shape == (1, T * B // M, 64, 64, 3)
+        assert "state" not in b
+    assert len({tuple(e) for e in epochs}) == 3  # reshuffled every epoch
+    mixed = [len({i % B for i in batches[k]["value"][0].long().tolist()}) for k in range(M)]
+    assert max(mixed) > T * B // M // T  # a minibatch mixes envs and times, unlike whole sequences
+    # the agent takes the step minibatch as sequences of length one
+    out = ff.agent(batches[0]["obs"], batches[0]["prev_action"], batches[0]["prev_reward"], batches[0]["first"], None)
+    assert out["value"].shape == (1, T * B // M)
+
+    rec = _module("coinrun_baseline.yaml", f"env.num_envs={B}", f"algo.num_steps={T}", "algo.num_minibatches=4",
+                  "model.hidden_size=16")
+    rec_storage = RolloutStorage(T, B, (64, 64, 3), hidden_size=16)
+    rec_storage.value.copy_(storage.value)
+    for b in rec.minibatches(rec_storage):
+        assert b["value"].shape == (T, 2) and b["state"][0].shape == (1, 2, 16)
+        envs = b["value"][0].long().tolist()
+        assert torch.equal(b["value"], rec_storage.value[:, envs])
+    with pytest.raises(ValueError, match="feed-forward"):
+        rec_storage.step_minibatch(torch.arange(4))

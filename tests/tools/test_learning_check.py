@@ -1,0 +1,67 @@
+"""tools/benchmarks/learning_check.py: both sides put on one footing, the table's numbers by hand."""
+from __future__ import annotations
+
+import json
+
+import mlflow
+import numpy as np
+import pytest
+
+from src.stats import mean_ci
+from tools.benchmarks import learning_check as lc
+
+
+def test_episodes_are_averaged_per_update_of_16384_env_steps():
+    steps = np.array([100, 16384, 16385, 20000, 40000, 49152])
+    returns = np.array([1.0, 3.0, 5.0, 7.0, 2.0, 4.0])
+    x, y = lc.per_update(steps, returns)
+    assert x.tolist() == [16384, 32768, 49152]
+    assert y.tolist() == [2.0, 6.0, 3.0]  # an episode ending at the update's last step counts in it
+    m = lc.last_tenth(np.arange(1, 21) * 16384.0, np.arange(20.0))
+    assert m == mean_ci([18.0, 19.0])  # the updates past 90% of the run's env steps
+
+
+def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_runs(tmp_path, mlflow_uri):
+    ref = tmp_path / "cleanrl" / "seed1"
+    ref.mkdir(parents=True)
+    rows = [(16384 * k + 64 * j, float(k)) for k in range(10) for j in (1, 2)]
+    np.savetxt(ref / "returns.csv", rows, delimiter=",", header="env_step,episodic_return", comments="")
+    (ref / "meta.json").write_text(json.dumps({"seed": 1, "steps": 163840, "wall_seconds": 3600.0}))
+    client = mlflow.MlflowClient(mlflow_uri)
+    exp = client.create_experiment("starpilot")
+    for recurrent, critic, status in (("False", "baseline", "FINISHED"), ("True", "dynamic", "FINISHED")):
+        run = client.create_run(exp)
+        for k, v in {"env.num_levels": "0", "env.distribution_mode": "easy", "model.recurrent": recurrent,
+                     "model.critic": critic, "seed": "0"}.items():
+            client.log_param(run.info.run_id, k, v)
+        for k in range(1, 11):
+            client.log_metric(run.info.run_id, "charts/episode_return", 2.0 * k, step=16384 * k)
+            client.log_metric(run.info.run_id, "charts/env_steps", 16384 * k, step=16384 * k)
+        client.log_metric(run.info.run_id, "eval/train_levels/episode_return", 11.5, step=163840)
+        client.log_metric(run.info.run_id, "eval/test_levels/episode_return", 10.25, step=163840)
+        client.set_terminated(run.info.run_id, status)
+    other = client.create_run(exp)  # a StarPilot run of another setting is not part of the check
+    client.log_param(other.info.run_id, "env.num_levels", "500")
+    client.log_param(other.info.run_id, "env.distribution_mode", "easy")
+    untrained = tmp_path / "untrained.json"
+    untrained.write_text(json.dumps({"metrics": {"eval/train_levels/episode_return": 1.75,
+                                                 "eval/test_levels/episode_return": 1.5}}))
+    assert lc.main(["figure", "--tracking-uri", mlflow_uri, "--untrained", str(untrained), "--out", str(tmp_path)]) == 0
+    record = json.loads((tmp_path / "learning_check.json").read_text())
+    assert record["untrained"] == 1.75
+    labels = [r["label"] for r in record["runs"]]
+    assert labels == ["cleanrl ppo_procgen, seed 1", "project feed-forward, seed 0", "project LSTM (RL²) dynamic, seed 0"]
+    ref_row, ff_row = record["runs"][0], record["runs"][1]
+    # cleanrl: episodes at k*16384+64 and +128 fall in update k+1, whose mean is k; the last update past 90%: k = 9
+    assert ref_row["last_tenth"][0] == pytest.approx(9.0)
+    assert ff_row["last_tenth"][0] == pytest.approx(20.0) and ff_row["eval_train"] == 11.5 and ff_row["steps"] == 163840
+    table = (tmp_path / "learning_check.md").read_text()
+    assert "| project feed-forward, seed 0 | 163,840 | 20.00 [nan, nan] | 11.50 | 10.25 |" in table
+    assert (tmp_path / "learning_check.png").stat().st_size > 10_000
+
+
+def test_nothing_to_plot_and_a_missing_reference_venv_are_one_line_errors(tmp_path, mlflow_uri, capsys):
+    assert lc.main(["figure", "--tracking-uri", mlflow_uri, "--out", str(tmp_path)]) == 2
+    assert lc.main(["cleanrl", "--seed", "0", "--venv", str(tmp_path / "none"), "--out", str(tmp_path)]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 2 and "nothing to plot" in err[0] and "setup" in err[1], err
