@@ -83,11 +83,11 @@ def test_the_suite_sentence_counts_what_pytest_collects():
     stated = page.split(BEGIN)[1].split(END)[0]
     m = re.search(r"(\d+) tests, passed in .*; (\d+) more tests are marked `slow`", stated)
     assert m, f"docs/testing.md's suite sentence is not tools.quality.suite_record's: {stated!r}"
-    counts = {}
-    for marker in ("not slow", "slow"):
-        out = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-m", marker, "-p",
-                              "no:cacheprovider"], cwd=ROOT, capture_output=True, text=True, timeout=600).stdout
-        counts[marker] = int(re.search(r"(\d+)(?:/\d+)? tests? (?:collected|selected)", out).group(1))
+    out = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=600).stdout  # the default -m 'not slow'
+    found = re.search(r"(\d+)/(\d+) tests collected \((\d+) deselected\)", out)
+    assert found, out[-500:]
+    counts = {"not slow": int(found[1]), "slow": int(found[3])}
     assert (int(m[1]), int(m[2])) == (counts["not slow"], counts["slow"]), (
         f"docs/testing.md states {m[1]} tests and {m[2]} slow; pytest collects {counts['not slow']} and "
         f"{counts['slow']}: run `python -m tools.quality.suite_record` to measure and restate them")

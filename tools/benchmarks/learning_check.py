@@ -1,7 +1,7 @@
 """The Procgen learning check (docs/procgen.md): cleanrl's ppo_procgen as the reference, beside this project's runs.
 
     python -m tools.benchmarks.learning_check setup [--venv DIR]
-    python -m tools.benchmarks.learning_check cleanrl --seed S [--steps N] [--venv DIR] [--out DIR]
+    python -m tools.benchmarks.learning_check cleanrl --seed S [--steps N] [--threads T] [--venv DIR] [--out DIR]
     python -m tools.benchmarks.learning_check figure [--tracking-uri URI] [--untrained FILE] [--out DIR]
 
 `setup` makes the reference's own virtual environment (default outputs/learning_check/venv):
@@ -29,6 +29,7 @@ Outputs: <out>/learning_check.{png,md,json}. Exit 0; 2 on bad arguments or nothi
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -65,7 +66,7 @@ def setup(venv: Path) -> int:
     return 0
 
 
-def run_cleanrl(venv: Path, seed: int, steps: int, out: Path) -> int:
+def run_cleanrl(venv: Path, seed: int, steps: int, out: Path, threads: int = 0) -> int:
     python = venv / "bin" / "python"
     if not python.exists():
         raise ConfigError(f"no reference venv at {venv}: run `python -m tools.benchmarks.learning_check setup` first")
@@ -75,15 +76,16 @@ def run_cleanrl(venv: Path, seed: int, steps: int, out: Path) -> int:
     folder.mkdir(parents=True)
     start = time.time()
     with open(folder / "run.log", "w") as log:
+        env = {**os.environ, **({"OMP_NUM_THREADS": str(threads)} if threads else {})}  # torch's threads, as trainer.torch_threads
         rc = subprocess.run([str(python), "-m", "cleanrl.ppo_procgen", "--seed", str(seed), "--total-timesteps",
                              str(steps), "--cuda", "False", "--env-id", "starpilot"], cwd=folder, stdout=log,
-                            stderr=subprocess.STDOUT).returncode
+                            stderr=subprocess.STDOUT, env=env).returncode
     wall = time.time() - start
     if rc != 0:
         print(f"cleanrl seed {seed}: exit {rc}, log {folder / 'run.log'}", file=sys.stderr)
         return 1
     subprocess.run([str(python), "-c", EXPORT, str(folder)], check=True)
-    (folder / "meta.json").write_text(json.dumps({"seed": seed, "steps": steps, "wall_seconds": wall}))
+    (folder / "meta.json").write_text(json.dumps({"seed": seed, "steps": steps, "wall_seconds": wall, "threads": threads}))
     print(f"cleanrl seed {seed}: {steps} env steps in {wall / 60:.1f} min; {folder / 'returns.csv'}")
     return 0
 
@@ -178,16 +180,17 @@ def parse_args(argv):
     p = ArgumentParser(prog="python -m tools.benchmarks.learning_check", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True, help="setup, cleanrl or figure")
     s = sub.add_parser("setup", help="the reference's own venv")
-    s.add_argument("--venv", type=Path, default=OUT / "venv")
+    s.add_argument("--venv", type=Path, default=OUT / "venv", help="where the reference's venv goes")
     c = sub.add_parser("cleanrl", help="one reference run (not resumable)")
-    c.add_argument("--seed", type=int, required=True)
-    c.add_argument("--steps", type=int, default=500_000)
-    c.add_argument("--venv", type=Path, default=OUT / "venv")
-    c.add_argument("--out", type=Path, default=OUT)
+    c.add_argument("--seed", type=int, required=True, help="cleanrl's --seed")
+    c.add_argument("--steps", type=int, default=500_000, help="cleanrl's --total-timesteps")
+    c.add_argument("--venv", type=Path, default=OUT / "venv", help="the reference's venv (setup)")
+    c.add_argument("--out", type=Path, default=OUT, help="runs go to OUT/cleanrl/seed<S>/")
+    c.add_argument("--threads", type=int, default=0, help="torch threads of the reference (OMP_NUM_THREADS; 0: torch's default)")
     f = sub.add_parser("figure", help="the figure and table from both sides' stored runs")
-    f.add_argument("--tracking-uri", default="sqlite:///mlruns/mlflow.db")
+    f.add_argument("--tracking-uri", default="sqlite:///mlruns/mlflow.db", help="the project's MLflow store")
     f.add_argument("--untrained", type=Path, default=None, help="the JSON `src.evaluate --untrained` printed")
-    f.add_argument("--out", type=Path, default=OUT)
+    f.add_argument("--out", type=Path, default=OUT, help="reads OUT/cleanrl/, writes OUT/learning_check.{png,md,json}")
     args = p.parse_args(argv)
     if getattr(args, "steps", 1) <= 0 or getattr(args, "seed", 0) < 0:
         p.error("--steps must be > 0 and --seed >= 0")
@@ -200,7 +203,7 @@ def main(argv=None) -> int:
     if args.command == "setup":
         return setup(args.venv)
     if args.command == "cleanrl":
-        return run_cleanrl(args.venv, args.seed, args.steps, args.out)
+        return run_cleanrl(args.venv, args.seed, args.steps, args.out, args.threads)
     return figure(args.tracking_uri, args.untrained, args.out)
 
 

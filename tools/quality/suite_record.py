@@ -59,8 +59,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if not args.dry and (PAGE.read_text().count(BEGIN), PAGE.read_text().count(END)) != (1, 1):
         p.error(f"{PAGE} needs one {BEGIN} and one {END} marker")
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rf"], cwd=ROOT, capture_output=True, text=True)
-    sys.stdout.write(proc.stdout[-3000:])
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rf", "--durations=20"], cwd=ROOT, capture_output=True,
+                          text=True)
+    sys.stdout.write(proc.stdout[-6000:])  # the slowest tests and the closing line
     tail = [l for l in proc.stdout.splitlines() if SUMMARY.search(l)]
     m = SUMMARY.search(tail[-1]) if tail else None
     failed = {l.split()[1] for l in proc.stdout.splitlines() if l.startswith("FAILED ")}
