@@ -37,8 +37,8 @@ BUGS = [
  ("no reshuffle between epochs", "src/algos/ppo.py", "yield from torch.randperm(num_envs).chunk(", "yield from torch.arange(num_envs).chunk(",
   "tests/rollout/test_datamodule.py::test_the_iterable_collects_once_and_yields_every_env_once_per_epoch"),
  ("a rollout collected before every minibatch", "src/rollout/datamodule.py",
-  "        for env_idx in dm.learner.minibatch_schedule(dm.storage.num_envs):\n",
-  "        for env_idx in dm.learner.minibatch_schedule(dm.storage.num_envs):\n            dm.collect(dm.learner.agent)\n",
+  "        yield from dm.learner.minibatches(dm.storage)\n",
+  "        for batch in dm.learner.minibatches(dm.storage):\n            dm.collect(dm.learner.agent)\n            yield batch\n",
   "tests/rollout/test_datamodule.py::test_the_iterable_collects_once_and_yields_every_env_once_per_epoch"),
  ("the first N episodes instead of N per env", "src/rollout/evaluation.py",
   "                if done_count[ep[\"env\"]] < quota[ep[\"env\"]]:\n                    episodes.append(ep)",
@@ -225,6 +225,9 @@ BUGS = [
  ("the shared Adam adds eps after the bias correction (SAVN: before)", "src/algos/shared_adam.py",
   'if self.eps_placement == "before_correction":', "if False:",
   "tests/algos/test_shared_adam.py::test_two_workers_stepping_the_shared_state_follow_savns_formula"),
+ ("the feed-forward agent's step minibatches in rollout order, not shuffled (cleanrl: shuffled)", "src/algos/ppo.py",
+  "torch.randperm(storage.num_steps * storage.num_envs)", "torch.arange(storage.num_steps * storage.num_envs)",
+  "tests/algos/test_ppo.py::test_feed_forward_minibatches_are_single_steps_shuffled_over_the_rollout_and_recurrent_ones_whole_envs"),
 ]
 
 
