@@ -1,11 +1,14 @@
-"""`trainer.precision: auto`: bf16 autocast of the conv trunk only where the hardware makes it
-faster; and `trainer.accelerator: auto` for the asynchronous algorithms, which run on the CPU.
+"""`trainer.precision: auto`: bf16 autocast of the conv trunk only where the hardware does bf16
+dot products natively; and `trainer.accelerator: auto` for the asynchronous algorithms, which run
+on the CPU.
 
-With AMX-BF16, bf16-mixed updates are 1.7x as fast as fp32 (docs/speed.md), but without AMX
-the CPU emulates bf16 convolutions: a tiny CoinRun run took 30.0 s in bf16-mixed against 10.3 s
-in 32-true on an AVX-512 Xeon without AMX. GPUs before compute capability 8 (V100, T4) emulate
-bf16 too. So `auto` picks bf16-mixed on a CUDA device with native bf16 and on a CPU with
-AMX-BF16, 16-mixed (fp16 with Lightning's gradient scaler) on a CUDA device without native
+A CPU does bf16 convolutions natively with AMX-BF16 tiles (Sapphire Rapids and later) or with
+AVX-512 BF16 (`avx512_bf16`: Cooper Lake, Zen 4, Zen 5); oneDNN emulates them everywhere else
+(AVX2 only, or AVX-512 without `avx512_bf16`), 3-7x slower than fp32: a tiny CoinRun run took
+30.0 s in bf16-mixed against 10.3 s in 32-true on an AVX-512 Xeon without either (docs/speed.md).
+GPUs before compute capability 8 (V100, T4) emulate bf16 too. So `auto` picks bf16-mixed on a
+CUDA device with native bf16 and on a CPU whose /proc/cpuinfo flags name `amx_bf16` or
+`avx512_bf16`, 16-mixed (fp16 with Lightning's gradient scaler) on a CUDA device without native
 bf16, and 32-true elsewhere. The resolved values are what the run's config, MLflow params and
 checkpoint record: load_config resolves them, the one way a config is made (a resume takes the
 resolved values from its checkpoint).
@@ -19,13 +22,21 @@ from src.machine import on_cuda
 CPUINFO = Path("/proc/cpuinfo")
 
 
-def cpu_has_amx_bf16(cpuinfo: Path | None = None) -> bool:
-    """The CPU advertises the AMX-BF16 tile instructions (Linux /proc/cpuinfo flags)."""
+NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of native bf16 dot products
+
+
+def cpu_native_bf16(cpuinfo: Path | None = None) -> str | None:
+    """The first flag of NATIVE_BF16_FLAGS that the CPU advertises (Linux /proc/cpuinfo, whole
+    flags on the flags line), or None where bf16 would be emulated."""
     try:
         text = (cpuinfo or CPUINFO).read_text()
     except OSError:
-        return False
-    return any(line.startswith("flags") and "amx_bf16" in line.split() for line in text.splitlines())
+        return None
+    flags = set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.split())
+    return next((f for f in NATIVE_BF16_FLAGS if f in flags), None)
 
 
 def resolve_accelerator(accelerator: str, asynchronous: bool) -> str:
@@ -47,4 +58,4 @@ def resolve_precision(precision: str, accelerator: str) -> str:
         if not torch.cuda.is_available():
             return "32-true"
         return "bf16-mixed" if torch.cuda.is_bf16_supported(including_emulation=False) else "16-mixed"
-    return "bf16-mixed" if cpu_has_amx_bf16() else "32-true"
+    return "bf16-mixed" if cpu_native_bf16() else "32-true"

@@ -76,12 +76,13 @@ class Sweep:
                 f"logger.tags.sweep={self.key}", f"logger.tags.sweep_cell={index}",
                 *(f"logger.tags.sweep_{k}={v}" for k, v in cell.labels)]
 
-    def validate(self) -> None:
-        """Every cell's config and overrides load and validate (a ConfigError otherwise); nothing is created."""
+    def validate(self, only: int | None = None) -> None:
+        """Every cell's config and overrides load and validate (a ConfigError otherwise), or cell `only`'s
+        alone (one cell's job: the sweep's launch checked them all); nothing is created."""
         if not self.cells:
             raise ConfigError("the sweep has no cells")
-        for i, cell in enumerate(self.cells):
-            validate(load_config(cell.config, self.overrides(i, "0" * 32)))
+        for i in range(len(self.cells)) if only is None else [only]:
+            validate(load_config(self.cells[i].config, self.overrides(i, "0" * 32)))
 
 
 class Tracker:
@@ -287,9 +288,9 @@ def submit_slurm(sweep: Sweep, tracker: Tracker, parent: str, todo: list, execut
     return ids
 
 
-def open_sweep(sweep: Sweep, create: bool = True) -> tuple[Tracker, str | None]:
-    """Validate every cell, then find the parent run (or create it, and the output folder)."""
-    sweep.validate()
+def open_sweep(sweep: Sweep, create: bool = True, only: int | None = None) -> tuple[Tracker, str | None]:
+    """Validate every cell (or cell `only`), then find the parent run (or create it, and the output folder)."""
+    sweep.validate(only)
     tracker = Tracker(sweep, create)
     parent = tracker.find_parent()
     if parent is None and create:
@@ -311,7 +312,7 @@ def run(sweep: Sweep, launcher: str = "local", jobs: int = 1, slurm: dict | None
         raise ConfigError(f"--launcher {launcher!r}: expected local or slurm")
     executor = slurm_executor(sweep, slurm or {}, jobs) if launcher == "slurm" and only is None else None
     fresh_out = not sweep.out.exists()
-    tracker, parent = open_sweep(sweep)
+    tracker, parent = open_sweep(sweep, only=only)
     print(f"sweep {sweep.key}: parent run {parent}, {len(sweep.cells)} cells, experiment {sweep.experiment}",
           file=sys.stderr)
     done = tracker.children(parent, "FINISHED")

@@ -1,30 +1,42 @@
-"""`trainer.precision: auto` resolves to bf16-mixed only on hardware where bf16 pays off."""
+"""`trainer.precision: auto` resolves to bf16-mixed only on hardware that does bf16 natively."""
 from __future__ import annotations
 
 import pytest
 
 from src.config import load_config
 from src import precision
-from src.precision import cpu_has_amx_bf16, resolve_precision
+from src.precision import cpu_native_bf16, resolve_precision
 
-AMX = "processor\t: 0\nflags\t\t: fpu avx512f avx512bw amx_bf16 amx_tile amx_int8\n"
-NO_AMX = "processor\t: 0\nflags\t\t: fpu avx512f avx512bw avx512_vnni\n"
-
-
-def test_the_amx_flag_is_read_from_cpuinfo(tmp_path):
-    (tmp_path / "amx").write_text(AMX)
-    (tmp_path / "plain").write_text(NO_AMX)
-    (tmp_path / "near").write_text("flags\t\t: fpu amx_bf16x\nbugs\t\t: amx_bf16\n")
-    assert cpu_has_amx_bf16(tmp_path / "amx") is True
-    assert cpu_has_amx_bf16(tmp_path / "plain") is False
-    assert cpu_has_amx_bf16(tmp_path / "near") is False  # a whole flag on the flags line only
-    assert cpu_has_amx_bf16(tmp_path / "missing") is False
+# The four CPU kinds met (flags abridged from real /proc/cpuinfo lines): a Sapphire Rapids Xeon (AMX),
+# a Zen 5 EPYC (AVX-512 with avx512_bf16, no AMX), a Cascade Lake Xeon (AVX-512, no bf16), a Zen 3 EPYC (AVX2).
+CPU_KINDS = {
+    "amx": ("flags\t\t: fpu avx2 avx512f avx512bw avx512_vnni avx512_bf16 amx_bf16 amx_tile amx_int8\n",
+            "amx_bf16", "bf16-mixed"),
+    "avx512_bf16": ("flags\t\t: fpu avx2 avx512f avx512bw avx512_vnni avx512_bf16 avx512_vbmi2\n",
+                    "avx512_bf16", "bf16-mixed"),
+    "avx512": ("flags\t\t: fpu avx2 avx512f avx512bw avx512cd avx512dq avx512vl avx512_vnni\n", None, "32-true"),
+    "avx2": ("flags\t\t: fpu sse4_2 avx avx2 fma bmi2 sha_ni vaes vpclmulqdq\n", None, "32-true"),
+}
 
 
-@pytest.mark.parametrize("cpuinfo, expected", [(AMX, "bf16-mixed"), (NO_AMX, "32-true")])
-def test_auto_on_cpu_follows_amx_and_explicit_values_pass_through(tmp_path, monkeypatch, cpuinfo, expected):
+@pytest.mark.parametrize("kind", list(CPU_KINDS))
+def test_native_bf16_is_read_from_the_cpuinfo_flags(tmp_path, kind):
+    cpuinfo, flag, _ = CPU_KINDS[kind]
+    (tmp_path / "cpuinfo").write_text("processor\t: 0\n" + cpuinfo + "processor\t: 1\n" + cpuinfo)
+    assert cpu_native_bf16(tmp_path / "cpuinfo") == flag
+
+
+def test_only_whole_flags_on_the_flags_line_count(tmp_path):
+    (tmp_path / "near").write_text("flags\t\t: fpu amx_bf16x avx512_bf16_x\nbugs\t\t: amx_bf16 avx512_bf16\n")
+    assert cpu_native_bf16(tmp_path / "near") is None
+    assert cpu_native_bf16(tmp_path / "missing") is None
+
+
+@pytest.mark.parametrize("kind", list(CPU_KINDS))
+def test_auto_on_cpu_follows_native_bf16_and_explicit_values_pass_through(tmp_path, monkeypatch, kind):
     import torch
 
+    cpuinfo, _, expected = CPU_KINDS[kind]
     (tmp_path / "cpuinfo").write_text(cpuinfo)
     monkeypatch.setattr(precision, "CPUINFO", tmp_path / "cpuinfo")
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)

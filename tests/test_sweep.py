@@ -267,3 +267,17 @@ def test_the_status_table_has_one_column_per_label_and_the_config_once():
     assert rows[2] == ["0", "coinrun_baseline.yaml", "0", "not run", "", ""]
     assert rows[3] == ["1", "coinrun_dynamic.yaml", "1", "not run", "", "exit -9, log cell1.log"]
     assert {len(r) for r in rows} == {6}
+
+
+def test_one_cells_job_validates_its_own_cell_and_the_launch_validates_them_all(monkeypatch):
+    """A --cell job (a SLURM array task, a hand-written loop) loads one config, not the sweep's: a
+    240-cell regime map's cell spent minutes validating the other 239."""
+    cells = [sweep.Cell("multiscene_baseline.yaml", (f"seed={s}",)) for s in range(4)]
+    s = sweep.Sweep("sweep", "t", "e", "sqlite:///x.db", cells)
+    seeds = []
+    load = sweep.load_config
+    monkeypatch.setattr(sweep, "load_config", lambda name, overrides: (seeds.append(overrides[3]), load(name, overrides))[1])
+    s.validate(only=2)
+    assert seeds == ["seed=2"]
+    s.validate()
+    assert seeds == ["seed=2", "seed=0", "seed=1", "seed=2", "seed=3"]

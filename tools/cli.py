@@ -91,7 +91,8 @@ def run_sweep_modes(args, definition, finish) -> int:
     status)` collects, writes and logs the outputs and returns the exit code. Cells in
     `args.elsewhere` (if set) were measured in another store and are not run."""
     if args.init or args.collect or args.cell is not None:
-        tracker, parent = sweep.open_sweep(definition, create=args.init)
+        tracker, parent = sweep.open_sweep(definition, create=args.init,
+                                           only=args.cell if args.cell is not None and not args.collect else None)
         if parent is None:
             raise ConfigError(f"no sweep parent run with sweep_key={definition.key} in {definition.uri}; "
                               "run with --init first")

@@ -69,20 +69,26 @@ def load_config(name: Optional[str] = None, overrides: Optional[list] = None) ->
 
 
 def merge_overrides(cfg: DictConfig, overrides: Optional[list]) -> DictConfig:
-    """`key=value` items merged one at a time (an error names the item's key); ${...} resolved."""
+    """`key=value` items merged in order (an error names the item's key); ${...} resolved."""
     for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"override '{item}' is not of the form key=value "
                               f"(e.g. trainer.total_steps=20000)")
-    for item in overrides or []:
-        try:
-            layer = OmegaConf.from_dotlist([item])
-        except Exception as exc:  # OmegaConf grammar and yaml parser errors
-            raise ConfigError(f"bad override '{item}': {_one_line(exc)}") from None
-        try:
-            cfg = OmegaConf.merge(cfg, layer)
-        except OmegaConfBaseException as exc:
-            raise ConfigError(_merge_message(exc, item.split("=", 1)[0].strip())) from None
+    items = list(overrides or [])
+    try:  # one merge of them all (each merge copies the whole config) ...
+        merged = OmegaConf.merge(cfg, OmegaConf.from_dotlist(items))
+    except Exception:  # ... and on an error, one at a time, to name the item
+        for item in items:
+            try:
+                layer = OmegaConf.from_dotlist([item])
+            except Exception as exc:  # OmegaConf grammar and yaml parser errors
+                raise ConfigError(f"bad override '{item}': {_one_line(exc)}") from None
+            try:
+                cfg = OmegaConf.merge(cfg, layer)
+            except OmegaConfBaseException as exc:
+                raise ConfigError(_merge_message(exc, item.split("=", 1)[0].strip())) from None
+        merged = cfg
+    cfg = merged
     try:  # interpolations (${...}) are type-checked only when resolved
         OmegaConf.resolve(cfg)
     except OmegaConfBaseException as exc:

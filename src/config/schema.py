@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Union
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -171,7 +171,8 @@ class TrainerConfig:
     progress_bar: bool = True        # a whole-run bar on a terminal; plain lines off one (src/runtime/progress.py)
     log_every_s: float = 60.0        # off a terminal: one progress line this often (and one at each evaluation)
     torch_threads: int = 0           # 0: leave torch's default
-    compile: bool = False            # torch.compile the conv trunk (Module.compile: checkpoint keys unchanged)
+    compile: Union[bool, str] = False  # torch.compile the conv trunk (Module.compile: checkpoint keys unchanged);
+                                     # auto: where a timing at the run's start measures it faster (src/run/compile_choice.py)
     # Extra Lightning callbacks, each {_target_: package.module.Class, **kwargs} (src/run/trainer.py)
     callbacks: list = field(default_factory=list)
 

@@ -53,6 +53,11 @@ def validate(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if value not in choices:
             raise ConfigError(f"{key}={value!r} is not allowed; choose one of: {', '.join(choices)}")
+    if cfg.trainer.compile not in (True, False, "auto"):
+        raise ConfigError(f"trainer.compile={cfg.trainer.compile!r} is not allowed; choose one of: true, false, auto")
+    if cfg.trainer.compile == "auto" and cfg.trainer.devices * cfg.trainer.num_nodes > 1:
+        raise ConfigError("trainer.compile=auto times one process, and DDP ranks could choose differently: "
+                          "with trainer.devices x trainer.num_nodes > 1 give trainer.compile=true or false")
     for key in _POSITIVE:
         value = OmegaConf.select(cfg, key)
         if not value > 0:

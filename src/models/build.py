@@ -29,6 +29,6 @@ def build_agent(cfg: DictConfig):
                         recurrent=m.recurrent, rl2_inputs=m.rl2_inputs, channels=tuple(m.channels),
                         hidden_size=m.hidden_size, critic_options=options)
     agent.trunk.use_channels_last(cfg.trainer.channels_last)
-    if OmegaConf.select(cfg, "trainer.compile", default=False):
+    if OmegaConf.select(cfg, "trainer.compile", default=False) is True:  # `auto` is resolved by a run (src/run/compile_choice.py)
         agent.trunk.compile()  # in place: state_dict keys stay those of the eager module
     return agent

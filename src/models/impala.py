@@ -37,6 +37,7 @@ class ImpalaCNN(nn.Module):
     def __init__(self, obs_shape=(64, 64, 3), channels=(16, 32, 32), out_features: int = 256):
         super().__init__()
         h, w, c = obs_shape
+        self.obs_shape = tuple(obs_shape)  # (H, W, C) uint8 frames
         stages = []
         for out_c in channels:
             stages.append(ConvSequence(c, out_c))

@@ -36,7 +36,7 @@ from src.errors import ConfigError
 from src.machine import on_cuda, usable_cores
 from src.models.build import build_agent
 from src.rollout.runner import RecurrentRunner
-from src.run import memory
+from src.run import compile_choice, memory
 from src.runtime.quiet import quiet_third_party
 
 WARMUP_STEPS = 8
@@ -312,4 +312,7 @@ def _report(cfg: DictConfig, work: DictConfig, note: str, verbose: bool) -> tupl
         lines += ["", f"# time (estimate from a warm-up on {device}, {threads} torch threads: {WARMUP_STEPS} env "
                   f"steps, {FB_REPEATS} forward/backward passes, a checkpoint; diagnostics not included){note}",
                   "  " + time_estimate(cfg, warmup(work, device)) + busy]
+        if cfg.trainer.compile == "auto" and compile_choice.timed(cfg):
+            lines.append("  trainer.compile=auto: the run first times its trunk eager against compiled (a compilation, "
+                         "not in this estimate, which is eager)")
     return "\n".join(lines) + "\n", refused

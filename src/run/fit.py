@@ -123,7 +123,7 @@ def train(cfg: DictConfig, callbacks=()) -> dict:
     """Train one run; returns its MLflow run id, checkpoint folder and last logged metrics."""
     quiet_third_party()
     uri = tracking_uri(cfg)
-    module, datamodule, from_config = prepare_run(cfg, uri)  # checks first: a bad store fails in seconds
+    cfg, module, datamodule, from_config, extra_params = prepare_run(cfg, uri)  # checks first: a bad store fails in seconds
 
     callbacks = [*from_config, *callbacks]
     zero = rank_zero_only.rank == 0  # set by Lightning from the launcher's RANK/LOCAL_RANK/SLURM_PROCID
@@ -140,7 +140,7 @@ def train(cfg: DictConfig, callbacks=()) -> dict:
             try:
                 log_config(logger, cfg)
                 num_parameters = module.agent.num_parameters()
-                logger.log_hyperparams({"model.num_parameters": num_parameters})
+                logger.log_hyperparams({"model.num_parameters": num_parameters, **extra_params})
                 logger.log_metrics({"model/num_parameters": num_parameters}, step=0)
                 logger.experiment.set_tag(run_id, "checkpoint_dir", str(checkpoint_dir))
             except Exception as exc:
@@ -162,7 +162,7 @@ def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -
     plan = plan_resume(target, config, overrides)  # every check; nothing created yet
 
     cfg = plan.cfg
-    module, datamodule, from_config = prepare_run(cfg, plan.tracking_uri)  # as a fresh run's
+    cfg, module, datamodule, from_config, _ = prepare_run(cfg, plan.tracking_uri)  # as a fresh run's (params are a fresh run's)
     callbacks = [*from_config, *callbacks]
     with SignalGuard() as guard, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r"Checkpoint directory .* exists and is not empty")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import lightning as L
 import torch
@@ -22,7 +23,7 @@ from src.diagnostics.evaluation import EvaluationCallback
 from src.diagnostics.media import MediaCallback, media_enabled
 from src.errors import ConfigError
 from src.machine import on_cuda
-from src.run import memory
+from src.run import compile_choice, memory
 from src.runtime.distributed import ParameterSyncCheck, PhaseProfiler, RankZeroReportsFailures, ddp_strategy
 from src.runtime.progress import RunProgressBar
 from src.runtime.system_metrics import SystemMetricsCallback
@@ -117,14 +118,26 @@ def configure_cuda(accelerator: str) -> bool:
     return True
 
 
-def prepare_run(cfg: DictConfig, uri: str):
-    """(module, datamodule, config callbacks) of `cfg`, set up alike for a fresh and a resumed run:
-    the machine checks (preflight), torch's thread count, the seeds, then the objects."""
+class PreparedRun(NamedTuple):
+    cfg: DictConfig        # the run's config, trainer.compile resolved (auto -> true or false)
+    module: L.LightningModule
+    datamodule: L.LightningDataModule
+    callbacks: list        # those the config names
+    params: dict           # extra MLflow params for a fresh run (the compile timing of `auto`)
+
+
+def prepare_run(cfg: DictConfig, uri: str) -> PreparedRun:
+    """The objects of `cfg`, set up alike for a fresh and a resumed run: the machine checks
+    (preflight), torch's thread count, `trainer.compile: auto` timed, the seeds, then the objects."""
     preflight(cfg, uri)
 
     if cfg.trainer.torch_threads:
         torch.set_num_threads(cfg.trainer.torch_threads)
     configure_cuda(cfg.trainer.accelerator)
+    cfg, choice = compile_choice.resolve(cfg)
+    if choice is not None and rank_zero_only.rank == 0:
+        print(choice.line(), flush=True)
     L.seed_everything(cfg.seed, workers=True, verbose=False)  # a resume's checkpoint RNG states win later
     module = build_module(cfg)
-    return module, module.make_datamodule(), config_callbacks(cfg)
+    return PreparedRun(cfg, module, module.make_datamodule(), config_callbacks(cfg),
+                       choice.params() if choice is not None else {})

@@ -56,3 +56,29 @@ def test_compiled_trunk_matches_eager():
     a, b = eager(*args), compiled(*args)
     torch.testing.assert_close(b["value"], a["value"], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(b["logits"], a["logits"], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("recurrent", [True, False])
+def test_a_run_of_the_lstm_and_feed_forward_agents_compiles_one_trunk_graph_per_grad_mode(tmp_path, mlflow_uri,
+                                                                                          monkeypatch, recurrent):
+    """A real tiny run with trainer.compile=true, rollout (4 frames a step), minibatches (the LSTM's
+    2 env sequences x 32 steps, the feed-forward agent's 64 single steps) and two evaluations (8
+    envs, episodes ending unevenly): the graph-counting backend sees two graphs, one under no_grad
+    (the rollout's and evaluation's inference) and one with autograd (the minibatches; dynamo keys a
+    graph on the grad mode), so no batch size recompiles it."""
+    from src.models.impala import ImpalaCNN
+    from src.train import train
+    from tiny import tiny_cfg
+
+    grad_modes = []
+
+    def backend(gm, example_inputs):
+        grad_modes.append(torch.is_grad_enabled())
+        return gm.forward
+
+    compile_ = ImpalaCNN.compile
+    monkeypatch.setattr(ImpalaCNN, "compile", lambda self: compile_(self, backend=backend))
+    torch._dynamo.reset()
+    train(tiny_cfg(tmp_path, mlflow_uri, 2, "trainer.compile=true", f"model.recurrent={str(recurrent).lower()}",
+                   *SMALL, "eval.every_n_updates=1", "eval.num_envs=8", "eval.num_episodes=8"))
+    assert sorted(grad_modes) == [False, True]

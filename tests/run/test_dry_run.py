@@ -25,7 +25,8 @@ def _dry(tmp_path, config, *extra):
 
 
 def test_dry_run_reports_and_writes_nothing(tmp_path):
-    extra = ["trainer.total_steps=100000", "eval.every_n_updates=10", "trainer.checkpoint_every_n_updates=25"]
+    extra = ["trainer.total_steps=100000", "eval.every_n_updates=10", "trainer.checkpoint_every_n_updates=25",
+             "trainer.compile=auto"]
     proc = _dry(tmp_path, "multiscene_dynamic.yaml", *extra)
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = proc.stdout
@@ -50,6 +51,7 @@ def test_dry_run_reports_and_writes_nothing(tmp_path):
     assert "model:\n  critic: dynamic" in out and "seed: 0" in out  # the resolved config: the sections it uses
     assert "  multiscene:\n" in out and "  navigation:\n" not in out and "  savn:\n" not in out
     assert "\n  verdict: fits in the memory free now\n" in out
+    assert "  trainer.compile=auto: the run first times its trunk eager against compiled" in out
     assert not (tmp_path / "store").exists() and not (tmp_path / "out").exists()
 
 
