@@ -228,6 +228,15 @@ BUGS = [
  ("the feed-forward agent's step minibatches in rollout order, not shuffled (cleanrl: shuffled)", "src/algos/ppo.py",
   "torch.randperm(storage.num_steps * storage.num_envs)", "torch.arange(storage.num_steps * storage.num_envs)",
   "tests/algos/test_ppo.py::test_feed_forward_minibatches_are_single_steps_shuffled_over_the_rollout_and_recurrent_ones_whole_envs"),
+ ("trainer.compile=auto keeps the slower of eager and compiled", "src/run/compile_choice.py",
+  'faster = seconds["compiled"] < seconds["eager"]', 'faster = seconds["compiled"] > seconds["eager"]',
+  "tests/run/test_compile_choice.py::test_auto_takes_the_faster_of_eager_and_compiled_per_update"),
+ ("precision auto without AVX-512 BF16 (bf16 only with AMX)", "src/precision.py",
+  'NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")', 'NATIVE_BF16_FLAGS = ("amx_bf16",)',
+  "tests/test_precision.py::test_auto_on_cpu_follows_native_bf16_and_explicit_values_pass_through"),
+ ("a sweep's one-cell job validates every cell (minutes for the regime map's 240)", "src/sweep.py",
+  "for i in range(len(self.cells)) if only is None else [only]:", "for i in range(len(self.cells)):",
+  "tests/test_sweep.py::test_one_cells_job_validates_its_own_cell_and_the_launch_validates_them_all"),
 ]
 
 
