@@ -10,9 +10,13 @@ cells of a sweep on the sweep engine (src/sweep.py: one MLflow parent, nested ch
 cells skipped, killed ones resumed; cell index = 2 x seed + (0 for fp32, 1 for bf16)). Reported per
 precision, with 95% t-intervals over seeds (src/stats.py): the final evaluation returns, the
 final training return, and (where the env clones its state) the final value prediction error
-E[(V - V_hat)^2] of Eq. 5; the paired difference bf16 - fp32 by seed; P(bf16 > fp32) on the test
-return. Writes precision_check.md / .json to --out and logs them to the parent run. Exit 0 when
-every cell finished, 1 when some failed or are missing, 2 on bad arguments.
+E[(V - V_hat)^2] of Eq. 5. Paired by seed, bf16 - fp32: the mean with its t-interval, the t-test
+and the exact sign-flip test (src/stats.paired_test), Holm-adjusted over the measures. The
+verdict follows the rule fixed before the 10-seed check ran (docs/speed.md): on the final test
+return, bf16 changes learning when the sign-flip p < 0.05; it is equivalent when not, and the
+interval lies within +-MARGIN of fp32's mean; else inconclusive. Writes precision_check.md / .json
+to --out and logs them to the parent run. Exit 0 when every cell finished, 1 when some failed or
+are missing, 2 on bad arguments.
 """
 from __future__ import annotations
 
@@ -93,16 +97,38 @@ def summarize(final: dict) -> dict:
     for prec, values in final.items():
         rows[prec] = {k: dict(zip(("mean", "ci_low", "ci_high"), stats.mean_ci(np.array(v))), n=len(v))
                       for k, v in values.items() if len(v) >= 2}
+    tests = {}
     for key in METRICS:  # same seed, two precisions: the paired difference removes the seed's luck
         x, y = np.array(final["bf16-mixed"][key]), np.array(final["32-true"][key])
         if len(x) >= 2 and len(x) == len(y):
-            rows.setdefault("paired_difference", {})[key] = dict(zip(("mean", "ci_low", "ci_high"),
-                                                                     stats.mean_ci(x - y)), n=len(x))
+            tests[key] = stats.paired_test(x - y).as_dict()
+    if tests:
+        stats.adjust_family(list(tests.values()), key="p_perm")  # Holm and BH over the measures
+        rows["paired_difference"] = tests
+    rows["verdict"] = verdict(rows)
     x, y = np.array(final["bf16-mixed"]["return_test"]), np.array(final["32-true"]["return_test"])
     if len(x) >= 2 and len(x) == len(y):
         point, lo, hi = stats.probability_of_improvement_ci(x, y)
         rows["p_bf16_gt_fp32_test_return"] = {"p": point, "ci_low": lo, "ci_high": hi}
     return rows
+
+
+MARGIN = 0.02  # equivalence: the paired interval within +-2% of fp32's mean final test return
+
+
+def verdict(rows: dict) -> dict:
+    """The pre-registered rule on the final test return (module docstring)."""
+    d, fp32 = rows.get("paired_difference", {}).get("return_test"), rows.get("32-true", {}).get("return_test")
+    if d is None or fp32 is None:
+        return {"verdict": "not measured"}
+    bound = MARGIN * abs(fp32["mean"])
+    if d["p_perm"] < 0.05:
+        word = "changes learning"
+    elif -bound <= d["ci_low"] and d["ci_high"] <= bound:
+        word = "equivalent"
+    else:
+        word = "inconclusive"
+    return {"verdict": word, "margin": bound, "p_perm": d["p_perm"], "ci_low": d["ci_low"], "ci_high": d["ci_high"]}
 
 
 def markdown(rows: dict, args, parent: str) -> str:
@@ -117,6 +143,14 @@ def markdown(rows: dict, args, parent: str) -> str:
         d = rows["paired_difference"]
         cells = [f"{d[k]['mean']:+.4g} [{d[k]['ci_low']:+.4g}, {d[k]['ci_high']:+.4g}]" if k in d else "" for k in keys]
         lines.append("| bf16 − fp32 (paired by seed) | " + " | ".join(cells) + " |")
+        cells = [f"t {d[k]['p_t']:.3g}, sign flip {d[k]['p_perm']:.3g} (Holm {d[k]['p_holm']:.3g})" if k in d else ""
+                 for k in keys]
+        lines.append("| paired p, two-sided | " + " | ".join(cells) + " |")
+    v = rows.get("verdict", {})
+    if "margin" in v:
+        lines += ["", f"Verdict on the final test return (the rule fixed in advance: sign-flip p < 0.05, or the "
+                      f"interval within ±{v['margin']:.3g}, ±{MARGIN:.0%} of fp32's mean): **{v['verdict']}** "
+                      f"(p {v['p_perm']:.3g}, interval [{v['ci_low']:+.4g}, {v['ci_high']:+.4g}])"]
     if "p_bf16_gt_fp32_test_return" in rows:
         r = rows["p_bf16_gt_fp32_test_return"]
         lines += ["", f"P(bf16 > fp32) on the test return: {r['p']:.2f} [{r['ci_low']:.2f}, {r['ci_high']:.2f}]"]

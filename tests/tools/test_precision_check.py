@@ -42,8 +42,27 @@ def test_the_finals_per_precision_and_their_paired_difference_as_by_hand(tmp_pat
     assert np.isclose(rows["32-true"]["return_test"]["mean"], 2.0)
     p = rows["p_bf16_gt_fp32_test_return"]["p"]
     assert np.isclose(p, np.mean([(a > b) + 0.5 * (a == b) for a in (1.25, 2.5, 3.75) for b in (1.0, 2.0, 3.0)]))
+    diffs = np.array([0.25, 0.5, 0.75])
+    assert np.isclose(d["p_t"], __import__("scipy").stats.ttest_1samp(diffs, 0).pvalue)
+    assert np.isclose(d["p_perm"], 2 / 8)  # all 3 differences positive: 2 of the 2^3 sign patterns as extreme
+    assert np.isclose(d["p_holm"], d["p_perm"])  # the only measure with data: a family of one
+    assert rows["verdict"]["verdict"] == "inconclusive"  # p 0.25, and the interval is wider than +-2% of 2.0
     md = pc.markdown(rows, args, parent)
     assert "| bf16 − fp32 (paired by seed) | +0.5 [" in md and parent in md
+    assert "sign flip 0.25 (Holm 0.25)" in md and "**inconclusive**" in md
+
+
+@pytest.mark.parametrize("diffs, expected", [([-0.1] * 7 + [-0.2, -0.05, -0.15], "changes learning"),
+                                             ([0.01, -0.01, 0.02, -0.02, 0.0, 0.01, -0.01, 0.015, -0.005, 0.0],
+                                              "equivalent"),
+                                             ([0.5, -0.5, 0.4, -0.3, 0.2, -0.6, 0.1, 0.3, -0.2, 0.0], "inconclusive")])
+def test_the_pre_registered_verdict(diffs, expected):
+    fp32 = [5.0 + 0.1 * s for s in range(10)]
+    final = {"32-true": {k: [] for k in pc.METRICS}, "bf16-mixed": {k: [] for k in pc.METRICS}}
+    final["32-true"]["return_test"] = fp32
+    final["bf16-mixed"]["return_test"] = [a + d for a, d in zip(fp32, diffs)]
+    v = pc.summarize(final)["verdict"]
+    assert v["verdict"] == expected and np.isclose(v["margin"], 0.02 * np.mean(fp32))
     with pytest.raises(ConfigError, match="--seeds must be >= 2"):
         pc.parse_args(["--seeds", "1"])
     with pytest.raises(ConfigError, match="--cell 6: this sweep has cells 0..5"):
