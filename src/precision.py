@@ -39,6 +39,24 @@ def cpu_native_bf16(cpuinfo: Path | None = None) -> str | None:
     return next((f for f in NATIVE_BF16_FLAGS if f in flags), None)
 
 
+def cpu_kind(cpuinfo: Path | None = None) -> str:
+    """The CPU kinds the speed tables are kept for (docs/speed.md): amx (AMX-BF16 tiles),
+    avx512_bf16 (AVX-512 with native bf16), avx512 (without), avx2, else other."""
+    native = cpu_native_bf16(cpuinfo)
+    if native == "amx_bf16":
+        return "amx"
+    if native:
+        return native
+    flags = set()
+    try:
+        for line in (cpuinfo or CPUINFO).read_text().splitlines():
+            if line.startswith("flags"):
+                flags.update(line.split())
+    except OSError:
+        pass
+    return "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "other"
+
+
 def resolve_accelerator(accelerator: str, asynchronous: bool) -> str:
     """`accelerator` unchanged, except `auto` for an asynchronous algorithm (A3C, SAVN): `cpu`. Their Hogwild workers share
     the agent and SharedAdam's state through CPU shared memory (`share_memory_()` does nothing on

@@ -26,6 +26,15 @@ def test_native_bf16_is_read_from_the_cpuinfo_flags(tmp_path, kind):
     assert cpu_native_bf16(tmp_path / "cpuinfo") == flag
 
 
+@pytest.mark.parametrize("kind", list(CPU_KINDS))
+def test_the_cpu_kind_of_the_speed_tables(tmp_path, kind):
+    from src.precision import cpu_kind
+
+    (tmp_path / "cpuinfo").write_text(CPU_KINDS[kind][0])
+    assert cpu_kind(tmp_path / "cpuinfo") == kind
+    assert cpu_kind(tmp_path / "missing") == "other"
+
+
 def test_only_whole_flags_on_the_flags_line_count(tmp_path):
     (tmp_path / "near").write_text("flags\t\t: fpu amx_bf16x avx512_bf16_x\nbugs\t\t: amx_bf16 avx512_bf16\n")
     assert cpu_native_bf16(tmp_path / "near") is None
