@@ -196,20 +196,26 @@ def alpha_markdown(runs: list, k) -> list:
 
 
 def alpha_overview(summaries: list) -> str:
-    """One row per setting: the trained-alpha measures averaged over its measured dynamic runs."""
+    """One row per setting: the trained-alpha measures averaged over its measured dynamic runs, and
+    how many runs have 0, 1, ..., K clusters with a basis of their own (train scenes)."""
     lines = ["# The trained α per setting", "",
              "Each dynamic run's final checkpoint on fresh episodes, α from the cue on, no weighting "
-             "(src/analysis/trained_alpha.py); means over the runs measured, train / test scenes.", "",
-             "| setting | runs measured | accuracy | largest cluster's share | NMI | clusters with their own basis |",
-             "|---|---|---|---|---|---|"]
+             "(src/analysis/trained_alpha.py); means over the runs measured, train / test scenes. The last column "
+             "counts the runs by how many of the K clusters have a basis of their own (train scenes): 0 / 1 / ... / K.",
+             "",
+             "| setting | runs measured | accuracy | largest cluster's share | NMI | clusters with their own basis "
+             "| runs by clusters with their own basis |",
+             "|---|---|---|---|---|---|---|"]
     for s in summaries:
         runs = [r["alpha"] for r in s["dynamic_runs"] if r.get("alpha")]
         if not runs:
-            lines.append(f"| {s['setting']} | 0 of {len(s['dynamic_runs'])} | | | | |")
+            lines.append(f"| {s['setting']} | 0 of {len(s['dynamic_runs'])} | | | | | |")
             continue
         cell = lambda key: " / ".join(f"{np.mean([r[sp][key] for r in runs]):.2f}" for sp in ("train", "test"))  # noqa: E731
+        counts = np.bincount([int(r["train"]["own_basis"]) for r in runs], minlength=s["num_clusters"] + 1)
         lines.append(f"| {s['setting']} | {len(runs)} of {len(s['dynamic_runs'])} | {cell('accuracy')} | "
-                     f"{cell('largest_share')} | {cell('nmi')} | {cell('own_basis')} of {s['num_clusters']} |")
+                     f"{cell('largest_share')} | {cell('nmi')} | {cell('own_basis')} of {s['num_clusters']} | "
+                     f"{' / '.join(str(c) for c in counts)} |")
     return "\n".join(lines) + "\n"
 
 

@@ -84,7 +84,10 @@ def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_pa
     a = alpha["test"]
     assert f"| 0 | test | {a['steps']} | {a['accuracy']:.2f} | {a['largest_share']:.2f} | {a['nmi']:.2f} |" in md
     assert "| 1 | – | no checkpoint |" in md
-    assert "| clusters_2 | 1 of 2 |" in (docs / "mechanism_alpha.md").read_text()
+    overview = (docs / "mechanism_alpha.md").read_text()
+    own = int(alpha["train"]["own_basis"])
+    assert f"| clusters_2 | 1 of 2 | {alpha['train']['accuracy']:.2f} / {alpha['test']['accuracy']:.2f} |" in overview
+    assert overview.rstrip().splitlines()[-1].endswith(" | " + " / ".join("1" if k == own else "0" for k in range(3)) + " |")
     assert "| 0 | 2 | 0.75, 0.75 | 0.500 |" in md and "mean 1.00 of 2 over 2 runs (all 2 in 1 runs)" in md
     assert (docs / "mechanism_clusters_2.png").stat().st_size > 10_000
     with pytest.raises(ConfigError, match="no regime-map sweep"):
