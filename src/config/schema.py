@@ -162,7 +162,7 @@ class AlgoConfig:
 class TrainerConfig:
     total_steps: int = 25_000_000
     accelerator: str = "cpu"
-    devices: int = 1                 # > 1: Lightning DDP, one rank per device (src/distributed.py)
+    devices: int = 1                 # > 1: Lightning DDP, one rank per device (src/runtime/distributed.py)
     collective_timeout_s: int = 300  # DDP: a collective that waits longer fails the run (gloo/nccl timeout)
     num_nodes: int = 1               # multi-node DDP (torchrun / SLURM launch every rank)
     precision: str = "auto"   # bf16-mixed (conv trunk only) with AMX-BF16 or CUDA bf16, else 32-true (src/precision.py)

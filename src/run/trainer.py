@@ -48,7 +48,7 @@ def build_trainer(cfg: DictConfig, logger, checkpoint_dir: Path, extra_callbacks
     parallel = t.devices * t.num_nodes > 1
     if parallel:
         callbacks.extend([ParameterSyncCheck(), RankZeroReportsFailures(t.collective_timeout_s)])
-        # Diagnostics are rank zero's measurements by design (src/distributed.py); losses and
+        # Diagnostics are rank zero's measurements by design (src/runtime/distributed.py); losses and
         # episode metrics are synced explicitly, so Lightning's generic sync_dist hint is noise.
         warnings.filterwarnings("ignore", message=r"It is recommended to use `self.log\(.*sync_dist=True")
     if cfg.eval.every_n_updates:

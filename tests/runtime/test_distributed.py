@@ -162,7 +162,7 @@ def test_a_collective_mismatch_fails_within_the_timeout(tmp_path, mlflow_uri):
 
 
 def _helpers_on_one_rank(rank: int, port: int, out: str) -> None:
-    """One rank of a real 2-process gloo group running the helpers of src/distributed.py."""
+    """One rank of a real 2-process gloo group running the helpers of src/runtime/distributed.py."""
     from types import SimpleNamespace
 
     import torch.distributed as dist
