@@ -26,7 +26,7 @@ from src.analysis.comparison import Refusal
 from src.analysis.outputs import publish
 from src.analysis.runs import open_store
 from src.cli import ArgumentParser
-from src.runtime.tracking import tool_run, tracking_uri
+from src.runtime.tracking import tool_run
 from tools.cli import one_line_errors
 
 
@@ -42,17 +42,12 @@ def parse_args(argv):
     return p.parse_args(argv)
 
 
-def open_client(uri: str | None):
-    """The store's client (default: the project's tracking URI); a one-line error if it is missing."""
-    return open_store(tracking_uri() if uri is None else uri)
-
-
 @one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
     experiments = list(dict.fromkeys(args.experiment))
     tags = comparison.parse_tags(args.tag)
-    client = open_client(args.tracking_uri)
+    client = open_store(args.tracking_uri)
     runs, exp_ids, untagged = comparison.collect(client, experiments, tags)
     try:
         stats.require_seeds({v: {t: len(runs[v].get(t, [])) for t in experiments} for v in comparison.ordered(runs)},

@@ -28,10 +28,10 @@ from omegaconf import OmegaConf
 from src.analysis.outputs import publish
 from src.analysis.paper_tables import (PAPER, budget, load_runs, plot, select_missing, table1, table1_markdown, table2,
                                        table2_markdown, write_csv)
+from src.analysis.runs import open_store
 from src.cli import ArgumentParser
 from src.errors import ConfigError
 from tools.cli import one_line_errors
-from tools.compare_runs import open_client
 
 
 def parse_args(argv):
@@ -50,7 +50,7 @@ def parse_args(argv):
 @one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
-    client = open_client(args.tracking_uri)
+    client = open_store(args.tracking_uri)
     runs = load_runs(client, args.sweep)
     if args.select_best:
         runs = select_missing(client, runs, args.num_envs)

@@ -5,13 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 from src.errors import ConfigError
+from src.runtime.tracking import tracking_uri
 
 
-def open_store(uri: str):
-    """A client of `uri`; a one-line error when it is a sqlite file that does not exist (MLflow
-    would create an empty one)."""
+def open_store(uri: str | None):
+    """A client of `uri` (None: the project's tracking URI); a one-line error when it is a sqlite
+    file that does not exist (MLflow would create an empty one)."""
     import mlflow  # here: the sweep engine and the tools import this module before any store is needed
 
+    uri = tracking_uri() if uri is None else uri
     if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).exists():
         raise ConfigError(f"no MLflow store at {uri}")
     return mlflow.MlflowClient(uri)

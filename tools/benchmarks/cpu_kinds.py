@@ -131,7 +131,7 @@ def parse_args(argv):
 
 @one_line_errors
 def main(argv=None) -> int:
-    import torch
+    import torch  # here: a bad command line fails before torch loads
 
     args = parse_args(argv)
     kind = cpu_kind()
