@@ -214,6 +214,32 @@ def test_navigations_table_2_is_the_paper_tables_record():
             assert all(_matches(float(w), g) for g, w in zip(got, want)), (system, got, want)
 
 
+TRAINED_ALPHA_LABELS = {"2 clusters": "clusters_2", "8 clusters": "clusters_8", "wide gap": "wide_gap",
+                        "no cue": "no_cue", "cue delayed": "delayed_cue", "shared goal": "shared_goal",
+                        "32 units": "small_net", "16 scenes": "scenes_16", "512 scenes": "scenes_512"}
+
+
+def test_the_grids_trained_alpha_table_is_the_tools_record():
+    """docs/multiscene.md's table of the grid's trained α quotes regime_mechanism's mechanism_alpha.md, every
+    setting and cell, and each setting's per-run JSON (docs/regime_map/trained_alpha/) has its 10 measured runs."""
+    def rows(text, header):
+        block = text[text.index(header):].split("\n\n")[0].splitlines()[2:]
+        return {r.strip("|").split("|")[0].strip(): [c.strip() for c in r.strip("|").split("|")[1:]] for r in block}
+
+    folder = ROOT / "docs" / "regime_map" / "trained_alpha"
+    record = rows((folder / "mechanism_alpha.md").read_text(), "| setting | runs measured |")
+    page = rows((ROOT / "docs" / "multiscene.md").read_text(), "runs by clusters with their own basis (0 / 1 / … / K) |")
+    assert [TRAINED_ALPHA_LABELS.get(k, k) for k in page] == list(record)
+    for label, cells in page.items():
+        want = record[TRAINED_ALPHA_LABELS.get(label, label)]
+        assert want[0] == f"{cells[0]} of 10", label
+        assert cells[1:4] == want[1:4] and cells[5] == want[5], label  # accuracy, share, NMI; the counts
+        train, test = want[4].split(" of ")[0].split(" / "), want[4].split(" of ")[1]
+        assert cells[4] in (f"{train[0]} of {test}" if train[0] == train[1] else f"{want[4]}",), label
+        runs = json.loads((folder / f"mechanism_{TRAINED_ALPHA_LABELS.get(label, label)}.json").read_text())["dynamic_runs"]
+        assert len(runs) == 10 and all(r["alpha"] for r in runs), label
+
+
 def _slug(heading: str) -> str:
     """GitHub's anchor for a heading: lower case, punctuation dropped (not - or _), spaces to hyphens."""
     text = re.sub(r"[`*]", "", heading.strip().lower())

@@ -54,7 +54,7 @@ docs/multiscene.md:
   check: 'test: tests/tools/test_variance_saturation.py::test_slurm_style_cells_then_collect'
 - cmd: .venv/bin/python -m tools.regime_map --cell $i --tracking-uri $URI trainer.torch_threads=1
   check: 'test: tests/tools/test_variance_saturation.py::test_slurm_style_cells_then_collect'
-- cmd: .venv/bin/python -m tools.regime_mechanism --tracking-uri $URI --out outputs/grid_alpha --same-as docs/regime_map/regime_map.json trainer.torch_threads=1
+- cmd: .venv/bin/python -m tools.regime_mechanism --tracking-uri $URI --out outputs/grid_alpha --same-as docs/regime_map/regime_map.json --docs docs/regime_map/trained_alpha trainer.torch_threads=1
   check: 'test: tests/tools/test_regime_mechanism.py::test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters'
 - cmd: .venv/bin/python -m tools.head_check outputs/multiscene/<run id>/checkpoints/last.ckpt [...]
   check: 'test: tests/tools/test_head_check_tool.py::test_the_check_on_a_real_checkpoint'
