@@ -27,5 +27,6 @@ algo:
   adam_eps: 1.0e-5
 trainer:
   total_steps: 50000000   # per worker, as in the paper (4 workers x 50M)
-  precision: auto   # bf16-mixed (conv trunk only) with AMX-BF16 (1.7x faster updates) or CUDA bf16, else 32-true (bf16 without AMX: 3x slower)
+  precision: 32-true  # auto: bf16-mixed (conv trunk only) where bf16 is native (AMX-BF16: 1.7x faster updates; avx512_bf16;
+                      # CUDA), else 32-true; not the default, as bf16's effect on learning is not settled (docs/speed.md)
   channels_last: true

@@ -75,7 +75,7 @@ def make_rl2_datamodule(monkeypatch, B=3, T=7, precision=None):
     monkeypatch.setattr(src.rollout.datamodule, "make_env", lambda cfg, split, num_envs=None, seed_offset=0: env)
     cfg = load_config("coinrun_dynamic.yaml", [f"env.num_envs={B}", f"algo.num_steps={T}", "algo.num_minibatches=1",
                                                "model.hidden_size=16", "model.num_basis=3"])
-    assert cfg.algo.norm_reward and cfg.model.rl2_inputs and cfg.trainer.precision in ("bf16-mixed", "32-true")  # defaults (auto, resolved)
+    assert cfg.algo.norm_reward and cfg.model.rl2_inputs and cfg.trainer.precision == "32-true"  # defaults
     torch.manual_seed(0)
     agent = ActorCritic(NA, FRAME, critic="dynamic", num_basis=3, channels=(4, 8, 8), hidden_size=16)
     plugin = precision or MixedPrecision("bf16-mixed", "cpu")

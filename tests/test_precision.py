@@ -53,7 +53,8 @@ def test_auto_on_cpu_follows_native_bf16_and_explicit_values_pass_through(tmp_pa
     assert resolve_precision("auto", "auto") == expected  # accelerator auto without CUDA: the CPU's rule
     for explicit in ("32-true", "bf16-mixed", "16-mixed"):
         assert resolve_precision(explicit, "cpu") == explicit
-    assert load_config("coinrun_dynamic.yaml").trainer.precision == expected  # the default is auto
+    assert load_config("coinrun_dynamic.yaml").trainer.precision == "32-true"  # the default: bf16 is not settled
+    assert load_config("coinrun_dynamic.yaml", ["trainer.precision=auto"]).trainer.precision == expected
     assert load_config("coinrun_dynamic.yaml", ["trainer.precision=bf16-mixed"]).trainer.precision == "bf16-mixed"
     assert load_config("multiscene_dynamic.yaml").trainer.precision == "32-true"  # set in its config
 
@@ -90,7 +91,7 @@ def test_asynchronous_algorithms_stay_on_the_cpu_of_a_cuda_host(monkeypatch):
     assert resolve_accelerator("auto", spec("ppo")) == "auto" and resolve_accelerator("gpu", spec("a2c")) == "gpu"
     cfg = load_config("navigation_dynamic_a3c.yaml", ["trainer.accelerator=auto", "trainer.precision=auto"])
     assert cfg.trainer.accelerator == "cpu"
-    ppo = load_config("coinrun_dynamic.yaml", ["trainer.accelerator=auto"])
+    ppo = load_config("coinrun_dynamic.yaml", ["trainer.accelerator=auto", "trainer.precision=auto"])
     assert ppo.trainer.accelerator == "auto" and ppo.trainer.precision == "bf16-mixed"  # on the (patched) GPU
     with pytest.raises(ConfigError, match=r"runs its workers on this machine's CPU.*accelerator='gpu'"):
         load_config("navigation_dynamic_a3c.yaml", ["trainer.accelerator=gpu"])

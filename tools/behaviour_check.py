@@ -5,7 +5,7 @@
 
 The runs (RUNS below), each `python -m src.train` in this checkout with one torch thread and a fixed
 seed, into a throwaway MLflow store: a multi-scene dynamic-critic run with its true values, a
-BossFight dynamic run under trainer.precision=auto (bf16 with AMX, else fp32: the precision is
+BossFight dynamic run under trainer.precision=auto (bf16 where native, else fp32: the precision is
 recorded), and one-worker A3C and SAVN runs on navigation_small's scenes. Every metric's history
 (step, value) is written, except the wall-clock ones (TIMING), which differ between any two runs.
 --compare prints each run's metrics that differ (first differing step, the two values) and exits 0

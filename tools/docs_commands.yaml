@@ -133,7 +133,9 @@ docs/running.md:
 - cmd: .venv/bin/python -m src.evaluate --checkpoint outputs/coinrun/<run_id>/checkpoints/last.ckpt --episodes 100
   check: 'test: tests/test_evaluate.py::test_evaluation_is_logged_to_the_checkpoints_run'
 docs/speed.md:
-- cmd: .venv/bin/python -m tools.benchmark --config coinrun_baseline.yaml model.recurrent=false
+- cmd: .venv/bin/python -m tools.precision_check --seeds 10 --jobs 2 trainer.torch_threads=1
+  check: 'hours: 20 multi-scene runs, 1.9 h on 2 cores; the tool is tested by tests/tools/test_precision_check.py'
+- cmd: .venv/bin/python -m tools.benchmark --config coinrun_baseline.yaml model.recurrent=false trainer.precision=bf16-mixed
   check: 'tiny: .venv/bin/python -m tools.benchmark --config coinrun_baseline.yaml --variants baseline --updates 2 model.recurrent=false env.num_envs=2 algo.num_steps=16 algo.num_minibatches=2 algo.update_epochs=1 trainer.torch_threads=1'
 - cmd: .venv/bin/python -m tools.benchmark --config coinrun_baseline.yaml trainer.precision=32-true --variants baseline
   check: 'test: tests/tools/test_benchmark.py'

@@ -165,7 +165,7 @@ class TrainerConfig:
     devices: int = 1                 # > 1: Lightning DDP, one rank per device (src/runtime/distributed.py)
     collective_timeout_s: int = 300  # DDP: a collective that waits longer fails the run (gloo/nccl timeout)
     num_nodes: int = 1               # multi-node DDP (torchrun / SLURM launch every rank)
-    precision: str = "auto"   # bf16-mixed (conv trunk only) with AMX-BF16 or CUDA bf16, else 32-true (src/precision.py)
+    precision: str = "32-true"  # auto: bf16-mixed (conv trunk only) where bf16 is native, else 32-true (src/precision.py)
     channels_last: bool = True
     checkpoint_every_n_updates: int = 50
     progress_bar: bool = True        # a whole-run bar on a terminal; plain lines off one (src/runtime/progress.py)
