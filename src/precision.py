@@ -25,35 +25,29 @@ CPUINFO = Path("/proc/cpuinfo")
 NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of native bf16 dot products
 
 
-def cpu_native_bf16(cpuinfo: Path | None = None) -> str | None:
-    """The first flag of NATIVE_BF16_FLAGS that the CPU advertises (Linux /proc/cpuinfo, whole
-    flags on the flags line), or None where bf16 would be emulated."""
+def cpu_flags(cpuinfo: Path | None = None) -> set:
+    """The whole flags of the flags lines of /proc/cpuinfo (empty where it cannot be read)."""
     try:
         text = (cpuinfo or CPUINFO).read_text()
     except OSError:
-        return None
-    flags = set()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            flags.update(line.split())
+        return set()
+    return {f for line in text.splitlines() if line.startswith("flags") for f in line.split()}
+
+
+def cpu_native_bf16(cpuinfo: Path | None = None) -> str | None:
+    """The first flag of NATIVE_BF16_FLAGS that the CPU advertises, or None where bf16 would be emulated."""
+    flags = cpu_flags(cpuinfo)
     return next((f for f in NATIVE_BF16_FLAGS if f in flags), None)
 
 
 def cpu_kind(cpuinfo: Path | None = None) -> str:
     """The CPU kinds the speed tables are kept for (docs/speed.md): amx (AMX-BF16 tiles),
     avx512_bf16 (AVX-512 with native bf16), avx512 (without), avx2, else other."""
-    native = cpu_native_bf16(cpuinfo)
-    if native == "amx_bf16":
+    flags = cpu_flags(cpuinfo)
+    if "amx_bf16" in flags:
         return "amx"
-    if native:
-        return native
-    flags = set()
-    try:
-        for line in (cpuinfo or CPUINFO).read_text().splitlines():
-            if line.startswith("flags"):
-                flags.update(line.split())
-    except OSError:
-        pass
+    if "avx512_bf16" in flags:
+        return "avx512_bf16"
     return "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "other"
 
 

@@ -79,10 +79,9 @@ def reference(venv: Path, folder: Path) -> dict:
 
 def project(agent: str, mode: str, overrides: list, updates: int) -> dict:
     label, config, variant, agent_overrides = AGENTS[agent]
-    cfg = load_config(config, [*agent_overrides, *MODES[mode], *overrides])
     results = loop.run(config, [*agent_overrides, *MODES[mode], *overrides], [variant], updates)
     v = results["variants"][variant]
-    return {"agent": agent, "mode": mode, "precision": cfg.trainer.precision, "compile": cfg.trainer.compile,
+    return {"agent": agent, "mode": mode, "precision": v["record"]["precision"], "compile": v["record"]["compile"],
             "sps": v["summary"]["sps"], "iteration_seconds": v["summary"]["iteration_seconds"],
             "peak_rss_gib": v["record"]["peak_rss_mib"] / 1024, "record": v["record"]}
 
