@@ -1,7 +1,6 @@
 # The multi-scene benchmark with known scene-specific values (src/envs/multiscene.py, issue 4).
 # Shared by multiscene_{baseline,dynamic,control}.yaml; sized so one run takes about a minute on
 # 2 CPU cores (tools/multiscene_table.py trains 3 variants x 5 seeds in under 20 minutes).
-_base_: base.yaml
 env:
   name: multiscene
   game: multiscene

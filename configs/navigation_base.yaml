@@ -3,7 +3,6 @@
 # navigation_a2c.yaml is the synchronous form (src/algos/a2c.py).
 # Scenes: env.navigation.data_dir (synthetic ones are generated there on first use; real THOR
 # dumps: docs/navigation.md).
-_base_: base.yaml
 env:
   name: navigation
   game: navigation          # the task's name in MLflow tags and run names

@@ -1,4 +1,3 @@
-_base_: base.yaml
 env:
   game: plunder
 model:

@@ -4,7 +4,6 @@
 # gamma 0.999, GAE lambda 0.95, clip 0.2 (the value loss too), entropy 0.01, value 0.5, grad norm 0.5, and
 # the rewards divided by a running std of the gamma = 0.999 return and clipped to [-10, 10]. The paper's
 # LSTM agents in the same setting: model.recurrent=true model.critic=baseline|dynamic.
-_base_: base.yaml
 env:
   game: starpilot
   distribution_mode: easy

@@ -8,7 +8,7 @@ Exit codes: 0 done; 2 bad config, checkpoint or tracking store (nothing created 
 3 non-finite loss or gradient (run FAILED); 4 a DDP collective timed out or lost a rank (run
 FAILED); 5 an A3C worker failed or died (run FAILED); 130/143 SIGINT/SIGTERM (checkpoint kept,
 run KILLED).
-`train(cfg)` and `resume(...)` are the library entry points (the run itself: src/run/fit.py);
+`train(cfg)` and `resume(...)` are the library entry points, src/run/fit.py's, loaded on first use;
 torch, Lightning and MLflow are imported only once the config is valid, so a bad command line
 fails in a fraction of a second.
 """
@@ -17,35 +17,29 @@ from __future__ import annotations
 import gc
 import sys
 
-from omegaconf import DictConfig
-
 from src.cli import ArgumentParser
 from src.config import load_config
+from src.config.families import FAMILIES
 from src.config.schema import CONFIG_DIR
 from src.errors import ConfigError
 from src.runtime.tracking import DEFAULT_TRACKING_URI
 
-def train(cfg: DictConfig, callbacks=()) -> dict:
-    """Train one run (src/run/fit.py); returns its MLflow run id, checkpoint folder and last logged metrics."""
-    from src.run import fit  # lazy: torch, Lightning and MLflow load once the config is valid (one-line errors)
 
-    return fit.train(cfg, callbacks)
+def __getattr__(name: str):
+    """`train` and `resume`, the library entry points, are src/run/fit.py's own, loaded on first use:
+    torch, Lightning and MLflow load once the config is valid (one-line errors)."""
+    if name in ("train", "resume"):
+        from src.run import fit  # lazy: torch, Lightning and MLflow load once the config is valid
 
-
-def resume(target: str, config: str | None = None, overrides=(), callbacks=()) -> dict:
-    """Continue the run of checkpoint `target` (or 'last': the newest of `config`'s runs) in the
-    same MLflow run at the same env step (src/run/fit.py); model, optimizer, reward normalizer and
-    RNG restored."""
-    from src.run import fit  # lazy, as in train()
-
-    return fit.resume(target, config, overrides, callbacks)
+        return getattr(fit, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _epilog() -> str:
     """The config families in configs/ and where runs go, for --help."""
     names = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml") if not p.stem.endswith("base"))
     games = sorted({n.rsplit("_", 1)[0] for n in names if n.endswith(("_baseline", "_dynamic", "_control"))}
-                   - {"multiscene", "navigation"})
+                   - {n for n, f in FAMILIES.items() if not f.procgen_game})
     nav = [n for n in names if n.startswith("navigation_")]
     return (f"configs (configs/): <game>_{{baseline,dynamic,control}} for the Procgen games {', '.join(games)}; "
             f"multiscene_{{baseline,dynamic,control}}; {', '.join(nav)}. Runs are tracked in the MLflow store "
@@ -106,8 +100,12 @@ def _main(argv=None, callbacks=()) -> int:
             return 0
         if args.resume is None:
             cfg = load_config(args.config, args.overrides)
+            from src.run.fit import train  # lazy, as __getattr__ above
+
             result = train(cfg, callbacks)
         else:
+            from src.run.fit import resume  # lazy, as above
+
             result = resume(args.resume, args.config, args.overrides, callbacks)
     except ConfigError as exc:  # also CheckpointError and TrackingError
         print(f"error: {exc}", file=sys.stderr)

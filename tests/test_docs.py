@@ -196,6 +196,22 @@ def test_the_speed_table_is_the_benchmarks_record():
     assert checked == 7
 
 
+def test_the_cpu_kind_tables_are_the_tools_records():
+    """Each docs/speed/cpu_<kind>.md is what tools.benchmarks.cpu_kinds writes from its .json, and
+    docs/speed.md quotes its table row for row and its trunk line."""
+    from tools.benchmarks.cpu_kinds import markdown
+
+    page = (ROOT / "docs" / "speed.md").read_text()
+    records = sorted((ROOT / "docs" / "speed").glob("cpu_*.json"))
+    assert records
+    for path in records:
+        md = path.with_suffix(".md").read_text()
+        assert markdown(json.loads(path.read_text())) == md, path.name
+        quoted = [line for line in md.splitlines() if line.startswith("| ") or line.startswith("The conv trunk alone")]
+        missing = [line for line in quoted if line not in page]
+        assert len(quoted) > 3 and not missing, (path.name, missing)
+
+
 def _triples(cells: list) -> list:
     return [re.match(r"([\d.]+) \[([\d.]+), ([\d.]+)\]", c.strip()).groups() for c in cells]
 

@@ -87,6 +87,35 @@ def test_no_algorithm_name_is_compared_outside_the_table():
     assert not hits, hits
 
 
+_FAMILY_NAMES = "procgen|multiscene|navigation"
+_FAMILY_LITERAL = re.compile(rf"""(==|!=|\bin\b|\bnot in\b)\s*[(\[{{]?\s*["']({_FAMILY_NAMES})["']|["']({_FAMILY_NAMES})["']\s*(==|!=)""")
+_FAMILY_FIELD = re.compile(r"""(env\.name|["']env_family["']\)?)\s*(==|!=|\bin\b|\bnot in\b)|(==|!=)\s*\S*env\.name\b""")
+
+
+def _compares_family(line: str) -> bool:
+    return bool(_FAMILY_LITERAL.search(line) or _FAMILY_FIELD.search(line))
+
+
+def test_no_env_family_name_is_compared_outside_the_table():
+    """A family's facts are asked of src/config/families.py: no file compares env.name (or a run's
+    env_family tag) or a family's name, so adding a family is one module and one table entry."""
+    table = ROOT / "src" / "config" / "families.py"
+    hits = [f"{p.relative_to(ROOT)}:{n}: {line.strip()}" for base in ("src", "tools") for p in (ROOT / base).rglob("*.py")
+            if p != table for n, line in enumerate(p.read_text().splitlines(), 1)
+            if _compares_family(line)]
+    assert not hits, hits
+
+
+def test_the_family_pattern_catches_each_form_of_comparison():
+    """The check above is no check if its patterns miss: each form a comparison takes is caught."""
+    caught = ['if cfg.env.name == x:', 'x if env.name != "procgen" else y', 'if family in ("multiscene", "b"):',
+              'r["tags"].get("env_family") == "navigation"', '"navigation" == family', 'if name not in ["procgen"]:',
+              'if other == cfg.env.name:']
+    passed = ['spec = family_spec(cfg)', 'tags = {"env_family": cfg.env.name}', 'name: str = "procgen"']
+    assert all(_compares_family(c) for c in caught)
+    assert not any(_compares_family(c) for c in passed)
+
+
 def _unexplained_lazy_imports(path: Path) -> list:
     """The imports inside functions of `path` with no comment on their lines or on the line above
     their block (a run of adjacent import statements)."""

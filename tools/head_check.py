@@ -25,6 +25,7 @@ import torch
 from src.analysis import head_check, regime
 from src.analysis.trained_alpha import cue_start
 from src.cli import ArgumentParser
+from src.config.families import family_spec
 from src.errors import ConfigError
 from src.run.checkpoints import datamodule_state, load_checkpoint
 from src.runtime.quiet import quiet_third_party
@@ -92,7 +93,7 @@ def main(argv=None) -> int:
     for path in args.checkpoints:
         start = time.perf_counter()
         cfg, agent, ckpt = load_checkpoint(path)
-        if cfg.env.name != "multiscene" or cfg.model.critic != "dynamic":
+        if not family_spec(cfg).designed_scenes or cfg.model.critic != "dynamic":
             raise ConfigError(f"{path}: a {cfg.env.name} {cfg.model.critic} run; the check takes multi-scene dynamic runs")
         data = head_check.record(agent, cfg, args.states, args.rollouts, seed=int(cfg.seed))
         check = head_check.check(data, int(cfg.env.multiscene.num_clusters), int(cfg.model.num_basis),

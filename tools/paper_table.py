@@ -30,6 +30,7 @@ from src.analysis.paper_tables import (PAPER, budget, load_runs, plot, select_mi
                                        table2_markdown, write_csv)
 from src.analysis.runs import open_store
 from src.cli import ArgumentParser
+from src.config.families import FAMILIES
 from src.errors import ConfigError
 from tools.cli import one_line_errors
 
@@ -57,8 +58,9 @@ def main(argv=None) -> int:
     paper = OmegaConf.to_container(OmegaConf.load(PAPER))
     out = args.out or Path("outputs/paper_table") / args.sweep
     files = []
-    procgen = [r for r in runs if r["tags"].get("env_family") == "procgen" and "variant" in r["tags"]]
-    nav = [r for r in runs if r["tags"].get("env_family") == "navigation"]
+    family = {id(r): FAMILIES.get(r["tags"].get("env_family")) for r in runs}  # None: a tag of no known family
+    procgen = [r for r in runs if family[id(r)] and family[id(r)].procgen_game and "variant" in r["tags"]]  # Table 1
+    nav = [r for r in runs if family[id(r)] and family[id(r)].success_metrics]  # Table 2: SAVN's success and SPL
     if not procgen and not nav:
         raise ConfigError(f"--sweep {args.sweep}: none of its {len(runs)} finished runs is a Procgen or navigation run")
     out.mkdir(parents=True, exist_ok=True)

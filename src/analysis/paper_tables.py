@@ -14,6 +14,7 @@ from src import stats
 from src.analysis.comparison import tests_markdown
 from src.analysis.outputs import save_figure
 from src.analysis.runs import children_by_cell
+from src.config.families import FAMILIES
 from src.errors import ConfigError
 from src.evaluate import select_best
 from src.runtime.figures import subplots
@@ -32,7 +33,8 @@ def select_missing(client, runs: list, num_envs: int) -> list:
     metrics, logged to the run; the runs with their metrics read again."""
     out = []
     for r in runs:
-        if r["tags"].get("env_family") == "navigation" and not any(k.startswith("best/") for k in r["metrics"]):
+        family = FAMILIES.get(r["tags"].get("env_family"))  # None: a tag of no known family
+        if family and "val" in family.splits and not any(k.startswith("best/") for k in r["metrics"]):
             folder = r["tags"].get("checkpoint_dir")
             if not folder:
                 raise ConfigError(f"run {r['run_id']} has no checkpoint_dir tag to select a checkpoint from")

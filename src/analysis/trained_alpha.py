@@ -32,6 +32,7 @@ from sklearn.metrics import normalized_mutual_info_score
 
 from src.analysis.outputs import save_figure
 from src.analysis.runs import metric_history
+from src.config.families import family_spec
 from src.envs import make_env
 from src.errors import ConfigError
 from src.rollout.evaluation import acting
@@ -92,7 +93,7 @@ def measures(alpha: np.ndarray, cluster: np.ndarray, num_clusters: int) -> dict:
 
 def measure_agent(agent, cfg, episodes: int = 256, num_envs: int = 32, seed: int = 0) -> dict:
     """{split: measures} for train and test of a dynamic agent on its multi-scene config."""
-    if cfg.env.name != "multiscene":
+    if not family_spec(cfg).designed_scenes:
         raise ConfigError(f"env.name={cfg.env.name!r}: the trained-alpha measure needs the multi-scene benchmark, "
                           "whose scenes have designed clusters")
     k = int(cfg.env.multiscene.num_clusters)

@@ -22,6 +22,7 @@ from src.analysis.true_value_methods import (
     sample_states,
     training_levels,
 )
+from src.config.families import family_spec
 from src.envs.multiscene import scene_table
 from src.errors import ConfigError
 from src.run.checkpoints import datamodule_state, load_checkpoint
@@ -114,7 +115,7 @@ def estimate(opts: Options, log=print) -> dict:
         summary["finetune_own_level"] = compare(result["finetune_values"][own], mc[own], se[own])
         summary["common_critic_own_level"] = compare(np.broadcast_to(result["v_hat"], own.shape)[own], mc[own],
                                                      se[own])
-        if cfg.env.name == "multiscene":
+        if family_spec(cfg).designed_scenes:
             summary["finetune_all_entries"] = compare(result["finetune_values"], mc, se)
             cluster = scene_cluster(cfg, hi)
             same = cluster[levels][:, None] == cluster[result["state_level"]][None, :]
@@ -132,7 +133,7 @@ def estimate(opts: Options, log=print) -> dict:
             "source_tracking_uri": run.get("tracking_uri"),
             "config_yaml": OmegaConf.to_yaml(cfg),
             "values_rows": "levels", "values_columns": "states"}
-    if cfg.env.name == "multiscene":
+    if family_spec(cfg).designed_scenes:
         meta["designed_clusters"] = int(cfg.env.multiscene.num_clusters)
         result["level_cluster"] = scene_cluster(cfg, hi)[levels]
     result["meta"] = meta

@@ -9,9 +9,8 @@ import numpy as np
 import torch
 
 from src.diagnostics.true_values import monte_carlo_q, sample_on_policy, snapshot_carry
-from src.envs import make_env
-from src.envs.multiscene import MultiSceneVecEnv
-from src.envs.procgen import ProcgenVecEnv
+from src.config.families import family_spec
+from src.envs import family_class, make_env
 from src.errors import ConfigError
 from src.rollout.returns import gae
 from src.rollout.runner import RecurrentRunner, policy_step
@@ -21,18 +20,12 @@ MAX_MC_ENVS = 4096  # Monte Carlo envs per batch (states x actions x rollouts)
 
 # ---- envs of one level ---------------------------------------------------------------------------
 def training_levels(cfg) -> tuple[int, int]:
-    if cfg.env.name == "multiscene":
-        return 0, cfg.env.multiscene.num_scenes
-    return cfg.env.start_level, cfg.env.start_level + cfg.env.num_levels
+    return family_spec(cfg).training_levels(cfg.env)
 
 
 def level_env(cfg, level: int, num_envs: int, seed: int):
     """`num_envs` envs that play level `level` only."""
-    if cfg.env.name == "multiscene":
-        m = cfg.env.multiscene
-        return MultiSceneVecEnv(num_envs, (level, level + 1), m.num_clusters, m.horizon, m.obs_noise,
-                                m.cluster_gap, m.cluster_std, m.goal_reward, m.design_seed, seed=seed)
-    return ProcgenVecEnv(cfg.env.game, num_envs, 1, level, cfg.env.distribution_mode, seed=seed)
+    return family_class(cfg.env).of_level(cfg.env, level, num_envs, seed)
 
 
 def reward_scale(cfg, ckpt) -> float:
@@ -64,7 +57,8 @@ def sample_states(agent, cfg, levels: np.ndarray, num_states: int, max_start: in
     """K snapshots, state k in level levels[k % N], concatenated level by level, and their h_k."""
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
-    horizon = cfg.env.multiscene.horizon if cfg.env.name == "multiscene" else max_start
+    fixed = family_spec(cfg).true_value_horizon
+    horizon = fixed(cfg.env) if fixed is not None else max_start
     parts, state_level = [], []
     for i, level in enumerate(levels):
         n = len(range(i, num_states, len(levels)))
@@ -153,7 +147,7 @@ def finetune_matrix(agent, cfg, levels, h_eval, scale, opts, feats, log=print) -
 # ---- Monte Carlo ground truth ---------------------------------------------------------------------
 def mc_env(cfg, num_envs: int, seed: int):
     """An env of `num_envs` whose state is then overwritten by set_state_tiled."""
-    if cfg.env.name == "multiscene":
+    if family_spec(cfg).designed_scenes:  # any state can be set into the training scenes' env
         return make_env(cfg, "train", num_envs=num_envs, seed_offset=seed)
     return level_env(cfg, cfg.env.start_level, num_envs, seed)
 
@@ -163,9 +157,9 @@ def rollout_values(agent, cfg, snap, levels, state_level, rollouts: int, seed: i
     gen = torch.Generator().manual_seed(seed + 2)
     N, K = len(levels), len(state_level)
     A = agent.num_actions
-    max_envs = MAX_MC_ENVS if cfg.env.name == "multiscene" else MAX_MC_ENVS // 4  # 64x64 frames
+    max_envs = MAX_MC_ENVS // 4 if family_spec(cfg).frames else MAX_MC_ENVS  # 64x64 frames
     V, se = np.full((N, K), np.nan), np.full((N, K), np.nan)
-    if cfg.env.name == "multiscene":
+    if family_spec(cfg).designed_scenes:
         jobs = [(i, np.arange(K), int(level)) for i, level in enumerate(levels)]
     else:  # a Procgen snapshot carries its level: the state's own level only
         jobs = [(i, np.flatnonzero(state_level == level), None) for i, level in enumerate(levels)]

@@ -1,6 +1,10 @@
 """The typed run configuration: the schema of every key (dataclasses, read by OmegaConf's structured
 merge), the allowed choices it refers to, and small derived quantities of a config. Loading and
-overrides are in src/config/__init__.py; the value checks that types cannot express in validation.py."""
+overrides are in src/config/__init__.py; the value checks that types cannot express in validation.py.
+
+The defaults are the paper's Procgen setup (§4.1): CoinRun, 500 training levels, hard mode, the
+RL² LSTM agent with the dynamic critic (N_b = 6), 50M env steps per worker, and Cobbe et al.
+2019's PPO hyper-parameters; a config file names only what differs from them."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -10,6 +14,7 @@ from typing import Optional, Union
 from omegaconf import DictConfig, OmegaConf
 
 from src.config.algorithms import algo_spec
+from src.config.families import family_spec
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
@@ -31,7 +36,7 @@ TRACKING_SCHEMES = ("sqlite", "file", "http", "https", "postgresql", "mysql", "m
 
 @dataclass
 class MultiSceneConfig:
-    """The multi-scene benchmark (src/envs/multiscene.py); used when env.name == multiscene."""
+    """The multi-scene benchmark (src/envs/multiscene.py): env.multiscene, read when env.name is multiscene."""
     num_scenes: int = 64             # training scenes [0, num_scenes)
     test_num_scenes: int = 256       # test scenes [num_scenes, num_scenes + test_num_scenes)
     num_clusters: int = 3            # K designed value clusters (scene M is in cluster M mod K), <= 16
@@ -160,7 +165,7 @@ class AlgoConfig:
 
 @dataclass
 class TrainerConfig:
-    total_steps: int = 25_000_000
+    total_steps: int = 50_000_000   # per worker, as in the paper (4 workers x 50M)
     accelerator: str = "cpu"
     devices: int = 1                 # > 1: Lightning DDP, one rank per device (src/runtime/distributed.py)
     collective_timeout_s: int = 300  # DDP: a collective that waits longer fails the run (gloo/nccl timeout)
@@ -272,6 +277,5 @@ def final_episodes(cfg: DictConfig) -> int:
     env.navigation.eval_episodes_per_room), else eval.num_episodes."""
     if cfg.eval.final_num_episodes:
         return cfg.eval.final_num_episodes
-    if cfg.env.name == "navigation":
-        return len(cfg.env.navigation.room_types) * cfg.env.navigation.eval_episodes_per_room
-    return cfg.eval.num_episodes
+    fixed = family_spec(cfg).fixed_eval_episodes
+    return fixed(cfg.env) if fixed is not None else cfg.eval.num_episodes

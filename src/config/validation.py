@@ -11,11 +11,12 @@ import re
 from omegaconf import DictConfig, OmegaConf
 
 from src.config.algorithms import ALGORITHMS, algo_spec
+from src.config.families import FAMILIES, family_spec
 from src.errors import ConfigError
 from src.config.schema import (ADAM_EPS_PLACEMENTS, ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES, PROCGEN_MODE_GAMES, TRACKING_SCHEMES, VARIANTS, flat_tags, rollout_envs)
 
 _CHOICES = {
-    "env.name": ("procgen", "multiscene", "navigation"),
+    "env.name": FAMILIES,  # the live table: a family added to it is allowed
     "env.game": ALL_PROCGEN_GAMES,
     "env.distribution_mode": DISTRIBUTION_MODES,
     "model.critic": VARIANTS,
@@ -48,7 +49,7 @@ _RANGES = {"model.num_basis": (1, 64, "the paper's N_b: a GMM/AIC choice over 1.
 def validate(cfg: DictConfig) -> None:
     """Value checks that the types alone cannot express."""
     for key, choices in _CHOICES.items():
-        if key == "env.game" and cfg.env.name != "procgen":
+        if key == "env.game" and not family_spec(cfg).procgen_game:
             continue  # other env families name their own task
         value = OmegaConf.select(cfg, key)
         if value not in choices:
@@ -140,7 +141,7 @@ def _validate_critic_choices(cfg: DictConfig) -> None:
     if changed and m.critic != "dynamic":
         raise ConfigError(f"{changed[0]}={OmegaConf.select(cfg, changed[0])!r} applies to the dynamic critic only; "
                           f"model.critic is {m.critic!r}")
-    if cfg.env.name == "navigation" and {"model.alpha_init_gain", "model.mu_bias_spread"} & set(changed):
+    if not family_spec(cfg).impala_agent and {"model.alpha_init_gain", "model.mu_bias_spread"} & set(changed):
         raise ConfigError("model.alpha_init_gain and model.mu_bias_spread do not apply to the navigation agent, "
                           "whose critic SAVN's initialisation sets (model.alpha_temperature does)")
     if algo_spec(cfg).asynchronous and (a.balance_coef or a.critic_lr_scale != 1.0):
@@ -172,8 +173,10 @@ def _validate_eps_placement(cfg: DictConfig) -> None:
 def _validate_savn(cfg: DictConfig) -> None:
     """SAVN adapts within navigation episodes, and its meta-update spans a whole training episode."""
     s, nav = cfg.algo.savn, cfg.env.navigation
-    if cfg.env.name != "navigation":
-        raise ConfigError(f"algo.name=savn is SAVN's navigation agent: env.name must be navigation, got {cfg.env.name!r}")
+    if family_spec(cfg).impala_agent:
+        names = [n for n, f in FAMILIES.items() if not f.impala_agent]
+        raise ConfigError(f"algo.name=savn is SAVN's navigation agent: env.name must be {' or '.join(names)}, "
+                          f"got {cfg.env.name!r}")
     if cfg.algo.num_steps < nav.train_max_steps:
         raise ConfigError(f"algo.name=savn meta-updates on whole episodes: algo.num_steps={cfg.algo.num_steps} must be "
                           f">= env.navigation.train_max_steps={nav.train_max_steps}")
@@ -214,9 +217,9 @@ def _validate_eval(cfg: DictConfig) -> None:
     e = cfg.eval
     if e.final_num_episodes < 0:
         raise ConfigError(f"eval.final_num_episodes={e.final_num_episodes} must be >= 0 (0: eval.num_episodes)")
-    if cfg.env.name == "navigation":
+    if family_spec(cfg).fixed_eval_episodes is not None:
         nav = cfg.env.navigation
-        fixed = len(nav.room_types) * nav.eval_episodes_per_room
+        fixed = family_spec(cfg).fixed_eval_episodes(cfg.env)
         for key in ("num_episodes", "final_num_episodes") if e.every_n_updates else ("final_num_episodes",):
             if e[key] > fixed:
                 raise ConfigError(f"eval.{key}={e[key]} is more than the fixed val/test lists hold: "
@@ -225,7 +228,7 @@ def _validate_eval(cfg: DictConfig) -> None:
     p = cfg.model.dropout
     if not 0.0 <= p < 1.0:
         raise ConfigError(f"model.dropout={p!r} must lie in [0, 1) (SAVN's navigation model: 0.25)")
-    if p and cfg.env.name != "navigation":
+    if p and family_spec(cfg).impala_agent:
         raise ConfigError(f"model.dropout={p!r}: only the navigation agent (SAVN's model) has dropout; "
                           f"env.name={cfg.env.name} needs model.dropout=0")
 
@@ -236,7 +239,7 @@ def _validate_run_limits(cfg: DictConfig) -> None:
         raise ConfigError(f"seed={cfg.seed} must lie in [0, {MAX_SEED}]")
     if not cfg.env.num_levels >= 0:
         raise ConfigError(f"env.num_levels={cfg.env.num_levels!r} must be >= 0 (0: Procgen's unlimited levels)")
-    if cfg.env.name == "procgen":
+    if family_spec(cfg).procgen_game:
         e = cfg.env
         games = PROCGEN_MODE_GAMES[e.distribution_mode]
         if e.game not in games:

@@ -17,6 +17,8 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from src.config.families import family_spec
+
 FONT = ImageFont.load_default()
 CLUSTER_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189), (140, 86, 75),
                    (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207), (174, 199, 232),
@@ -25,8 +27,8 @@ CLUSTER_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189
 
 
 def compact(family: str, view: dict, size: int) -> dict:
-    """What of `view` a picture needs; Procgen's frame resized to size x size here, once."""
-    if family == "procgen":
+    """What of `view` a picture needs; a frame (Procgen's) resized to size x size here, once."""
+    if family_spec(family).frames:
         frame = Image.fromarray(view["frame"])
         return {**view, "frame": frame.resize((size, size), Image.NEAREST if frame.width < size else Image.BILINEAR)}
     return view

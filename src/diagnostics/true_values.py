@@ -28,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from src.config.families import family_spec
 from src.diagnostics.base import DiagnosticCallback
 from src.envs import make_env
 from src.envs.base import state_assign, state_rows
@@ -143,11 +144,8 @@ def minimal_mc_bias(pi: torch.Tensor, q_se: torch.Tensor, a_t: torch.Tensor) -> 
 def start_horizon(cfg) -> int:
     """States are drawn at steps [0, this): the episode horizon (multiscene's fixed length,
     navigation's training step limit), or diagnostics.true_values_max_start (Procgen)."""
-    if cfg.env.name == "multiscene":
-        return cfg.env.multiscene.horizon
-    if cfg.env.name == "navigation":
-        return cfg.env.navigation.train_max_steps
-    return cfg.diagnostics.true_values_max_start
+    fixed = family_spec(cfg).true_value_horizon
+    return fixed(cfg.env) if fixed is not None else cfg.diagnostics.true_values_max_start
 
 
 def measure_true_values(agent, cfg, num_states: int, num_rollouts: int, seed: int) -> dict:
@@ -222,7 +220,7 @@ class TrueValueCallback(DiagnosticCallback):
         with trainer.precision_plugin.forward_context():
             metrics = measure_true_values(pl_module.agent, self.cfg, self.final_states if last else self.num_states,
                                           self.num_rollouts, seed)
-            if last and self.cfg.env.name == "multiscene":  # scenes with one designed start state
+            if last and family_spec(self.cfg).designed_scenes:  # scenes with one designed start state
                 self.rows = scene_values(pl_module.agent, self.cfg, self.num_rollouts, seed + 7)
         self.log_metrics(pl_module, metrics)
 

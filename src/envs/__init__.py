@@ -1,8 +1,9 @@
 """Vectorized multi-scene environments behind one interface (`VecEnv` in base.py), and their registry.
 
-Each env family is a module with `spec(env) -> EnvSpec` and a VecEnv class with
-`from_config(env, split, num_envs, seed, render, local_ranks)` and `view(i)` (what a picture of env i's
-state is drawn from: src/diagnostics/pictures.py). `make_env` is the one place that picks the family,
+Each env family is an entry of the family table (src/config/families.py) and a module with
+`spec(env) -> EnvSpec` and a VecEnv class with `from_config(env, split, num_envs, seed, render,
+local_ranks)` and `view(i)` (what a picture of env i's state is drawn from:
+src/diagnostics/pictures.py). `make_env` is the one place that picks the family,
 checks the split, fills the default env count and derives the seed (`env_seed`); a family sees
 only the run's `env` section.
 """
@@ -12,22 +13,16 @@ from importlib import import_module
 
 from omegaconf import OmegaConf
 
+from src.config.families import family_spec
 from src.envs.base import EnvSpec, VecEnv
 
-# env.name -> (module, VecEnv class, its splits)
-FAMILIES = {
-    "procgen": ("src.envs.procgen", "ProcgenVecEnv", ("train", "test")),
-    "multiscene": ("src.envs.multiscene", "MultiSceneVecEnv", ("train", "test")),
-    "navigation": ("src.envs.navigation", "NavigationVecEnv", ("train", "val", "test")),
-}
 SPLIT_SEEDS = {"train": 0, "val": 300, "test": 500}
 
 
-def _family(env):
-    if env.name not in FAMILIES:
-        raise ValueError(f"env.name={env.name!r} is not a known environment family; "
-                         f"choose one of: {', '.join(FAMILIES)}")
-    return FAMILIES[env.name]
+def family_class(env) -> type:
+    """The VecEnv class of the env family of `env` (a run's `env` section), imported here."""
+    module, cls = family_spec(env).vec_env.split(":")
+    return getattr(import_module(module), cls)
 
 
 def env_seed(cfg, split: str, seed_offset: int = 0) -> int:
@@ -39,13 +34,13 @@ def env_seed(cfg, split: str, seed_offset: int = 0) -> int:
 
 def env_spec(env) -> EnvSpec:
     """The spec (actions, observations, episode fields, cloning) of the env family of `env` (a run's
-    `env` section)."""
-    return import_module(_family(env)[0]).spec(env)
+    `env` section), for its settings."""
+    return import_module(family_spec(env).vec_env.split(":")[0]).spec(env)
 
 
 def eval_splits(cfg) -> tuple:
     """The splits evaluation reports: val and test where the family has a val split, else train and test."""
-    splits = _family(cfg.env)[2]
+    splits = family_spec(cfg).splits
     return ("val", "test") if "val" in splits else ("train", "test")
 
 
@@ -55,11 +50,10 @@ def make_env(cfg, split: str = "train", num_envs: int | None = None, seed_offset
     'val' where the family has one (navigation). num_envs defaults to env.num_envs for training
     and eval.num_envs otherwise. `render`: the env's `view` shows its large picture (Procgen's
     512x512 render; the other families draw theirs from the state, so it changes nothing there)."""
-    module, cls, splits = _family(cfg.env)
+    splits = family_spec(cfg).splits
     if split not in splits:
         raise ValueError(f"split={split!r}: choose {', '.join(splits[:-1])} or {splits[-1]}")
     if num_envs is None:
         num_envs = cfg.env.num_envs if split == "train" else cfg.eval.num_envs
-    family = getattr(import_module(module), cls)
-    return family.from_config(cfg.env, split, num_envs, env_seed(cfg, split, seed_offset), render=render,
+    return family_class(cfg.env).from_config(cfg.env, split, num_envs, env_seed(cfg, split, seed_offset), render=render,
                               local_ranks=OmegaConf.select(cfg, "trainer.devices", default=1))

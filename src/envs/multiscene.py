@@ -97,6 +97,10 @@ class MultiSceneVecEnv(VecEnv):
         self.obs = self.render(self.pos, self.t, self.scene, cue=self.cue)
 
     @classmethod
+    def of_level(cls, env, level: int, num_envs: int, seed: int) -> "MultiSceneVecEnv":
+        return cls._of_scenes(env, (level, level + 1), num_envs, seed)
+
+    @classmethod
     def from_config(cls, env: DictConfig, split: str, num_envs: int, seed: int, render: bool = False,
                     local_ranks: int = 1):
         """From the run's `env` section. `render` changes nothing (`view` draws from the state:
@@ -104,7 +108,13 @@ class MultiSceneVecEnv(VecEnv):
         m = env.multiscene
         lo = 0 if split == "train" else m.num_scenes
         hi = m.num_scenes if split == "train" else m.num_scenes + m.test_num_scenes
-        return cls(num_envs, (lo, hi), m.num_clusters, m.horizon, m.obs_noise,
+        return cls._of_scenes(env, (lo, hi), num_envs, seed)
+
+    @classmethod
+    def _of_scenes(cls, env, scenes: tuple, num_envs: int, seed: int) -> "MultiSceneVecEnv":
+        """Scenes [lo, hi) with every setting of env.multiscene (the cue, noise and goal layout too)."""
+        m = env.multiscene
+        return cls(num_envs, scenes, m.num_clusters, m.horizon, m.obs_noise,
                    m.cluster_gap, m.cluster_std, m.goal_reward, m.design_seed, seed=seed, cue=m.cue,
                    cue_delay=m.cue_delay, cue_noise=m.cue_noise, reward_noise=m.reward_noise,
                    goal_layout=m.goal_layout)

@@ -236,6 +236,11 @@ class NavigationVecEnv(VecEnv):
                 self._reset(i)
 
     @classmethod
+    def missing_data(cls, env) -> str | None:
+        """env.navigation.data_dir, where its scenes have not been written yet."""
+        return None if (ns.data_dir(env.navigation) / "embeddings.hdf5").exists() else "env.navigation.data_dir"
+
+    @classmethod
     def from_config(cls, env: DictConfig, split: str, num_envs: int, seed: int, render: bool = False,
                     local_ranks: int = 1):
         """From the run's `env` section. `render` changes nothing (`view` draws from the state:

@@ -48,6 +48,10 @@ class ProcgenVecEnv(VecEnv):
         self._level = self._levels()
 
     @classmethod
+    def of_level(cls, env, level: int, num_envs: int, seed: int) -> "ProcgenVecEnv":
+        return cls(env.game, num_envs, 1, level, env.distribution_mode, seed=seed)
+
+    @classmethod
     def from_config(cls, env: DictConfig, split: str, num_envs: int, seed: int, render: bool = False,
                     local_ranks: int = 1):
         """From the run's `env` section; `local_ranks` (the DDP ranks on this machine) share its cores."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 from omegaconf import DictConfig, OmegaConf
 
 from src.config.algorithms import algo_spec
+from src.config.families import family_spec
 from src.envs import env_spec
 from src.models.agent import ActorCritic
 from src.models.nav_agent import NavigationAgent
@@ -14,7 +15,7 @@ def build_agent(cfg: DictConfig):
     """The agent for cfg's env family: SAVN's navigation model, else the IMPALA-LSTM ActorCritic."""
     spec = env_spec(cfg.env)
     m = cfg.model
-    if cfg.env.name == "navigation":
+    if not family_spec(cfg).impala_agent:
         shape = (spec.num_actions, tuple(spec.obs_shape["features"]), spec.obs_shape["target"][0])
         if algo_spec(cfg).adapts:
             s = cfg.algo.savn

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
+from src.config.families import family_spec
 from src.envs import env_seed, eval_splits, make_env
 from src.envs.nav_metrics import navigation_metrics
 from src.rollout.runner import RecurrentRunner
@@ -107,7 +108,7 @@ def played(cfg: DictConfig, split: str, num_episodes: int, num_envs: int, parts:
 
 def _fixed(cfg: DictConfig, split: str) -> bool:
     """Whether the split is played from a fixed episode list (navigation's val and test)."""
-    return cfg.env.name == "navigation" and split != "train"
+    return family_spec(cfg).fixed_eval_episodes is not None and split != "train"
 
 
 def episode_summary(episodes: list) -> dict:
@@ -129,7 +130,7 @@ def evaluate_agent(agent, cfg: DictConfig, split: str, num_episodes: int, num_en
 
 def split_metrics(cfg: DictConfig, split: str, episodes: list) -> dict:
     """eval/{train,test}_levels/* (navigation: eval/{val,test}/*) from a split's finished episodes."""
-    if cfg.env.name == "navigation":
+    if family_spec(cfg).success_metrics:
         return {f"eval/{split}/{k}": float(v) for k, v in navigation_metrics(episodes).items()}
     return {f"eval/{split}_levels/{k}": v for k, v in episode_summary(episodes).items()}
 

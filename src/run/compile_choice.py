@@ -26,6 +26,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from src.config.algorithms import algo_spec
+from src.config.families import family_spec
 from src.config.schema import rollout_envs
 from src.machine import on_cuda
 
@@ -57,7 +58,7 @@ class CompileChoice:
 
 def timed(cfg: DictConfig) -> bool:
     """Whether `auto` is decided by timing for this config (else it means false)."""
-    return cfg.env.name != "navigation" and not algo_spec(cfg).asynchronous
+    return family_spec(cfg).impala_agent and not algo_spec(cfg).asynchronous
 
 
 def resolve(cfg: DictConfig) -> tuple[DictConfig, CompileChoice | None]:
@@ -86,15 +87,15 @@ def choose(cfg: DictConfig) -> CompileChoice:
         compiled.compile()
         seconds = {}
         for name, trunk in (("eager", eager), ("compiled", compiled)):
-            infer = _per_call(trunk, B, device, half, backward=False)
-            train = _per_call(trunk, minibatch, device, half, backward=True)
+            infer = per_call(trunk, B, device, half, backward=False)
+            train = per_call(trunk, minibatch, device, half, backward=True)
             seconds[name] = T * infer + passes * train
     faster = seconds["compiled"] < seconds["eager"]
     return CompileChoice(faster, seconds["eager"], seconds["compiled"],
                          reason=f"median of {STEPS} calls at {B} and {minibatch} frames, {cfg.trainer.precision}")
 
 
-def _per_call(trunk, frames: int, device: str, half, backward: bool) -> float:
+def per_call(trunk, frames: int, device: str, half, backward: bool) -> float:
     """Median seconds of one trunk call on `frames` random frames (+ backward), after a warm-up call."""
     obs = torch.randint(0, 256, (frames, *trunk.obs_shape), dtype=torch.uint8, device=device)
 

@@ -26,11 +26,11 @@ from omegaconf import DictConfig, OmegaConf
 
 from src.config import merge_overrides
 from src.config.algorithms import algo_spec
+from src.config.families import FAMILIES, family_spec
 from src.config.schema import final_episodes, rollout_envs, steps_per_update, updates_for
 from src.diagnostics.media import frame_figures_enabled, media_enabled
 from src.diagnostics.recording import MAX_ENVS
-from src.envs import env_spec, eval_splits, make_env
-from src.envs.nav_scenes import data_dir
+from src.envs import env_spec, eval_splits, family_class, make_env
 from src.envs.obs import allocate_obs, map_obs
 from src.errors import ConfigError
 from src.machine import on_cuda, usable_cores
@@ -48,9 +48,8 @@ def used_config(cfg: DictConfig) -> DictConfig:
     """The sections of the resolved config the run reads: the env family's own subsection only
     (env.multiscene, env.navigation) and algo.savn only for SAVN."""
     out = OmegaConf.to_container(cfg, resolve=True)
-    for family in ("multiscene", "navigation"):
-        if cfg.env.name != family:
-            out["env"].pop(family, None)
+    for section in {f.section for f in FAMILIES.values()} - {family_spec(cfg).section, None}:
+        out["env"].pop(section, None)
     if not algo_spec(cfg).adapts:
         out["algo"].pop("savn", None)
     return OmegaConf.create(out)
@@ -68,13 +67,6 @@ def schedule(cfg: DictConfig) -> dict:
     return {"updates": updates, "env steps per update": steps_per_update(cfg),
             "evaluations": ((updates - 1) // every + 1) if every else 0,
             "checkpoints": f"last.ckpt after every update; {updates // ckpt} x update<N>.ckpt (every {ckpt})"}
-
-
-def _scenes_missing(cfg: DictConfig) -> bool:
-    if cfg.env.name != "navigation":
-        return False
-
-    return not (data_dir(cfg.env.navigation) / "embeddings.hdf5").exists()
 
 
 def warmup_device(cfg: DictConfig) -> str | None:
@@ -269,19 +261,20 @@ def _duration(s: float) -> str:
 
 def report(cfg: DictConfig, verbose: bool = False) -> tuple[str, str | None]:
     """The dry run's text, and the memory preflight's refusal (None when the run fits): the line the
-    real run would stop with. Navigation scenes that are missing (the first real run would generate
-    them) are generated into a temporary folder for the estimates, and removed."""
+    real run would stop with. Data the family reads and lacks (navigation's scenes: the first real
+    run would generate them) are generated into a temporary folder for the estimates, and removed."""
     quiet_third_party()
-    if not _scenes_missing(cfg):
+    key = family_class(cfg.env).missing_data(cfg.env)
+    if key is None:
         return _report(cfg, cfg, "", verbose)
 
     with tempfile.TemporaryDirectory(prefix="dve_dry_run_scenes_") as tmp:
 
         work = cfg.copy()
         OmegaConf.set_readonly(work, False)
-        work = merge_overrides(work, [f"env.navigation.data_dir={tmp}"])
+        work = merge_overrides(work, [f"{key}={tmp}"])
         return _report(cfg, work, f" (on scenes generated into a temporary folder, now removed; the first run "
-                                  f"generates them into {cfg.env.navigation.data_dir})", verbose)
+                                  f"generates them into {OmegaConf.select(cfg, key)})", verbose)
 
 
 def _report(cfg: DictConfig, work: DictConfig, note: str, verbose: bool) -> tuple[str, str | None]:

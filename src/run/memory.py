@@ -28,6 +28,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from src.config.algorithms import algo_spec
+from src.config.families import family_spec
 from src.config.schema import rollout_envs
 from src.diagnostics.media import frame_figures_enabled, media_enabled
 from src.diagnostics.recording import MAX_ENVS
@@ -103,7 +104,7 @@ def estimate(cfg: DictConfig) -> dict:
     per_step = _obs_bytes(spec) + STEP_SCALAR_BYTES + 4 * spec.num_actions  # + the logits
     critic = 2 * 4 * cfg.model.num_basis if cfg.model.critic == "dynamic" else 0
     masks = 0
-    if cfg.env.name == "navigation" and cfg.model.dropout:  # the dropout keep masks, bool [2, 64, H, W] a step
+    if not family_spec(cfg).impala_agent and cfg.model.dropout:  # the dropout keep masks, bool [2, 64, H, W] a step
         masks = 2 * 64 * int(np.prod(spec.obs_shape["features"][1:]))
     storage = T * B * (per_step + critic + masks) + B * 4 * 3 * hidden
     algo = algo_spec(cfg)
@@ -156,18 +157,10 @@ PROCGEN_RENDER_BYTES = int(0.38 * GB)  # a Procgen env built with render_mode=rg
                                       # with 4 (measured, CoinRun), whatever the env count
 
 
-PROCGEN_EPISODE_CAP = 1000  # Procgen ends every episode at 1000 steps at the latest
-
-
 def eval_episode_cap(cfg: DictConfig) -> int:
-    """The longest an evaluation episode can be: the multi-scene horizon, navigation's evaluation
-    caps, Procgen's timeout."""
-    if cfg.env.name == "multiscene":
-        return cfg.env.multiscene.horizon
-    if cfg.env.name == "navigation":
-        nav = cfg.env.navigation
-        return max([nav.eval_max_steps, *dict(nav.eval_max_steps_by_room).values()])
-    return PROCGEN_EPISODE_CAP
+    """The longest an evaluation episode can be (the family table's: the multi-scene horizon,
+    navigation's evaluation caps, Procgen's timeout)."""
+    return family_spec(cfg).eval_episode_cap(cfg.env)
 
 
 def recording_bytes(cfg: DictConfig) -> tuple[int, str]:
@@ -176,7 +169,7 @@ def recording_bytes(cfg: DictConfig) -> tuple[int, str]:
     frame figures at 128 px), plus one video's palette frames; the other families' views are a few
     numbers a step; the videos' env renders at 512x512 (PROCGEN_RENDER_BYTES). Videos and frame
     figures come one after the other: the larger counts."""
-    if not media_enabled(cfg) or cfg.env.name != "procgen":
+    if not media_enabled(cfg) or not family_spec(cfg).frames:
         return 0, ""
     cap, e, size = eval_episode_cap(cfg), cfg.eval, cfg.eval.video_size
     videos = (PROCGEN_RENDER_BYTES + min(e.video_episodes, MAX_ENVS) * cap * size * size * 3 +

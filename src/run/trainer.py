@@ -4,6 +4,7 @@ callbacks a config names, and the Trainer with checkpoints, diagnostics, evaluat
 from __future__ import annotations
 
 import importlib
+import sys
 import warnings
 from pathlib import Path
 from typing import NamedTuple
@@ -23,7 +24,7 @@ from src.diagnostics.evaluation import EvaluationCallback
 from src.diagnostics.media import MediaCallback, media_enabled
 from src.errors import ConfigError
 from src.machine import on_cuda
-from src.run import compile_choice, memory
+from src.run import bf16_note, compile_choice, memory
 from src.runtime.distributed import ParameterSyncCheck, PhaseProfiler, RankZeroReportsFailures, ddp_strategy
 from src.runtime.progress import RunProgressBar
 from src.runtime.system_metrics import SystemMetricsCallback
@@ -123,21 +124,27 @@ class PreparedRun(NamedTuple):
     module: L.LightningModule
     datamodule: L.LightningDataModule
     callbacks: list        # those the config names
-    params: dict           # extra MLflow params for a fresh run (the compile timing of `auto`)
+    params: dict           # extra MLflow params for a fresh run (the timings of compile `auto` and the bf16 probe)
 
 
 def prepare_run(cfg: DictConfig, uri: str) -> PreparedRun:
     """The objects of `cfg`, set up alike for a fresh and a resumed run: the machine checks
-    (preflight), torch's thread count, `trainer.compile: auto` timed, the seeds, then the objects."""
+    (preflight), torch's thread count, `trainer.compile: auto` timed, the bf16 note where bf16 is
+    native, the seeds, then the objects."""
     preflight(cfg, uri)
 
     if cfg.trainer.torch_threads:
         torch.set_num_threads(cfg.trainer.torch_threads)
     configure_cuda(cfg.trainer.accelerator)
     cfg, choice = compile_choice.resolve(cfg)
-    if choice is not None and rank_zero_only.rank == 0:
-        print(choice.line(), flush=True)
+    note = bf16_note.probe(cfg)
+    notes = [n for n in (choice, note) if n is not None]
+    if rank_zero_only.rank == 0:
+        if choice is not None:
+            print(choice.line(), flush=True)
+        if note is not None:  # advice, not progress: beside the warnings, off the run's log
+            print(note.line(), file=sys.stderr, flush=True)
     L.seed_everything(cfg.seed, workers=True, verbose=False)  # a resume's checkpoint RNG states win later
     module = build_module(cfg)
     return PreparedRun(cfg, module, module.make_datamodule(), config_callbacks(cfg),
-                       choice.params() if choice is not None else {})
+                       {k: v for n in notes for k, v in n.params().items()})

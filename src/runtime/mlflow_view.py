@@ -13,16 +13,18 @@ from __future__ import annotations
 
 import json
 
+from src.config.families import reports_success
+
 VIEW_KEY = "headline"
 TAG_PREFIX = "mlflow.sharedViewState."
-FINAL_METRICS = {  # env family -> the final evaluation's headline metrics, train first
-    "navigation": ("eval/val/success", "eval/test/success", "eval/test/spl"),
-    "other": ("eval/train_levels/episode_return", "eval/test_levels/episode_return"),
+FINAL_METRICS = {  # what the env family reports -> the final evaluation's headline metrics, train first
+    "success": ("eval/val/success", "eval/test/success", "eval/test/spl"),
+    "return": ("eval/train_levels/episode_return", "eval/test_levels/episode_return"),
 }
 
 
 def headline_state(family: str) -> dict:
-    metrics = FINAL_METRICS["navigation" if family == "navigation" else "other"]
+    metrics = FINAL_METRICS["success" if reports_success(family) else "return"]
     return {"selectedColumns": [*(f"tags.`{t}`" for t in ("variant", "algo", "seed")),
                                 *(f"metrics.`{m}`" for m in (*metrics, "charts/episode_return"))],
             "groupBy": {"aggregateFunction": "average", "groupByKeys": [{"mode": "tag", "groupByData": "variant"}]},

@@ -46,12 +46,14 @@ from lightning.pytorch.callbacks import TQDMProgressBar
 from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
 from lightning.pytorch.loggers import MLFlowLogger
 
+from src.config.families import reports_success
+
 LOSSES = ("policy", "value", "entropy")  # losses/<term>: PPO, A2C and A3C all log these
 # (label, metric) per env family: the training episodes' means, then the last evaluation's
-TRAIN_FIELDS = {"navigation": (("return", "charts/episode_return"), ("success", "charts/episode_success")),
-                "other": (("return", "charts/episode_return"),)}
-EVAL_FIELDS = {"navigation": (("test success", "eval/test/success"), ("test SPL", "eval/test/spl")),
-               "other": (("test return", "eval/test_levels/episode_return"),)}
+TRAIN_FIELDS = {"success": (("return", "charts/episode_return"), ("success", "charts/episode_success")),
+                "return": (("return", "charts/episode_return"),)}
+EVAL_FIELDS = {"success": (("test success", "eval/test/success"), ("test SPL", "eval/test/spl")),
+               "return": (("test return", "eval/test_levels/episode_return"),)}
 
 
 def duration(seconds: float | None) -> str:
@@ -175,7 +177,7 @@ class RunProgressBar(TQDMProgressBar):
                  clock=time.monotonic):
         super().__init__()
         self.total, self.every = int(total_steps), float(log_every_s)
-        self.family = "navigation" if family == "navigation" else "other"
+        self.family = "success" if reports_success(family) else "return"  # what the family reports
         self.console = console or RunConsole()
         self.clock = clock
         self.metrics: dict = {}

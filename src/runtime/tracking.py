@@ -11,6 +11,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from src.errors import ConfigError
+from src.config.families import family_spec
 from src.config.schema import flat_tags
 from src.runtime.mlflow_view import write_headline_view
 
@@ -153,7 +154,7 @@ def make_logger(cfg: DictConfig, run_id: str | None = None, uri: str | None = No
 def default_run_name(cfg: DictConfig, now: float | None = None) -> str:
     """<game>_<critic>[_<algo> on navigation]_s<seed>_<MMDD-HHMMSS>: the critic and seed readable in
     MLflow's runs list, and two runs of one config told apart by their start time."""
-    algo = f"_{cfg.algo.name}" if cfg.env.name == "navigation" else ""
+    algo = f"_{cfg.algo.name}" if family_spec(cfg).run_name_algo else ""
     stamp = time.strftime("%m%d-%H%M%S", time.localtime(now))
     return f"{cfg.env.game}_{cfg.model.critic}{algo}_s{cfg.seed}_{stamp}"
 

@@ -242,3 +242,18 @@ def test_the_family_is_built_from_the_env_section_alone():
         got, want = env.step(a), ref.step(a)
         assert (got.obs == want.obs).all() and (got.reward == want.reward).all()
         assert (got.level_seed == want.level_seed).all()
+
+
+def test_one_levels_env_has_every_setting_of_the_run():
+    """The true-value analyses play one scene at a time (`of_level`): with the run's cue, noise and
+    goal layout, not the constructor's defaults, so that they measure the env that was trained on."""
+    cfg = load_config("multiscene_dynamic.yaml", ["env.multiscene.cue=delayed", "env.multiscene.cue_delay=3",
+                                                  "env.multiscene.cue_noise=0.25", "env.multiscene.reward_noise=0.5",
+                                                  "env.multiscene.goal_layout=shared"])
+    env = MultiSceneVecEnv.of_level(cfg.env, 5, num_envs=4, seed=1)
+    assert env.scenes == (5, 6) and set(env.scene) == {5}
+    assert (env.cue_mode, env.cue_delay, env.cue_noise, env.reward_noise) == ("delayed", 3, 0.25, 0.5)
+    assert (env.goals == env.goals[0]).all()  # one goal for every cluster
+    train = MultiSceneVecEnv.from_config(cfg.env, "train", 4, seed=1)
+    assert (train.cue_mode, train.cue_delay, train.cue_noise, train.reward_noise) == \
+        (env.cue_mode, env.cue_delay, env.cue_noise, env.reward_noise) and (train.goals == env.goals).all()

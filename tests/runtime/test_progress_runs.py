@@ -11,6 +11,7 @@ from pathlib import Path
 
 import mlflow
 
+from src.precision import cpu_native_bf16
 from src.train import main
 from tiny import CONFIG, STEPS_PER_UPDATE, tiny_overrides
 
@@ -36,7 +37,7 @@ def test_run_log_off_a_terminal_equals_train_log_and_a_resume_starts_at_its_step
     """`python -m src.train ... > run.log`: plain lines only, the same text as the run's train.log
     artifact; `--resume` then starts its lines at the checkpoint's env step and appends to it. The
     terminal holds none of the known third-party lines (src/runtime/quiet.py: Procgen imports gym,
-    a checkpoint is read back at the end), stderr nothing at all; the run is named after game,
+    a checkpoint is read back at the end), stderr nothing but the bf16 note where it applies; the run is named after game,
     critic, seed and start time, and its experiment has the headline runs view."""
     overrides = tiny_overrides(tmp_path, mlflow_uri, 2, "trainer.progress_bar=true", "trainer.log_every_s=3600", "eval.every_n_updates=1",
                                "eval.num_episodes=4", "eval.num_envs=4", "eval.max_steps=64")
@@ -46,7 +47,9 @@ def test_run_log_off_a_terminal_equals_train_log_and_a_resume_starts_at_its_step
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = (tmp_path / "run.log").read_text()
     lines = text.splitlines()
-    assert not [n for n in NOISE if n in proc.stderr + text] and proc.stderr == "", proc.stderr
+    # stderr holds nothing, or on a CPU with native bf16 the one line of what bf16 would give (src/run/bf16_note.py)
+    note = r"precision 32-true: bf16-mixed would be \S+x as fast here \((amx|avx512)_bf16; .*\n" if cpu_native_bf16() else ""
+    assert not [n for n in NOISE if n in proc.stderr + text] and re.fullmatch(note, proc.stderr), proc.stderr
     assert "\r" not in text and "\x1b" not in text
     assert [line.split(" ")[0] for line in lines] == ["train", "eval", "eval", "run"], lines
     assert all(LINE.fullmatch(line) for line in lines[:-1]), lines

@@ -31,6 +31,9 @@ def test_the_table_puts_each_run_beside_the_mean_of_the_two_reference_figures():
     assert "| cleanrl `ppo_procgen`, fp32 (before, after) | 120, 140 | 1.00 | 4.5 |" in md
     assert "| project, feed-forward, default (→ 32-true) | 143 | 1.10 | 3.9 |" in md  # 143 / 130
     assert "| project, LSTM + dynamic (the paper's agent), compiled bf16 | 65 | 0.50 | 2.8 |" in md
+    assert "conv trunk alone" not in md  # a record without the probe
+    result["trunk_probe"] = {"frames": 256, "fp32_s": 0.6, "bf16_s": 2.4}
+    assert "0.600 s in 32-true, 2.400 s under bf16 autocast, bf16 0.25x as fast." in cpu_kinds.markdown(result)
 
 
 def test_bad_arguments_exit_2_in_one_line(tmp_path):
@@ -55,4 +58,6 @@ def test_a_tiny_real_table_without_the_reference(tmp_path):
     assert result["runs"][1]["precision"] == "32-true" and result["runs"][1]["compile"] is False
     assert all(r["sps"] > 0 and r["record"]["num_envs"] == 4 and not r["record"]["recurrent"] for r in result["runs"])
     assert result["shape"] == "4 envs × 16 steps, 1 epochs × 2 minibatches" and result["reference"] == []
+    probe = result["trunk_probe"]  # the minibatch, 4 x 16 / 2 frames, under the 256 cap
+    assert probe["frames"] == 32 and probe["fp32_s"] > 0 and probe["bf16_s"] > 0
     assert "| project, feed-forward, eager fp32 |" in (tmp_path / f"cpu_{kind}.md").read_text()

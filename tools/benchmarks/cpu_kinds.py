@@ -12,7 +12,9 @@ update, then timed ones) for the feed-forward baseline (coinrun_baseline.yaml mo
 and the paper's LSTM + dynamic agent (coinrun_dynamic.yaml) in each mode, then cleanrl again: the
 machine drifts, and the two reference figures bound the drift. `default` is the config as it
 stands (`precision: auto`, `compile: false`), named by what it resolves to here. The CPU kind
-(amx, avx512_bf16, avx512, avx2) is read from /proc/cpuinfo (src/precision.py). Writes
+(amx, avx512_bf16, avx512, avx2) is read from /proc/cpuinfo (src/precision.py). The conv trunk
+alone is timed too, in both precisions, as a 32-true run's bf16 note times it (src/run/bf16_note.py):
+a cheap figure of bf16's speed where the loop's bf16 modes are not run. Writes
 <out>/cpu_<kind>.json and .md: env steps/s, x cleanrl (against the mean of its two figures) and
 peak RSS. Exit 0; 2 on bad arguments; 1 when a run fails.
 """
@@ -101,7 +103,20 @@ def markdown(result: dict) -> str:
             name += f" (→ {r['precision']}{', compiled' if r['compile'] else ''})"
         ratio = f"{r['sps'] / base:.2f}" if base else "—"
         lines.append(f"| project, {name} | {r['sps']:.0f} | {ratio} | {r['peak_rss_gib']:.1f} |")
+    probe = result.get("trunk_probe")
+    if probe:
+        lines += ["", f"The conv trunk alone (`src/run/bf16_note.py`: forward and backward at {probe['frames']} frames, "
+                      f"the median of 3 calls after a warm-up): {probe['fp32_s']:.3f} s in 32-true, {probe['bf16_s']:.3f} s "
+                      f"under bf16 autocast, bf16 {probe['fp32_s'] / probe['bf16_s']:.2f}x as fast."]
     return "\n".join(lines) + "\n"
+
+
+def trunk_probe(overrides: list) -> dict:
+    """The bf16 note's timing of the paper's agent's trunk, in both precisions, whatever the CPU does natively."""
+    from src.run.bf16_note import time_trunk  # here: it loads torch and the models, after the arguments are checked
+
+    note = time_trunk(load_config(AGENTS["lstm_dynamic"][1], overrides))
+    return {"frames": note.frames, "fp32_s": note.fp32_s, "bf16_s": note.bf16_s}
 
 
 def parse_args(argv):
@@ -143,6 +158,7 @@ def main(argv=None) -> int:
     try:
         if not args.no_reference:
             result["reference"].append(reference(args.venv, folder / "cleanrl_before"))
+        result["trunk_probe"] = trunk_probe(list(args.overrides))
         for agent in args.agent_list:
             for mode in args.mode_list:
                 result["runs"].append(project(agent, mode, list(args.overrides), args.updates))
