@@ -67,8 +67,9 @@ def histories(uri: str) -> dict:
 
 
 def record(names: list, data_dir: Path | None) -> dict:
-    out = {"commit": subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip(),
-           "runs": {}}
+    git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True).stdout.strip()  # noqa: E731
+    changed = git("status", "--porcelain", "--untracked-files=no", "--", "src", "tools", "configs")
+    out = {"commit": git("rev-parse", "HEAD") + ("+uncommitted" if changed else ""), "runs": {}}  # the code it ran
     for name in names:
         config, overrides = RUNS[name]
         with tempfile.TemporaryDirectory() as tmp:
