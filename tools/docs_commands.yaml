@@ -133,6 +133,12 @@ docs/running.md:
 - cmd: .venv/bin/python -m src.evaluate --checkpoint outputs/coinrun/<run_id>/checkpoints/last.ckpt --episodes 100
   check: 'test: tests/test_evaluate.py::test_evaluation_is_logged_to_the_checkpoints_run'
 docs/speed.md:
+- cmd: .venv/bin/python -m tools.benchmarks.learning_check setup
+  check: 'hours: installs cleanrl 1.2.0, gym 0.23.1, tensorboard, torch and Procgen from the package index into a venv of its own (minutes, about 2 GB); the AVX2 table of docs/speed.md ran on the venv it made'
+- cmd: .venv/bin/python -m tools.benchmarks.cpu_kinds --out docs/speed
+  check: 'hours: cleanrl twice and 10 loop benchmarks at the paper''s shape, hours where bf16 is emulated; the table, bad arguments and a tiny real run: tests/tools/test_cpu_kinds.py'
+- cmd: .venv/bin/python -m tools.benchmarks.cpu_kinds --out docs/speed --modes eager_fp32,compiled_fp32
+  check: 'hours: 41 min on a 2-core Zen 3 EPYC (docs/speed/cpu_avx2.json is its record); the tool is tested by tests/tools/test_cpu_kinds.py'
 - cmd: .venv/bin/python -m tools.precision_check --seeds 10 --jobs 2 trainer.torch_threads=1
   check: 'hours: 20 multi-scene runs, 1.9 h on 2 cores; the tool is tested by tests/tools/test_precision_check.py'
 - cmd: .venv/bin/python -m tools.benchmark --config coinrun_baseline.yaml model.recurrent=false trainer.precision=bf16-mixed
