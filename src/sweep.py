@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from typing import Collection
 from pathlib import Path
 
-from src.analysis.runs import children_by_cell
+from src.runtime.runs import children_by_cell
 from src.config import load_config
 from src.config.validation import validate
 from src.machine import usable_cores

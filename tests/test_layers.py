@@ -21,8 +21,8 @@ LAYERS = [
     {"src.diagnostics"},
     {"src.run", "src.sweep_cell"},
     {"src.train", "src.evaluate", "src.cli"},
-    {"src.analysis"},
     {"src.sweep"},
+    {"src.analysis"},
 ]
 
 
@@ -84,6 +84,26 @@ def test_no_algorithm_name_is_compared_outside_the_table():
     table = ROOT / "src" / "config" / "algorithms.py"
     hits = [f"{p.relative_to(ROOT)}:{n}: {line.strip()}" for base in ("src", "tools") for p in (ROOT / base).rglob("*.py")
             if p != table for n, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
+    assert not hits, hits
+
+
+def test_a_tool_imports_no_other_tool():
+    """Tools share code through src/ (and tools/cli.py, the command-line helpers); within
+    tools/benchmarks/ the loop benchmark and the learning check's paths are that package's own."""
+    hits = []
+    for p in (ROOT / "tools").rglob("*.py"):
+        own = "tools.benchmarks" if p.parent.name == "benchmarks" else None
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):  # `from tools import x` imports tools.x
+                names = [f"tools.{a.name}" for a in node.names] if node.module == "tools" else [node.module or ""]
+            else:
+                names = []
+            for name in names:
+                if name.startswith("tools") and name != "tools.cli" and not \
+                        (name == "tools.benchmarks.loop" or (own and name.startswith(own))):
+                    hits.append(f"{p.relative_to(ROOT)}: {name}")
     assert not hits, hits
 
 

@@ -23,7 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from src.analysis.runs import metric_history
+from src.runtime.runs import metric_history
 from src.cli import ArgumentParser
 from src.errors import ConfigError
 from tools.cli import one_line_errors

@@ -24,7 +24,7 @@ from src import stats
 from src.analysis import comparison
 from src.analysis.comparison import Refusal
 from src.analysis.outputs import publish
-from src.analysis.runs import open_store
+from src.runtime.runs import open_store
 from src.cli import ArgumentParser
 from src.runtime.tracking import tool_run
 from tools.cli import one_line_errors

@@ -28,7 +28,7 @@ from omegaconf import OmegaConf
 from src.analysis.outputs import publish
 from src.analysis.paper_tables import (PAPER, budget, load_runs, plot, select_missing, table1, table1_markdown, table2,
                                        table2_markdown, write_csv)
-from src.analysis.runs import open_store
+from src.runtime.runs import open_store
 from src.cli import ArgumentParser
 from src.config.families import FAMILIES
 from src.errors import ConfigError

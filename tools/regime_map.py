@@ -30,12 +30,9 @@ import json
 import sys
 from pathlib import Path
 
-from src import sweep
 from src.analysis import regime
 from src.analysis.outputs import publish
-from src.config import load_config
 from src.errors import ConfigError
-from src.runtime.tracking import experiment_name, tracking_uri
 from src.cli import ArgumentParser
 from tools.cli import (
     add_launcher_arguments,
@@ -45,9 +42,6 @@ from tools.cli import (
     run_sweep_modes,
     sweep_cells,
 )
-
-KIND = "regime_map"
-
 
 def parse_args(argv):
     p = ArgumentParser(prog="python -m tools.regime_map", description=__doc__.split("\n")[0])
@@ -75,36 +69,10 @@ def parse_args(argv):
                            "today's statistics, and rewrite it and its .md and .png beside it; reads no store")
     p.add_argument("overrides", nargs="*", help="key=value overrides for every run")
     args = p.parse_args(argv)
-    args.setting_names = [s for s in args.settings.split(",") if s]
-    unknown = [s for s in args.setting_names if s not in regime.SETTINGS]
-    if unknown or not args.setting_names or len(set(args.setting_names)) != len(args.setting_names):
-        raise ConfigError(f"--settings {args.settings!r}: distinct names from {', '.join(regime.SETTINGS)}")
-    args.critic_names = [c for c in args.critics.split(",") if c]
-    if (len(args.critic_names) < 2 or args.critic_names[0] != "baseline" or len(set(args.critic_names)) !=
-            len(args.critic_names) or not set(args.critic_names) <= set(regime.CRITICS)):
-        raise ConfigError(f"--critics {args.critics!r}: baseline first, then distinct ones of dynamic, control")
     require_positive(args, "steps", "seeds", "jobs")
-    if args.first_seed < 0:
-        raise ConfigError(f"--first-seed must be >= 0, got {args.first_seed}")
-    args.grid = regime.Grid(tuple(args.setting_names), tuple(args.critic_names), args.seeds, args.steps,
-                            tuple(args.overrides), args.first_seed)
+    args.grid = regime.grid_of(args.settings, args.critics, args.seeds, args.steps, args.overrides, args.first_seed)
     args.cells = sweep_cells(args, args.grid.cells)
     return args
-
-
-def definition(args) -> "sweep.Sweep":
-    """The sweep: one cell per (setting, critic, seed), in the multi-scene experiment; nothing is
-    created (the engine validates every cell's config before it starts any)."""
-    cfg = load_config("multiscene_baseline.yaml", list(args.overrides))
-    cells = [sweep.Cell(f"multiscene_{critic}.yaml",
-                        (*regime.SETTINGS[g][0], f"seed={seed}", f"trainer.total_steps={args.steps}", *args.overrides),
-                        (("setting", g), ("critic", critic), ("seed", seed)))
-             for g, critic, seed in args.cells]
-    key = args.grid.key
-    params = {"settings": ",".join(args.setting_names), "critics": ",".join(args.critic_names), "seeds": args.seeds,
-              "first_seed": args.first_seed, "steps": args.steps, "overrides": " ".join(args.overrides)}
-    return sweep.Sweep(KIND, args.name or "regime_map", experiment_name(cfg), args.tracking_uri or tracking_uri(cfg),
-                       cells, out=args.out or Path("outputs/regime_map") / key, params=params, key=key)
 
 
 def finish(args, tracker, parent: str, out: Path, failures: list, status: str | None = None) -> int:
@@ -148,7 +116,7 @@ def main(argv=None) -> int:
         return 0
     if args.render:
         return render(args.render)
-    the_sweep = definition(args)
+    the_sweep = regime.sweep_definition(args.grid, args.name, args.tracking_uri, args.out)
     args.elsewhere = sorted(regime.previous_runs(args.previous, args.grid))  # not run here
     return run_sweep_modes(args, the_sweep, finish)
 

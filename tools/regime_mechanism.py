@@ -33,7 +33,6 @@ from src.analysis.outputs import publish
 from src.cli import ArgumentParser
 from src.errors import ConfigError
 from src.runtime.quiet import quiet_third_party
-from tools import regime_map
 from tools.cli import one_line_errors, require_positive
 
 
@@ -74,16 +73,14 @@ def parse_args(argv):
             raise ConfigError(f"--same-as {args.same_as}: not a readable regime_map.json ({type(e).__name__})") from None
     if args.alpha_episodes < 0:
         raise ConfigError(f"--alpha-episodes must be >= 0, got {args.alpha_episodes}")
-    argv_map = ["--settings", args.grid, "--critics", args.critics, "--seeds", str(args.seeds),
-                "--first-seed", str(args.first_seed), "--steps", str(args.steps), *args.overrides]
-    if args.tracking_uri:
-        argv_map += ["--tracking-uri", args.tracking_uri]
-    return args, names, regime_map.parse_args(argv_map)
+    require_positive(args, "seeds", "steps")
+    grid = regime.grid_of(args.grid, args.critics, args.seeds, args.steps, args.overrides, args.first_seed)
+    return args, names, grid
 
 
-def finished_runs(map_args) -> tuple:
+def finished_runs(grid: "regime.Grid", uri: str | None) -> tuple:
     """The regime map sweep's client and its finished children ({cell: [run, ...]})."""
-    definition = regime_map.definition(map_args)
+    definition = regime.sweep_definition(grid, uri=uri)
     tracker, parent = sweep.open_sweep(definition, create=False)
     if parent is None:
         raise ConfigError(f"no regime-map sweep with these --critics/--seeds/--steps/overrides in {definition.uri}")
@@ -92,11 +89,11 @@ def finished_runs(map_args) -> tuple:
 
 @one_line_errors
 def main(argv=None) -> int:
-    args, names, map_args = parse_args(argv)
+    args, names, grid = parse_args(argv)
     quiet_third_party()
     torch.set_num_threads(args.threads)  # one thread: torch's default pool spins on a shared 2-core machine
-    runs = mechanism.gather(*finished_runs(map_args), map_args.grid, names, args.alpha_episodes)
-    out = args.out or Path("outputs/regime_mechanism") / map_args.grid.key
+    runs = mechanism.gather(*finished_runs(grid, args.tracking_uri), grid, names, args.alpha_episodes)
+    out = args.out or Path("outputs/regime_mechanism") / grid.key
     out.mkdir(parents=True, exist_ok=True)
     summaries, files = [], []
     for g in names:

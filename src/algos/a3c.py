@@ -58,7 +58,7 @@ class A3CModule(ActorCriticModule):
 
     def training_step(self, report: WorkerReport, batch_idx: int):
         """One worker's report: its loss terms (weighted by its env steps) and its step count."""
-        self.track_losses({k: torch.tensor(v) for k, v in report.losses.items()}, report.env_steps)
+        self.track_losses({k: torch.tensor(v) for k, v in report.losses.items()}, report.num_transitions)
         self._optimizer_steps = max(self._optimizer_steps, report.optimizer_steps)
         count_optimizer_step(self.trainer)  # each report is one step of the shared optimizer, taken in a worker
         return None
@@ -105,7 +105,7 @@ class WorkerRollouts:
                                keep_graph=keep_graph, lanes=torch.tensor([self.rank]))
 
     def report(self, seg: Collected, terms: dict, **extra) -> WorkerReport:
-        return WorkerReport(self.rank, seg.env_steps, seg.episodes, {k: float(terms[k].detach()) for k in A3CModule.LOSS_TERMS},
+        return WorkerReport(self.rank, seg.num_transitions, seg.episodes, {k: float(terms[k].detach()) for k in A3CModule.LOSS_TERMS},
                             self.optimizer.steps, seg.env_seconds, seg.storage.to_arrays(), seg.next_value.numpy(), extra)
 
     def rollout_and_update(self) -> WorkerReport:

@@ -75,7 +75,7 @@ class ActorCriticModule(L.LightningModule, ABC):
         """The rollout just collected (before this update's minibatches)."""
         self.rollout = rollout
         if self._steps_at_start is None:
-            self._steps_at_start = rollout.env_steps - rollout.num_steps
+            self._steps_at_start = rollout.env_steps - rollout.num_transitions
 
     # ---- training --------------------------------------------------------------------------
     def on_fit_start(self) -> None:

@@ -13,7 +13,7 @@ import numpy as np
 
 from src import stats
 from src.analysis.outputs import save_figure
-from src.analysis.runs import curve, search_all
+from src.runtime.runs import curve, search_all
 from src.errors import ConfigError
 from src.runtime.figures import subplots
 

@@ -31,7 +31,7 @@ import numpy as np
 from src import stats
 from src.analysis import regime, trained_alpha
 from src.analysis.outputs import save_figure
-from src.analysis.runs import curve, metric_history
+from src.runtime.runs import curve, metric_history
 from src.config import load_config
 from src.errors import ConfigError
 from src.runtime.figures import subplots

@@ -11,7 +11,7 @@ import numpy as np
 from src import stats
 from src.analysis.mixtures import information_criteria, mixture_fits
 from src.analysis.outputs import save_figure
-from src.analysis.runs import curve
+from src.runtime.runs import curve
 from src.config.schema import VARIANTS
 from src.runtime.figures import subplots
 

@@ -13,7 +13,7 @@ import numpy as np
 from src import stats
 from src.analysis.comparison import tests_markdown
 from src.analysis.outputs import save_figure
-from src.analysis.runs import children_by_cell
+from src.runtime.runs import children_by_cell
 from src.config.families import FAMILIES
 from src.errors import ConfigError
 from src.evaluate import select_best

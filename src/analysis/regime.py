@@ -28,12 +28,13 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from src import stats
+from src import stats, sweep
 from src.analysis.outputs import save_figure
-from src.analysis.runs import curve
+from src.runtime.runs import curve
 from src.config import load_config
 from src.errors import ConfigError
 from src.runtime.figures import subplots
+from src.runtime.tracking import experiment_name, tracking_uri
 
 # name -> (overrides, what it varies); fixed before the grid is run (issue 29: report every cell)
 SETTINGS = {
@@ -89,6 +90,40 @@ class Grid:
         before first_seed existed, so earlier stores still name their sweeps."""
         spec = [list(self.settings), list(self.critics), self.seeds, self.steps, sorted(self.overrides)]
         return hashlib.sha1(json.dumps(spec + ([self.first_seed] if self.first_seed else [])).encode()).hexdigest()[:16]
+
+
+def grid_of(settings: str, critics: str, seeds: int, steps: int, overrides=(), first_seed: int = 0) -> Grid:
+    """The grid of comma-separated --settings and --critics (distinct names; baseline first, then
+    those compared with it), or a one-line ConfigError naming what is not allowed."""
+    names = [s for s in settings.split(",") if s]
+    unknown = [s for s in names if s not in SETTINGS]
+    if unknown or not names or len(set(names)) != len(names):
+        raise ConfigError(f"--settings {settings!r}: distinct names from {', '.join(SETTINGS)}")
+    compared = [c for c in critics.split(",") if c]
+    if (len(compared) < 2 or compared[0] != "baseline" or len(set(compared)) != len(compared)
+            or not set(compared) <= set(CRITICS)):
+        raise ConfigError(f"--critics {critics!r}: baseline first, then distinct ones of dynamic, control")
+    if first_seed < 0:
+        raise ConfigError(f"--first-seed must be >= 0, got {first_seed}")
+    return Grid(tuple(names), tuple(compared), seeds, steps, tuple(overrides), first_seed)
+
+
+SWEEP_KIND = "regime_map"
+
+
+def sweep_definition(grid: Grid, name: str | None = None, uri: str | None = None, out: Path | None = None):
+    """The regime map's sweep: one cell per (setting, critic, seed) of `grid`, in the multi-scene
+    experiment (`uri`: its store, default the config's); nothing is created (the engine validates
+    every cell's config before it starts any)."""
+    cfg = load_config("multiscene_baseline.yaml", list(grid.overrides))
+    cells = [sweep.Cell(f"multiscene_{critic}.yaml",
+                        (*SETTINGS[g][0], f"seed={seed}", f"trainer.total_steps={grid.steps}", *grid.overrides),
+                        (("setting", g), ("critic", critic), ("seed", seed)))
+             for g, critic, seed in grid.cells]
+    params = {"settings": ",".join(grid.settings), "critics": ",".join(grid.critics), "seeds": grid.seeds,
+              "first_seed": grid.first_seed, "steps": grid.steps, "overrides": " ".join(grid.overrides)}
+    return sweep.Sweep(SWEEP_KIND, name or "regime_map", experiment_name(cfg), uri or tracking_uri(cfg), cells,
+                       out=out or Path("outputs/regime_map") / grid.key, params=params, key=grid.key)
 
 
 def setting_of(cfg) -> str:

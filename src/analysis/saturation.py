@@ -10,7 +10,7 @@ import numpy as np
 
 from src import stats
 from src.analysis.outputs import save_figure
-from src.analysis.runs import metric_history
+from src.runtime.runs import metric_history
 from src.runtime.figures import subplots
 
 METRIC = "diagnostics/advantage_variance"

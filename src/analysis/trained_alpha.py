@@ -31,7 +31,7 @@ from mlflow.exceptions import MlflowException
 from sklearn.metrics import normalized_mutual_info_score
 
 from src.analysis.outputs import save_figure
-from src.analysis.runs import metric_history
+from src.runtime.runs import metric_history
 from src.config.families import family_spec
 from src.envs import make_env
 from src.errors import ConfigError

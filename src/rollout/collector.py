@@ -39,7 +39,8 @@ class Collected:
     outputs: list = field(default_factory=list)
 
     @property
-    def env_steps(self) -> int:
+    def num_transitions(self) -> int:
+        """T x B: the segment's steps times its envs."""
         return self.storage.num_steps * self.storage.num_envs
 
 

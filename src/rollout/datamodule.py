@@ -103,7 +103,7 @@ class RolloutDataModule(L.LightningDataModule):
         start = time.perf_counter()
         seg = collect_segment(runner, self.storage, cfg.algo.gamma, cfg.algo.gae_lambda, normalizer=self.normalizer,
                               hooks=hooks or RunHooks.of(self.trainer, "rollout"), context=context)
-        self.env_steps += seg.env_steps
+        self.env_steps += seg.num_transitions
         self.rollout = Rollout([Segment(seg.storage, seg.next_value, torch.arange(seg.storage.num_envs))], seg.episodes,
                                time.perf_counter() - start, seg.env_seconds, self.env_steps)
         return self.rollout

@@ -28,7 +28,8 @@ class Segment:
         return self.source
 
     @property
-    def num_steps(self) -> int:
+    def num_transitions(self) -> int:
+        """T x B: its steps times its lanes."""
         return self.storage.num_steps * self.storage.num_envs
 
     @classmethod
@@ -45,7 +46,7 @@ class WorkerReport:
     the episodes that ended in it, its loss terms, the shared optimizer's step count after its
     step, its seconds inside env.step, and what the algorithm adds (SAVN: inner steps, learned losses)."""
     worker: int
-    env_steps: int
+    num_transitions: int        # its segment's steps (one lane)
     episodes: list
     losses: dict
     optimizer_steps: int
@@ -75,7 +76,8 @@ class Rollout:
     their envs; A3C's workers report one segment each per rollout (1 lane, up to num_steps steps).
     `episodes` are the episodes that finished during it (dicts: return, length, level_seed, env,
     and what the env family adds, e.g. navigation's success); `env_steps` counts this worker's (or
-    for A3C: all workers') env steps once the rollout is done. Valid until the next rollout."""
+    for A3C: all workers') env steps since the run began, once the rollout is done; `num_transitions`
+    those of this rollout. Valid until the next rollout."""
     segments: list
     episodes: list
     seconds: float          # wall time of the collection (env stepping included)
@@ -83,9 +85,9 @@ class Rollout:
     env_steps: int
 
     @property
-    def num_steps(self) -> int:
-        """Env steps in this rollout."""
-        return sum(seg.num_steps for seg in self.segments)
+    def num_transitions(self) -> int:
+        """Env steps in this rollout (its segments' transitions)."""
+        return sum(seg.num_transitions for seg in self.segments)
 
     @property
     def num_lanes(self) -> int:

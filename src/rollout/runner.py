@@ -87,6 +87,15 @@ def sample_actions(logits: torch.Tensor, generator: Optional[torch.Generator] = 
     return torch.multinomial(probs, 1, generator=generator).squeeze(-1).to(logits.device)
 
 
+def kept_outputs(out: dict) -> dict:
+    """Of an agent's output for a length-1 sequence, what a step keeps besides the action, log-prob
+    and value: the logits (fp32) and the agent's extras, [B, ...] (the critic's alpha and mu in fp32;
+    the navigation model's dropout masks, bool). The memory preflight sizes the storage by this."""
+    return {"logits": out["logits"][0].float(),
+            **{k: v[0] if v.dtype == torch.bool else v[0].float() for k, v in out.items()
+               if k not in ("value", "logits", "state")}}
+
+
 def policy_step(agent, carry: Carry, action: Optional[torch.Tensor] = None,
                 generator: Optional[torch.Generator] = None, obs=None) -> StepOutput:
     """The agent's output for one step of `carry` (a length-1 sequence on the agent's device), and
@@ -97,14 +106,13 @@ def policy_step(agent, carry: Carry, action: Optional[torch.Tensor] = None,
     state = None if carry.state is None else tuple(s.to(device) for s in carry.state)
     obs = map_obs(to, carry.obs if obs is None else obs)
     out = agent(obs, to(carry.prev_action), to(carry.prev_reward.float()), to(carry.first), state)
-    logits = out["logits"][0].float()
+    kept = kept_outputs(out)
+    logits = kept["logits"]
     if action is None:
         action = sample_actions(logits, generator)
     action = action.to(device)
     logprob = Categorical(logits=logits, validate_args=False).log_prob(action)
-    host = to_host({"action": action, "logprob": logprob, "value": out["value"][0].float(), "logits": logits,
-                    **{k: v[0] if v.dtype == torch.bool else v[0].float()  # bool: dropout masks
-                       for k, v in out.items() if k not in ("value", "logits", "state")}})
+    host = to_host({"action": action, "logprob": logprob, "value": out["value"][0].float(), **kept})
     return StepOutput(host.pop("action"), host.pop("logprob"), host.pop("value"), host.pop("logits"), out["state"], host)
 
 

@@ -51,6 +51,22 @@ class RolloutStorage:
                                                                    for x in initial_state)
         self.extras: dict = {}
 
+    def buffer_bytes(self) -> dict:
+        """{buffer: bytes} of every buffer it holds: the [T, B] fields (a dict observation's keys
+        as `obs.<key>`), next_first, the initial state and each extra; the memory preflight sums
+        them on a storage built on the meta device."""
+        out = {}
+        for name, value in vars(self).items():
+            if name == "extras":
+                out.update({k: v.numel() * v.element_size() for k, v in value.items()})
+            elif isinstance(value, dict):
+                out.update({f"{name}.{k}": v.numel() * v.element_size() for k, v in value.items()})
+            elif isinstance(value, tuple):
+                out[name] = sum(x.numel() * x.element_size() for x in value)
+            elif torch.is_tensor(value):
+                out[name] = value.numel() * value.element_size()
+        return out
+
     def store_extra(self, name: str, t: int, value: torch.Tensor) -> None:
         if name not in self.extras:
             self.extras[name] = torch.zeros((self.num_steps, *value.shape), dtype=value.dtype, device=self.device)

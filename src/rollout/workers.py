@@ -191,15 +191,15 @@ class _Reports(IterableDataset):
         with dm.trainer.profiler.profile("rollout"):
             while done < quota:
                 report = pool.get(stop)
-                done += report.env_steps
-                dm.env_steps += report.env_steps
+                done += report.num_transitions
+                dm.env_steps += report.num_transitions
                 segments.append(Segment.from_report(report))
                 episodes += report.episodes
                 env_seconds += report.env_seconds
                 yield report
             pending = pool.pause()
         for report in pending:
-            dm.env_steps += report.env_steps
+            dm.env_steps += report.num_transitions
             segments.append(Segment.from_report(report))
             episodes += report.episodes
             env_seconds += report.env_seconds

@@ -1,9 +1,10 @@
 """A memory preflight: what a run will allocate per machine, estimated before anything is created.
 
 The parts (bytes):
-* rollout storage: the preallocated [T, B] buffers of src/rollout/storage.py: observations in
-  the env's dtype, the eleven per-step scalars, the logits kept for the KL, the dynamic critic's
-  alpha and mu (N_b each), and the initial recurrent state;
+* rollout storage: src/rollout/storage.py's RolloutStorage itself, built on PyTorch's meta device
+  at the run's [T, B] (no memory), with the initial recurrent state and what one step keeps of the
+  agent's output (src/rollout/runner.py kept_outputs: the logits, the dynamic critic's alpha and mu,
+  the navigation model's dropout masks), from one forward pass; its buffers' bytes, summed;
 * model: the agent's parameters, counted exactly by building it on PyTorch's meta device (no
   memory), with its gradients and Adam's two moments (x4 in all); A3C workers add a local copy
   with gradients each (x2 per worker);
@@ -37,11 +38,10 @@ from src.envs.obs import allocate_obs
 from src.errors import ConfigError
 from src.machine import on_cuda
 from src.models.build import build_agent
+from src.rollout.runner import kept_outputs
+from src.rollout.storage import RolloutStorage
 
 GB = 1e9
-# RolloutStorage's scalars a step: prev_reward, logprob, value, reward, raw_reward, advantages and
-# returns (float32), prev_action, action and level_seed (int64), first (bool)
-STEP_SCALAR_BYTES = 7 * 4 + 3 * 8 + 1
 
 
 def _obs_bytes(spec) -> int:
@@ -61,17 +61,22 @@ def meta_agent(cfg: DictConfig):
         return build_agent(_uncompiled(cfg))
 
 
-def _activation_elems(cfg: DictConfig, spec, params: int) -> int:
-    """Per sample: the sum of every layer's outputs in one forward step of a real batch-1 agent;
-    an agent over 1 GB, or one for a GPU run, is not built: its conv trunk alone is traced on the
-    meta device (the navigation model, which has none, is small enough to run). Never compiled."""
+def _forward_probe(cfg: DictConfig, spec, params: int) -> tuple[int, dict]:
+    """One forward step of the agent at batch 1: per sample, the sum of every layer's outputs, and
+    what a step keeps of its output (kept_outputs, [1, ...]). A small agent runs for real; one over
+    1 GB, or one for a GPU run, is not built: its conv trunk is traced on the meta device, its heads
+    on the meta device too (the navigation model, which has no trunk, is small enough to run;
+    30 MB, a millisecond on the CPU). Never compiled."""
     total = []
     hook = lambda m, i, o: total.append(sum(t.numel() for t in (o if isinstance(o, tuple) else (o,))  # noqa: E731
                                             if torch.is_tensor(t)))
     agent = meta_agent(cfg)
+    heads = None
     if hasattr(agent, "trunk") and (4 * params > GB or on_cuda(cfg.trainer.accelerator)):
         run = lambda: agent.trunk(torch.zeros((1, *spec.obs_shape), dtype=torch.uint8, device="meta"))  # noqa: E731
-    else:  # a small agent, or the navigation model (no conv trunk to trace; 30 MB, a millisecond on the CPU)
+        feats = torch.zeros((1, 1, agent.hidden_size), device="meta")  # what the heads read: [T, B, hidden]
+        heads = lambda: {**agent.critic(feats), "logits": agent.actor(feats)}  # noqa: E731
+    else:
         agent = build_agent(_uncompiled(cfg))
         zeros = torch.zeros((1, 1))
         run = lambda: agent(allocate_obs((1, 1), spec.obs_shape, spec.obs_dtype), zeros.long(), zeros,  # noqa: E731
@@ -79,11 +84,29 @@ def _activation_elems(cfg: DictConfig, spec, params: int) -> int:
     hooks = [m.register_forward_hook(hook) for m in agent.modules() if not list(m.children())]
     try:
         with torch.no_grad():
-            run()
+            out = run()
     finally:
         for h in hooks:
             h.remove()
-    return sum(total)
+    if heads is not None:
+        with torch.no_grad():
+            out = heads()
+    return sum(total), kept_outputs(out)
+
+
+def storage_buffers(cfg: DictConfig, spec, kept: dict) -> dict:
+    """{buffer: bytes} of the run's RolloutStorage at [T, B], built on the meta device, with the
+    agent's initial state and one step's kept outputs (`kept`, [1, ...]) stored as the collector
+    stores them."""
+    T, B = cfg.algo.num_steps, rollout_envs(cfg)
+    with torch.device("meta"):
+        storage = RolloutStorage(T, B, spec.obs_shape, obs_dtype=spec.obs_dtype)
+        state = meta_agent(cfg).initial_state(B, device="meta")
+    storage.device = torch.device("meta")
+    storage.init_state = None if state is None else tuple(x.float() for x in state)
+    for name, value in kept.items():
+        storage.store_extra(name, 0, value.to("meta").expand(B, *value.shape[1:]))
+    return storage.buffer_bytes()
 
 
 WORKER_PROCESS_BYTES = int(0.35e9)  # an A3C worker's RSS above its parent's (330 MiB), measured on the default scenes
@@ -100,19 +123,17 @@ def estimate(cfg: DictConfig) -> dict:
     ranks = cfg.trainer.devices  # the local ranks: one process (and on a GPU run one device) each
     agent = meta_agent(cfg)
     params = sum(p.numel() for p in agent.parameters())
-    hidden = getattr(agent, "hidden_size", cfg.model.hidden_size)
-    per_step = _obs_bytes(spec) + STEP_SCALAR_BYTES + 4 * spec.num_actions  # + the logits
-    critic = 2 * 4 * cfg.model.num_basis if cfg.model.critic == "dynamic" else 0
-    masks = 0
-    if not family_spec(cfg).impala_agent and cfg.model.dropout:  # the dropout keep masks, bool [2, 64, H, W] a step
-        masks = 2 * 64 * int(np.prod(spec.obs_shape["features"][1:]))
-    storage = T * B * (per_step + critic + masks) + B * 4 * 3 * hidden
+    elems, kept = _forward_probe(cfg, spec, params)
+    buffers = storage_buffers(cfg, spec, kept)
+    storage = sum(buffers.values())
     algo = algo_spec(cfg)
     asynchronous, envs = algo.asynchronous, algo.env_batch
-    dominant = max(((per_step, f"{envs}={B} x algo.num_steps={T} x {_obs_bytes(spec):,} bytes an observation"),
-                    (critic, f"model.num_basis={cfg.model.num_basis} x {T} steps x {B} envs"),
-                    (masks, f"model.dropout={cfg.model.dropout}: {masks:,} bytes of masks a step x algo.num_steps={T} "
-                            f"x {envs}={B}")), key=lambda kv: kv[0])[1]
+    obs = sum(b for k, b in buffers.items() if k == "obs" or k.startswith("obs."))
+    largest = max((k for k in buffers if not (k == "obs" or k.startswith("obs."))), key=buffers.get)
+    if obs >= buffers[largest]:
+        dominant = f"{envs}={B} x algo.num_steps={T} x {_obs_bytes(spec):,} bytes an observation"
+    else:
+        dominant = f"{largest}: {buffers[largest] // (T * B):,} bytes a step x algo.num_steps={T} x {envs}={B}"
     # A worker: its local agent and its gradient. SAVN's also keeps, until the meta-update, each
     # inner step's graph: its fast weights, its graph-carrying gradient and per-step weight-gradient
     # terms, about 2k parameter copies per inner step (calibrated: a SAVN worker on the default
@@ -127,7 +148,7 @@ def estimate(cfg: DictConfig) -> dict:
         samples = T * B // cfg.algo.num_minibatches
         batch = (f"algo.num_steps={T} x {envs}={B} / algo.num_minibatches={cfg.algo.num_minibatches} = "
                  f"{samples:,} samples a minibatch")
-    activations = 2 * 4 * samples * _activation_elems(cfg, spec, params)
+    activations = 2 * 4 * samples * elems
     size = (f"model.hidden_size={cfg.model.hidden_size}, model.num_basis={cfg.model.num_basis}: "
             f"{params:,} parameters x {copies} copies"
             + (f" = 4 + algo.num_workers={cfg.algo.num_workers} x {per_worker}" if asynchronous else ""))

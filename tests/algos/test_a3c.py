@@ -52,7 +52,7 @@ def test_the_loss_replays_the_acting_steps_exactly(tmp_path, monkeypatch):
         fields = report.storage["fields"]
         torch.testing.assert_close(seen["logprob"], torch.from_numpy(fields["logprob"]), rtol=0, atol=1e-5)
         torch.testing.assert_close(seen["value"], torch.from_numpy(fields["value"]), rtol=0, atol=1e-5)
-        assert seen["logprob"].shape == (report.env_steps, 1)
+        assert seen["logprob"].shape == (report.num_transitions, 1)
         assert report.optimizer_steps == optimizer.steps
         assert any(not torch.equal(a, b) for a, b in zip(before, module.agent.parameters()))
         mid_episode += not bool(fields["first"][0, 0])

@@ -58,7 +58,7 @@ def test_two_workers_update_one_shared_parameter_set_and_optimizer(tmp_path):
         assert optimizer.steps == max(r.optimizer_steps for r in reports) >= len(reports) - 1
         for w in (0, 1):
             assert by_worker[w][-1] > len(by_worker[w])
-        assert all(r.env_steps <= STEPS for r in reports) and {r.worker for r in reports} == {0, 1}
+        assert all(r.num_transitions <= STEPS for r in reports) and {r.worker for r in reports} == {0, 1}
     finally:
         pool.close()
     assert not any(p.is_alive() for p in pool.procs)

@@ -40,7 +40,7 @@ def test_a_rollout_is_one_episode_whose_meta_update_trains_the_learned_loss(tmp_
         before, others = learned(), [p.detach().clone() for p in module.agent.lstm.parameters()]
         report = worker.rollout_and_update()
         fields = report.storage["fields"]
-        length = report.env_steps
+        length = report.num_transitions
         assert fields["first"][0, 0] and not fields["first"][1:].any()  # one whole episode, from its start
         (episode,) = report.episodes
         assert episode["length"] == length <= MAX_STEPS

@@ -8,7 +8,7 @@ import pytest
 from scipy.stats import t as t_dist, ttest_1samp
 
 from src.analysis import regime
-from src.analysis.runs import children_by_cell
+from src.runtime.runs import children_by_cell
 from src.errors import ConfigError
 from tools import regime_map
 

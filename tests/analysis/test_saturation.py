@@ -5,7 +5,7 @@ import numpy as np
 
 from src import stats
 from src.analysis import saturation
-from src.analysis.runs import children_by_cell
+from src.runtime.runs import children_by_cell
 
 
 def test_collect_averages_each_run_then_each_level_count_and_reports_missing_cells(tmp_path):

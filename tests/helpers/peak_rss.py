@@ -38,4 +38,4 @@ before = high_water()
 report = worker.rollout_and_update()
 after = high_water()
 print(json.dumps({"growth": after - before, "inner_steps": report.extra.get("inner_steps", 0),
-                  "steps": report.env_steps, "parameters": sum(p.numel() for p in module.agent.parameters())}))
+                  "steps": report.num_transitions, "parameters": sum(p.numel() for p in module.agent.parameters())}))

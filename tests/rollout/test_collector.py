@@ -57,7 +57,7 @@ def test_a_full_segment_records_every_step_bootstraps_and_computes_gae_as_by_han
     start_state = tuple(x.clone() for x in runner.carry.state)
     seg = collect_segment(runner, storage, GAMMA, LAM, normalizer=RewardNormalizer(B, 0.99))
     s = seg.storage
-    assert s is storage and seg.env_steps == B * T and seg.outputs == []
+    assert s is storage and seg.num_transitions == B * T and seg.outputs == []
     np.testing.assert_array_equal(s.raw_reward.numpy(), np.stack(env.paid))
     twin, first = RewardNormalizer(B, 0.99), s.first.clone()
     dones = torch.cat([first[1:], s.next_first[None]])  # step t's done is o_{t+1}'s first flag
@@ -85,7 +85,7 @@ def test_a_segment_cut_at_the_episode_end_has_no_bootstrap_and_its_lane():
     agent, env, runner, storage = _setup(1, 10)
     seg = collect_segment(runner, storage, GAMMA, 1.0, cut_at_episode_end=True, lanes=torch.tensor([5]))
     s = seg.storage
-    assert s.num_steps == 3 and seg.env_steps == 3 and bool(s.next_first.all())
+    assert s.num_steps == 3 and seg.num_transitions == 3 and bool(s.next_first.all())
     assert float(seg.next_value) == 0.0 and [e["env"] for e in seg.episodes] == [5]
     r = np.stack(env.paid)[:, 0]
     np.testing.assert_allclose(s.returns[:, 0].numpy(), [r[0] + GAMMA * r[1] + GAMMA ** 2 * r[2],
@@ -146,7 +146,7 @@ def spied(monkeypatch):
 
     def spy(runner, storage, gamma, gae_lambda, **kw):
         seg = collect_segment(runner, storage, gamma, gae_lambda, **kw)
-        calls.append({"steps": seg.env_steps, **{k: kw.get(k, False) for k in ("cut_at_episode_end", "keep_graph")},
+        calls.append({"steps": seg.num_transitions, **{k: kw.get(k, False) for k in ("cut_at_episode_end", "keep_graph")},
                       "normalizer": kw.get("normalizer") is not None})
         return seg
 
@@ -178,6 +178,6 @@ def test_a3c_and_savn_workers_collect_through_it(spied, tmp_path, algo):
     module = build_module(cfg)
     work = (SAVNRollouts if algo == "savn" else WorkerRollouts)(cfg, 0, module.agent, module.configure_optimizers())
     report = work.rollout_and_update()
-    assert spied == [{"steps": report.env_steps, "cut_at_episode_end": True, "keep_graph": algo == "savn",
+    assert spied == [{"steps": report.num_transitions, "cut_at_episode_end": True, "keep_graph": algo == "savn",
                       "normalizer": False}]
-    assert report.storage["fields"]["returns"].shape == (report.env_steps, 1) and report.optimizer_steps == 1
+    assert report.storage["fields"]["returns"].shape == (report.num_transitions, 1) and report.optimizer_steps == 1

@@ -8,43 +8,67 @@ from pathlib import Path
 import pytest
 import torch
 
+from src.algos import build_module
 from src.config import load_config
 from src.errors import ConfigError
 from src.envs import env_spec
-from src.models.build import build_agent
+from src.models.critics import DynamicCritic
 from src.rollout.storage import RolloutStorage
 from src.run import memory
+from nav_tiny import tiny_overrides as nav_overrides, write_tiny_data_dir
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("name", ["multiscene_dynamic.yaml", "multiscene_control.yaml", "navigation_a2c.yaml"])
-def test_storage_and_parameters_match_what_a_run_allocates(name):
-    cfg = load_config(name, ["env.num_envs=12", "algo.num_steps=16", "model.num_basis=5"])
+def test_storage_and_parameters_match_what_a_run_allocates(name, tmp_path):
+    """The estimate's storage is the run's own: a real DataModule's RolloutStorage after a real
+    collection (its logits, the dynamic critic's alpha and mu, the navigation model's dropout masks
+    stored by the collector), buffer for buffer."""
+    extra = []
+    if name.startswith("navigation"):
+        write_tiny_data_dir(tmp_path / "scenes")
+        extra = nav_overrides(tmp_path / "scenes")
+    cfg = load_config(name, [*extra, "env.num_envs=12", "algo.num_steps=16", "model.num_basis=5"])
     est = memory.estimate(cfg)
-    agent = build_agent(cfg)
-    assert est["parameters"] == agent.num_parameters()
+    module = build_module(cfg)
+    assert est["parameters"] == module.agent.num_parameters()
+    dm = module.make_datamodule()
+    dm.setup()
+    try:
+        dm.collect(module.agent)
+        real = dm.storage.buffer_bytes()
+    finally:
+        dm.teardown()
     spec = env_spec(cfg.env)
-    B, T = (cfg.algo.num_workers if cfg.algo.name == "a2c" else cfg.env.num_envs), cfg.algo.num_steps
-    s = RolloutStorage(T, B, spec.obs_shape, obs_dtype=spec.obs_dtype, initial_state=agent.initial_state(B))
-    s.store_extra("logits", 0, torch.zeros(B, spec.num_actions))
-    if cfg.model.critic == "dynamic":
-        for k in ("alpha", "mu"):
-            s.store_extra(k, 0, torch.zeros(B, cfg.model.num_basis))
-    if cfg.model.dropout:  # the navigation agent's keep masks, as a training-mode pass returns them
-        obs = {k: v[:1] for k, v in s.obs.items()}
-        masks = agent(obs, s.prev_action[:1], s.prev_reward[:1], s.first[:1], agent.initial_state(B))["dropout_masks"]
-        s.store_extra("dropout_masks", 0, masks[0])
-    tensors = [getattr(s, k) for k in RolloutStorage.FIELDS] + list(s.extras.values())
-    flat = [x for t in tensors for x in (t.values() if isinstance(t, dict) else [t])]
-    steps = sum(x.numel() * x.element_size() for x in flat)
-    state = sum(x.numel() * x.element_size() for x in s.init_state)
+    assert memory.storage_buffers(cfg, spec, memory._forward_probe(cfg, spec, est["parameters"])[1]) == real
     storage, why = est["parts"]["rollout storage"]
-    allowance = B * 4 * 3 * getattr(agent, "hidden_size", cfg.model.hidden_size)  # up to three state tensors
-    assert storage - allowance == steps and state <= allowance, (storage, steps, state)  # every step buffer, exactly
+    assert storage == sum(real.values())  # every buffer, exactly
+    B, T = (cfg.algo.num_workers if cfg.algo.name == "a2c" else cfg.env.num_envs), cfg.algo.num_steps
     assert f"algo.num_steps={T}" in why and f"{'algo.num_workers' if cfg.algo.name == 'a2c' else 'env.num_envs'}={B}" in why
+    assert ("alpha" in real) is (cfg.model.critic == "dynamic") and ("dropout_masks" in real) is bool(cfg.model.dropout)
     model, _ = est["parts"]["model"]
-    assert model == 4 * 4 * agent.num_parameters()  # params, grads, Adam's two moments (fp32)
+    assert model == 4 * 4 * module.agent.num_parameters()  # params, grads, Adam's two moments (fp32)
+
+
+def test_a_new_storage_field_or_critic_output_is_counted(monkeypatch):
+    """The preflight sizes the real storage: a buffer added to RolloutStorage, or an output added
+    to the dynamic critic (which the collector then stores), grows its estimate by exactly its bytes."""
+    cfg = load_config("multiscene_dynamic.yaml", ["env.num_envs=12", "algo.num_steps=16"])
+    T, B = 16, 12
+    before = memory.estimate(cfg)["parts"]["rollout storage"][0]
+    init = RolloutStorage.__init__
+
+    def with_field(self, num_steps, num_envs, *args, **kwargs):
+        init(self, num_steps, num_envs, *args, **kwargs)
+        self.novel = torch.zeros((num_steps, num_envs, 3))
+
+    monkeypatch.setattr(RolloutStorage, "__init__", with_field)
+    assert memory.estimate(cfg)["parts"]["rollout storage"][0] == before + T * B * 3 * 4
+    monkeypatch.setattr(RolloutStorage, "__init__", init)
+    forward = DynamicCritic.forward
+    monkeypatch.setattr(DynamicCritic, "forward", lambda self, h: {**forward(self, h), "beta": h[..., :7]})
+    assert memory.estimate(cfg)["parts"]["rollout storage"][0] == before + T * B * 7 * 4
 
 
 def test_a3c_counts_every_worker_copy_and_ddp_every_rank():

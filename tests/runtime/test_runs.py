@@ -1,4 +1,4 @@
-"""src/analysis/runs.py on a real MLflow store (sqlite)."""
+"""src/runtime/runs.py on a real MLflow store (sqlite)."""
 from __future__ import annotations
 
 import time
@@ -6,7 +6,7 @@ import time
 import mlflow
 import pytest
 
-from src.analysis.runs import children_by_cell, curve, metric_history, open_store, search_all
+from src.runtime.runs import children_by_cell, curve, metric_history, open_store, search_all
 from src.errors import ConfigError
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from src import sweep
 from src.analysis import ablation, regime
-from src.analysis.runs import children_by_cell
+from src.runtime.runs import children_by_cell
 from src.errors import ConfigError
 from tools import ablation as tool
 

@@ -17,6 +17,11 @@ from src.config import load_config
 from src.analysis import regime
 from tools import regime_map as rm
 
+
+def _definition(args):
+    """The sweep the tool runs for `args` (its main's own call)."""
+    return regime.sweep_definition(args.grid, args.name, args.tracking_uri, args.out)
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -26,13 +31,13 @@ def test_every_setting_of_the_fixed_grid_loads_for_every_critic_and_cells_are_or
             cfg = load_config(f"multiscene_{critic}.yaml", list(overrides))
             assert cfg.model.critic == critic
     args = rm.parse_args(["--settings", "no_cue,shared_goal", "--seeds", "3", "--tracking-uri", "sqlite:///x.db"])
-    d = rm.definition(args)
+    d = _definition(args)
     assert len(d.cells) == 2 * 2 * 3 and d.experiment == "multiscene"
     assert d.cells[3].config == "multiscene_dynamic.yaml" and d.cells[3].labels == (("setting", "no_cue"),
                                                                                     ("critic", "dynamic"), ("seed", 0))
     assert "env.multiscene.cue=none" in d.cells[0].overrides and "trainer.total_steps=40960" in d.cells[0].overrides
     assert "env.multiscene.goal_layout=shared" in d.cells[6].overrides
-    later = rm.definition(rm.parse_args(["--settings", "small_net", "--seeds", "2", "--first-seed", "100",
+    later = _definition(rm.parse_args(["--settings", "small_net", "--seeds", "2", "--first-seed", "100",
                                          "--tracking-uri", "sqlite:///x.db"]))
     assert [c.labels[2] for c in later.cells] == [("seed", 100), ("seed", 101)] * 2
     assert "seed=101" in later.cells[3].overrides and later.key != d.key
@@ -48,7 +53,7 @@ def test_by_default_the_map_writes_under_outputs_and_nothing_under_docs(tmp_path
     monkeypatch.chdir(tmp_path)
     argv = ["--settings", "default", "--seeds", "1", "--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db"]
     args = rm.parse_args(argv)
-    assert args.docs is None and rm.definition(args).out == Path("outputs/regime_map") / args.grid.key
+    assert args.docs is None and _definition(args).out == Path("outputs/regime_map") / args.grid.key
     assert rm.main([*argv, "--init"]) == 0
     assert rm.main([*argv, "--collect"]) == 1  # no cell has run: the map of nothing, its cells missing
     out = tmp_path / "outputs" / "regime_map" / args.grid.key

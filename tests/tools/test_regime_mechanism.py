@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from src import sweep
-from src.analysis import mechanism, trained_alpha
+from src.analysis import mechanism, regime, trained_alpha
 from src.errors import ConfigError
 from tiny import tiny_multiscene_run
 from tools import regime_map as rm
@@ -22,7 +22,7 @@ def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_pa
     folder = str(tiny_multiscene_run(tmp_path, "env.multiscene.num_clusters=2"))
     map_args = rm.parse_args(["--settings", "clusters_2", "--seeds", "2", "--tracking-uri", uri])
     mlflow.MlflowClient(uri).create_experiment("multiscene", artifact_location=str(tmp_path / "artifacts"))
-    tracker, parent = sweep.open_sweep(rm.definition(map_args))
+    tracker, parent = sweep.open_sweep(regime.sweep_definition(map_args.grid, uri=uri))
     client = tracker.client
     for i, (g, critic, seed) in enumerate(map_args.cells):
         rid = client.create_run(tracker.exp_id, tags={"mlflow.parentRunId": parent, "sweep_cell": str(i)}).info.run_id
@@ -92,6 +92,6 @@ def test_the_tool_reads_a_regime_map_sweep_and_writes_curves_and_clusters(tmp_pa
     assert (docs / "mechanism_clusters_2.png").stat().st_size > 10_000
     with pytest.raises(ConfigError, match="no regime-map sweep"):
         mech.finished_runs(mech.parse_args(["--settings", "clusters_2", "--grid", "clusters_2", "--seeds", "3",
-                                            "--tracking-uri", uri])[2])
+                                            "--tracking-uri", uri])[2], uri)
     with pytest.raises(ConfigError, match="--settings"):
         mech.parse_args(["--settings", "nope"])

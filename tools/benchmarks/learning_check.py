@@ -116,7 +116,7 @@ def reference_lines(out: Path) -> list:
 
 
 def project_lines(uri: str) -> list:
-    from src.analysis.runs import curve, open_store, search_all  # lazy: mlflow loads in seconds; setup and cleanrl need none
+    from src.runtime.runs import curve, open_store, search_all  # lazy: mlflow loads in seconds; setup and cleanrl need none
 
     client = open_store(uri)
     exp = client.get_experiment_by_name("starpilot")

@@ -68,7 +68,7 @@ def make_timer():
             self.updates.append({"wall": wall, "env": rollout.env_seconds,
                                  "inference": rollout.seconds - rollout.env_seconds,
                                  "update": self._update, "other": wall - rollout.seconds - self._update,
-                                 "env_steps": rollout.num_steps})
+                                 "env_steps": rollout.num_transitions})
 
     return LoopTimer()
 
