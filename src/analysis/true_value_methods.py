@@ -24,7 +24,10 @@ def training_levels(cfg) -> tuple[int, int]:
 
 
 def level_env(cfg, level: int, num_envs: int, seed: int):
-    """`num_envs` envs that play level `level` only."""
+    """`num_envs` envs that play level `level` only: the family's `of_level` (those whose levels
+    are numbered, FamilySpec.training_levels)."""
+    if family_spec(cfg).training_levels is None:
+        raise ConfigError(f"env.name={cfg.env.name}: its levels are not numbered; no env of one level to play")
     return family_class(cfg.env).of_level(cfg.env, level, num_envs, seed)
 
 

@@ -52,11 +52,6 @@ class VecEnv(ABC):
         it), else None: nothing to read."""
         return None
 
-    @classmethod
-    def of_level(cls, env, level: int, num_envs: int, seed: int) -> "VecEnv":
-        """`num_envs` envs of `env`'s family that play numbered level `level` only (true values)."""
-        raise NotImplementedError(f"{cls.__name__} has no numbered levels to play one of")
-
 
 class EpisodeTracker:
     """Undiscounted per-env return and length, reported when an episode ends."""
