@@ -12,20 +12,6 @@ from src.config import load_config
 from src.rollout.datamodule import RolloutDataModule
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
 
-class StubLearner:
-    """What RolloutDataModule asks of its learner, around a bare agent, with PPO's own schedule."""
-
-    from src.algos.ppo import PPOModule as _PPO
-    minibatch_schedule = _PPO.minibatch_schedule
-    minibatches = _PPO.minibatches
-    minibatches_per_update = _PPO.minibatches_per_update
-    del _PPO
-
-    def __init__(self, agent, cfg):
-        self.agent, self.cfg, self.rollout = agent, cfg, None
-
-    def receive(self, rollout) -> None:
-        self.rollout = rollout
 
 
 FRAME, NA = (8, 8, 3), 5
@@ -79,7 +65,7 @@ def make_rl2_datamodule(monkeypatch, B=3, T=7, precision=None):
     torch.manual_seed(0)
     agent = ActorCritic(NA, FRAME, critic="dynamic", num_basis=3, channels=(4, 8, 8), hidden_size=16)
     plugin = precision or MixedPrecision("bf16-mixed", "cpu")
-    dm = RolloutDataModule(cfg, StubLearner(agent, cfg))
+    dm = RolloutDataModule(cfg, agent, batches_per_update=cfg.algo.update_epochs * cfg.algo.num_minibatches)
     dm.trainer = SimpleNamespace(global_rank=0,
                                  precision_plugin=plugin, received_sigterm=False, profiler=PassThroughProfiler())
     dm.setup("fit")

@@ -1,7 +1,7 @@
 """Asynchronous A3C (Mnih et al. 2016) as in SAVN (Wortsman et al. 2019): Hogwild workers, one
 shared agent and one shared optimizer, driven by Lightning.
 
-The `algo.num_workers` worker processes (src/rollout/workers.py) each step their own env with a
+The `algo.num_workers` worker processes (src/algos/worker_pool.py) each step their own env with a
 local copy of the agent. Per rollout a worker (`WorkerRollouts`): copies the shared weights; runs
 the recurrent runner for up to `algo.num_steps` steps, or to the episode's end; computes the A3C
 loss of src.algos.losses.a2c_loss on that segment (bootstrapped from V_hat unless the episode
@@ -13,10 +13,15 @@ worker makes one optimizer step per rollout of at most 50 steps: many more steps
 than A2C's one per num_workers x num_steps.
 
 `A3CModule` lives in the main process: it holds the shared agent and optimizer (which Lightning
-checkpoints and restores) and consumes the workers' reports in `training_step` (manual
-optimization: the workers optimize); it logs, evaluates and checkpoints like any module.
+checkpoints and restores) and drives each update (`update_batches`): it resumes the workers, consumes
+their reports in `training_step` (manual optimization: the workers optimize) up to the update's
+quota of env steps, pauses them, keeps the update's segments as `self.rollout`, and stops the run
+at its budget; it logs, evaluates and checkpoints like any module.
 """
 from __future__ import annotations
+
+import time
+from typing import Iterator
 
 import torch
 from omegaconf import DictConfig
@@ -25,14 +30,16 @@ from torch.distributions import Categorical
 from src.algos.base import ActorCriticModule
 from src.algos.losses import a2c_loss
 from src.algos.shared_adam import SharedAdam
+from src.algos.worker_pool import WorkerDataModule
+from src.config.schema import steps_per_update
 from src.envs import env_seed, make_env
 from src.models.build import build_agent
 from src.rollout.collector import Collected, collect_segment
-from src.rollout.rollout import WorkerReport
+from src.rollout.rollout import Rollout, Segment, WorkerReport
 from src.rollout.runner import RecurrentRunner
 from src.rollout.storage import RolloutStorage, replay_inputs
-from src.rollout.workers import WorkerDataModule
 from src.runtime.faults import NonFiniteError
+from src.runtime.progress import RunHooks
 
 
 class A3CModule(ActorCriticModule):
@@ -54,7 +61,34 @@ class A3CModule(ActorCriticModule):
         return self.trainer.optimizers[0]
 
     def make_datamodule(self):
-        return WorkerDataModule(self.cfg, self, WorkerRollouts)
+        return WorkerDataModule(self.cfg, WorkerRollouts)
+
+    def update_batches(self) -> Iterator[WorkerReport]:
+        """One update: resume the workers (started once per fit); yield their reports (each one
+        worker's rollout and the update it made) until the update's quota of env steps (summed over
+        workers) is in; pause them and yield what came meanwhile. The reports' segments are then
+        the update's rollout, and at the run's budget this update is the last."""
+        dm = self.trainer.datamodule
+        dm.start(self.agent, self.shared_optimizer)
+        quota, start = steps_per_update(self.cfg), time.perf_counter()
+        hooks = RunHooks.of(self.trainer, "train")  # a wait for a report (asked every POLL_S) writes lines too
+        taken = []
+        dm.resume()
+        with self.trainer.profiler.profile("rollout"):
+            while sum(r.num_transitions for r in taken) < quota:
+                taken.append(dm.next_report(hooks))
+                yield taken[-1]
+            pending = dm.pause()
+        for report in pending:
+            taken.append(report)
+            yield report
+        self.rollout = Rollout([Segment.from_report(r) for r in taken], [e for r in taken for e in r.episodes],
+                               time.perf_counter() - start, sum(r.env_seconds for r in taken), dm.env_steps)
+        if dm.env_steps >= self.cfg.trainer.total_steps:
+            # The budget is reached: this update is the last (Lightning's max_epochs assumes exactly
+            # algo.update_steps per update, but the workers' segments in flight at a pause add more).
+            # Set before the epoch-end hooks, so the final evaluation is not preceded by a periodic one.
+            self.trainer.should_stop = True
 
     def training_step(self, report: WorkerReport, batch_idx: int):
         """One worker's report: its loss terms (weighted by its env steps) and its step count."""

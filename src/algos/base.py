@@ -1,13 +1,18 @@
 """What the algorithms share, as LightningModule bases.
 
-`ActorCriticModule` (PPO, A2C and A3C): the agent, the rollout it receives, the epoch's metrics
+`ActorCriticModule` (PPO, A2C and A3C): the agent, the update's rollout, the epoch's metrics
 (synced across DDP ranks in its own hook), checkpoint hooks; a subclass names its DataModule.
-`MinibatchModule` (PPO and A2C) adds the training step on minibatches of the RolloutDataModule's
-storage: a subclass defines its optimizer (`configure_optimizers`), its loss on a minibatch
-(`loss`, returning the total and its terms named in LOSS_TERMS) and its update schedule
-(`minibatch_schedule`: which env sequences form each minibatch of one update). The DataModule is
-given the module as its learner: the module's agent acts, and the module receives each rollout
-as `self.rollout` (src/rollout/rollout.py), the documented read-point for callbacks. Metrics use
+Each module owns "collect, then learn": `update_batches()` is one update, a generator of the
+batches `training_step` takes, which the module hands to its DataModule (`hand_over`) and the
+DataModule's dataloader only yields. Lightning may ask for an update's first batch before that
+update's epoch-start hook (it prefetches an unsized dataloader, A3C's, when fit starts), so each
+update's generator is handed over ahead: at fit start, and at the end of the update before; it
+runs only when its first batch is asked for. The update keeps its rollout as `self.rollout`
+(src/rollout/rollout.py; the one copy, and the documented read-point for callbacks).
+`MinibatchModule` (PPO and A2C): the RolloutDataModule collects a rollout with the module's agent,
+then the update is its minibatches. A subclass defines its optimizer (`configure_optimizers`), its loss on a minibatch (`loss`,
+returning the total and its terms named in LOSS_TERMS) and its update schedule
+(`minibatch_schedule`: which env sequences form each minibatch of one update). Metrics use
 cleanrl's names, logged once per update with the env-step count as the MLflow step.
 """
 from __future__ import annotations
@@ -70,18 +75,17 @@ class ActorCriticModule(L.LightningModule, ABC):
     def make_datamodule(self) -> L.LightningDataModule:
         """The DataModule that feeds this algorithm (it owns the envs)."""
 
-    # ---- the learner interface the DataModule drives ---------------------------------------
-    def receive(self, rollout: Rollout) -> None:
-        """The rollout just collected (before this update's minibatches)."""
-        self.rollout = rollout
-        if self._steps_at_start is None:
-            self._steps_at_start = rollout.env_steps - rollout.num_transitions
+    @abstractmethod
+    def update_batches(self) -> Iterator:
+        """One update, as the batches `training_step` takes, in order: collect (keeping
+        `self.rollout`), then learn."""
 
     # ---- training --------------------------------------------------------------------------
     def on_fit_start(self) -> None:
         self._fit_start = time.perf_counter()
         self._steps_at_start = None
         reseed_per_rank(self.trainer)
+        self.trainer.datamodule.hand_over(self.update_batches())  # the first update's (see the module docstring)
 
     def track_losses(self, terms: dict, batch_size: int) -> None:
         """Accumulate this minibatch's loss terms (weighted by its size) for the update's means."""
@@ -90,6 +94,8 @@ class ActorCriticModule(L.LightningModule, ABC):
 
     def on_train_epoch_end(self) -> None:
         r = self.rollout
+        if self._steps_at_start is None:  # this session's first update: SPS counts from its start
+            self._steps_at_start = r.env_steps - r.num_transitions
         workers = world_size(self.trainer)
         # env steps per worker (the x axis, and trainer.total_steps); SPS counts all workers.
         metrics = {"losses/explained_variance": explained_variance(r.cat("value"), r.cat("returns")),
@@ -107,6 +113,7 @@ class ActorCriticModule(L.LightningModule, ABC):
             self.log(name, torch.as_tensor(value, dtype=torch.float32), on_step=False, on_epoch=True)
         # Lightning's logger connector takes a logged "step" as the x axis: env steps, not Adam steps.
         self.log("step", float(r.env_steps), on_step=False, on_epoch=True)
+        self.trainer.datamodule.hand_over(self.update_batches())  # the next update's, ahead
 
     # ---- checkpoints -----------------------------------------------------------------------
     def on_save_checkpoint(self, checkpoint: dict) -> None:
@@ -134,7 +141,7 @@ class MinibatchModule(ActorCriticModule):
 
     @abstractmethod
     def minibatches_per_update(self) -> int:
-        """How many minibatches `minibatch_schedule` yields (the DataModule's epoch length)."""
+        """How many minibatches `minibatches` yields (the DataModule's epoch length)."""
 
     def minibatches(self, storage) -> Iterator[dict]:
         """The batches of one update from the rollout's storage: whole env sequences, in the
@@ -143,7 +150,15 @@ class MinibatchModule(ActorCriticModule):
             yield storage.minibatch(env_idx)
 
     def make_datamodule(self):
-        return RolloutDataModule(self.cfg, self)
+        return RolloutDataModule(self.cfg, self.agent, self.minibatches_per_update())
+
+    def update_batches(self) -> Iterator[dict]:
+        """Collect, then learn: a rollout with the current agent (kept as `self.rollout`; a signal
+        abandons it at the next env step), then its minibatches in the schedule's order."""
+        dm = self.trainer.datamodule
+        with self.trainer.profiler.profile("rollout"):  # the phase a failed DDP collective names
+            self.rollout = dm.collect()
+        yield from self.minibatches(dm.storage)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],

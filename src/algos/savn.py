@@ -26,7 +26,7 @@ from torchmetrics import MeanMetric
 from src.algos.a3c import A3CModule, WorkerRollouts
 from src.algos.losses import a2c_loss
 from src.rollout.rollout import WorkerReport
-from src.rollout.workers import WorkerDataModule
+from src.algos.worker_pool import WorkerDataModule
 
 
 class SAVNModule(A3CModule):
@@ -35,7 +35,7 @@ class SAVNModule(A3CModule):
         self.savn_means = torch.nn.ModuleDict({"inner_steps": MeanMetric(), "learned_loss": MeanMetric()})
 
     def make_datamodule(self):
-        return WorkerDataModule(self.cfg, self, SAVNRollouts)
+        return WorkerDataModule(self.cfg, SAVNRollouts)
 
     def training_step(self, report: WorkerReport, batch_idx: int):
         self.savn_means["inner_steps"].update(torch.tensor(float(report.extra["inner_steps"])))

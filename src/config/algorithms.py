@@ -11,7 +11,7 @@ from dataclasses import dataclass
 class AlgoSpec:
     module: str               # "package.module:Class", imported only when built (config checks import this file)
     env_batch: str            # the setting that sizes a rollout's env batch (src/config/schema.py rollout_envs)
-    asynchronous: bool        # Hogwild worker processes (src/rollout/workers.py): each clips its own gradients,
+    asynchronous: bool        # Hogwild worker processes (src/algos/worker_pool.py): each clips its own gradients,
                               # no minibatches, CPU only, algo.update_steps sizes an update
     single_pass: bool = False  # each rollout is used once (algo.update_epochs must be 1)
     adapts: bool = False      # adapts within episodes (SAVN): its own model, algo.savn, its inner-step memory

@@ -8,10 +8,7 @@ import lightning as L
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 import torch
 
-
-def stopping(trainer) -> bool:
-    """SIGINT/SIGTERM arrived (src/runtime/faults.py sets Lightning's stop flag)."""
-    return bool(getattr(trainer, "received_sigterm", False))
+from src.runtime.progress import received_signal
 
 
 class DiagnosticCallback(L.Callback):
@@ -34,7 +31,7 @@ class DiagnosticCallback(L.Callback):
         start = time.perf_counter()
         self.finish(trainer, pl_module)
         self.seconds += time.perf_counter() - start
-        if stopping(trainer):
+        if received_signal(trainer):
             raise SIGTERMException
 
     def finish(self, trainer, pl_module) -> None:
@@ -67,13 +64,13 @@ class DiagnosticCallback(L.Callback):
         """(path, make) pairs: each figure made and logged in turn. After SIGINT/SIGTERM the rest
         are skipped, so a signal waits for one figure at most, and every logged one is whole."""
         for path, make in figures:
-            if stopping(trainer):
+            if received_signal(trainer):
                 return
             self.log_figure(trainer, make(), path)
 
     def log_csv(self, trainer, rows: list, header: list, path: str) -> None:
         client, run_id = self._mlflow(trainer)
-        if client is None or stopping(trainer):  # a stopping run skips its tables too
+        if client is None or received_signal(trainer):  # a stopping run skips its tables too
             return
         buf = io.StringIO()
         buf.write(",".join(header) + "\n")

@@ -10,8 +10,8 @@ import torch
 from omegaconf import DictConfig
 
 from src.envs import eval_splits
-from src.rollout.evaluation import EvaluationStopped, played, split_episodes, split_metrics
-from src.runtime.progress import ticker
+from src.rollout.evaluation import EvaluationStopped, split_episodes, split_metrics
+from src.runtime.progress import RunHooks, received_signal
 from src.config.schema import final_episodes
 
 
@@ -29,23 +29,16 @@ class EvaluationCallback(L.Callback):
         logged, and it returns False. Each env step also ticks the progress bar (an `evaluating`
         line every trainer.log_every_s)."""
         e, world, rank = self.cfg.eval, trainer.world_size, trainer.global_rank
-        tick = ticker(trainer, "evaluating")
+        hooks = RunHooks.of(trainer, "evaluating")
         count = final_episodes(self.cfg) if final else e.num_episodes
-
-        episodes, split, target = {}, None, 0
-
-        def stop(done: int) -> bool:
-            tick(f"{split} {done}/{target} episodes")
-            return trainer.received_sigterm
-
+        episodes = {}
         with trainer.profiler.profile("evaluation"):
             for split in eval_splits(self.cfg):
-                target = played(self.cfg, split, count, math.ceil(e.num_envs / world), world)  # once a split
                 try:
                     episodes[split] = split_episodes(pl_module.agent, self.cfg, split, count,
                                                      math.ceil(e.num_envs / world), e.max_steps,
                                                      seed_offset=10_000 + trainer.current_epoch * world + rank,
-                                                     stop=stop, part=rank, parts=world)
+                                                     hooks=hooks.labelled(split), part=rank, parts=world)
                 except EvaluationStopped:
                     return False
         if world > 1:
@@ -65,11 +58,11 @@ class EvaluationCallback(L.Callback):
         every = self.cfg.eval.every_n_updates
         if every and (trainer.current_epoch + 1) % every == 0 and \
                 trainer.current_epoch + 1 < trainer.max_epochs and not trainer.should_stop and \
-                not trainer.received_sigterm:
+                not received_signal(trainer):
             self._evaluate(trainer, pl_module)
 
     def on_train_end(self, trainer, pl_module) -> None:
         """The final evaluation; a signal during it (or before it) ends the run KILLED, not FINISHED."""
-        if self.cfg.eval.every_n_updates and (trainer.received_sigterm or
+        if self.cfg.eval.every_n_updates and (received_signal(trainer) or
                                               not self._evaluate(trainer, pl_module, final=True)):
             raise SIGTERMException

@@ -20,6 +20,7 @@ from src.diagnostics.clusters import contribution
 from src.diagnostics.pictures import picture
 from src.diagnostics.recording import record_episodes
 from src.runtime.figures import subplots
+from src.runtime.progress import RunHooks
 
 
 @dataclass
@@ -44,10 +45,11 @@ class FrameSample:
                    most, least)
 
 
-def sample_levels(agent, cfg, levels: int, k: int, size: int = 128, seed_offset: int = 40_000, stop=None,
-                  tick=None) -> list:
+def sample_levels(agent, cfg, levels: int, k: int, size: int = 128, seed_offset: int = 40_000,
+                  hooks: RunHooks = RunHooks()) -> list:
     """FrameSamples of `levels` episodes on distinct training levels, within eval.max_steps env
-    steps; Procgen's pictures are its 64x64 observations, as the paper's figures show them."""
+    steps; Procgen's pictures are its 64x64 observations, as the paper's figures show them.
+    `hooks`: the run's progress lines and stop (src/runtime/progress.py)."""
     seen = set()
 
     def keep(level: int) -> bool:
@@ -57,14 +59,8 @@ def sample_levels(agent, cfg, levels: int, k: int, size: int = 128, seed_offset:
         return True
 
     samples = []
-
-    def asked() -> bool:  # at every env step: the progress line, then the signal
-        if tick is not None:
-            tick(f"frame figures {len(samples)}/{levels} levels")
-        return stop is not None and stop()
-
-    for ep in record_episodes(agent, cfg, "train", levels, seed_offset, size, stop=asked, keep=keep,
-                              max_steps=cfg.eval.max_steps, render=False):
+    for ep in record_episodes(agent, cfg, "train", levels, seed_offset, size, hooks=hooks.labelled("frame figures"),
+                              keep=keep, max_steps=cfg.eval.max_steps, render=False):
         samples.append(FrameSample.of(ep, cfg.env.name, k, size))
     return samples
 

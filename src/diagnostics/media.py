@@ -10,11 +10,11 @@ whole or not at all), and the run ends KILLED as after any diagnostic.
 """
 from __future__ import annotations
 
-from src.diagnostics.base import DiagnosticCallback, stopping
+from src.diagnostics.base import DiagnosticCallback
 from src.diagnostics.frames import confusion_frames, contribution_frames, sample_levels
 from src.diagnostics.video import log_videos
 from src.rollout.evaluation import EvaluationStopped
-from src.runtime.progress import ticker
+from src.runtime.progress import RunHooks
 
 
 def media_enabled(cfg) -> bool:
@@ -45,11 +45,11 @@ class MediaCallback(DiagnosticCallback):
 
     def videos(self, trainer, pl_module, tag: str) -> None:
         client, run_id = self._mlflow(trainer)
-        if client is None or stopping(trainer):
+        hooks = RunHooks.of(trainer, "evaluating")
+        if client is None or hooks.stopping():
             return
         try:
-            done = log_videos(client, run_id, pl_module.agent, self.cfg, tag, self.cfg.eval.video_episodes,
-                              stop=lambda: stopping(trainer), tick=ticker(trainer, "evaluating"))
+            done = log_videos(client, run_id, pl_module.agent, self.cfg, tag, self.cfg.eval.video_episodes, hooks)
         except EvaluationStopped:
             return
         if done["episodes"]:
@@ -58,12 +58,12 @@ class MediaCallback(DiagnosticCallback):
 
     def frame_figures(self, trainer, pl_module) -> None:
         client, _ = self._mlflow(trainer)
-        if client is None or stopping(trainer):
+        hooks = RunHooks.of(trainer, "evaluating")
+        if client is None or hooks.stopping():
             return
         d = self.cfg.diagnostics
         try:
-            samples = sample_levels(pl_module.agent, self.cfg, d.frame_levels, d.frame_k,
-                                    stop=lambda: stopping(trainer), tick=ticker(trainer, "evaluating"))
+            samples = sample_levels(pl_module.agent, self.cfg, d.frame_levels, d.frame_k, hooks=hooks)
         except EvaluationStopped:
             return
         if samples:

@@ -21,6 +21,7 @@ from src.envs import env_seed, make_env
 from src.envs.nav_metrics import spl_terms
 from src.rollout.evaluation import EvaluationStopped, acting
 from src.rollout.runner import RecurrentRunner
+from src.runtime.progress import RunHooks
 
 
 MAX_ENVS = 8  # envs recorded side by side: a batched forward a step, and at most this many episodes' pictures held
@@ -74,14 +75,15 @@ def _facts(view: dict) -> dict:
 
 
 @torch.no_grad()
-def record_episodes(agent, cfg, split: str, count: int, seed_offset: int, size: int = 256, stop=None,
-                    max_steps: int | None = None, keep=None, num_envs: int = MAX_ENVS, render: bool = True):
+def record_episodes(agent, cfg, split: str, count: int, seed_offset: int, size: int = 256,
+                    hooks: RunHooks = RunHooks(), max_steps: int | None = None, keep=None, num_envs: int = MAX_ENVS,
+                    render: bool = True):
     """Yields `count` RecordedEpisodes of `split`, each as soon as it ends. min(count, num_envs)
     envs play side by side (one batched forward a step), each its first episodes up to an equal
     share, as evaluation counts (src/rollout/evaluation.py: no bias towards short episodes); on a
     fixed list (navigation's val and test), env i plays the first `count` episodes' share i, and
-    they are played to their end. `stop()` is asked before every step: when true (a signal),
-    EvaluationStopped is raised. `max_steps` bounds the env steps (default eval.max_steps);
+    they are played to their end. Before every step `hooks` tick (`3/8 episodes`) and are asked
+    whether to stop: when a signal asks it, EvaluationStopped is raised. `max_steps` bounds the env steps (default eval.max_steps);
     `keep(level_seed)` may refuse an ended episode (a level already shown): it does not count.
     `render=False`: Procgen's pictures are its 64x64 observations (no 512x512 render: cheaper)."""
     envs = max(1, min(count, num_envs))
@@ -101,7 +103,8 @@ def record_episodes(agent, cfg, split: str, count: int, seed_offset: int, size: 
             for _ in range(bound):
                 if done >= count or (got >= quota).all():
                     return
-                if stop is not None and stop():
+                hooks.tick(f"{done}/{count} episodes")
+                if hooks.stopping():
                     raise EvaluationStopped
                 views = [compact(family, env.view(i), size) for i in range(envs)]
                 out = runner.act()

@@ -23,6 +23,7 @@ from PIL import Image, ImageDraw
 from src.diagnostics.pictures import CLUSTER_COLOURS, FONT, picture
 from src.diagnostics.recording import record_episodes
 from src.envs import eval_splits
+from src.runtime.progress import RunHooks
 
 STRIP_HEIGHT = 88
 STRIP_TOP = 16          # first row of the value plot and of the alpha bars
@@ -128,25 +129,18 @@ def write_gif(ep, family: str, path: Path, size: int, fps: float) -> int:
     return len(video)
 
 
-def log_videos(client, run_id: str, agent, cfg, tag: str, episodes: int, stop=None, tick=None) -> dict:
+def log_videos(client, run_id: str, agent, cfg, tag: str, episodes: int, hooks: RunHooks = RunHooks()) -> dict:
     """Records `episodes` episodes per evaluation split and logs each as
     videos/<tag>/<split>_episode<k>_level<L>.gif with its .json. The same episodes each time (the
     envs' seed is fixed), so videos of one run compare the agent on the same levels as it learns.
-    `stop()`: a signal; `tick(text)`: progress. Returns {"episodes", "frames", "seconds"}."""
+    `hooks`: the run's progress lines and stop. Returns {"episodes", "frames", "seconds"}."""
     e, family = cfg.eval, cfg.env.name
     done = {"episodes": 0, "frames": 0, "seconds": 0.0}
-    finished = {"split": 0}  # episodes of the split being recorded
-
-    def asked(split: str) -> bool:  # at every env step: the progress line, then the signal
-        if tick is not None:
-            tick(f"video {split} {finished['split']}/{episodes} episodes")
-        return stop is not None and stop()
-
     with tempfile.TemporaryDirectory() as tmp:
         for split in eval_splits(cfg):
-            start, finished["split"] = time.perf_counter(), 0
+            start = time.perf_counter()
             for k, ep in enumerate(record_episodes(agent, cfg, split, episodes, VIDEO_SEED_OFFSET, e.video_size,
-                                                   stop=lambda: asked(split))):
+                                                   hooks=hooks.labelled(f"video {split}"))):
                 name = f"{split}_episode{k}_level{ep.level_seed}"
                 path = Path(tmp) / f"{name}.gif"
                 done["frames"] += write_gif(ep, family, path, e.video_size, e.video_fps)
@@ -154,7 +148,6 @@ def log_videos(client, run_id: str, agent, cfg, tag: str, episodes: int, stop=No
                     client.log_artifact(run_id, str(path), f"videos/{tag}")
                     client.log_text(run_id, json.dumps(ep.summary()), f"videos/{tag}/{name}.json")
                 done["episodes"] += 1
-                finished["split"] += 1
                 done["seconds"] += time.perf_counter() - start
                 start = time.perf_counter()
     return done

@@ -1,15 +1,17 @@
 """The rollout DataModule: it owns the training envs, the rollout storage and reward normalization.
 
-It is given its learner (the algorithm's LightningModule): the learner's agent acts, the
-learner's schedule splits each rollout into minibatches, and the learner receives every rollout
-as a typed `Rollout` (src/rollout/rollout.py). One pass over the train dataloader is one
-Lightning epoch = one iteration: the first `next()` collects a fresh rollout with the current
-agent (under no_grad), then the learner's schedule yields minibatches of whole env sequences.
+It collects and hands over; its learner (the algorithm's LightningModule) drives it. At each
+update's start the learner calls `collect()` (its agent, given here at construction, acts under
+no_grad for `algo.num_steps` steps of every env) and keeps the returned `Rollout`
+(src/rollout/rollout.py); it then hands that update's minibatches over (`hand_over`), and one pass
+over the train dataloader yields them: one Lightning epoch = one update. Nothing here calls back
+into the learner.
 """
 from __future__ import annotations
 
 import time
 import warnings
+from typing import Iterator
 
 import lightning as L
 import torch
@@ -30,32 +32,41 @@ from src.runtime.progress import RunHooks
 warnings.filterwarnings("ignore", message=r"Your `IterableDataset` has `__len__` defined")
 
 
-class _RolloutIterable(IterableDataset):
-    def __init__(self, dm: "RolloutDataModule"):
+class HandedOver(IterableDataset):
+    """One update's batches, as the learner handed them to the DataModule `dm` (its `batches`),
+    yielded once; a DataModule's train dataloader iterates it (num_workers=0)."""
+
+    def __init__(self, dm):
         self.dm = dm
 
-    def __len__(self) -> int:
-        return self.dm.learner.minibatches_per_update()
-
     def __iter__(self):
-        dm = self.dm
-        with dm.trainer.profiler.profile("rollout"):  # the phase a failed DDP collective names
-            dm.learner.receive(dm.collect(dm.learner.agent))
-        yield from dm.learner.minibatches(dm.storage)
+        batches, self.dm.batches = self.dm.batches, None
+        if batches is None:
+            raise RuntimeError(f"no batches were handed over to {type(self.dm).__name__}: the learner hands "
+                               "them over (hand_over) at the start of every update")
+        yield from batches
+
+
+class _Minibatches(HandedOver):
+    """PPO's and A2C's: a known number per update, so Lightning counts the update's progress."""
+
+    def __len__(self) -> int:
+        return self.dm.batches_per_update
 
 
 class RolloutDataModule(L.LightningDataModule):
-    """`learner`: anything with `agent`, `minibatches(storage)`, `minibatches_per_update()` and
-    `receive(rollout)`; src.algos.base.MinibatchModule is one."""
+    """`agent` acts in every rollout; `batches_per_update`: how many minibatches the learner hands
+    over per update (the epoch's length, which Lightning reads once)."""
 
-    def __init__(self, cfg: DictConfig, learner):
+    def __init__(self, cfg: DictConfig, agent, batches_per_update: int):
         super().__init__()
         self.cfg = cfg
-        self.learner = learner
+        self.agent = agent
+        self.batches_per_update = int(batches_per_update)
+        self.batches: Iterator[dict] | None = None
         self.spec = env_spec(cfg.env)
         self.env = None
         self.storage = None
-        self.rollout: Rollout | None = None
         self.env_steps = 0
         self._pending_state: dict | None = None
 
@@ -67,13 +78,13 @@ class RolloutDataModule(L.LightningDataModule):
         rank = self.trainer.global_rank if self.trainer is not None else 0
         self.env = make_env(cfg, "train", num_envs=rollout_envs(cfg), seed_offset=rank)
         B = self.env.num_envs
-        state = self.learner.agent.initial_state(B)  # the agent's own tuple: (h, c), (h, c, prev_probs) or None
+        state = self.agent.initial_state(B)  # the agent's own tuple: (h, c), (h, c, prev_probs) or None
         state = None if state is None else tuple(x.detach().float().cpu() for x in state)
         self.storage = RolloutStorage(cfg.algo.num_steps, B, self.spec.obs_shape, obs_dtype=self.spec.obs_dtype,
                                       initial_state=state)
         # the running std of the discounted return, with OpenAI's VecNormalize discount (0.99 by default)
         self.normalizer = RewardNormalizer(B, cfg.algo.reward_norm_gamma) if cfg.algo.norm_reward else None
-        self.runner = RecurrentRunner(self.env, self.learner.agent, carry=Carry.start(self.env.observe(), state))
+        self.runner = RecurrentRunner(self.env, self.agent, carry=Carry.start(self.env.observe(), state))
         if self._pending_state is not None:
             self._restore(self._pending_state)
 
@@ -83,30 +94,31 @@ class RolloutDataModule(L.LightningDataModule):
             self.env = None
 
     def train_dataloader(self) -> DataLoader:
-        return DataLoader(_RolloutIterable(self), batch_size=None, num_workers=0)
+        return DataLoader(_Minibatches(self), batch_size=None, num_workers=0)
 
     # ---- rollout ---------------------------------------------------------------------------
+    def hand_over(self, batches: Iterator[dict]) -> None:
+        """The minibatches the next pass over the train dataloader yields (`batches_per_update` of them)."""
+        self.batches = batches
+
     @torch.no_grad()
-    def collect(self, agent, hooks: RunHooks | None = None) -> Rollout:
-        """Fill the storage with `num_steps` steps of every env with `agent`, with its GAE
+    def collect(self, hooks: RunHooks | None = None) -> Rollout:
+        """Fill the storage with `num_steps` steps of every env with the agent, with its GAE
         (src/rollout/collector.py). The storage lives on the agent's device (moved there on the
         first rollout), so that the update's minibatches are gathered there rather than on the host
         and copied over; on a GPU the policy reads each step's observation from the storage slot it
         was copied to once. `hooks`: the run's progress and stop (default: the trainer's `rollout`
         lines; a SIGTERM/SIGINT abandons the rollout at the next env step)."""
         cfg, runner = self.cfg, self.runner
-        device = next(agent.parameters()).device
-        self.storage = self.storage.to(device)
-        runner.agent = agent
+        self.storage = self.storage.to(next(self.agent.parameters()).device)
         context = self.trainer.precision_plugin.forward_context() if self.trainer is not None \
             else torch.autocast("cpu", enabled=False)
         start = time.perf_counter()
         seg = collect_segment(runner, self.storage, cfg.algo.gamma, cfg.algo.gae_lambda, normalizer=self.normalizer,
                               hooks=hooks or RunHooks.of(self.trainer, "rollout"), context=context)
         self.env_steps += seg.num_transitions
-        self.rollout = Rollout([Segment(seg.storage, seg.next_value, torch.arange(seg.storage.num_envs))], seg.episodes,
-                               time.perf_counter() - start, seg.env_seconds, self.env_steps)
-        return self.rollout
+        return Rollout([Segment(seg.storage, seg.next_value, torch.arange(seg.storage.num_envs))], seg.episodes,
+                       time.perf_counter() - start, seg.env_seconds, self.env_steps)
 
     # ---- checkpointing ---------------------------------------------------------------------
     def state_dict(self) -> dict:

@@ -24,6 +24,7 @@ from src.config.families import family_spec
 from src.envs import env_seed, eval_splits, make_env
 from src.envs.nav_metrics import navigation_metrics
 from src.rollout.runner import RecurrentRunner
+from src.runtime.progress import RunHooks
 
 
 class EvaluationStopped(Exception):
@@ -31,11 +32,12 @@ class EvaluationStopped(Exception):
 
 
 @torch.no_grad()
-def run_episodes(agent, env, episodes_per_env, max_steps: int, stop=None, generator=None) -> list:
+def run_episodes(agent, env, episodes_per_env, max_steps: int, hooks: RunHooks = RunHooks(), generator=None) -> list:
     """The first `episodes_per_env` episodes each env of `env` finishes (the others are dropped);
     `episodes_per_env` is one count for every env or an array with each env's own (a fixed list's
-    quotas). `stop(episodes done)` is asked before every step: when it is true (SIGINT/SIGTERM during a training
-    run's evaluation) EvaluationStopped is raised and nothing partial is returned. The agent acts in
+    quotas). Before every step `hooks` tick (`37/64 episodes`) and are asked whether to stop: when a
+    signal asks it (during a training run's evaluation), EvaluationStopped is raised and nothing
+    partial is returned. The agent acts in
     eval mode (dropout off, as SAVN's `model.eval()` at validation) and is put back in its mode
     afterwards. A self-adaptive agent (SAVN) acts through its episode policy: it takes its inner
     steps on val/test scenes too, as SAVN's savn_val.py does (with autograd switched on where it
@@ -45,11 +47,12 @@ def run_episodes(agent, env, episodes_per_env, max_steps: int, stop=None, genera
     with acting(agent) as policy:
         runner = RecurrentRunner(env, policy, generator=generator)
         done_count = np.zeros(env.num_envs, dtype=np.int64)
-        episodes = []
+        episodes, total = [], int(quota.sum())
         for _ in range(max_steps):
             if (done_count >= quota).all():
                 break
-            if stop is not None and stop(len(episodes)):
+            hooks.tick(f"{len(episodes)}/{total} episodes")
+            if hooks.stopping():
                 raise EvaluationStopped
             res = runner.step(runner.act())
             for ep in res.episodes:
@@ -72,7 +75,8 @@ def acting(agent):
 
 
 def split_episodes(agent, cfg: DictConfig, split: str, num_episodes: int, num_envs: int,
-                   max_steps: int, seed_offset: int = 10_000, stop=None, part: int = 0, parts: int = 1) -> list:
+                   max_steps: int, seed_offset: int = 10_000, hooks: RunHooks = RunHooks(), part: int = 0,
+                   parts: int = 1) -> list:
     """The finished episodes of a split. On a family with fixed evaluation episodes (navigation's
     val and test lists, src/envs/nav_episodes.py): the first `num_episodes` of the list, this
     rank's `part` of `parts` (DDP) of them, every one of them played to its end (`max_steps` is
@@ -91,19 +95,9 @@ def split_episodes(agent, cfg: DictConfig, split: str, num_episodes: int, num_en
         else:
             quota = math.ceil(num_episodes / num_envs)
         generator = torch.Generator().manual_seed(env_seed(cfg, split, seed_offset))
-        return run_episodes(agent, env, quota, max_steps, stop, generator)
+        return run_episodes(agent, env, quota, max_steps, hooks, generator)
     finally:
         env.close()
-
-
-def played(cfg: DictConfig, split: str, num_episodes: int, num_envs: int, parts: int = 1) -> int:
-    """How many episodes `split_episodes` returns on one of `parts` ranks: a fixed list's share, else
-    a whole number per env (`num_episodes` rounded up to a multiple of the envs)."""
-    if _fixed(cfg, split):
-        return len(range(num_episodes)[::parts])
-    share = math.ceil(num_episodes / parts)
-    envs = min(num_envs, share)
-    return math.ceil(share / envs) * envs
 
 
 def _fixed(cfg: DictConfig, split: str) -> bool:

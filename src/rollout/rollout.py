@@ -3,6 +3,7 @@ and what an asynchronous worker reports to the main process."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import torch
 
@@ -15,22 +16,20 @@ class Segment:
     and the critic's extras: logits, alpha, mu), `next_value` = V_hat of the observation after its
     last step, and `lanes` [B], the lane (env or worker) each column continues. A lane's segments
     follow each other in time, so per-lane state (e.g. an episode's contribution) carries over.
-    The storage the learner fills may live on its GPU; `storage` is always on the CPU (a copy
-    made once, when a reader first asks), where the diagnostics read it."""
+    The storage the learner fills (`source`) may live on its GPU; `storage` is always on the CPU,
+    where the diagnostics read it: `source` itself, or a copy made once, when a reader first asks."""
     source: RolloutStorage
     next_value: torch.Tensor
     lanes: torch.Tensor
 
-    @property
+    @cached_property
     def storage(self) -> RolloutStorage:
-        if self.source.device.type != "cpu":
-            self.source = self.source.to("cpu")  # one copy per update, for the readers; the learner keeps its own
-        return self.source
+        return self.source if self.source.device.type == "cpu" else self.source.to("cpu")
 
     @property
     def num_transitions(self) -> int:
         """T x B: its steps times its lanes."""
-        return self.storage.num_steps * self.storage.num_envs
+        return self.source.num_steps * self.source.num_envs
 
     @classmethod
     def from_report(cls, report: "WorkerReport") -> "Segment":

@@ -14,8 +14,8 @@ from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch.utilities.rank_zero import rank_zero_only
 from omegaconf import DictConfig
 
+from src.algos.worker_pool import WorkerFailure
 from src.errors import ConfigError
-from src.rollout.workers import WorkerFailure
 from src.run.resume import plan_resume
 from src.run.trainer import build_trainer, prepare_run
 from src.runtime.distributed import CollectiveFailure, OtherRankRun, collective_failure, stop_launched_ranks

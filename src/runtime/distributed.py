@@ -264,4 +264,4 @@ class RankZeroReportsFailures(Callback):
 
     def on_exception(self, trainer, pl_module, exception: BaseException) -> None:
         if not trainer.is_global_zero and collective_failure(exception, trainer, self.timeout_s) is not None:
-            wait_for_rank_zero(self.timeout_s + 30, stop=lambda: trainer.received_sigterm)
+            wait_for_rank_zero(self.timeout_s + 30, stop=lambda: received_signal(trainer))

@@ -97,9 +97,11 @@ def received_signal(trainer) -> bool:
 
 @dataclass(frozen=True)
 class RunHooks:
-    """What a collector (a rollout, a worker pool's wait, an evaluation, a recording) asks of the run
-    while it plays, injected by its caller: `tick(detail=None)` at each env step (the progress
-    lines), `stopping()` whether a signal asks it to stop. The default: no run around it."""
+    """The one way a phase that plays envs learns of the run around it, injected by its caller:
+    the PPO/A2C rollout, the A3C/SAVN wait for a worker's report, an evaluation, a recording (videos,
+    frame figures). `tick(detail=None)` at each env step (the progress lines, `detail` saying what
+    the phase has done); `stopping()`, asked as often: whether a signal asks the run to stop (the
+    phase then raises and leaves nothing half-done). The default: no run around it."""
     tick: Callable = _nothing
     stopping: Callable[[], bool] = lambda: False
 
@@ -107,6 +109,11 @@ class RunHooks:
     def of(cls, trainer, kind: str) -> "RunHooks":
         """The hooks of a phase of `kind` (PERIODIC) under `trainer` (None: no run)."""
         return cls(ticker(trainer, kind), lambda: received_signal(trainer))
+
+    def labelled(self, label: str) -> "RunHooks":
+        """These hooks, each tick's detail prefixed by `label` (e.g. `test 37/64 episodes`)."""
+        tick = self.tick
+        return RunHooks(lambda detail=None: tick(label if detail is None else f"{label} {detail}"), self.stopping)
 
 
 def ticker(trainer, kind: str):

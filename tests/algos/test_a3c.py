@@ -179,7 +179,7 @@ def test_the_shared_optimizer_state_and_the_step_count_survive_a_checkpoint(tmp_
     keeps its env-step count; a state without it is refused."""
     from src.algos.shared_adam import SharedAdam
     from src.errors import ConfigError
-    from src.rollout.workers import WorkerDataModule
+    from src.algos.worker_pool import WorkerDataModule
 
     write_tiny_data_dir(tmp_path / "scenes")
     cfg = load_config("navigation_dynamic_a3c.yaml", a3c_overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400))
@@ -200,9 +200,9 @@ def test_the_shared_optimizer_state_and_the_step_count_survive_a_checkpoint(tmp_
         a, b = fresh.state[p], opt.state[p]
         for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
             assert torch.equal(a[key], b[key]) and a[key].is_shared(), key
-    dm = WorkerDataModule(cfg, module, WorkerRollouts)
+    dm = WorkerDataModule(cfg, WorkerRollouts)
     dm.env_steps = 1234
-    again = WorkerDataModule(cfg, module, WorkerRollouts)
+    again = WorkerDataModule(cfg, WorkerRollouts)
     again.load_state_dict(dm.state_dict())
     assert again.env_steps == 1234
     with pytest.raises(ConfigError, match="lacks 'env_steps'"):

@@ -14,13 +14,16 @@ from pathlib import Path
 import mlflow
 import pytest
 import torch
+from lightning.pytorch.profilers import PassThroughProfiler
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from a3c_tiny import STEPS, WORKERS, a3c_overrides, alive, children
 from nav_tiny import write_tiny_data_dir
 from src.algos import build_module
 from src.algos.a3c import WorkerRollouts
 from src.config import load_config
-from src.rollout.workers import WorkerPool
+from src.algos.worker_pool import WorkerPool
+from src.runtime.progress import RunHooks
 from src.train import main, resume, train
 from tiny import count_runs, metric_steps
 
@@ -43,6 +46,10 @@ def test_two_workers_update_one_shared_parameter_set_and_optimizer(tmp_path):
         while min(sum(r.worker == w for r in reports) for w in (0, 1)) < 4:  # spawn start-up differs
             assert time.monotonic() < deadline, "both workers did not report four updates"
             reports.append(pool.get())
+        ticks = []  # the run's one stop hook, asked (with a tick) before a report is taken
+        with pytest.raises(SIGTERMException):
+            pool.get(RunHooks(tick=lambda detail=None: ticks.append(detail), stopping=lambda: True))
+        assert ticks == [None]
         reports += pool.pause()
         # paused: every worker has acknowledged (nothing more comes), the shared weights hold
         # still, and they moved away from the initial ones
@@ -61,6 +68,43 @@ def test_two_workers_update_one_shared_parameter_set_and_optimizer(tmp_path):
         assert all(r.num_transitions <= STEPS for r in reports) and {r.worker for r in reports} == {0, 1}
     finally:
         pool.close()
+    assert not any(p.is_alive() for p in pool.procs)
+
+
+class _Trainer:
+    """What A3CModule.update_batches reads of its trainer."""
+
+    def __init__(self, dm, optimizer):
+        self.datamodule, self.optimizers, self.profiler = dm, [optimizer], PassThroughProfiler()
+        self.should_stop, self.received_sigterm, self.progress_bar_callback = False, False, None
+
+
+def test_an_update_is_the_reports_up_to_its_quota_and_those_of_the_pause_and_they_are_its_rollout(tmp_path):
+    """A3CModule.update_batches with real workers: the reports it yields are the update's rollout,
+    segment for segment and episode for episode (those that came during the pause included), the
+    DataModule counts the same env steps, the next update goes on from there, and the update that
+    reaches the budget stops the run."""
+    write_tiny_data_dir(tmp_path / "scenes")
+    cfg = load_config("navigation_dynamic_a3c.yaml", a3c_overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 30, 2))
+    module = build_module(cfg)
+    dm = module.make_datamodule()
+    module.trainer = trainer = _Trainer(dm, module.configure_optimizers())
+    try:
+        for update in range(2):
+            reports = list(module.update_batches())
+            r = module.rollout
+            assert sum(x.num_transitions for x in reports) >= 2 * STEPS  # the quota: workers x num_steps
+            assert r.num_transitions == sum(x.num_transitions for x in reports) and len(r.segments) == len(reports)
+            assert [int(seg.lanes[0]) for seg in r.segments] == [x.worker for x in reports]
+            assert r.episodes == [e for x in reports for e in x.episodes]
+            assert r.env_steps == dm.env_steps and not hasattr(dm, "rollout")
+            assert trainer.should_stop == (dm.env_steps >= 30)
+            if update == 0:
+                first = dm.env_steps
+        assert dm.env_steps == first + r.num_transitions and trainer.should_stop  # 2 updates of >= 20 steps
+    finally:
+        pool = dm.pool
+        dm.teardown()
     assert not any(p.is_alive() for p in pool.procs)
 
 
@@ -152,7 +196,7 @@ def test_a_worker_killed_while_paused_neither_hangs_the_pool_nor_leaves_a_proces
     never acknowledged the wake-up, so the next Event.set() blocked for ever."""
     import threading
 
-    from src.rollout.workers import WorkerFailure
+    from src.algos.worker_pool import WorkerFailure
 
     write_tiny_data_dir(tmp_path / "scenes")
     cfg = load_config("navigation_dynamic_a3c.yaml", a3c_overrides(tmp_path / "scenes", tmp_path, "sqlite:///x", 400, 2))

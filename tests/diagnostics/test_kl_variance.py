@@ -26,12 +26,12 @@ def test_level_accumulator_groups_by_level_seed():
     assert acc.rows() == []
 
 
-def _stubs(dm, agent):
+def _stubs(dm, agent, rollout):
     """The trainer and module attributes the callbacks read, and the metrics they log."""
     from types import SimpleNamespace
 
     logged = {}
-    pl_module = SimpleNamespace(agent=agent, device=torch.device("cpu"), cfg=dm.cfg, rollout=dm.rollout,
+    pl_module = SimpleNamespace(agent=agent, device=torch.device("cpu"), cfg=dm.cfg, rollout=rollout,
                                 log=lambda name, value, **kw: logged.__setitem__(name, float(value)))
     trainer = SimpleNamespace(datamodule=dm, precision_plugin=dm.trainer.precision_plugin, current_epoch=0,
                               max_epochs=10, logger=None, is_global_zero=True)
@@ -43,8 +43,8 @@ def test_kl_is_zero_before_any_update_and_exact_after_a_known_policy_change(monk
     from src.diagnostics.kl import KLCallback
 
     dm, agent, env, cfg = make_rl2_datamodule(monkeypatch, B=6, T=5)
-    dm.collect(agent)
-    trainer, pl_module, logged = _stubs(dm, agent)
+    rollout = dm.collect()
+    trainer, pl_module, logged = _stubs(dm, agent, rollout)
     callback = KLCallback(num_envs=4)
     callback.measure(trainer, pl_module)  # the policy that collected the rollout: no change yet
     assert logged["diagnostics/kl_old_new"] == pytest.approx(0.0, abs=1e-6)
@@ -67,17 +67,17 @@ def test_advantage_variance_and_value_error_recomputed_from_the_storage(monkeypa
     from src.diagnostics.variance import AdvantageVarianceCallback
 
     dm, agent, env, cfg = make_rl2_datamodule(monkeypatch, B=4, T=9)
-    dm.collect(agent)
-    dm.collect(agent)
+    dm.collect()
+    rollout = dm.collect()
     s = dm.storage
-    trainer, pl_module, logged = _stubs(dm, agent)
+    trainer, pl_module, logged = _stubs(dm, agent, rollout)
     AdvantageVarianceCallback(every_n_updates=0).measure(trainer, pl_module)
     assert logged["diagnostics/advantage_variance"] == pytest.approx((s.advantages.double() ** 2).mean().item(),
                                                                       rel=1e-6)
     # the empirical discounted return (lambda = 1), cut at episode starts, bootstrapped at the end
     gamma, T = cfg.algo.gamma, s.num_steps
     returns = torch.zeros(T, s.num_envs, dtype=torch.float64)
-    following = dm.rollout.next_value.double()
+    following = rollout.next_value.double()
     for t in reversed(range(T)):
         cut = s.next_first if t == T - 1 else s.first[t + 1]
         following = s.reward[t].double() + gamma * (~cut).double() * following

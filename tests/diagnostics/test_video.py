@@ -10,6 +10,7 @@ from src.config import load_config
 from src.diagnostics import video
 from src.diagnostics.recording import record_episodes
 from src.envs import env_seed, make_env
+from src.runtime.progress import RunHooks
 from src.models.build import build_agent
 from src.rollout.evaluation import EvaluationStopped
 from src.envs.obs import obs_from_numpy
@@ -137,14 +138,16 @@ def test_log_videos_logs_a_gif_and_its_json_per_episode_and_split():
 
 def test_a_signal_stops_recording_before_the_episode_is_logged():
     cfg, agent = _agent("dynamic")
-    client, calls = _Client(), []
+    client, calls, details = _Client(), [], []
 
     def stop():
         calls.append(1)
         return len(calls) > cfg.env.multiscene.horizon + 3  # in the test split's episodes (after train's 16 steps)
 
     with pytest.raises(EvaluationStopped):
-        video.log_videos(client, "run", agent, cfg, "final", 2, stop=stop)
+        video.log_videos(client, "run", agent, cfg, "final", 2, RunHooks(tick=lambda detail=None: details.append(detail),
+                                                                        stopping=stop))
+    assert details[0] == "video train 0/2 episodes" and "video test 0/2 episodes" in details  # the progress lines' detail
     assert sorted(name.split("_level")[0] for _, name in client.logged) == ["train_episode0"] * 2 + ["train_episode1"] * 2
 
 

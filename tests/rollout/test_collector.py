@@ -163,7 +163,7 @@ def test_ppo_and_a2c_collect_through_it(spied, algo):
     module = build_module(cfg)
     dm = module.make_datamodule()
     dm.setup("fit")
-    rollout = dm.collect(module.agent, hooks=RunHooks())
+    rollout = dm.collect(hooks=RunHooks())
     assert spied == [{"steps": 32, "cut_at_episode_end": False, "keep_graph": False, "normalizer": cfg.algo.norm_reward}]
     assert rollout.env_steps == 32 and rollout.storage.advantages.abs().sum() > 0
 

@@ -17,7 +17,7 @@ from src.config import load_config
 from src.rollout.datamodule import RolloutDataModule
 from src.envs.base import EnvSpec, EpisodeTracker, StepResult, VecEnv
 from src.models.nav_agent import NavigationAgent
-from coded_envs import StubLearner, make_rl2_datamodule
+from coded_envs import make_rl2_datamodule
 
 C, H, W, D, A = 2, 2, 2, 3, 6
 SPEC = EnvSpec(num_actions=A, obs_shape={"features": (C, H, W), "target": (D,)},
@@ -62,7 +62,7 @@ def make_datamodule(monkeypatch, B=3, T=5):
                                                 f"algo.num_workers={B}", f"algo.num_steps={T}", "algo.norm_reward=false"])
     torch.manual_seed(0)
     agent = NavigationAgent(A, (C, H, W), D, critic="dynamic", num_basis=3, hidden_size=8)
-    dm = RolloutDataModule(cfg, StubLearner(agent, cfg))
+    dm = RolloutDataModule(cfg, agent, batches_per_update=1)
     dm.trainer = SimpleNamespace(global_rank=0, profiler=PassThroughProfiler(),
                                  precision_plugin=Precision(), received_sigterm=False)
     dm.setup("fit")
@@ -76,7 +76,7 @@ def test_collect_stores_dict_observations_entry_by_entry(monkeypatch):
     assert s.obs["features"].dtype == torch.float16 and s.obs["features"].shape == (5, 3, C, H, W)
     assert s.obs["target"].dtype == torch.float32 and s.obs["target"].shape == (5, 3, D)
     assert len(s.init_state) == 3 and s.init_state[2].shape == (1, 3, A)
-    dm.collect(agent)
+    rollout = dm.collect()
     expected = 100 * torch.arange(3).view(1, 3) + torch.arange(5).view(5, 1)
     assert torch.equal(s.obs["features"][:, :, 0, 1, 1].float(), expected.float())
     assert torch.equal(s.obs["target"][0].argmax(-1), torch.arange(3) % D)
@@ -84,7 +84,7 @@ def test_collect_stores_dict_observations_entry_by_entry(monkeypatch):
     assert s.first[:, 0].tolist() == [True, False, True, False, True]
     assert s.first[:, 1].tolist() == [True, False, False, True, False]
     assert torch.equal(s.level_seed, (10 + torch.arange(3)).expand(5, 3))
-    assert dm.env_steps == 15 and len(dm.rollout.episodes) == 2 + 1 + 1
+    assert dm.env_steps == rollout.env_steps == 15 and len(rollout.episodes) == 2 + 1 + 1
 
 
 def test_replaying_the_stored_rollout_reproduces_the_behaviour_policy(monkeypatch):
@@ -94,7 +94,7 @@ def test_replaying_the_stored_rollout_reproduces_the_behaviour_policy(monkeypatc
     dm, agent = make_datamodule(monkeypatch)
     for rollout in range(2):
         carried = tuple(x.clone() for x in dm.runner.carry.state)
-        dm.collect(agent)
+        dm.collect()
         s = dm.storage
         for a, b in zip(s.init_state, carried):
             torch.testing.assert_close(a, b)
@@ -112,7 +112,7 @@ def test_replaying_the_stored_rollout_reproduces_the_behaviour_policy(monkeypatc
 
 def test_minibatch_slices_every_observation_key(monkeypatch):
     dm, agent = make_datamodule(monkeypatch)
-    dm.collect(agent)
+    dm.collect()
     mb = dm.storage.minibatch(torch.tensor([2, 0]))
     assert set(mb["obs"]) == {"features", "target"}
     assert torch.equal(mb["obs"]["features"], dm.storage.obs["features"][:, [2, 0]])
@@ -129,7 +129,7 @@ def test_rl2_rollout_carries_previous_action_and_raw_reward_and_normalizes_the_r
     ret, history = np.zeros(B), []  # an independent running discounted return, reset after an episode
     last_action = None
     for rollout in range(2):
-        dm.collect(agent)
+        collected = dm.collect()
         paid = np.stack(env.paid[rollout * T:(rollout + 1) * T])          # [T, B] raw rewards
         assert torch.equal(s.raw_reward, torch.from_numpy(paid))
         # RL^2 inputs: (a_{t-1}, r_{t-1}) with the RAW reward, carried across the rollout boundary
@@ -149,7 +149,7 @@ def test_rl2_rollout_carries_previous_action_and_raw_reward_and_normalizes_the_r
             ret[s.first[t + 1].numpy() if t + 1 < T else s.next_first.numpy()] = 0.0
     assert not torch.allclose(s.reward, s.raw_reward)
     # episode returns stay raw: env b's episode of 3 + b steps pays (b + 1)(1 + ... + (3 + b)) / 4
-    episodes = dm.rollout.episodes
+    episodes = collected.episodes
     assert episodes
     for e in episodes:
         b = e["env"]
@@ -162,7 +162,7 @@ def test_rl2_rollout_replays_exactly_under_bf16(monkeypatch):
     context) reproduces the rollout's log-probabilities, values and alpha."""
     dm, agent, env, cfg = make_rl2_datamodule(monkeypatch)
     for _ in range(2):
-        dm.collect(agent)
+        dm.collect()
     s = dm.storage
     batch = s.minibatch(torch.arange(s.num_envs))
     with torch.no_grad(), dm.trainer.precision_plugin.forward_context():
@@ -173,19 +173,38 @@ def test_rl2_rollout_replays_exactly_under_bf16(monkeypatch):
     assert s.first.any() and s.first[1:].any()  # resets inside the rollout were replayed
 
 
-# ---- the real minibatch iterable: one rollout per update, every env once per epoch -----------
-def test_the_iterable_collects_once_and_yields_every_env_once_per_epoch(monkeypatch):
-    dm, agent, env, cfg = make_rl2_datamodule(monkeypatch, B=6, T=4)
-    dm.cfg = dm.learner.cfg = load_config("coinrun_dynamic.yaml", ["env.num_envs=6", "algo.num_steps=4", "algo.num_minibatches=3",
-                                                  "algo.update_epochs=4", "model.hidden_size=16"])
+# ---- collect, then learn: the module drives, the DataModule hands over ----------------------
+class _Trainer:
+    """What the module's update hook reads of its trainer."""
+
+    def __init__(self, dm):
+        self.datamodule, self.profiler = dm, PassThroughProfiler()
+
+
+def test_the_module_collects_once_per_update_and_the_dataloader_yields_every_env_once_per_epoch(monkeypatch):
+    from src.algos.ppo import PPOModule
+
+    dm, agent, env, _ = make_rl2_datamodule(monkeypatch, B=6, T=4)
+    cfg = load_config("coinrun_dynamic.yaml", ["env.num_envs=6", "algo.num_steps=4", "algo.num_minibatches=3",
+                                               "algo.update_epochs=4", "model.hidden_size=16"])
+    module = PPOModule(cfg)
+    module.agent = agent
+    dm = RolloutDataModule(cfg, agent, module.minibatches_per_update())
+    dm.trainer = SimpleNamespace(global_rank=0, precision_plugin=Precision(), received_sigterm=False,
+                                 profiler=PassThroughProfiler())
+    dm.setup("fit")
+    module.trainer = _Trainer(dm)
     collects = []
     original = dm.collect
-    monkeypatch.setattr(dm, "collect", lambda a: collects.append(1) or original(a))
+    monkeypatch.setattr(dm, "collect", lambda: collects.append(1) or original())
     torch.manual_seed(3)
     orders = []
     for update in range(2):
+        dm.hand_over(module.update_batches())  # as the module's fit-start and epoch-end hooks do
+        assert len(collects) == update  # nothing runs before the update's first batch is asked for
         batches = list(dm.train_dataloader())
-        assert len(collects) == update + 1  # the rollout is collected once, at the start of the pass
+        assert len(collects) == update + 1  # the rollout is collected once, at the start of the update
+        assert module.rollout.env_steps == 24 * (update + 1) and not hasattr(dm, "rollout")  # kept by the module only
         assert len(batches) == len(dm.train_dataloader()) == 4 * 3
         envs = [(mb["value"][0] == dm.storage.value[0].unsqueeze(1)).float().argmax(0).tolist() for mb in batches]
         for epoch in range(4):
@@ -196,6 +215,8 @@ def test_the_iterable_collects_once_and_yields_every_env_once_per_epoch(monkeypa
         for mb, idx in zip(batches, envs):  # whole sequences, with their own initial state
             assert torch.equal(mb["action"], dm.storage.action[:, idx])
             assert torch.equal(mb["state"][0], dm.storage.init_state[0][:, idx])
+        with pytest.raises(RuntimeError, match="no batches were handed over to RolloutDataModule"):
+            list(dm.train_dataloader())  # a pass without a new hand-over: nothing stale is replayed
     assert len({tuple(o) for o in orders}) > 1  # reshuffled between epochs
 
 

@@ -36,7 +36,7 @@ def test_storage_and_parameters_match_what_a_run_allocates(name, tmp_path):
     dm = module.make_datamodule()
     dm.setup()
     try:
-        dm.collect(module.agent)
+        dm.collect()
         real = dm.storage.buffer_bytes()
     finally:
         dm.teardown()
@@ -221,14 +221,13 @@ def test_the_activation_estimate_is_within_3x_of_what_autograd_saves(name, extra
     backward against the preflight's activation estimate (which counts them twice: kept, and their
     gradients); within a factor of 3 either way."""
     from src.algos import build_module
-    from src.rollout.datamodule import RolloutDataModule
 
     cfg = load_config(name, extra)
     est = memory.estimate(cfg)["parts"]["activations (estimate)"][0]
     module = build_module(cfg)
-    dm = RolloutDataModule(cfg, module)
+    dm = module.make_datamodule()
     dm.setup()
-    dm.collect(module.agent)
+    dm.collect()
     batch = dm.storage.minibatch(next(iter(module.minibatch_schedule(dm.storage.num_envs))))
     measured = _saved_bytes(lambda: module.training_step(batch, 0))
     assert measured / 3 <= est <= 3 * measured, (est, measured)

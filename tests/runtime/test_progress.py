@@ -13,13 +13,17 @@ from types import SimpleNamespace
 import pytest
 from lightning.pytorch.callbacks import TQDMProgressBar
 from lightning.pytorch.profilers import PassThroughProfiler
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 import src.rollout.evaluation
 from coded_envs import CodedFrameEnv, make_rl2_datamodule
+from src.algos import build_module
 from src.errors import ConfigError
 from src.config import load_config
 from src.diagnostics.evaluation import EvaluationCallback
-from src.runtime.progress import RunConsole, RunProgressBar, duration, eta_text, ticker
+from src.diagnostics.recording import record_episodes
+from src.rollout.evaluation import EvaluationStopped, split_episodes
+from src.runtime.progress import RunConsole, RunHooks, RunProgressBar, duration, eta_text, ticker
 from tiny import CONFIG
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -121,7 +125,7 @@ def test_ticks_write_lines_through_a_long_rollout_and_an_evaluation(tmp_path, mo
     bar.on_train_start(trainer, None)                       # t=0
     bar.on_train_epoch_start(trainer, None)
     clock.step = 2.0
-    dm.collect(agent)                                       # t=2..150: a tick per env step
+    rollout = dm.collect()                                  # t=2..150: a tick per env step
     clock.step = 0.0
     assert dm.env_steps == 150 and clock.now == 1150
     for i in range(4):                                      # minibatches at 160..190: a line at 180
@@ -133,7 +137,7 @@ def test_ticks_write_lines_through_a_long_rollout_and_an_evaluation(tmp_path, mo
                                                     "model.hidden_size=16", "model.num_basis=3", "eval.every_n_updates=1",
                                                     "eval.num_episodes=4", "eval.num_envs=2"])
     clock.step = 5.0                                        # 2 splits x 8 env steps (env 1: 2 episodes of 4 steps)
-    EvaluationCallback(eval_cfg).on_train_epoch_end(trainer, SimpleNamespace(agent=agent, rollout=dm.rollout))
+    EvaluationCallback(eval_cfg).on_train_epoch_end(trainer, SimpleNamespace(agent=agent, rollout=rollout))
     clock.step = 0.0
     assert clock.now == 1270
     _update(trainer, 150, 2.0)                              # the update's metrics: the eval line
@@ -259,7 +263,7 @@ def test_ticks_without_a_running_bar_do_nothing(tmp_path, monkeypatch):
     monkeypatch.setattr(src.rollout.evaluation, "make_env",
                         lambda cfg, split, num_envs=None, seed_offset=0: CodedFrameEnv(num_envs))
     dm, agent, env, cfg = make_rl2_datamodule(monkeypatch, B=2, T=4)
-    dm.collect(agent)                                       # a trainer without a bar: it collects
+    rollout = dm.collect()                                  # a trainer without a bar: it collects
     assert dm.env_steps == 8
     logger = FakeLogger()
     logged = []
@@ -268,7 +272,7 @@ def test_ticks_without_a_running_bar_do_nothing(tmp_path, monkeypatch):
                               profiler=PassThroughProfiler(), logger=logger, progress_bar_callback=None)
     eval_cfg = load_config("coinrun_dynamic.yaml", ["model.hidden_size=16", "model.num_basis=3", "eval.num_episodes=4",
                                                     "eval.num_envs=2"])
-    assert EvaluationCallback(eval_cfg)._evaluate(trainer, SimpleNamespace(agent=agent, rollout=dm.rollout)) is True
+    assert EvaluationCallback(eval_cfg)._evaluate(trainer, SimpleNamespace(agent=agent, rollout=rollout)) is True
     ((metrics, step),) = logged
     assert step == 8 and metrics["eval/test_levels/episode_return"] == 3.25 and metrics["eval/test_levels/episodes"] == 4
 
@@ -380,3 +384,35 @@ def test_the_bar_and_the_lines_show_one_progress_figure(tmp_path):
     assert bar.train_progress_bar.n == round(300 * 5 / 8)
     assert "progress  63%" in term.getvalue() and "step=300/300" in term.getvalue()  # 188 of 300
     assert bar.line("train", 300, clock.now).startswith("train 1m40s | step 300/300 (62.5%) | ")
+
+
+def test_one_stop_hook_stops_the_rollout_an_evaluation_and_a_recording_with_nothing_half_done():
+    """RunHooks is the one stop path: the same hooks, stopping after a few env steps, end a PPO
+    rollout (Lightning's SIGTERMException; no env step counted), an evaluation and a recording
+    (EvaluationStopped; nothing returned), each after ticking the steps it took. The worker pool's
+    wait asks the same hooks (tests/algos/test_a3c_processes.py)."""
+    cfg = load_config("multiscene_dynamic.yaml", ["env.num_envs=4", "algo.num_steps=8", "algo.num_minibatches=1",
+                                                  "trainer.torch_threads=1"])
+    module = build_module(cfg)
+
+    def stopping_after(steps: int):
+        ticks = []
+        return ticks, RunHooks(tick=lambda detail=None: ticks.append(detail), stopping=lambda: len(ticks) > steps)
+
+    dm = module.make_datamodule()
+    dm.setup("fit")
+    try:
+        ticks, hooks = stopping_after(3)
+        with pytest.raises(SIGTERMException):
+            dm.collect(hooks)
+        assert len(ticks) == 4 and dm.env_steps == 0
+    finally:
+        dm.teardown()
+    ticks, hooks = stopping_after(5)
+    with pytest.raises(EvaluationStopped):
+        split_episodes(module.agent, cfg, "test", 4, 2, cfg.eval.max_steps, hooks=hooks.labelled("test"))
+    assert len(ticks) == 6 and ticks[0] == "test 0/4 episodes"
+    ticks, hooks = stopping_after(2)
+    with pytest.raises(EvaluationStopped):
+        list(record_episodes(module.agent, cfg, "train", 2, 0, 32, hooks=hooks.labelled("video train")))
+    assert len(ticks) == 3 and ticks[0] == "video train 0/2 episodes"

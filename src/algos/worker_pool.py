@@ -1,22 +1,24 @@
-"""Asynchronous A3C workers (Mnih et al. 2016; SAVN's Hogwild setup) and the DataModule that owns them.
+"""The asynchronous workers of A3C and SAVN (Mnih et al. 2016; SAVN's Hogwild setup): their
+process loop, their pool, and the DataModule that owns the pool.
 
-`WorkerDataModule` starts `algo.num_workers` processes (spawn, `algo.worker_threads` torch threads
-each). Worker i steps its own single-env batch (env seed offset i) with a local copy of the agent
-through the recurrent runner: it syncs the local weights from the shared agent, runs up to
-`algo.num_steps` steps or to the episode's end, computes A3C's loss on that segment, clips its
-gradient, copies it onto the shared parameters and steps the shared optimizer (SharedAdam),
-without locks. It then reports the segment, its episodes and loss terms through a queue.
+`WorkerPool` starts `algo.num_workers` processes (spawn, `algo.worker_threads` torch threads each).
+Worker i (`worker_main`) builds its side of the algorithm (`work`: A3C's `WorkerRollouts`,
+src/algos/a3c.py, or SAVN's) on its own single-env batch (env seed offset i) and calls its
+`rollout_and_update()` over and over: sync the local weights from the shared agent, one rollout,
+its loss, its gradient onto the shared parameters, a step of the shared optimizer, without
+locks. Each returns a WorkerReport, which goes to the main process through a queue.
 
-The main process (Lightning) consumes the reports: one Lightning epoch is `algo.update_steps`
-(default `num_workers x num_steps`) reported env steps (summed over workers), after which the workers are paused (each
-finishes its segment and says so), the queue is drained, and the epoch-end hooks (evaluation,
-diagnostics, checkpoint) see frozen shared weights and an exact env-step count. A worker that
-raises reports its error and the run fails naming it; a worker that dies is noticed within a
-second; SIGINT/SIGTERM in the main process stop the workers through a flag. Workers ignore
-SIGINT/SIGTERM themselves and exit when the main process is gone, so none is left behind. The
-run/pause/stop flags are lock-free shared bytes that the workers poll: a worker killed while it
-waits (e.g. by the OOM killer) can leave no lock held, where a multiprocessing Event's condition
-would block every later set() for ever.
+The main process: `A3CModule` (src/algos/a3c.py) drives each update through the
+`WorkerDataModule`: it resumes the workers, takes reports (`next_report`) up to the update's quota
+of env steps, pauses them (each finishes its segment and says so) and takes what came
+meanwhile, so that the epoch-end hooks (evaluation, diagnostics, checkpoint) see frozen shared
+weights and an exact env-step count. A worker that raises reports its error and the run fails
+naming it; a worker that dies is noticed within a second; a SIGINT/SIGTERM in the main process
+stops the wait for a report (the run's `RunHooks`) and the pool stops the workers through a flag.
+Workers ignore SIGINT/SIGTERM themselves and exit when the main process is gone, so none is left
+behind. The run/pause/stop flags are lock-free shared bytes that the workers poll: a worker
+killed while it waits (e.g. by the OOM killer) can leave no lock held, where a
+multiprocessing Event's condition would block every later set() for ever.
 """
 from __future__ import annotations
 
@@ -30,11 +32,11 @@ import torch
 import torch.multiprocessing as mp
 from omegaconf import DictConfig
 from lightning.pytorch.utilities.exceptions import SIGTERMException
-from torch.utils.data import DataLoader, IterableDataset
+from torch.utils.data import DataLoader
 
-from src.config.schema import steps_per_update
 from src.errors import ConfigError
-from src.rollout.rollout import Rollout, Segment, WorkerError, WorkerIdle, WorkerReport
+from src.rollout.datamodule import HandedOver
+from src.rollout.rollout import WorkerError, WorkerIdle, WorkerReport
 from src.runtime.faults import NonFiniteError
 from src.runtime.progress import RunHooks
 
@@ -92,10 +94,12 @@ class WorkerPool:
     def resume(self) -> None:
         self.running.value = 1
 
-    def get(self, should_stop=lambda: False) -> WorkerReport:
-        """The next data report; raises on a worker's error or death, and when `should_stop()`."""
+    def get(self, hooks: RunHooks = RunHooks()) -> WorkerReport:
+        """The next data report; raises on a worker's error or death, and (Lightning's
+        SIGTERMException) when `hooks.stopping()`, asked, with a `hooks.tick()`, every POLL_S."""
         while True:
-            if should_stop():
+            hooks.tick()
+            if hooks.stopping():
                 raise SIGTERMException
             report = self._receive()
             if isinstance(report, WorkerReport):
@@ -168,68 +172,45 @@ def failure(report: WorkerError) -> Exception:
 
 
 # ---- the DataModule --------------------------------------------------------------------------
-class _Reports(IterableDataset):
-    """One Lightning epoch of reports: resume the workers, yield reports until the epoch's quota
-    of env steps (summed over workers) is reached, pause them, yield what came meanwhile, and hand
-    the epoch's segments to the learner as one Rollout."""
-
-    def __init__(self, dm: "WorkerDataModule"):
-        self.dm = dm
-
-    def __iter__(self):
-        dm = self.dm
-        pool = dm.start()
-        quota = steps_per_update(dm.cfg)
-        start, done, segments, episodes, env_seconds = time.perf_counter(), 0, [], [], 0.0
-        pool.resume()
-        hooks = RunHooks.of(dm.trainer, "train")  # a wait for a report (asked every POLL_S) writes lines too
-
-        def stop() -> bool:
-            hooks.tick()
-            return hooks.stopping()
-
-        with dm.trainer.profiler.profile("rollout"):
-            while done < quota:
-                report = pool.get(stop)
-                done += report.num_transitions
-                dm.env_steps += report.num_transitions
-                segments.append(Segment.from_report(report))
-                episodes += report.episodes
-                env_seconds += report.env_seconds
-                yield report
-            pending = pool.pause()
-        for report in pending:
-            dm.env_steps += report.num_transitions
-            segments.append(Segment.from_report(report))
-            episodes += report.episodes
-            env_seconds += report.env_seconds
-            yield report
-        dm.learner.receive(Rollout(segments, episodes, time.perf_counter() - start, env_seconds, dm.env_steps))
-        if dm.env_steps >= dm.cfg.trainer.total_steps:
-            # The budget is reached: this update is the last (Lightning's max_epochs assumes exactly
-            # algo.update_steps per update, but the workers' segments in flight at a pause add more).
-            # Set before the epoch-end hooks, so the final evaluation is not preceded by a periodic one.
-            dm.trainer.should_stop = True
-
-
 class WorkerDataModule(L.LightningDataModule):
-    """The asynchronous workers' DataModule: it owns the worker pool (and so the envs); the learner
-    (A3CModule) owns the shared agent and the shared optimizer the workers update."""
+    """The asynchronous workers' DataModule: it owns the worker pool (and so the envs) and counts
+    the env steps of the reports it passes on (summed over workers: `env_steps`, checkpointed).
+    The learner (A3CModule) owns the shared agent and optimizer the workers update, drives each
+    update, and hands over the reports its `training_step` is to see (`hand_over`)."""
 
-    def __init__(self, cfg: DictConfig, learner, work):
+    def __init__(self, cfg: DictConfig, work):
         super().__init__()
-        self.cfg, self.learner, self.work = cfg, learner, work
+        self.cfg, self.work = cfg, work
         self.pool = None
         self.env_steps = 0
-        self.rollout = None
+        self.batches = None
 
-    def start(self) -> WorkerPool:
+    def start(self, shared_agent, optimizer) -> None:
+        """Start the worker processes, once per fit."""
         if self.pool is None:
-            self.pool = WorkerPool(self.cfg, self.work, self.learner.agent, self.learner.shared_optimizer)
-        return self.pool
+            self.pool = WorkerPool(self.cfg, self.work, shared_agent, optimizer)
+
+    def resume(self) -> None:
+        self.pool.resume()
+
+    def next_report(self, hooks: RunHooks) -> WorkerReport:
+        """The next report of any worker (WorkerPool.get), counted."""
+        report = self.pool.get(hooks)
+        self.env_steps += report.num_transitions
+        return report
+
+    def pause(self) -> list:
+        """Pause every worker after its current segment; the reports that came meanwhile, counted."""
+        pending = self.pool.pause()
+        self.env_steps += sum(report.num_transitions for report in pending)
+        return pending
+
+    def hand_over(self, batches) -> None:
+        """What the next pass over the train dataloader yields: one update's reports."""
+        self.batches = batches
 
     def train_dataloader(self) -> DataLoader:
-        return DataLoader(_Reports(self), batch_size=None, num_workers=0)
+        return DataLoader(HandedOver(self), batch_size=None, num_workers=0)
 
     def teardown(self, stage: str = "fit") -> None:
         if self.pool is not None:
