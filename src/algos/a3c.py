@@ -34,7 +34,7 @@ from src.algos.worker_pool import WorkerDataModule
 from src.config.schema import steps_per_update
 from src.envs import env_seed, make_env
 from src.models.build import build_agent
-from src.rollout.collector import Collected, collect_segment
+from src.rollout.collector import collect_segment
 from src.rollout.rollout import Rollout, Segment, WorkerReport
 from src.rollout.runner import RecurrentRunner
 from src.rollout.storage import RolloutStorage, replay_inputs
@@ -82,8 +82,7 @@ class A3CModule(ActorCriticModule):
         for report in pending:
             taken.append(report)
             yield report
-        self.rollout = Rollout([Segment.from_report(r) for r in taken], [e for r in taken for e in r.episodes],
-                               time.perf_counter() - start, sum(r.env_seconds for r in taken), dm.env_steps)
+        self.rollout = Rollout([Segment.from_report(r) for r in taken], time.perf_counter() - start, dm.env_steps)
         if dm.env_steps >= self.cfg.trainer.total_steps:
             # The budget is reached: this update is the last (Lightning's max_epochs assumes exactly
             # algo.update_steps per update, but the workers' segments in flight at a pause add more).
@@ -129,7 +128,7 @@ class WorkerRollouts:
         self.agent.load_state_dict(shared_agent.state_dict())
         self.runner = RecurrentRunner(self.env, self.agent)
 
-    def collect(self, keep_graph: bool = False) -> Collected:
+    def collect(self, keep_graph: bool = False) -> Segment:
         """One segment of this worker's env through the one collector: up to algo.num_steps steps,
         cut at the episode's end, bootstrapped from V_hat unless the episode ended, with GAE."""
         a, spec = self.cfg.algo, self.env.spec
@@ -138,7 +137,7 @@ class WorkerRollouts:
         return collect_segment(self.runner, storage, a.gamma, a.gae_lambda, cut_at_episode_end=True,
                                keep_graph=keep_graph, lanes=torch.tensor([self.rank]))
 
-    def report(self, seg: Collected, terms: dict, **extra) -> WorkerReport:
+    def report(self, seg: Segment, terms: dict, **extra) -> WorkerReport:
         return WorkerReport(self.rank, seg.num_transitions, seg.episodes, {k: float(terms[k].detach()) for k in A3CModule.LOSS_TERMS},
                             self.optimizer.steps, seg.env_seconds, seg.storage.to_arrays(), seg.next_value.numpy(), extra)
 

@@ -14,6 +14,8 @@ back through every inner step to theta_0: the meta-gradient, which also trains t
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import torch
 from torch import nn
 from torch.func import functional_call
@@ -80,6 +82,18 @@ def sgd_step(params: dict, names: list, loss: torch.Tensor, lr: float, create_gr
     return new
 
 
+@dataclass
+class _EnvAdaptation:
+    """One env's adaptation within its episode: its fast weights (`params`: the shared theta_0 until
+    its first inner step), the rows [h_t, pi_t] since its last inner step, its inner-step count, and
+    (evaluation) its own last state output and whether an inner step has just cut it."""
+    params: dict
+    rows: list = field(default_factory=list)
+    inner: int = 0
+    cut: bool = True
+    own: tuple | None = None
+
+
 class AdaptingPolicy:
     """The agent's policy with per-env fast weights, for a batch of B envs stepped one step at a
     time by the recurrent runner (it is called like the agent, with T = 1).
@@ -98,7 +112,7 @@ class AdaptingPolicy:
         self.agent, self.k, self.limit, self.lr, self.meta = agent, adapt_every, gradient_limit, inner_lr, meta
         self.theta0 = dict(agent.named_parameters())
         self.names = agent.adapted_names()
-        self.params, self.rows, self.inner, self.cut, self.own = [], [], [], [], []
+        self.envs: list[_EnvAdaptation] = []
         self.learned_losses = []  # every inner step's learned loss (floats), for logging
         self.episode_inner = []   # inner steps of each finished episode
 
@@ -111,42 +125,43 @@ class AdaptingPolicy:
 
     @property
     def inner_steps(self) -> int:
-        return sum(self.episode_inner) + sum(self.inner)
+        return sum(self.episode_inner) + sum(e.inner for e in self.envs)
 
     def _start_episode(self, b: int) -> None:
-        if b < len(self.params):
-            if self.rows[b] or self.inner[b]:  # an episode ran in this env
-                self.episode_inner.append(self.inner[b])
-            self.params[b], self.rows[b], self.inner[b], self.cut[b], self.own[b] = self.theta0, [], 0, True, None
+        if b < len(self.envs):
+            if self.envs[b].rows or self.envs[b].inner:  # an episode ran in this env
+                self.episode_inner.append(self.envs[b].inner)
+            self.envs[b] = _EnvAdaptation(self.theta0)
         else:
-            self.params.append(self.theta0)
-            self.rows.append([])
-            self.inner.append(0)
-            self.cut.append(True)
-            self.own.append(None)
+            self.envs.append(_EnvAdaptation(self.theta0))
 
     def adapts(self, b: int) -> bool:
-        return self.inner[b] < self.limit
+        return self.envs[b].inner < self.limit
 
     def _adapt(self, b: int) -> None:
+        env = self.envs[b]
         with torch.enable_grad():  # also under evaluation's no_grad
-            loss = self.agent.learned_loss(torch.stack(self.rows[b][-self.k:]))
-            self.params[b] = sgd_step(self.params[b], self.names, loss, self.lr, create_graph=self.meta)
+            loss = self.agent.learned_loss(torch.stack(env.rows[-self.k:]))
+            env.params = sgd_step(env.params, self.names, loss, self.lr, create_graph=self.meta)
         self.learned_losses.append(float(loss.detach()))
-        self.inner[b] += 1
-        self.rows[b], self.cut[b] = [], True
+        env.inner += 1
+        env.rows, env.cut = [], True
+
+    def _weights(self, b: int):
+        """Which fast weights env b acts with: the shared theta_0 (None) or its own (b)."""
+        return None if self.envs[b].params is self.theta0 else b
 
     def __call__(self, obs, prev_action, prev_reward, first, state, dropout_masks=None) -> dict:
         B = first.shape[1]
         for b in range(B):
-            if b >= len(self.params) or bool(first[0, b]):
+            if b >= len(self.envs) or bool(first[0, b]):
                 self._start_episode(b)
-            elif len(self.rows[b]) >= self.k and self.adapts(b):
+            elif len(self.envs[b].rows) >= self.k and self.adapts(b):
                 self._adapt(b)
         if self.meta:  # training (one env per worker): the whole episode's graph is kept
-            groups = {}
+            groups = {}  # envs on the same weights run batched: those still on theta_0, each adapted one alone
             for b in range(B):
-                groups.setdefault(id(self.params[b]), []).append(b)
+                groups.setdefault(self._weights(b), []).append(b)
             runs = [(idx, True, state) for idx in groups.values()]
         else:
             # Evaluation: an env that still adapts runs alone, from its own state output, so its
@@ -157,21 +172,22 @@ class AdaptingPolicy:
             frozen = {}
             for b in range(B):
                 if not self.adapts(b):
-                    frozen.setdefault(id(self.params[b]), []).append(b)
+                    frozen.setdefault(self._weights(b), []).append(b)
             runs += [(idx, False, tuple(s.detach() for s in state)) for idx in frozen.values()]
-            self.cut = [False] * B
+            for env in self.envs[:B]:
+                env.cut = False
         parts, order = [], []
         for idx, grad, env_state in runs:
             with torch.set_grad_enabled(grad):
-                out = self._forward(self.params[idx[0]], idx, B, obs, prev_action, prev_reward, first, env_state,
+                out = self._forward(self.envs[idx[0]].params, idx, B, obs, prev_action, prev_reward, first, env_state,
                                     dropout_masks)
                 if grad:
                     h, p = out["state"][0][0], out["state"][2][0]
                     for i, b in enumerate(idx):
                         if self.adapts(b):
-                            self.rows[b].append(torch.cat([h[i], p[i]]))
+                            self.envs[b].rows.append(torch.cat([h[i], p[i]]))
                     if not self.meta:
-                        self.own[idx[0]] = out["state"]
+                        self.envs[idx[0]].own = out["state"]
             parts.append(out)
             order += idx
         return parts[0] if len(parts) == 1 else _merge(parts, order)
@@ -179,9 +195,10 @@ class AdaptingPolicy:
     def _own_state(self, b: int, state) -> tuple:
         """Env b's state input: its own last output (with its graph) within a window, else the
         runner's (detached): at an episode start, or where an inner step has just cut it."""
-        if self.own[b] is None or self.cut[b]:
+        env = self.envs[b]
+        if env.own is None or env.cut:
             return tuple(s[:, b:b + 1].detach() for s in state)
-        return self.own[b]
+        return env.own
 
     def _forward(self, params, idx, B, obs, prev_action, prev_reward, first, state, dropout_masks=None) -> dict:
         """The agent under `params` on the envs `idx`; `state` is theirs already when it has len(idx)

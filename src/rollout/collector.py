@@ -16,40 +16,23 @@ Progress and stop reach the collector as injected `RunHooks` (src/runtime/progre
 from __future__ import annotations
 
 from contextlib import nullcontext
-from dataclasses import dataclass, field
 
 import torch
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from src.envs.obs import assign_obs, map_obs
 from src.rollout.returns import gae
+from src.rollout.rollout import Segment
 from src.rollout.storage import RolloutStorage
 from src.runtime.progress import RunHooks
 
 
-@dataclass
-class Collected:
-    """One collected segment: the storage of its T steps (advantages and returns filled), V_hat of
-    the observation after its last step, the episodes that ended in it, the seconds spent inside
-    env.step, and (with keep_graph) the runner's StepOutputs, graphs attached."""
-    storage: RolloutStorage
-    next_value: torch.Tensor
-    episodes: list
-    env_seconds: float
-    outputs: list = field(default_factory=list)
-
-    @property
-    def num_transitions(self) -> int:
-        """T x B: the segment's steps times its envs."""
-        return self.storage.num_steps * self.storage.num_envs
-
-
 def collect_segment(runner, storage: RolloutStorage, gamma: float, gae_lambda: float, *,
                     normalizer=None, cut_at_episode_end: bool = False, keep_graph: bool = False,
-                    lanes: torch.Tensor | None = None, hooks: RunHooks = RunHooks(), context=None) -> Collected:
+                    lanes: torch.Tensor | None = None, hooks: RunHooks = RunHooks(), context=None) -> Segment:
     """Up to storage.num_steps steps of `runner` (its agent acts) into `storage`; see the module's
-    docstring. `lanes`: the lane (worker) each env column continues, written into its episodes'
-    `env`; `context`: the forward passes' autocast context (the trainer's precision); `hooks`: a
+    docstring; returns the Segment (src/rollout/rollout.py). `lanes`: the lane (worker) each env
+    column continues, written into its episodes' `env` (default: the columns themselves); `context`: the forward passes' autocast context (the trainer's precision); `hooks`: a
     tick at each step, and a stop raises Lightning's SIGTERMException at once (the partial segment
     is discarded: the last completed update's checkpoint is the resume point)."""
     s, device = storage, storage.device
@@ -92,4 +75,5 @@ def collect_segment(runner, storage: RolloutStorage, gamma: float, gae_lambda: f
         advantages, returns = gae(s.reward, s.value, s.first, next_value.to(device), s.next_first, gamma, gae_lambda)
         s.advantages.copy_(advantages)  # into the (preallocated) storage
         s.returns.copy_(returns)
-    return Collected(s, next_value, episodes, runner.env_seconds - env_start, outputs)
+    return Segment(s, next_value, torch.arange(s.num_envs) if lanes is None else lanes, episodes,
+                   runner.env_seconds - env_start, outputs)

@@ -23,7 +23,7 @@ from src.rollout.returns import RewardNormalizer
 from src.errors import ConfigError
 from src.config.schema import rollout_envs
 from src.envs import env_spec, make_env
-from src.rollout.rollout import Rollout, Segment
+from src.rollout.rollout import Rollout
 from src.rollout.runner import Carry, RecurrentRunner
 from src.rollout.storage import RolloutStorage
 from src.runtime.progress import RunHooks
@@ -117,8 +117,7 @@ class RolloutDataModule(L.LightningDataModule):
         seg = collect_segment(runner, self.storage, cfg.algo.gamma, cfg.algo.gae_lambda, normalizer=self.normalizer,
                               hooks=hooks or RunHooks.of(self.trainer, "rollout"), context=context)
         self.env_steps += seg.num_transitions
-        return Rollout([Segment(seg.storage, seg.next_value, torch.arange(seg.storage.num_envs))], seg.episodes,
-                       time.perf_counter() - start, seg.env_seconds, self.env_steps)
+        return Rollout([seg], time.perf_counter() - start, self.env_steps)
 
     # ---- checkpointing ---------------------------------------------------------------------
     def state_dict(self) -> dict:

@@ -1,5 +1,9 @@
-"""What one rollout collection produced: the typed record callbacks read, as `pl_module.rollout`;
-and what an asynchronous worker reports to the main process."""
+"""The records of collected experience, one per role: a `Segment` is what one collection produced
+(src/rollout/collector.py), a `Rollout` is one update's segments, what the learner and the
+callbacks read (as `pl_module.rollout`), and a `WorkerReport` carries a segment from an
+asynchronous worker's process to the main one. The buffers themselves are a RolloutStorage
+(src/rollout/storage.py). Counts: `num_transitions` is a record's own T x B; `env_steps` is only
+ever the run's cumulative count."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -12,15 +16,22 @@ from src.rollout.storage import RolloutStorage
 
 @dataclass
 class Segment:
-    """T x B consecutive transitions of B env lanes: `storage` (with its GAE advantages and returns
-    and the critic's extras: logits, alpha, mu), `next_value` = V_hat of the observation after its
-    last step, and `lanes` [B], the lane (env or worker) each column continues. A lane's segments
-    follow each other in time, so per-lane state (e.g. an episode's contribution) carries over.
-    The storage the learner fills (`source`) may live on its GPU; `storage` is always on the CPU,
-    where the diagnostics read it: `source` itself, or a copy made once, when a reader first asks."""
+    """What one collection produced: T x B consecutive transitions of B env lanes. `source`: their
+    storage (with its GAE advantages and returns and the critic's extras: logits, alpha, mu);
+    `next_value` = V_hat of the observation after its last step; `lanes` [B], the lane (env or
+    worker) each column continues; the `episodes` that ended in it (dicts: return, length,
+    level_seed, env = the lane, and what the env family adds, e.g. navigation's success); the
+    seconds spent inside env.step; and, collected with keep_graph (SAVN), the runner's StepOutputs
+    with their graphs. A lane's segments follow each other in time, so per-lane state (e.g. an
+    episode's contribution) carries over. The storage the learner fills may live on its GPU;
+    `storage` is always on the CPU, where the diagnostics read it: `source` itself, or a copy made
+    once, when a reader first asks."""
     source: RolloutStorage
     next_value: torch.Tensor
     lanes: torch.Tensor
+    episodes: list = field(default_factory=list)
+    env_seconds: float = 0.0
+    outputs: list = field(default_factory=list)
 
     @cached_property
     def storage(self) -> RolloutStorage:
@@ -35,7 +46,7 @@ class Segment:
     def from_report(cls, report: "WorkerReport") -> "Segment":
         """An asynchronous worker's reported segment (numpy arrays; see RolloutStorage.to_arrays)."""
         return cls(RolloutStorage.from_arrays(report.storage), torch.as_tensor(report.next_value),
-                   torch.tensor([report.worker]))
+                   torch.tensor([report.worker]), report.episodes, report.env_seconds)
 
 
 @dataclass
@@ -71,17 +82,24 @@ class WorkerError:
 
 @dataclass
 class Rollout:
-    """The latest rollout of one rank, as segments: PPO and A2C collect one T x B segment of all
-    their envs; A3C's workers report one segment each per rollout (1 lane, up to num_steps steps).
-    `episodes` are the episodes that finished during it (dicts: return, length, level_seed, env,
-    and what the env family adds, e.g. navigation's success); `env_steps` counts this worker's (or
-    for A3C: all workers') env steps since the run began, once the rollout is done; `num_transitions`
-    those of this rollout. Valid until the next rollout."""
+    """One update's experience on one rank, as segments: PPO and A2C collect one T x B segment of
+    all their envs; A3C's workers report one segment each per rollout (1 lane, up to num_steps
+    steps). `env_steps` counts this worker's (or for A3C: all workers') env steps since the run
+    began, once the rollout is done; `num_transitions` those of this rollout. Valid until the next
+    rollout."""
     segments: list
-    episodes: list
     seconds: float          # wall time of the collection (env stepping included)
-    env_seconds: float      # of which inside env.step
     env_steps: int
+
+    @property
+    def episodes(self) -> list:
+        """The episodes that finished during it, segment by segment."""
+        return [e for seg in self.segments for e in seg.episodes]
+
+    @property
+    def env_seconds(self) -> float:
+        """Of `seconds`, those inside env.step."""
+        return sum(seg.env_seconds for seg in self.segments)
 
     @property
     def num_transitions(self) -> int:

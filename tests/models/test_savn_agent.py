@@ -73,7 +73,7 @@ def test_one_inner_step_is_the_hand_computed_sgd_step_and_leaves_the_learned_los
     with grad_mode():
         run(policy, steps)
     assert policy.inner_steps == 1 and len(policy.learned_losses) == 1  # taken before step k + 1
-    adapted = policy.params[0]
+    adapted = policy.envs[0].params
 
     # by hand: the rows [h_t, pi_t] of the first k steps under the agent's own weights
     state, rows = agent.initial_state(1), []
@@ -145,7 +145,7 @@ def test_the_learned_loss_takes_no_reward_input():
     a, b = results
     assert a.inner_steps == b.inner_steps == 3
     assert a.learned_losses == b.learned_losses
-    assert all(torch.equal(a.params[0][n], b.params[0][n]) for n in a.params[0])
+    assert all(torch.equal(a.envs[0].params[n], b.envs[0].params[n]) for n in a.envs[0].params)
 
 
 def test_evaluation_takes_inner_steps_and_leaves_the_shared_weights_unchanged(tmp_path, monkeypatch):
