@@ -56,7 +56,7 @@ def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_run
     assert ref_row["last_tenth"][0] == pytest.approx(9.0)
     assert ff_row["last_tenth"][0] == pytest.approx(20.0) and ff_row["eval_train"] == 11.5 and ff_row["steps"] == 163840
     table = (tmp_path / "learning_check.md").read_text()
-    assert "| project feed-forward, seed 0 | 163,840 | 20.00 [nan, nan] | 11.50 | 10.25 |" in table
+    assert "| project feed-forward, seed 0 | 163,840 | 20.00 (no interval: 1 update) | 11.50 | 10.25 |" in table
     assert (tmp_path / "learning_check.png").stat().st_size > 10_000
 
 

@@ -166,7 +166,9 @@ def figure(uri: str, untrained: Path | None, out: Path) -> int:
     for line in lines:
         mean, lo, hi = last_tenth(line["x"], line["y"])
         fmt = lambda v: "—" if v is None else f"{v:.2f}"  # noqa: E731
-        rows.append(f"| {line['label']} | {line['steps']:,} | {mean:.2f} [{lo:.2f}, {hi:.2f}] | "
+        n = int((line["x"] > 0.9 * line["x"].max()).sum()) if len(line["x"]) else 0
+        interval = f"[{lo:.2f}, {hi:.2f}] ({n} updates)" if np.isfinite(lo) else f"(no interval: {n} update)"
+        rows.append(f"| {line['label']} | {line['steps']:,} | {mean:.2f} {interval} | "
                     f"{fmt(line.get('eval_train'))} | {fmt(line.get('eval_test'))} | {line['wall_seconds'] / 3600:.1f} h |")
         records.append({k: v for k, v in line.items() if k not in ("x", "y")} | {"last_tenth": [mean, lo, hi]})
     text = "\n".join(rows) + "\n" + (f"\nUntrained (initial weights, train levels): {level:.2f}\n" if level is not None else "")
