@@ -1,11 +1,11 @@
 """The rollout DataModule: it owns the training envs, the rollout storage and reward normalization.
 
-It collects and hands over; its learner (the algorithm's LightningModule) drives it. At each
-update's start the learner calls `collect()` (its agent, given here at construction, acts under
-no_grad for `algo.num_steps` steps of every env) and keeps the returned `Rollout`
-(src/rollout/rollout.py); it then hands that update's minibatches over (`hand_over`), and one pass
-over the train dataloader yields them: one Lightning epoch = one update. Nothing here calls back
-into the learner.
+It collects and hands over; its learner (the algorithm's LightningModule) drives it. Before each
+update the learner hands over (`hand_over`) that update's batches, a generator of its own
+(src/algos/base.py); one pass over the train dataloader yields them: one Lightning epoch = one
+update. The generator's first step calls `collect()` (the agent, given here at construction, acts
+under no_grad for `algo.num_steps` steps of every env) and keeps the returned `Rollout`
+(src/rollout/rollout.py); the rest are its minibatches. Nothing here calls back into the learner.
 """
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ class HandedOver(IterableDataset):
         batches, self.dm.batches = self.dm.batches, None
         if batches is None:
             raise RuntimeError(f"no batches were handed over to {type(self.dm).__name__}: the learner hands "
-                               "them over (hand_over) at the start of every update")
+                               "them over (hand_over) before every update")
         yield from batches
 
 

@@ -17,7 +17,7 @@ from tiny import CONFIG, STEPS_PER_UPDATE, tiny_overrides
 
 ROOT = Path(__file__).resolve().parents[2]
 LINE = re.compile(r"(train|rollout|evaluating|eval|done) \S+ \| "
-                  r"(?:(?:video )?\S+ \d+/\d+ episodes \| |frame figures \d+/\d+ levels \| )?step \d+/\d+ \(\d+\.\d%\) \| \S+ SPS \| ETA \S+ \| return \S+ \| "
+                  r"(?:(?:video )?\S+ \d+/\d+ episodes \| |frame figures \d+/\d+ episodes \| )?step \d+/\d+ \(\d+\.\d%\) \| \S+ SPS \| ETA \S+ \| return \S+ \| "
                   r"test return \S+ \| loss policy \S+ value \S+ entropy \S+")
 
 
@@ -88,7 +88,7 @@ def test_a_real_run_writes_lines_in_its_rollouts_and_evaluations(tmp_path, mlflo
     # the final one the recording's, at most eval.max_steps per split (videos) and once (frame figures)
     assert kinds.count("rollout") == 2 * 32 and kinds.count("evaluating") <= 2 * 2 * 8 + 2 * 8 + 8
     assert any(" | video test 0/2 episodes | " in line for line in lines)  # no bossfight episode ends in 8 steps
-    assert any(" | frame figures 0/6 levels | " in line for line in lines)
+    assert any(" | frame figures 0/6 episodes | " in line for line in lines)  # episodes on distinct levels
     assert all(LINE.fullmatch(line) for line in lines[:-1]), lines
     first, second = kinds.index("rollout"), kinds.index("rollout", kinds.index("eval"))
     shown = [re.search(r"\| step (\d+)/256 \((\S+)%\) \| \S+ SPS \| ETA (\S+) ", line).groups() for line in lines[:-1]]
