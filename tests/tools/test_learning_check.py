@@ -29,7 +29,7 @@ def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_run
     (ref / "meta.json").write_text(json.dumps({"seed": 1, "steps": 163840, "wall_seconds": 3600.0}))
     client = mlflow.MlflowClient(mlflow_uri)
     exp = client.create_experiment("starpilot")
-    for recurrent, critic, status in (("False", "baseline", "FINISHED"), ("True", "dynamic", "FINISHED")):
+    for recurrent, critic, status in (("False", "baseline", "FINISHED"), ("True", "dynamic", "RUNNING")):
         run = client.create_run(exp)
         for k, v in {"env.num_levels": "0", "env.distribution_mode": "easy", "model.recurrent": recurrent,
                      "model.critic": critic, "seed": "0"}.items():
@@ -39,7 +39,8 @@ def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_run
             client.log_metric(run.info.run_id, "charts/env_steps", 16384 * k, step=16384 * k)
         client.log_metric(run.info.run_id, "eval/train_levels/episode_return", 11.5, step=163840)
         client.log_metric(run.info.run_id, "eval/test_levels/episode_return", 10.25, step=163840)
-        client.set_terminated(run.info.run_id, status)
+        if status != "RUNNING":
+            client.set_terminated(run.info.run_id, status)
     other = client.create_run(exp)  # a StarPilot run of another setting is not part of the check
     client.log_param(other.info.run_id, "env.num_levels", "500")
     client.log_param(other.info.run_id, "env.distribution_mode", "easy")
@@ -55,6 +56,7 @@ def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_run
     # cleanrl: episodes at k*16384+64 and +128 fall in update k+1, whose mean is k; the last update past 90%: k = 9
     assert ref_row["last_tenth"][0] == pytest.approx(9.0)
     assert ff_row["last_tenth"][0] == pytest.approx(20.0) and ff_row["eval_train"] == 11.5 and ff_row["steps"] == 163840
+    assert record["runs"][2]["eval_train"] is None  # a run in progress: its last periodic evaluation is not a final one
     table = (tmp_path / "learning_check.md").read_text()
     assert "| project feed-forward, seed 0 | 163,840 | 20.00 (no interval: 1 update) | 11.50 | 10.25 |" in table
     assert (tmp_path / "learning_check.png").stat().st_size > 10_000
@@ -65,3 +67,10 @@ def test_nothing_to_plot_and_a_missing_reference_venv_are_one_line_errors(tmp_pa
     assert lc.main(["cleanrl", "--seed", "0", "--venv", str(tmp_path / "none"), "--out", str(tmp_path)]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(err) == 2 and "nothing to plot" in err[0] and "setup" in err[1], err
+
+
+def test_a_runs_wall_time_leaves_out_its_interruptions():
+    """Updates logged every 100 s, with a stop of an hour between two of them: 4 x 100 s, the
+    interrupted interval counted as one update's."""
+    assert lc.active_seconds([0, 100_000, 200_000, 3_800_000, 3_900_000]) == pytest.approx(400.0)
+    assert lc.active_seconds([5_000]) == 0.0

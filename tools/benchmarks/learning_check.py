@@ -23,8 +23,9 @@ prints). Both sides are put on one footing: the training episodes that end withi
 (16,384 env steps) are averaged, as the project logs them. cleanrl logs at most one episode per env
 step (the first to end, for its `break`), so its per-update means sample its episodes. The table
 gives, per run, the mean of the update means over the last 10% of its env steps with a 95%
-t-interval over those updates, and the project runs' final evaluation on train and test levels.
-Outputs: <out>/learning_check.{png,md,json}. Exit 0; 2 on bad arguments or nothing to plot.
+t-interval over those updates, the finished project runs' final evaluation on train and test
+levels, and each run's wall time (a project run's: its updates' logging times, interruptions left
+out, `active_seconds`). Outputs: <out>/learning_check.{png,md,json}. Exit 0; 2 on bad arguments or nothing to plot.
 """
 from __future__ import annotations
 
@@ -115,8 +116,21 @@ def reference_lines(out: Path) -> list:
     return lines
 
 
+def active_seconds(timestamps_ms) -> float:
+    """A run's training time from the times its updates were logged: the sum of the intervals
+    between consecutive updates, an interval over 3x the median (an interruption: the run stopped
+    and resumed, or was paused) counted as the median. 0 for fewer than two updates."""
+    t = np.sort(np.asarray(timestamps_ms, dtype=float)) / 1000
+    if len(t) < 2:
+        return 0.0
+    gaps = np.diff(t)
+    median = float(np.median(gaps))
+    return float(np.where(gaps > 3 * median, median, gaps).sum())
+
+
 def project_lines(uri: str) -> list:
-    from src.runtime.runs import curve, open_store, search_all  # lazy: mlflow loads in seconds; setup and cleanrl need none
+    # lazy: mlflow loads in seconds; setup and cleanrl need none
+    from src.runtime.runs import curve, metric_history, open_store, search_all
 
     client = open_store(uri)
     exp = client.get_experiment_by_name("starpilot")
@@ -129,13 +143,14 @@ def project_lines(uri: str) -> list:
         p = run.data.params
         x, y = curve(client, run.info.run_id, "charts/episode_return")
         agent = "LSTM (RL²) " + p["model.critic"] if p["model.recurrent"] == "True" else "feed-forward"
-        m = run.data.metrics
+        m, done = run.data.metrics, run.info.status == "FINISHED"  # a run in progress has no final evaluation yet
+        updates = metric_history(client, run.info.run_id, "charts/env_steps")
         lines.append({"label": f"project {agent}, seed {p['seed']}", "x": np.array(x), "y": np.array(y),
                       "reference": False, "run_id": run.info.run_id, "status": run.info.status,
-                      "wall_seconds": ((run.info.end_time or run.info.start_time) - run.info.start_time) / 1000,
+                      "wall_seconds": active_seconds([u.timestamp for u in updates]),
                       "steps": int(m.get("charts/env_steps", 0)),
-                      "eval_train": m.get("eval/train_levels/episode_return"),
-                      "eval_test": m.get("eval/test_levels/episode_return")})
+                      "eval_train": m.get("eval/train_levels/episode_return") if done else None,
+                      "eval_test": m.get("eval/test_levels/episode_return") if done else None})
     return lines
 
 
