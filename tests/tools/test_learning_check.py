@@ -22,6 +22,7 @@ def test_episodes_are_averaged_per_update_of_16384_env_steps():
 
 
 def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_runs(tmp_path, mlflow_uri):
+    """... and the JSON they write redraws the same table without the stores (a fresh clone has no MLflow store)."""
     ref = tmp_path / "cleanrl" / "seed1"
     ref.mkdir(parents=True)
     rows = [(16384 * k + 64 * j, float(k)) for k in range(10) for j in (1, 2)]
@@ -60,13 +61,25 @@ def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_run
     table = (tmp_path / "learning_check.md").read_text()
     assert "| project feed-forward, seed 0 | 163,840 | 20.00 (no interval: 1 update) | 11.50 | 10.25 |" in table
     assert (tmp_path / "learning_check.png").stat().st_size > 10_000
+    assert record["runs"][0]["y"] == [float(k) for k in range(10)]  # the per-update curve, for --record
+    assert lc.main(["figure", "--record", str(tmp_path / "learning_check.json"), "--out", str(tmp_path / "redrawn")]) == 0
+    for name in ("learning_check.md", "learning_check.json"):
+        assert (tmp_path / "redrawn" / name).read_text() == (tmp_path / name).read_text()
 
 
-def test_nothing_to_plot_and_a_missing_reference_venv_are_one_line_errors(tmp_path, mlflow_uri, capsys):
+def test_nothing_to_plot_a_missing_reference_venv_and_a_bad_record_are_one_line_errors(tmp_path, mlflow_uri, capsys):
     assert lc.main(["figure", "--tracking-uri", mlflow_uri, "--out", str(tmp_path)]) == 2
     assert lc.main(["cleanrl", "--seed", "0", "--venv", str(tmp_path / "none"), "--out", str(tmp_path)]) == 2
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"runs": [{"label": "a"}]}))  # no per-update curve
+    assert lc.main(["figure", "--record", str(bad), "--out", str(tmp_path / "x")]) == 2
+    with pytest.raises(SystemExit) as stop:
+        lc.main(["figure", "--record", str(bad), "--untrained", str(bad)])
+    assert stop.value.code == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    assert len(err) == 2 and "nothing to plot" in err[0] and "setup" in err[1], err
+    assert len(err) == 4 and "nothing to plot" in err[0] and "setup" in err[1], err
+    assert "runs[].x" in err[2] and "not both" in err[3], err
+    assert not (tmp_path / "x").exists()  # nothing half-written
 
 
 def test_a_runs_wall_time_leaves_out_its_interruptions():
@@ -74,3 +87,4 @@ def test_a_runs_wall_time_leaves_out_its_interruptions():
     interrupted interval counted as one update's."""
     assert lc.active_seconds([0, 100_000, 200_000, 3_800_000, 3_900_000]) == pytest.approx(400.0)
     assert lc.active_seconds([5_000]) == 0.0
+

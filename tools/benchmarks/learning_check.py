@@ -3,6 +3,7 @@
     python -m tools.benchmarks.learning_check setup [--venv DIR]
     python -m tools.benchmarks.learning_check cleanrl --seed S [--steps N] [--threads T] [--venv DIR] [--out DIR]
     python -m tools.benchmarks.learning_check figure [--tracking-uri URI] [--untrained FILE] [--out DIR]
+    python -m tools.benchmarks.learning_check figure --record docs/procgen/learning_check.json [--out DIR]
 
 `setup` makes the reference's own virtual environment (default outputs/learning_check/venv):
 cleanrl 1.2.0 from PyPI (installed with --no-deps --ignore-requires-python: it declares Python
@@ -25,7 +26,9 @@ step (the first to end, for its `break`), so its per-update means sample its epi
 gives, per run, the mean of the update means over the last 10% of its env steps with a 95%
 t-interval over those updates, the finished project runs' final evaluation on train and test
 levels, and each run's wall time (a project run's: its updates' logging times, interruptions left
-out, `active_seconds`). Outputs: <out>/learning_check.{png,md,json}. Exit 0; 2 on bad arguments or nothing to plot.
+out, `active_seconds`). Outputs: <out>/learning_check.{png,md,json}; the JSON holds each run's
+per-update curve, so `figure --record` redraws the same figure and table from it where the stores
+are not (a fresh clone: the MLflow store is not in git). Exit 0; 2 on bad arguments or nothing to plot.
 """
 from __future__ import annotations
 
@@ -154,9 +157,8 @@ def project_lines(uri: str) -> list:
     return lines
 
 
-def figure(uri: str, untrained: Path | None, out: Path) -> int:
-    from src.runtime.figures import subplots  # lazy: matplotlib, for the figure only
-
+def stored_lines(uri: str, untrained: Path | None, out: Path) -> tuple[list, float | None]:
+    """Both sides' lines from their stores (the reference's returns.csv, the project's MLflow runs) and the untrained level."""
     lines = reference_lines(out) + project_lines(uri)
     if not lines:
         raise ConfigError(f"nothing to plot: no reference returns under {out / 'cleanrl'} and no starpilot_cleanrl "
@@ -165,6 +167,25 @@ def figure(uri: str, untrained: Path | None, out: Path) -> int:
     if untrained is not None:
         metrics = json.loads(untrained.read_text())["metrics"]
         level = next(v for k, v in metrics.items() if k.endswith("train_levels/episode_return"))
+    return lines, level
+
+
+def recorded_lines(record: Path) -> tuple[list, float | None]:
+    """The lines and untrained level of a learning_check.json that `figure` wrote (its per-update curves included)."""
+    try:
+        data = json.loads(record.read_text())
+        lines = [r | {"x": np.asarray(r["x"]), "y": np.asarray(r["y"], dtype=float)} for r in data["runs"]]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"--record {record}: not a learning_check.json with per-update curves "
+                          f"(runs[].x and runs[].y), as `figure` writes it ({type(e).__name__}: {e})") from None
+    if not lines:
+        raise ConfigError(f"--record {record}: it holds no runs")
+    return lines, data.get("untrained")
+
+
+def figure(lines: list, level: float | None, out: Path) -> int:
+    from src.runtime.figures import subplots  # lazy: matplotlib, for the figure only
+
     fig, ax = subplots(figsize=(8, 4.5))
     for line in lines:
         ax.plot(line["x"], line["y"], ls="--" if line["reference"] else "-", label=line["label"])
@@ -185,7 +206,7 @@ def figure(uri: str, untrained: Path | None, out: Path) -> int:
         interval = f"[{lo:.2f}, {hi:.2f}] ({n} updates)" if np.isfinite(lo) else f"(no interval: {n} update)"
         rows.append(f"| {line['label']} | {line['steps']:,} | {mean:.2f} {interval} | "
                     f"{fmt(line.get('eval_train'))} | {fmt(line.get('eval_test'))} | {line['wall_seconds'] / 3600:.1f} h |")
-        records.append({k: v for k, v in line.items() if k not in ("x", "y")} | {"last_tenth": [mean, lo, hi]})
+        records.append(line | {"x": line["x"].tolist(), "y": line["y"].tolist(), "last_tenth": [mean, lo, hi]})
     text = "\n".join(rows) + "\n" + (f"\nUntrained (initial weights, train levels): {level:.2f}\n" if level is not None else "")
     (out / "learning_check.md").write_text(text)
     (out / "learning_check.json").write_text(json.dumps({"untrained": level, "runs": records}, indent=1, default=float))
@@ -208,9 +229,13 @@ def parse_args(argv):
     f.add_argument("--tracking-uri", default="sqlite:///mlruns/mlflow.db", help="the project's MLflow store")
     f.add_argument("--untrained", type=Path, default=None, help="the JSON `src.evaluate --untrained` printed")
     f.add_argument("--out", type=Path, default=OUT, help="reads OUT/cleanrl/, writes OUT/learning_check.{png,md,json}")
+    f.add_argument("--record", type=Path, default=None,
+                   help="redraw from a learning_check.json that figure wrote (docs/procgen/ has one), not from the stores")
     args = p.parse_args(argv)
     if getattr(args, "steps", 1) <= 0 or getattr(args, "seed", 0) < 0:
         p.error("--steps must be > 0 and --seed >= 0")
+    if getattr(args, "record", None) is not None and args.untrained is not None:
+        p.error("--record redraws with the record's own untrained level: give --record or --untrained, not both")
     return args
 
 
@@ -221,7 +246,9 @@ def main(argv=None) -> int:
         return setup(args.venv)
     if args.command == "cleanrl":
         return run_cleanrl(args.venv, args.seed, args.steps, args.out, args.threads)
-    return figure(args.tracking_uri, args.untrained, args.out)
+    if args.record is not None:
+        return figure(*recorded_lines(args.record), args.out)
+    return figure(*stored_lines(args.tracking_uri, args.untrained, args.out), args.out)
 
 
 if __name__ == "__main__":
