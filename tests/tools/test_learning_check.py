@@ -27,7 +27,7 @@ def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_run
     ref.mkdir(parents=True)
     rows = [(16384 * k + 64 * j, float(k)) for k in range(10) for j in (1, 2)]
     np.savetxt(ref / "returns.csv", rows, delimiter=",", header="env_step,episodic_return", comments="")
-    (ref / "meta.json").write_text(json.dumps({"seed": 1, "steps": 163840, "wall_seconds": 3600.0}))
+    (ref / "meta.json").write_text(json.dumps({"seed": 1, "steps": 170000, "wall_seconds": 3600.0}))  # 10 updates: 163,840
     client = mlflow.MlflowClient(mlflow_uri)
     exp = client.create_experiment("starpilot")
     for recurrent, critic, status in (("False", "baseline", "FINISHED"), ("True", "dynamic", "RUNNING")):
@@ -56,6 +56,7 @@ def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_run
     ref_row, ff_row = record["runs"][0], record["runs"][1]
     # cleanrl: episodes at k*16384+64 and +128 fall in update k+1, whose mean is k; the last update past 90%: k = 9
     assert ref_row["last_tenth"][0] == pytest.approx(9.0)
+    assert ref_row["steps"] == 163840  # the env steps it trained, not the --total-timesteps asked for
     assert ff_row["last_tenth"][0] == pytest.approx(20.0) and ff_row["eval_train"] == 11.5 and ff_row["steps"] == 163840
     assert record["runs"][2]["eval_train"] is None  # a run in progress: its last periodic evaluation is not a final one
     table = (tmp_path / "learning_check.md").read_text()

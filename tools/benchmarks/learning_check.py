@@ -115,7 +115,8 @@ def reference_lines(out: Path) -> list:
         meta = json.loads((folder / "meta.json").read_text())
         x, y = per_update(data[:, 0], data[:, 1])
         lines.append({"label": f"cleanrl ppo_procgen, seed {meta['seed']}", "x": x, "y": y, "reference": True,
-                      "wall_seconds": meta["wall_seconds"], "steps": meta["steps"]})
+                      "wall_seconds": meta["wall_seconds"],
+                      "steps": int(x.max())})  # trained: its --total-timesteps // 16,384 updates, not the asked-for count
     return lines
 
 
