@@ -88,4 +88,3 @@ def test_a_runs_wall_time_leaves_out_its_interruptions():
     interrupted interval counted as one update's."""
     assert lc.active_seconds([0, 100_000, 200_000, 3_800_000, 3_900_000]) == pytest.approx(400.0)
     assert lc.active_seconds([5_000]) == 0.0
-

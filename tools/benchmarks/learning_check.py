@@ -176,9 +176,12 @@ def recorded_lines(record: Path) -> tuple[list, float | None]:
     try:
         data = json.loads(record.read_text())
         lines = [r | {"x": np.asarray(r["x"]), "y": np.asarray(r["y"], dtype=float)} for r in data["runs"]]
+        for r in lines:  # what the figure and table read of each run
+            r["label"], r["reference"], r["steps"], r["wall_seconds"]  # noqa: B018
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ConfigError(f"--record {record}: not a learning_check.json with per-update curves "
-                          f"(runs[].x and runs[].y), as `figure` writes it ({type(e).__name__}: {e})") from None
+                          f"(runs[].x and runs[].y, with label, reference, steps, wall_seconds), as `figure` "
+                          f"writes it ({type(e).__name__}: {e})") from None
     if not lines:
         raise ConfigError(f"--record {record}: it holds no runs")
     return lines, data.get("untrained")
