@@ -101,15 +101,19 @@ docs/procgen.md:
 - cmd: .venv/bin/python -m tools.benchmarks.learning_check setup
   check: 'hours: installs cleanrl 1.2.0, gym 0.23.1, tensorboard, torch and Procgen from the package index into a venv of its own (minutes, about 2 GB); the learning check of docs/procgen.md ran on the venv it made'
 - cmd: .venv/bin/python -m tools.benchmarks.learning_check cleanrl --seed 0 --steps 500000 --threads 1
-  check: 'hours: 500,000 env steps of cleanrl take about 1.5 h on 2 cores (the pilot at 98,304 took 42 min beside other work), in the venv that setup makes; its options and one-line errors: tests/tools/test_learning_check.py'
+  check: 'hours: 500,000 env steps of cleanrl took 2.4 h on a 2-core AMD EPYC at one thread with another run beside it, in the venv that setup makes; its options and one-line errors: tests/tools/test_learning_check.py'
 - cmd: .venv/bin/python -m src.train --config starpilot_cleanrl.yaml seed=0 trainer.torch_threads=1
   check: 'tiny: .venv/bin/python -m src.train --config starpilot_cleanrl.yaml seed=0 env.num_envs=2 algo.num_steps=16 algo.num_minibatches=2 algo.update_epochs=1 trainer.total_steps=64 eval.num_episodes=1 eval.num_envs=1 eval.video_episodes=0 diagnostics.frame_figures=false trainer.torch_threads=1 trainer.progress_bar=false'
+- cmd: .venv/bin/python -m src.train --config starpilot_cleanrl.yaml model.recurrent=true model.critic=baseline trainer.torch_threads=1
+  check: 'tiny: .venv/bin/python -m src.train --config starpilot_cleanrl.yaml model.recurrent=true model.critic=baseline env.num_envs=2 algo.num_steps=16 algo.num_minibatches=2 algo.update_epochs=1 trainer.total_steps=64 eval.num_episodes=1 eval.num_envs=1 eval.video_episodes=0 diagnostics.frame_figures=false trainer.torch_threads=1 trainer.progress_bar=false'
 - cmd: .venv/bin/python -m src.train --config starpilot_cleanrl.yaml model.recurrent=true model.critic=dynamic trainer.torch_threads=1
   check: 'tiny: .venv/bin/python -m src.train --config starpilot_cleanrl.yaml model.recurrent=true model.critic=dynamic env.num_envs=2 algo.num_steps=16 algo.num_minibatches=2 algo.update_epochs=1 trainer.total_steps=64 eval.num_episodes=1 eval.num_envs=1 eval.video_episodes=0 diagnostics.frame_figures=false trainer.torch_threads=1 trainer.progress_bar=false'
 - cmd: .venv/bin/python -m src.evaluate --untrained starpilot_cleanrl.yaml
   check: 'tiny: .venv/bin/python -m src.evaluate --untrained starpilot_cleanrl.yaml --episodes 2 --num-envs 2'
 - cmd: .venv/bin/python -m tools.benchmarks.learning_check figure --untrained outputs/learning_check/untrained.json
   check: 'test: tests/tools/test_learning_check.py::test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_runs'
+- cmd: .venv/bin/python -m tools.benchmarks.learning_check figure --record docs/procgen/learning_check.json --out outputs/learning_check_redrawn
+  check: run
 - cmd: .venv/bin/python -m src.train --config caveflyer_control.yaml seed=3
   check: 'test: tests/test_train.py::test_tiny_run_is_tracked_in_mlflow'
 - cmd: .venv/bin/python -m src.train --config configs/fruitbot_dynamic.yaml model.num_basis=4 env.num_levels=200
