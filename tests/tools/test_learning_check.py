@@ -61,6 +61,7 @@ def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_run
     assert record["runs"][2]["eval_train"] is None  # a run in progress: its last periodic evaluation is not a final one
     table = (tmp_path / "learning_check.md").read_text()
     assert "| project feed-forward, seed 0 | 163,840 | 20.00 (no interval: 1 update) | 11.50 | 10.25 |" in table
+    assert "| project LSTM (RL²) dynamic, seed 0 | 163,840 (unfinished) | 20.00 (no interval: 1 update) | — | — |" in table
     assert (tmp_path / "learning_check.png").stat().st_size > 10_000
     assert record["runs"][0]["y"] == [float(k) for k in range(10)]  # the per-update curve, for --record
     assert lc.main(["figure", "--record", str(tmp_path / "learning_check.json"), "--out", str(tmp_path / "redrawn")]) == 0
