@@ -101,7 +101,7 @@ docs/procgen.md:
 - cmd: .venv/bin/python -m tools.benchmarks.learning_check setup
   check: 'hours: installs cleanrl 1.2.0, gym 0.23.1, tensorboard, torch and Procgen from the package index into a venv of its own (minutes, about 2 GB); the learning check of docs/procgen.md ran on the venv it made'
 - cmd: .venv/bin/python -m tools.benchmarks.learning_check cleanrl --seed 0 --steps 500000 --threads 1
-  check: 'hours: 500,000 env steps of cleanrl took 2.4 h on a 2-core AMD EPYC at one thread with another run beside it, in the venv that setup makes; its options and one-line errors: tests/tools/test_learning_check.py'
+  check: 'hours: 500,000 env steps of cleanrl took 2.4-2.5 h (2 seeds) on a 2-core AMD EPYC at one thread with another run beside each, in the venv that setup makes; its options and one-line errors: tests/tools/test_learning_check.py'
 - cmd: .venv/bin/python -m src.train --config starpilot_cleanrl.yaml seed=0 trainer.torch_threads=1
   check: 'tiny: .venv/bin/python -m src.train --config starpilot_cleanrl.yaml seed=0 env.num_envs=2 algo.num_steps=16 algo.num_minibatches=2 algo.update_epochs=1 trainer.total_steps=64 eval.num_episodes=1 eval.num_envs=1 eval.video_episodes=0 diagnostics.frame_figures=false trainer.torch_threads=1 trainer.progress_bar=false'
 - cmd: .venv/bin/python -m src.train --config starpilot_cleanrl.yaml model.recurrent=true model.critic=baseline trainer.torch_threads=1

@@ -208,7 +208,7 @@ def figure(lines: list, level: float | None, out: Path) -> int:
         fmt = lambda v: "—" if v is None else f"{v:.2f}"  # noqa: E731
         n = int((line["x"] > 0.9 * line["x"].max()).sum()) if len(line["x"]) else 0
         interval = f"[{lo:.2f}, {hi:.2f}] ({n} updates)" if np.isfinite(lo) else f"(no interval: {n} update)"
-        unfinished = "" if line["reference"] or line.get("status", "FINISHED") == "FINISHED" else " (unfinished)"
+        unfinished = " (unfinished)" if line.get("status", "FINISHED") != "FINISHED" else ""  # references have none
         rows.append(f"| {line['label']} | {line['steps']:,}{unfinished} | {mean:.2f} {interval} | "
                     f"{fmt(line.get('eval_train'))} | {fmt(line.get('eval_test'))} | {line['wall_seconds'] / 3600:.1f} h |")
         records.append(line | {"x": line["x"].tolist(), "y": line["y"].tolist(), "last_tenth": [mean, lo, hi]})
