@@ -22,6 +22,7 @@ import shutil
 import signal
 import sys
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Collection
 from pathlib import Path
@@ -31,7 +32,7 @@ from src.config import load_config
 from src.config.validation import validate
 from src.machine import usable_cores
 from src.runtime.quiet import quiet_loggers
-from src.runtime.tracking import check_tracking_uri, prepare_store
+from src.runtime.tracking import check_tracking_uri, store_lock
 from src.errors import ConfigError
 from src.sweep_cell import STOP_GRACE_S, CellJob
 
@@ -93,11 +94,10 @@ class Tracker:
 
         quiet_loggers()  # a new store's migrations print INFO lines otherwise
         check_tracking_uri(sweep.uri)
-        if create:
-            prepare_store(sweep.uri)
-        self.sweep, self.client = sweep, mlflow.MlflowClient(sweep.uri)
-        exp = self.client.get_experiment_by_name(sweep.experiment) if create or _store_exists(sweep.uri) else None
-        self.exp_id = exp.experiment_id if exp else (self.client.create_experiment(sweep.experiment) if create else None)
+        with store_lock(sweep.uri) if create else nullcontext():  # cells may start at once on a fresh store
+            self.sweep, self.client = sweep, mlflow.MlflowClient(sweep.uri)
+            exp = self.client.get_experiment_by_name(sweep.experiment) if create or _store_exists(sweep.uri) else None
+            self.exp_id = exp.experiment_id if exp else (self.client.create_experiment(sweep.experiment) if create else None)
 
     def find_parent(self) -> str | None:
         if self.exp_id is None:

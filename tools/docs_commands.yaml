@@ -114,6 +114,8 @@ docs/procgen.md:
   check: 'test: tests/tools/test_learning_check.py::test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_runs'
 - cmd: .venv/bin/python -m tools.benchmarks.learning_check figure --record docs/procgen/learning_check.json --out outputs/learning_check_redrawn
   check: run
+- cmd: .venv/bin/python -m tools.benchmarks.learning_check figure --merge docs/procgen/learning_check.json
+  check: 'test: tests/tools/test_learning_check.py::test_merge_puts_a_stored_run_in_place_of_the_records_line_of_its_label_and_adds_the_rest'
 - cmd: .venv/bin/python -m src.train --config caveflyer_control.yaml seed=3
   check: 'test: tests/test_train.py::test_tiny_run_is_tracked_in_mlflow'
 - cmd: .venv/bin/python -m src.train --config configs/fruitbot_dynamic.yaml model.num_basis=4 env.num_levels=200

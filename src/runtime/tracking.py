@@ -1,6 +1,7 @@
 """MLflow tracking through Lightning's MLFlowLogger: sqlite store, one experiment per game."""
 from __future__ import annotations
 
+import fcntl
 import os
 import sqlite3
 import time
@@ -40,6 +41,23 @@ def artifact_location(cfg: DictConfig, uri: str) -> str | None:
 def prepare_store(uri: str) -> None:
     if uri.startswith("sqlite:///"):
         Path(uri[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
+
+
+@contextmanager
+def store_lock(uri: str):
+    """Hold an exclusive lock (flock) on a sqlite store's folder, created if need be, while the block
+    creates the store's tables, an experiment or a run. MLflow checks, then creates each; two runs started
+    at once on a fresh store race ('table experiments already exists'). Other stores: no lock."""
+    prepare_store(uri)
+    if not uri.startswith("sqlite:///"):
+        yield
+        return
+    fd = os.open(Path(uri[len("sqlite:///"):]).parent, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def experiment_name(cfg: DictConfig) -> str:
@@ -145,10 +163,12 @@ def make_logger(cfg: DictConfig, run_id: str | None = None, uri: str | None = No
     from src.runtime.progress import RunLogger  # heavy (Lightning): imported only when a run starts
 
     uri = uri or tracking_uri(cfg)
-    prepare_store(uri)
     run_name = cfg.logger.run_name or default_run_name(cfg)
-    return RunLogger(experiment_name=experiment_name(cfg), run_name=run_name, tracking_uri=uri,
-                     tags=run_tags(cfg), artifact_location=artifact_location(cfg, uri), run_id=run_id)
+    with store_lock(uri):
+        logger = RunLogger(experiment_name=experiment_name(cfg), run_name=run_name, tracking_uri=uri,
+                           tags=run_tags(cfg), artifact_location=artifact_location(cfg, uri), run_id=run_id)
+        logger.experiment  # noqa: B018 -- the store's tables, the experiment and the run are made here, under the lock
+    return logger
 
 
 def default_run_name(cfg: DictConfig, now: float | None = None) -> str:
@@ -173,11 +193,11 @@ def tool_run(uri: str, experiment: str, run_name: str, tags: dict):
     FINISHED when the block completes and FAILED on any error (which is re-raised)."""
     import mlflow  # lazy, as in check_tracking_uri
 
-    prepare_store(uri)
-    client = mlflow.MlflowClient(uri)
-    found = client.get_experiment_by_name(experiment)
-    experiment_id = found.experiment_id if found else client.create_experiment(experiment)
-    run_id = client.create_run(experiment_id, run_name=run_name, tags=tags).info.run_id
+    with store_lock(uri):
+        client = mlflow.MlflowClient(uri)
+        found = client.get_experiment_by_name(experiment)
+        experiment_id = found.experiment_id if found else client.create_experiment(experiment)
+        run_id = client.create_run(experiment_id, run_name=run_name, tags=tags).info.run_id
     try:
         yield client, run_id
     except BaseException:

@@ -11,6 +11,9 @@ from src.stats import mean_ci
 from tools.benchmarks import learning_check as lc
 
 
+SHAPE = {"env.num_levels": "0", "env.distribution_mode": "easy", "env.num_envs": "64", "algo.num_steps": "256"}
+
+
 def test_episodes_are_averaged_per_update_of_16384_env_steps():
     steps = np.array([100, 16384, 16385, 20000, 40000, 49152])
     returns = np.array([1.0, 3.0, 5.0, 7.0, 2.0, 4.0])
@@ -32,8 +35,7 @@ def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_run
     exp = client.create_experiment("starpilot")
     for recurrent, critic, status in (("False", "baseline", "FINISHED"), ("True", "dynamic", "RUNNING")):
         run = client.create_run(exp)
-        for k, v in {"env.num_levels": "0", "env.distribution_mode": "easy", "model.recurrent": recurrent,
-                     "model.critic": critic, "seed": "0"}.items():
+        for k, v in {**SHAPE, "model.recurrent": recurrent, "model.critic": critic, "seed": "0"}.items():
             client.log_param(run.info.run_id, k, v)
         for k in range(1, 11):
             client.log_metric(run.info.run_id, "charts/episode_return", 2.0 * k, step=16384 * k)
@@ -42,9 +44,11 @@ def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_run
         client.log_metric(run.info.run_id, "eval/test_levels/episode_return", 10.25, step=163840)
         if status != "RUNNING":
             client.set_terminated(run.info.run_id, status)
-    other = client.create_run(exp)  # a StarPilot run of another setting is not part of the check
-    client.log_param(other.info.run_id, "env.num_levels", "500")
-    client.log_param(other.info.run_id, "env.distribution_mode", "easy")
+    for changed in ({"env.num_levels": "500"}, {"env.num_envs": "2"}):  # another setting; a tiny check's run
+        other = client.create_run(exp)
+        for k, v in {**SHAPE, "model.recurrent": "False", "model.critic": "control", "seed": "0", **changed}.items():
+            client.log_param(other.info.run_id, k, v)
+        client.log_metric(other.info.run_id, "charts/episode_return", 99.0, step=64)
     untrained = tmp_path / "untrained.json"
     untrained.write_text(json.dumps({"metrics": {"eval/train_levels/episode_return": 1.75,
                                                  "eval/test_levels/episode_return": 1.5}}))
@@ -69,6 +73,42 @@ def test_the_figure_and_table_read_the_reference_csv_and_the_projects_mlflow_run
         assert (tmp_path / "redrawn" / name).read_text() == (tmp_path / name).read_text()
 
 
+def test_merge_puts_a_stored_run_in_place_of_the_records_line_of_its_label_and_adds_the_rest(tmp_path, mlflow_uri, capsys):
+    """A record of two runs (one unfinished), and a store holding a finished run of the unfinished one's
+    label and a run the record lacks; with no store at all, the record alone."""
+    x = [16384.0 * k for k in range(1, 11)]
+    line = lambda label, y, status: {"label": label, "x": x, "y": [y] * 10, "reference": False,  # noqa: E731
+                                     "status": status, "steps": 163840, "wall_seconds": 7200.0}
+    record = tmp_path / "record.json"
+    record.write_text(json.dumps({"untrained": 1.25, "runs": [line("project feed-forward, seed 0", 4.0, "FINISHED"),
+                                                              line("project LSTM (RL²) baseline, seed 0", 2.0, "RUNNING")]}))
+    client = mlflow.MlflowClient(mlflow_uri)
+    exp = client.create_experiment("starpilot")
+    for critic, value in (("baseline", 3.0), ("dynamic", 5.0)):
+        run = client.create_run(exp)
+        for k, v in {**SHAPE, "model.recurrent": "True", "model.critic": critic, "seed": "0"}.items():
+            client.log_param(run.info.run_id, k, v)
+        for k in range(1, 21):
+            client.log_metric(run.info.run_id, "charts/episode_return", value, step=16384 * k)
+            client.log_metric(run.info.run_id, "charts/env_steps", 16384 * k, step=16384 * k)
+        client.set_terminated(run.info.run_id, "FINISHED")
+    assert lc.main(["figure", "--merge", str(record), "--tracking-uri", mlflow_uri, "--out", str(tmp_path / "m")]) == 0
+    runs = json.loads((tmp_path / "m" / "learning_check.json").read_text())["runs"]
+    assert [(r["label"], r["steps"], r["last_tenth"][0], r["status"]) for r in runs] == [
+        ("project feed-forward, seed 0", 163840, 4.0, "FINISHED"),
+        ("project LSTM (RL²) baseline, seed 0", 327680, 3.0, "FINISHED"),  # the stored run, in the record's place
+        ("project LSTM (RL²) dynamic, seed 0", 327680, 5.0, "FINISHED")]
+    assert "2 run(s)" in capsys.readouterr().out
+    untrained = tmp_path / "untrained.json"
+    untrained.write_text(json.dumps({"metrics": {"eval/train_levels/episode_return": 1.75}}))
+    none = f"sqlite:///{tmp_path / 'no_store.db'}"
+    assert lc.main(["figure", "--merge", str(record), "--tracking-uri", none, "--untrained", str(untrained),
+                    "--out", str(tmp_path / "r")]) == 0
+    alone = json.loads((tmp_path / "r" / "learning_check.json").read_text())
+    assert alone["untrained"] == 1.75 and [r["y"][0] for r in alone["runs"]] == [4.0, 2.0]
+    assert not (tmp_path / "no_store.db").exists()  # a missing store is read as empty, not created
+
+
 def test_nothing_to_plot_a_missing_reference_venv_and_a_bad_record_are_one_line_errors(tmp_path, mlflow_uri, capsys):
     assert lc.main(["figure", "--tracking-uri", mlflow_uri, "--out", str(tmp_path)]) == 2
     assert lc.main(["cleanrl", "--seed", "0", "--venv", str(tmp_path / "none"), "--out", str(tmp_path)]) == 2
@@ -78,9 +118,13 @@ def test_nothing_to_plot_a_missing_reference_venv_and_a_bad_record_are_one_line_
     with pytest.raises(SystemExit) as stop:
         lc.main(["figure", "--record", str(bad), "--untrained", str(bad)])
     assert stop.value.code == 2
+    assert lc.main(["figure", "--merge", str(bad), "--out", str(tmp_path / "x")]) == 2
+    with pytest.raises(SystemExit) as stop:
+        lc.main(["figure", "--record", str(bad), "--merge", str(bad)])
+    assert stop.value.code == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    assert len(err) == 4 and "nothing to plot" in err[0] and "setup" in err[1], err
-    assert "runs[].x" in err[2] and "not both" in err[3], err
+    assert len(err) == 6 and "nothing to plot" in err[0] and "setup" in err[1], err
+    assert "runs[].x" in err[2] and "not both" in err[3] and "runs[].x" in err[4] and "one of them" in err[5], err
     assert not (tmp_path / "x").exists()  # nothing half-written
 
 

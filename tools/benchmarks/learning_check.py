@@ -4,6 +4,7 @@
     python -m tools.benchmarks.learning_check cleanrl --seed S [--steps N] [--threads T] [--venv DIR] [--out DIR]
     python -m tools.benchmarks.learning_check figure [--tracking-uri URI] [--untrained FILE] [--out DIR]
     python -m tools.benchmarks.learning_check figure --record docs/procgen/learning_check.json [--out DIR]
+    python -m tools.benchmarks.learning_check figure --merge docs/procgen/learning_check.json [--untrained FILE] [--out DIR]
 
 `setup` makes the reference's own virtual environment (default outputs/learning_check/venv):
 cleanrl 1.2.0 from PyPI (installed with --no-deps --ignore-requires-python: it declares Python
@@ -17,8 +18,8 @@ its TensorBoard `charts/episodic_return` to returns.csv there, with the wall tim
 cleanrl cannot resume: an interrupted reference run starts again from scratch.
 
 `figure` reads both sides: the reference's returns.csv files, and the project's runs of
-configs/starpilot_cleanrl.yaml in MLflow (experiment `starpilot`, env.num_levels=0, easy mode;
-`charts/episode_return` and `charts/episodes` per update), and draws return against env steps, one
+configs/starpilot_cleanrl.yaml in MLflow (experiment `starpilot`, env.num_levels=0, easy mode,
+64 envs x 256 steps; `charts/episode_return` and `charts/episodes` per update), and draws return against env steps, one
 line per run, with the untrained level (`--untrained`: the JSON that `src.evaluate --untrained`
 prints). Both sides are put on one footing: the training episodes that end within each update
 (16,384 env steps) are averaged, as the project logs them. cleanrl logs at most one episode per env
@@ -28,7 +29,10 @@ t-interval over those updates, the finished project runs' final evaluation on tr
 levels, and each run's wall time (a project run's: its updates' logging times, interruptions left
 out, `active_seconds`). Outputs: <out>/learning_check.{png,md,json}; the JSON holds each run's
 per-update curve, so `figure --record` redraws the same figure and table from it where the stores
-are not (a fresh clone: the MLflow store is not in git). Exit 0; 2 on bad arguments or nothing to plot.
+are not (a fresh clone: the MLflow store is not in git). `figure --merge` draws a record's runs
+together with the stores' (a missing store holds none): a stored run replaces the record's line of
+the same label, a stored run the record lacks is added, and the untrained level is `--untrained`'s,
+else the record's. Exit 0; 2 on bad arguments or nothing to plot.
 """
 from __future__ import annotations
 
@@ -140,8 +144,9 @@ def project_lines(uri: str) -> list:
     exp = client.get_experiment_by_name("starpilot")
     if exp is None:
         return []
-    runs = search_all(client, [exp.experiment_id], "params.`env.num_levels` = '0' and "
-                      "params.`env.distribution_mode` = 'easy'", order_by=["attributes.start_time ASC"])
+    runs = search_all(client, [exp.experiment_id], "params.`env.num_levels` = '0' and params.`env.distribution_mode` = "
+                      "'easy' and params.`env.num_envs` = '64' and params.`algo.num_steps` = '256'",  # not a tiny check's run
+                      order_by=["attributes.start_time ASC"])
     lines = []
     for run in runs:
         p = run.data.params
@@ -164,11 +169,30 @@ def stored_lines(uri: str, untrained: Path | None, out: Path) -> tuple[list, flo
     if not lines:
         raise ConfigError(f"nothing to plot: no reference returns under {out / 'cleanrl'} and no starpilot_cleanrl "
                           f"runs in {uri}")
-    level = None
+    return lines, None if untrained is None else stored_level(untrained)
+
+
+def merged_lines(record: Path, uri: str, untrained: Path | None, out: Path) -> tuple[list, float | None]:
+    """A record's lines with the stores' on top (`figure --merge`): in the record's order, a stored
+    run in place of the record's line of its label (the newest, if the store has several), then the
+    stored runs the record lacks."""
+    kept, level = recorded_lines(record)
+    has_store = not uri.startswith("sqlite:///") or Path(uri[len("sqlite:///"):]).exists()
+    stored = reference_lines(out) + (project_lines(uri) if has_store else [])
+    by_label = {line["label"]: line for line in stored}  # start-time order: the newest of a label wins
+    lines = [by_label.pop(line["label"], line) for line in kept] + list(by_label.values())
+    fresh = sorted({line["label"] for line in stored})
+    print(f"from the stores ({uri}, {out / 'cleanrl'}): {len(fresh)} run(s){': ' if fresh else ''}{'; '.join(fresh)}; "
+          f"from {record}: {len(lines) - len(fresh)}")
     if untrained is not None:
-        metrics = json.loads(untrained.read_text())["metrics"]
-        level = next(v for k, v in metrics.items() if k.endswith("train_levels/episode_return"))
+        level = stored_level(untrained)
     return lines, level
+
+
+def stored_level(untrained: Path) -> float:
+    """The train-levels return in the JSON that `src.evaluate --untrained` printed."""
+    metrics = json.loads(untrained.read_text())["metrics"]
+    return next(v for k, v in metrics.items() if k.endswith("train_levels/episode_return"))
 
 
 def recorded_lines(record: Path) -> tuple[list, float | None]:
@@ -236,11 +260,15 @@ def parse_args(argv):
     f.add_argument("--out", type=Path, default=OUT, help="reads OUT/cleanrl/, writes OUT/learning_check.{png,md,json}")
     f.add_argument("--record", type=Path, default=None,
                    help="redraw from a learning_check.json that figure wrote (docs/procgen/ has one), not from the stores")
+    f.add_argument("--merge", type=Path, default=None,
+                   help="a learning_check.json whose runs join the stores' (a stored run replaces the record's of its label)")
     args = p.parse_args(argv)
     if getattr(args, "steps", 1) <= 0 or getattr(args, "seed", 0) < 0:
         p.error("--steps must be > 0 and --seed >= 0")
     if getattr(args, "record", None) is not None and args.untrained is not None:
         p.error("--record redraws with the record's own untrained level: give --record or --untrained, not both")
+    if getattr(args, "record", None) is not None and args.merge is not None:
+        p.error("--record redraws a record alone, --merge adds the stores' runs to one: give one of them")
     return args
 
 
@@ -253,6 +281,8 @@ def main(argv=None) -> int:
         return run_cleanrl(args.venv, args.seed, args.steps, args.out, args.threads)
     if args.record is not None:
         return figure(*recorded_lines(args.record), args.out)
+    if args.merge is not None:
+        return figure(*merged_lines(args.merge, args.tracking_uri, args.untrained, args.out), args.out)
     return figure(*stored_lines(args.tracking_uri, args.untrained, args.out), args.out)
 
 
