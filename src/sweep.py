@@ -32,7 +32,7 @@ from src.config import load_config
 from src.config.validation import validate
 from src.machine import usable_cores
 from src.runtime.quiet import quiet_loggers
-from src.runtime.tracking import check_tracking_uri, store_lock
+from src.runtime.tracking import check_tracking_uri, store_exists, store_lock
 from src.errors import ConfigError
 from src.sweep_cell import STOP_GRACE_S, CellJob
 
@@ -96,7 +96,7 @@ class Tracker:
         check_tracking_uri(sweep.uri)
         with store_lock(sweep.uri) if create else nullcontext():  # cells may start at once on a fresh store
             self.sweep, self.client = sweep, mlflow.MlflowClient(sweep.uri)
-            exp = self.client.get_experiment_by_name(sweep.experiment) if create or _store_exists(sweep.uri) else None
+            exp = self.client.get_experiment_by_name(sweep.experiment) if create or store_exists(sweep.uri) else None
             self.exp_id = exp.experiment_id if exp else (self.client.create_experiment(sweep.experiment) if create else None)
 
     def find_parent(self) -> str | None:
@@ -127,10 +127,6 @@ class Tracker:
             self.client.set_tag(parent, "cells_measured_elsewhere", ",".join(map(str, sorted(elsewhere))))
         self.client.set_terminated(parent, status or ("FAILED" if missing else "FINISHED"))
         return missing
-
-
-def _store_exists(uri: str) -> bool:
-    return not uri.startswith("sqlite:///") or Path(uri[len("sqlite:///"):]).exists()
 
 
 def _thread_overrides(cell: Cell, jobs: int) -> list:

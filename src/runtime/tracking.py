@@ -43,6 +43,11 @@ def prepare_store(uri: str) -> None:
         Path(uri[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
 
 
+def store_exists(uri: str) -> bool:
+    """False only for a sqlite store whose file is not there (opening it would create an empty one)."""
+    return not uri.startswith("sqlite:///") or Path(uri[len("sqlite:///"):]).exists()
+
+
 @contextmanager
 def store_lock(uri: str):
     """Hold an exclusive lock (flock) on a sqlite store's folder, created if need be, while the block

@@ -177,8 +177,9 @@ def merged_lines(record: Path, uri: str, untrained: Path | None, out: Path) -> t
     run in place of the record's line of its label (the newest, if the store has several), then the
     stored runs the record lacks."""
     kept, level = recorded_lines(record)
-    has_store = not uri.startswith("sqlite:///") or Path(uri[len("sqlite:///"):]).exists()
-    stored = reference_lines(out) + (project_lines(uri) if has_store else [])
+    from src.runtime.tracking import store_exists  # lazy, as project_lines' imports
+
+    stored = reference_lines(out) + (project_lines(uri) if store_exists(uri) else [])
     by_label = {line["label"]: line for line in stored}  # start-time order: the newest of a label wins
     lines = [by_label.pop(line["label"], line) for line in kept] + list(by_label.values())
     fresh = sorted({line["label"] for line in stored})
