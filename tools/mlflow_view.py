@@ -11,13 +11,12 @@ Exit 0; 2 on a missing experiment or store.
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 from src.cli import ArgumentParser
 from src.errors import ConfigError
 from src.runtime.mlflow_view import view_url, write_headline_view
 from src.runtime.quiet import quiet_third_party
-from src.runtime.tracking import check_tracking_uri, tracking_uri
+from src.runtime.tracking import check_tracking_uri, store_exists, tracking_uri
 from tools.cli import one_line_errors
 
 
@@ -37,7 +36,7 @@ def main(argv=None) -> int:
 
     quiet_third_party()
     uri = args.tracking_uri or tracking_uri()
-    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).exists():
+    if not store_exists(uri):
         raise ConfigError(f"no MLflow store at {uri} (--tracking-uri names another)")
     check_tracking_uri(uri)
     client = mlflow.MlflowClient(uri)

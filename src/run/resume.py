@@ -27,7 +27,7 @@ from src.run.checkpoints import (
     datamodule_state,
     read_checkpoint,
 )
-from src.runtime.tracking import TrackingError, check_tracking_uri, experiment_name, tracking_uri
+from src.runtime.tracking import TrackingError, check_tracking_uri, experiment_name, sqlite_path, tracking_uri
 
 RESUME_OVERRIDES = ("trainer.total_steps",)  # the budget; anything else would change the run
 HISTORY_METRIC = "losses/policy"             # logged once per update at the env-step count
@@ -102,7 +102,7 @@ def plan_resume(target: str, config: str | None = None, overrides=()) -> ResumeP
         check_tracking_uri(uri)
     except TrackingError as exc:
         raise TrackingError(f"checkpoint '{path}' logs to run {run_id}, but: {exc}") from None
-    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
+    if (db := sqlite_path(uri)) is not None and not db.is_file():
         # a client would create an empty store there: a refused resume must leave nothing behind
         raise CheckpointError(f"checkpoint '{path}' belongs to MLflow run {run_id} in {uri}, a store that does not "
                               "exist (moved? put the store, or a link to it, back at that path)")

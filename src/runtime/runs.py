@@ -2,10 +2,8 @@
 (all pages), a sweep parent's children per cell, and a metric's history in logging order."""
 from __future__ import annotations
 
-from pathlib import Path
-
 from src.errors import ConfigError
-from src.runtime.tracking import tracking_uri
+from src.runtime.tracking import store_exists, tracking_uri
 
 
 def open_store(uri: str | None):
@@ -14,7 +12,7 @@ def open_store(uri: str | None):
     import mlflow  # here: the sweep engine and the tools import this module before any store is needed
 
     uri = tracking_uri() if uri is None else uri
-    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).exists():
+    if not store_exists(uri):
         raise ConfigError(f"no MLflow store at {uri}")
     return mlflow.MlflowClient(uri)
 

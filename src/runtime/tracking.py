@@ -29,23 +29,29 @@ def tracking_uri(cfg: DictConfig | None = None) -> str:
     return os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
 
 
+def sqlite_path(uri: str) -> Path | None:
+    """The database file of a sqlite:/// store; None for any other store."""
+    return Path(uri[len("sqlite:///"):]) if uri.startswith("sqlite:///") else None
+
+
 def artifact_location(cfg: DictConfig, uri: str) -> str | None:
     if cfg.logger.artifact_location:
         return cfg.logger.artifact_location
-    if uri.startswith("sqlite:///"):
+    if (db := sqlite_path(uri)) is not None:
         # Keep artifacts beside the sqlite file (mlruns/artifacts for the default store).
-        return (Path(uri[len("sqlite:///"):]).parent / "artifacts").resolve().as_uri()
+        return (db.parent / "artifacts").resolve().as_uri()
     return None  # a tracking server decides
 
 
 def prepare_store(uri: str) -> None:
-    if uri.startswith("sqlite:///"):
-        Path(uri[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
+    if (db := sqlite_path(uri)) is not None:
+        db.parent.mkdir(parents=True, exist_ok=True)
 
 
 def store_exists(uri: str) -> bool:
     """False only for a sqlite store whose file is not there (opening it would create an empty one)."""
-    return not uri.startswith("sqlite:///") or Path(uri[len("sqlite:///"):]).exists()
+    db = sqlite_path(uri)
+    return db is None or db.exists()
 
 
 @contextmanager
@@ -54,10 +60,10 @@ def store_lock(uri: str):
     creates the store's tables, an experiment or a run. MLflow checks, then creates each; two runs started
     at once on a fresh store race ('table experiments already exists'). Other stores: no lock."""
     prepare_store(uri)
-    if not uri.startswith("sqlite:///"):
+    if (db := sqlite_path(uri)) is None:
         yield
         return
-    fd = os.open(Path(uri[len("sqlite:///"):]).parent, os.O_RDONLY)
+    fd = os.open(db.parent, os.O_RDONLY)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
         yield
@@ -140,8 +146,8 @@ def check_tracking_uri(uri: str, timeout: int = 5) -> None:
     sqlite stores: the folder can be created and written (an existing sqlite file must be a database);
     file stores: refused as MLflow 3 refuses them, unless MLFLOW_ALLOW_FILE_STORE=true; servers (http, https, databricks, database URIs): one short request, no retries.
     """
-    if uri.startswith("sqlite:///"):
-        return _check_sqlite(uri, Path(uri[len("sqlite:///"):]))
+    if (db := sqlite_path(uri)) is not None:
+        return _check_sqlite(uri, db)
     if uri.startswith("file:") or "://" not in uri:
         folder = uri[len("file://"):] if uri.startswith("file://") else uri.removeprefix("file:")
         if os.environ.get("MLFLOW_ALLOW_FILE_STORE", "").lower() not in ("true", "1"):
