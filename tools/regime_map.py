@@ -8,6 +8,9 @@
     ... --render docs/regime_map/regime_map.json   recompute a recorded map's comparisons and
                                               rewrite it and its .md and .png beside it (no store)
     ... --collect --previous docs/regime_map/regime_map.json   also count runs measured in another store
+    ... --families measure --p-key p_signflip --log-ratio pred_error_auc   a pre-registered analysis:
+                                              one Holm family per measure, on the exact sign-flip p,
+                                              prediction errors as log-ratios (kept in the record)
 
 The grid (src/analysis/regime.py's SETTINGS) is fixed before any run: each setting is a set of
 overrides of the multi-scene knobs (docs/multiscene.md) on configs/multiscene_<critic>.yaml. A cell
@@ -56,6 +59,12 @@ def parse_args(argv):
     p.add_argument("--docs", type=Path, default=None, metavar="DIR",
                    help="also copy regime_map.{json,md,png} here (docs/regime_map refreshes the published files); "
                         "default: not copied, nothing under docs/ is written")
+    p.add_argument("--families", choices=("table", "measure"), default="table",
+                   help="the correction's families: the whole table (the map's), or one per measure")
+    p.add_argument("--p-key", choices=("p_t", "p_signflip"), default="p_t",
+                   help="the p the correction takes: the paired t-test's or the exact sign-flip test's")
+    p.add_argument("--log-ratio", default="", help="comma-separated measures compared as ln a - ln b (e.g. "
+                                                 "pred_error_auc,pred_error_final)")
     p.add_argument("--previous", type=Path, action="append", default=[],
                    help="a regime_map.json written from another store, of this sweep or of one with the same --steps "
                         "and overrides: its runs fill the cells (setting, critic, seed) this store has not "
@@ -71,12 +80,18 @@ def parse_args(argv):
     args = p.parse_args(argv)
     require_positive(args, "steps", "seeds", "jobs")
     args.grid = regime.grid_of(args.settings, args.critics, args.seeds, args.steps, args.overrides, args.first_seed)
+    logs = [m for m in args.log_ratio.split(",") if m]
+    if not set(logs) <= set(regime.MEASURES):
+        raise ConfigError(f"--log-ratio {args.log_ratio!r}: comma-separated names from {', '.join(regime.MEASURES)}")
+    args.analysis = ({"families": args.families, "p_key": args.p_key, "log_ratio": logs}
+                     if (args.families, args.p_key, logs) != ("table", "p_t", []) else None)
     args.cells = sweep_cells(args, args.grid.cells)
     return args
 
 
 def finish(args, tracker, parent: str, out: Path, failures: list, status: str | None = None) -> int:
-    result = regime.collect(args.grid, tracker.client, tracker.children(parent, "FINISHED"), parent, args.previous)
+    result = regime.collect(args.grid, tracker.client, tracker.children(parent, "FINISHED"), parent, args.previous,
+                            args.analysis)
     result["failures"] = failures
     out.mkdir(parents=True, exist_ok=True)
     files = [out / "regime_map.json", out / "regime_map.md", out / "regime_map.png"]

@@ -153,7 +153,7 @@ class WorkerRollouts:
         # each (src/models/stepwise_lstm.py) instead of T outer products.
         batch = s.minibatch(torch.arange(1))
         out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"], batch.get("state"),
-                         **replay_inputs(batch))  # the dropout masks drawn while acting
+                         **replay_inputs(batch, self.agent))  # the dropout masks drawn while acting
         dist = Categorical(logits=out["logits"].float(), validate_args=False)
         terms = a2c_loss(dist.log_prob(batch["action"]), dist.entropy(), out["value"].float(),
                          batch["advantages"], batch["returns"], a.ent_coef, a.vf_coef)

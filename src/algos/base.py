@@ -162,7 +162,7 @@ class MinibatchModule(ActorCriticModule):
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         out = self.agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
-                         batch.get("state"), **replay_inputs(batch))
+                         batch.get("state"), **replay_inputs(batch, self.agent))
         # no argument validation: it syncs with the device, and the NaN guard checks the update
         terms = self.loss(batch, out, Categorical(logits=out["logits"].float(), validate_args=False))
         if self.cfg.algo.balance_coef:

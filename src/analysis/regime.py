@@ -16,7 +16,10 @@ detect (two-sided 5%, power 80%: 2.80 x sd / sqrt(n)), next to the paper's retur
 +18.2%, CaveFlyer +32.3%, in % of the baseline's mean). The family of one table is every test in it
 (settings x compared critics x measures): each t-test p gets its Holm-adjusted p and its
 Benjamini-Hochberg q over that family, and only a Holm p below 0.05 is a finding; a raw p below
-0.05 that fails it is a lead.
+0.05 that fails it is a lead. A pre-registered analysis may set, in its record's "analysis": one
+family per measure instead of one per table (`families`), the p its correction takes (`p_key`:
+the t-test's p_t or the exact sign-flip p_signflip) and the measures compared as log-ratios
+(`log_ratio`: ln a - ln b, so that a difference of prediction errors is a ratio, exp of it).
 """
 from __future__ import annotations
 
@@ -32,6 +35,7 @@ from src import stats, sweep
 from src.analysis.outputs import save_figure
 from src.runtime.runs import curve
 from src.config import load_config
+from src.config.critics import CRITICS as CRITIC_TABLE
 from src.errors import ConfigError
 from src.runtime.figures import subplots
 from src.runtime.tracking import experiment_name, tracking_uri
@@ -52,7 +56,7 @@ SETTINGS = {
     "scenes_16": (("env.multiscene.num_scenes=16",), "16 training scenes"),
     "scenes_512": (("env.multiscene.num_scenes=512",), "512 training scenes"),
 }
-CRITICS = ("baseline", "dynamic", "control")
+CRITICS = tuple(CRITIC_TABLE)  # configs/multiscene_<critic>.yaml for each
 MEASURES = {  # name: (metric, how the history is reduced, higher is better for the paper's claim)
     "return_auc": ("charts/episode_return", "mean", True),
     "return_final": ("eval/train_levels/episode_return", "last", True),
@@ -102,7 +106,7 @@ def grid_of(settings: str, critics: str, seeds: int, steps: int, overrides=(), f
     compared = [c for c in critics.split(",") if c]
     if (len(compared) < 2 or compared[0] != "baseline" or len(set(compared)) != len(compared)
             or not set(compared) <= set(CRITICS)):
-        raise ConfigError(f"--critics {critics!r}: baseline first, then distinct ones of dynamic, control")
+        raise ConfigError(f"--critics {critics!r}: baseline first, then distinct ones of {', '.join(CRITICS[1:])}")
     if first_seed < 0:
         raise ConfigError(f"--first-seed must be >= 0, got {first_seed}")
     return Grid(tuple(names), tuple(compared), seeds, steps, tuple(overrides), first_seed)
@@ -146,52 +150,66 @@ def run_measures(client, run) -> dict:
     return out
 
 
-def compare(base: dict, other: dict) -> dict:
+def compare(base: dict, other: dict, log: bool = False) -> dict:
     """`other` - `base` paired by seed ({seed: value}): the paired test (mean, 95% t-interval,
     median, t-test and sign-flip p), P(other > base) over all (run, run) pairs, and the smallest
-    detectable paired difference."""
+    detectable paired difference. `log`: of ln other - ln base (positive values), a log-ratio."""
     seeds = sorted(s for s in base if s in other and base[s] is not None and other[s] is not None)
     if not seeds:
         return {"pairs": 0}
     b, o = np.array([base[s] for s in seeds]), np.array([other[s] for s in seeds])
-    d = o - b
+    d = np.log(o) - np.log(b) if log else o - b
     t = stats.paired_test(d)
     sd = float(d.std(ddof=1)) if len(d) > 1 else float("nan")
     return {"pairs": len(seeds), "diff": t.mean, "ci_low": t.ci_low, "ci_high": t.ci_high, "median": t.median,
             "p_t": t.p_t, "p_signflip": t.p_perm, "base_mean": float(b.mean()),
-            "p_greater": stats.probability_of_improvement(o, b), "detectable": Z_POWER * sd / np.sqrt(len(d))}
+            "p_greater": stats.probability_of_improvement(o, b), "detectable": Z_POWER * sd / np.sqrt(len(d)),
+            **({"log_ratio": True} if log else {})}
 
 
 def comparisons(row: dict) -> list:
     """A setting's comparisons as (label, {measure: compare}): each critic - baseline, then
-    dynamic - control where both ran."""
+    dynamic - control and each oracle - dynamic where both ran."""
     return ([(f"{c} − baseline", per) for c, per in row["vs_baseline"].items()]
-            + [(f"{c} − control", per) for c, per in row.get("vs_control", {}).items()])
+            + [(f"{c} − control", per) for c, per in row.get("vs_control", {}).items()]
+            + [(f"{c} − dynamic", per) for c, per in row.get("vs_dynamic", {}).items()])
 
 
-def tabulate(runs: list, settings, critics) -> list:
-    """Per setting, each critic after the first against the first, and dynamic against control
-    where both ran (compare); then the family's Holm p and Benjamini-Hochberg q over every test of
-    the table (each comparison's p_t)."""
+ANALYSIS = {"families": "table", "p_key": "p_t", "log_ratio": []}  # the map's; a plan may set its own
+
+
+def tabulate(runs: list, settings, critics, analysis: dict | None = None) -> list:
+    """Per setting, each critic after the first against the first, dynamic against control and
+    each oracle against dynamic where both ran (compare); then Holm's p and Benjamini-Hochberg's q
+    over each family (`analysis`, default ANALYSIS: one family, the table, on each test's p_t)."""
+    a = {**ANALYSIS, **(analysis or {})}
+    if a["families"] not in ("table", "measure") or a["p_key"] not in ("p_t", "p_signflip"):
+        raise ConfigError(f"analysis {a}: families is table or measure, p_key p_t or p_signflip")
     pairs = [(c, critics[0], "vs_baseline") for c in critics[1:]]
     if {"dynamic", "control"} <= set(critics[1:]):
         pairs.append(("dynamic", "control", "vs_control"))
+    if "dynamic" in critics[1:]:
+        pairs += [(c, "dynamic", "vs_dynamic") for c in critics[1:] if CRITIC_TABLE[c].oracle]
     rows = []
     for g in settings:
         by = {c: {r["seed"]: r for r in runs if r["setting"] == g and r["critic"] == c} for c in critics}
         row = {"setting": g, "what": SETTINGS[g][1], "overrides": list(SETTINGS[g][0]), "vs_baseline": {}}
-        for a, b, key in pairs:
-            row.setdefault(key, {})[a] = {m: compare({s: r[m] for s, r in by[b].items()},
-                                                     {s: r[m] for s, r in by[a].items()}) for m in MEASURES}
+        for x, y, key in pairs:
+            row.setdefault(key, {})[x] = {m: compare({s: r[m] for s, r in by[y].items()},
+                                                     {s: r[m] for s, r in by[x].items()}, m in a["log_ratio"])
+                                          for m in MEASURES}
         rows.append(row)
-    stats.adjust_family([cmp for row in rows for _, per in comparisons(row) for cmp in per.values() if cmp.get("pairs")])
+    tests = [(m, cmp) for row in rows for _, per in comparisons(row) for m, cmp in per.items() if cmp.get("pairs")]
+    for family in ([None] if a["families"] == "table" else MEASURES):
+        stats.adjust_family([cmp for m, cmp in tests if family in (None, m)], key=a["p_key"])
     return rows
 
 
 def rerender(record: dict) -> dict:
-    """A recorded regime_map.json with its comparisons computed anew from its runs' measures."""
+    """A recorded regime_map.json with its comparisons computed anew from its runs' measures (with
+    its own `analysis`, else the map's)."""
     return {**record, "settings": tabulate(record["runs"], [r["setting"] for r in record["settings"]],
-                                           record["critics"])}
+                                           record["critics"], record.get("analysis"))}
 
 
 def previous_runs(paths: list, grid: Grid) -> dict:
@@ -231,10 +249,10 @@ def _previous_file(path: Path, grid: Grid) -> dict:
     return out
 
 
-def collect(grid: Grid, client, done: dict, parent: str, previous: list = ()) -> dict:
+def collect(grid: Grid, client, done: dict, parent: str, previous: list = (), analysis: dict | None = None) -> dict:
     """The sweep's record: per cell its run and MEASURES (finished children `done` = {cell: [run,
     ...]} of `parent` first, then the `previous` files), per setting each critic against the
-    baseline, adjusted over the table (tabulate)."""
+    baseline, adjusted per `analysis` (tabulate; default: over the table)."""
     earlier = previous_runs(list(previous), grid)
     runs = []
     for i, (g, critic, seed) in enumerate(grid.cells):
@@ -246,8 +264,9 @@ def collect(grid: Grid, client, done: dict, parent: str, previous: list = ()) ->
                      "parent_run_id": run and parent,
                      "wall_s": run and run.info.end_time and (run.info.end_time - run.info.start_time) / 1000,
                      **({k: None for k in MEASURES} if run is None else run_measures(client, run))})
-    settings = tabulate(runs, grid.settings, grid.critics)
+    settings = tabulate(runs, grid.settings, grid.critics, analysis)
     return {"parent_run_id": parent, "key": grid.key, "steps": grid.steps, "seeds": grid.seeds,
+            **({"analysis": {**ANALYSIS, **analysis}} if analysis else {}),
             "first_seed": grid.first_seed,
             "critics": list(grid.critics), "overrides": list(grid.overrides), "runs": runs, "settings": settings, "paper_return_effect": PAPER_RETURN_EFFECT}
 
@@ -264,21 +283,26 @@ def _p(x) -> str:
 
 
 def family_summary(result: dict) -> tuple[list, str]:
-    """The table's tests as (setting, critic, measure, comparison), and one line on the family:
-    its size, the raw p below 0.05 (t-test and sign flip), how many chance alone gives, the smallest
-    q, and what survives Holm."""
+    """The table's tests as (setting, critic, measure, comparison), and one line per family (the
+    table, or each measure: the record's analysis): its size, the raw p below 0.05 (t-test and sign
+    flip), how many chance alone gives, the smallest q, and what survives Holm."""
     tests = [(row["setting"], label, m, cmp) for row in result["settings"] for label, per in comparisons(row)
              for m, cmp in per.items() if cmp.get("pairs")]
     if not tests:
         return tests, "No tests."
-    p_t = [t[3]["p_t"] for t in tests]
-    finite = [p for p in p_t if np.isfinite(p)]
-    found = [t for t in tests if t[3].get("p_holm", 1.0) < 0.05]
-    return tests, (f"Family: {len(tests)} tests. Raw p < 0.05: {sum(p < 0.05 for p in finite)} by the t-test, "
-                   f"{sum(t[3]['p_signflip'] < 0.05 for t in tests)} by the sign flip; chance alone gives about "
-                   f"{0.05 * len(tests):.1f}. Smallest Benjamini-Hochberg q: {_p(min(t[3]['q_bh'] for t in tests))}. "
-                   f"Surviving Holm (family-wise 5%): {len(found)}"
-                   + (" (" + "; ".join(f"{g} {c} {m}" for g, c, m, _ in found) + ")." if found else "."))
+    a = {**ANALYSIS, **result.get("analysis", {})}
+    families = [("Family", tests)] if a["families"] == "table" else \
+        [(f"Family {m}", [t for t in tests if t[2] == m]) for m in MEASURES if any(t[2] == m for t in tests)]
+    lines = []
+    for name, family in families:
+        finite = [t[3]["p_t"] for t in family if np.isfinite(t[3]["p_t"])]
+        found = [t for t in family if t[3].get("p_holm", 1.0) < 0.05]
+        lines.append(f"{name}: {len(family)} tests. Raw p < 0.05: {sum(p < 0.05 for p in finite)} by the t-test, "
+                     f"{sum(t[3]['p_signflip'] < 0.05 for t in family)} by the sign flip; chance alone gives about "
+                     f"{0.05 * len(family):.1f}. Smallest Benjamini-Hochberg q: {_p(min(t[3]['q_bh'] for t in family))}. "
+                     f"Surviving Holm (family-wise 5%, on {a['p_key']}): {len(found)}"
+                     + (" (" + "; ".join(f"{g} {c} {m}" for g, c, m, _ in found) + ")." if found else "."))
+    return tests, "\n\n".join(lines)
 
 
 def markdown(result: dict, failures: list) -> str:
@@ -297,8 +321,12 @@ def markdown(result: dict, failures: list) -> str:
             cols = [row["setting"], c, str(auc.get("pairs", 0)), *(_fmt(cmp[m]) for m in MEASURES), p, det]
             lines.append("| " + " | ".join(cols) + " |")
     tests, summary = family_summary(result)
-    lines += ["", "Differences a − b are paired by seed: mean and 95% t-interval; bold: its paired "
-              "t-test survives Holm's correction over the whole table. The paper's return effects: "
+    a = {**ANALYSIS, **result.get("analysis", {})}
+    over = "the whole table" if a["families"] == "table" else "its measure's family"
+    test = "paired t-test" if a["p_key"] == "p_t" else "exact sign-flip test"
+    logs = (f" {', '.join(a['log_ratio'])}: ln a − ln b (exp of it is the ratio a / b)." if a["log_ratio"] else "")
+    lines += ["", f"Differences a − b are paired by seed: mean and 95% t-interval; bold: its {test} "
+              f"survives Holm's correction over {over}.{logs} The paper's return effects: "
               + ", ".join(f"{k} {100 * v:+.1f}%" for k, v in PAPER_RETURN_EFFECT.items()) + ".", "", summary]
     leads = sorted((t for t in tests if min(t[3]["p_t"], t[3]["p_signflip"]) < 0.05), key=lambda t: t[3]["p_t"])
     if leads:
@@ -332,10 +360,13 @@ def plot(result: dict, path: Path) -> None:
                 cmp = row["vs_baseline"][c][m]
                 if not cmp.get("pairs") or not cmp["base_mean"]:
                     continue
-                scale = 100 / abs(cmp["base_mean"])
                 y = i + 0.2 * k
-                ax.errorbar(cmp["diff"] * scale, y, xerr=[[(cmp["diff"] - cmp["ci_low"]) * scale],
-                                                          [(cmp["ci_high"] - cmp["diff"]) * scale]],
+                if cmp.get("log_ratio"):  # ln a - ln b: 100 (a / b - 1) %
+                    x, lo, hi = (100 * np.expm1(cmp[v]) for v in ("diff", "ci_low", "ci_high"))
+                else:
+                    scale = 100 / abs(cmp["base_mean"])
+                    x, lo, hi = (cmp[v] * scale for v in ("diff", "ci_low", "ci_high"))
+                ax.errorbar(x, y, xerr=[[x - lo], [hi - x]],
                             fmt="o", ms=4, capsize=2, color=f"C{k}", label=c if i == 0 else None,
                             mfc=f"C{k}" if cmp.get("p_holm", 1.0) < 0.05 else "white")
         ax.axvline(0, color="gray", lw=0.8)

@@ -73,6 +73,8 @@ def sample_states(agent, cfg, levels: np.ndarray, num_states: int, max_start: in
     snap = {"env_state": {k: np.concatenate([p["env_state"][k] for p in parts]) for k in parts[0]["env_state"]},
             "prev_action": torch.cat([p["prev_action"] for p in parts]),
             "prev_reward": torch.cat([p["prev_reward"] for p in parts]),
+            "level_seed": torch.cat([p["level_seed"] for p in parts]),
+            "episode_step": torch.cat([p["episode_step"] for p in parts]),
             "state": None if parts[0]["state"] is None else
             tuple(torch.cat([p["state"][j] for p in parts], dim=1) for j in range(2))}
     with torch.no_grad():
@@ -85,7 +87,9 @@ def index_snapshot(snap: dict, idx, scene=None) -> dict:
     es = {k: v[idx].copy() for k, v in snap["env_state"].items()}
     if scene is not None:
         es["scene"] = np.full(len(idx), scene, dtype=np.int64)
+    level = snap["level_seed"][idx] if scene is None else torch.full((len(idx),), scene, dtype=torch.long)
     return {"env_state": es, "prev_action": snap["prev_action"][idx], "prev_reward": snap["prev_reward"][idx],
+            "level_seed": level, "episode_step": snap["episode_step"][idx],
             "state": None if snap["state"] is None else tuple(s[:, idx] for s in snap["state"])}
 
 

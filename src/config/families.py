@@ -32,6 +32,16 @@ class FamilySpec:
     training_levels: Optional[Callable] = None      # env -> (first, end) of the numbered training levels
     true_value_horizon: Optional[Callable] = None   # env -> true-value states are drawn at steps [0, this);
                                      # None: diagnostics.true_values_max_start (episodes of no fixed length)
+    oracle_alpha: Optional[Callable] = None  # env -> (number of designed clusters, the first episode step
+                                     # that shows the cue, or None: never): the oracle critics' alpha*;
+                                     # None: the family's scenes have no known clusters (no oracle critic)
+
+
+def _multiscene_oracle(env) -> tuple:
+    """The multi-scene benchmark's clusters and the step its cue first shows (src/envs/multiscene.py
+    `cue_shown`: t = 0 for start and always, cue_delay for delayed, never for none)."""
+    m = env.multiscene
+    return m.num_clusters, {"start": 0, "always": 0, "delayed": m.cue_delay, "none": None}[m.cue]
 
 
 def _navigation_cap(env) -> int:
@@ -46,7 +56,8 @@ FAMILIES = {
     "multiscene": FamilySpec("src.envs.multiscene:MultiSceneVecEnv", ("train", "test"), "multiscene",
                              eval_episode_cap=lambda env: env.multiscene.horizon, frames=False, designed_scenes=True,
                              training_levels=lambda env: (0, env.multiscene.num_scenes),
-                             true_value_horizon=lambda env: env.multiscene.horizon),
+                             true_value_horizon=lambda env: env.multiscene.horizon,
+                             oracle_alpha=_multiscene_oracle),
     "navigation": FamilySpec("src.envs.navigation:NavigationVecEnv", ("train", "val", "test"), "navigation",
                              eval_episode_cap=_navigation_cap, impala_agent=False, frames=False,
                              success_metrics=True, run_name_algo=True,

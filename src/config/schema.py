@@ -109,7 +109,7 @@ class EnvConfig:
 
 @dataclass
 class ModelConfig:
-    critic: str = "dynamic"          # baseline | dynamic | control
+    critic: str = "dynamic"          # baseline | dynamic | control | oracle | oracle_after_cue (src/config/critics.py)
     num_basis: int = 6               # N_b (Eq. 8-9); control uses a 2*N_b hidden layer
     recurrent: bool = True           # IMPALA-CNN + LSTM (RL^2); False: feed-forward IMPALA-CNN
     rl2_inputs: bool = True          # feed previous action and reward to the LSTM

@@ -11,15 +11,16 @@ import re
 from omegaconf import DictConfig, OmegaConf
 
 from src.config.algorithms import ALGORITHMS, algo_spec
+from src.config.critics import CRITICS, critic_spec
 from src.config.families import FAMILIES, family_spec
 from src.errors import ConfigError
-from src.config.schema import (ADAM_EPS_PLACEMENTS, ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES, PROCGEN_MODE_GAMES, TRACKING_SCHEMES, VARIANTS, flat_tags, rollout_envs)
+from src.config.schema import (ADAM_EPS_PLACEMENTS, ALL_PROCGEN_GAMES, DISTRIBUTION_MODES, INT32_MAX, MAX_SEED, NAV_ROOM_TYPES, PROCGEN_MODE_GAMES, TRACKING_SCHEMES, flat_tags, rollout_envs)
 
 _CHOICES = {
     "env.name": FAMILIES,  # the live table: a family added to it is allowed
     "env.game": ALL_PROCGEN_GAMES,
     "env.distribution_mode": DISTRIBUTION_MODES,
-    "model.critic": VARIANTS,
+    "model.critic": tuple(CRITICS),
     "algo.name": tuple(ALGORITHMS),
     "trainer.accelerator": ("cpu", "gpu", "cuda", "auto"),
     "trainer.precision": ("auto", "32-true", "bf16-mixed", "16-mixed"),
@@ -126,8 +127,17 @@ def validate(cfg: DictConfig) -> None:
 
 def _validate_critic_choices(cfg: DictConfig) -> None:
     """The dynamic critic's open choices (model.alpha_*, mu_bias_spread, algo.balance_coef) and the
-    critic head's learning-rate scale: their ranges and where they apply."""
+    critic head's learning-rate scale: their ranges and where they apply; the oracle critics'
+    family and number of bases."""
     m, a = cfg.model, cfg.algo
+    if critic_spec(cfg).oracle:
+        oracle = family_spec(cfg).oracle_alpha
+        if oracle is None:
+            raise ConfigError(f"model.critic={m.critic} needs scenes in known clusters (env.name=multiscene); "
+                              f"env.name={cfg.env.name} has none")
+        if m.num_basis != oracle(cfg.env)[0]:
+            raise ConfigError(f"model.critic={m.critic} has one basis per designed cluster: model.num_basis="
+                              f"{m.num_basis} must equal env.multiscene.num_clusters={oracle(cfg.env)[0]}")
     for key, ok, allowed in (("model.alpha_init_gain", m.alpha_init_gain >= 0, ">= 0"),
                              ("model.mu_bias_spread", m.mu_bias_spread >= 0, ">= 0"),
                              ("model.alpha_temperature", m.alpha_temperature > 0, "> 0"),
@@ -138,7 +148,7 @@ def _validate_critic_choices(cfg: DictConfig) -> None:
     defaults = {"model.alpha_init_gain": 0.01, "model.mu_bias_spread": 0.0, "model.alpha_temperature": 1.0,
                 "algo.balance_coef": 0.0}
     changed = [k for k, v in defaults.items() if OmegaConf.select(cfg, k) != v]
-    if changed and m.critic != "dynamic":
+    if changed and not critic_spec(cfg).open_choices:
         raise ConfigError(f"{changed[0]}={OmegaConf.select(cfg, changed[0])!r} applies to the dynamic critic only; "
                           f"model.critic is {m.critic!r}")
     if not family_spec(cfg).impala_agent and {"model.alpha_init_gain", "model.mu_bias_spread"} & set(changed):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from omegaconf import DictConfig
 
+from src.config.critics import critic_spec
 from src.diagnostics.base import DiagnosticsOverhead
 from src.diagnostics.clusters import ClusterCallback
 from src.diagnostics.kl import KLCallback
@@ -23,7 +24,7 @@ def make_diagnostics(cfg: DictConfig) -> list:
         callbacks.append(KLCallback(d.kl_envs))
     if d.advantage_variance:
         callbacks.append(AdvantageVarianceCallback(d.figures_every_n_updates))
-    if d.clusters and cfg.model.critic == "dynamic":
+    if d.clusters and critic_spec(cfg).mixture:
         callbacks.append(ClusterCallback(cfg.model.num_basis, d.figures_every_n_updates, d.sample_episodes,
                                          d.contribution_window_updates))
     if d.true_values:

@@ -55,7 +55,7 @@ class KLCallback(DiagnosticCallback):
                 new_logits = _adapted_logits(agent.episode_policy(), batch)
             else:
                 new_logits = agent(batch["obs"], batch["prev_action"], batch["prev_reward"], batch["first"],
-                                   batch.get("state"), **replay_inputs(batch))["logits"]
+                                   batch.get("state"), **replay_inputs(batch, agent))["logits"]
         return kl_old_new(s.extras["logits"][:, idx].to(device), new_logits)
 
 

@@ -10,6 +10,7 @@ whole or not at all), and the run ends KILLED as after any diagnostic.
 """
 from __future__ import annotations
 
+from src.config.critics import critic_spec
 from src.diagnostics.base import DiagnosticCallback
 from src.diagnostics.frames import confusion_frames, contribution_frames, sample_levels
 from src.diagnostics.video import log_videos
@@ -23,7 +24,7 @@ def media_enabled(cfg) -> bool:
 
 
 def frame_figures_enabled(cfg) -> bool:
-    return bool(cfg.diagnostics.frame_figures) and cfg.model.critic == "dynamic"
+    return bool(cfg.diagnostics.frame_figures) and critic_spec(cfg).mixture
 
 
 class MediaCallback(DiagnosticCallback):

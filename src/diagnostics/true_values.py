@@ -39,10 +39,11 @@ from src.runtime.figures import subplots
 
 
 def snapshot_carry(snapshot: dict) -> Carry:
-    """The RL^2 carry a snapshot resumes from: its observation and `first`, its RL^2 inputs and state."""
+    """The RL^2 carry a snapshot resumes from: its observation and `first`, its RL^2 inputs and state,
+    its scenes and episode steps."""
     es = snapshot["env_state"]
     return Carry(obs_from_numpy(es["obs"]), torch.from_numpy(es["first"]), snapshot["prev_action"],
-                 snapshot["prev_reward"], snapshot["state"])
+                 snapshot["prev_reward"], snapshot["state"], snapshot["level_seed"], snapshot["episode_step"])
 
 
 @torch.no_grad()
@@ -53,6 +54,7 @@ def sample_on_policy(agent, env, stop_at: np.ndarray, generator: torch.Generator
     runner = RecurrentRunner(env, agent, generator=generator)
     c = runner.carry
     snap = {"env_state": None, "prev_action": c.prev_action.clone(), "prev_reward": c.prev_reward.clone(),
+            "level_seed": c.level_seed.clone(), "episode_step": c.episode_step.clone(),
             "state": None if c.state is None else tuple(s.clone().cpu() for s in c.state)}
     for step in range(int(stop_at.max()) + 1):
         take = np.flatnonzero(stop_at == step)
@@ -62,7 +64,8 @@ def sample_on_policy(agent, env, stop_at: np.ndarray, generator: torch.Generator
             if snap["env_state"] is None:
                 snap["env_state"] = state_rows(current, slice(None))
             state_assign(snap["env_state"], take, current)
-            snap["prev_action"][take], snap["prev_reward"][take] = c.prev_action[take], c.prev_reward[take]
+            for key in ("prev_action", "prev_reward", "level_seed", "episode_step"):
+                snap[key][take] = getattr(c, key)[take]
             if c.state is not None:
                 for dst, src in zip(snap["state"], c.state):
                     dst[:, take] = src[:, take].cpu()
@@ -82,7 +85,8 @@ def start_snapshot(agent, env, scenes: np.ndarray) -> dict:
     state = env.get_state()
     state.pop("rng")
     return {"env_state": state, "prev_action": torch.zeros(n, dtype=torch.long),
-            "prev_reward": torch.zeros(n), "state": agent.initial_state(n)}
+            "prev_reward": torch.zeros(n), "state": agent.initial_state(n),
+            "level_seed": torch.from_numpy(scenes), "episode_step": torch.zeros(n, dtype=torch.long)}
 
 
 @torch.no_grad()
@@ -101,7 +105,8 @@ def monte_carlo_q(agent, snapshot: dict, env, num_rollouts: int, gamma: float,
         raise ValueError(f"Monte Carlo env has {env.num_envs} envs, need {N} x {A} x {K}")
     env.set_state_tiled(es, A * K)  # any env with get_state/set_state_tiled (multiscene, Procgen, navigation)
     state = None if start.state is None else tuple(s.repeat_interleave(A * K, dim=1) for s in start.state)
-    runner = RecurrentRunner(env, agent, carry=Carry.start(env.observe(), None), generator=generator)
+    steps = snapshot["episode_step"].repeat_interleave(A * K)
+    runner = RecurrentRunner(env, agent, carry=Carry.start(env.observe(), None, steps), generator=generator)
     first_actions = StepOutput(torch.arange(A).repeat_interleave(K).repeat(N), None, None, None, state)
     returns, discount = torch.zeros(N * A * K, dtype=torch.float64), 1.0
     alive = torch.ones(N * A * K, dtype=torch.bool)

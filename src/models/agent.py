@@ -40,6 +40,7 @@ class ActorCritic(nn.Module):
         nn.init.orthogonal_(self.actor.weight, 0.01)
         nn.init.zeros_(self.actor.bias)
         self.critic = make_critic(critic, hidden_size, num_basis, **(critic_options or {}))
+        self.reads_scene = self.critic.reads_scene  # the oracle critic: forward needs `scene`
 
     def initial_state(self, batch_size: int, device=None) -> State:
         if not self.recurrent:
@@ -73,8 +74,9 @@ class ActorCritic(nn.Module):
         return torch.cat(outputs, dim=0), (h, c)
 
     def forward(self, obs: torch.Tensor, prev_action: torch.Tensor, prev_reward: torch.Tensor,
-                first: torch.Tensor, state: State) -> dict:
-        """obs [T, B, H, W, C] uint8; prev_action, prev_reward, first [T, B]; state at t=0."""
+                first: torch.Tensor, state: State, scene: tuple | None = None) -> dict:
+        """obs [T, B, H, W, C] uint8; prev_action, prev_reward, first [T, B]; state at t=0;
+        `scene`: (level_seed, episode_step), each [T, B], for a critic that reads them (oracle)."""
         T, B = obs.shape[:2]
         feats = self.trunk(obs.reshape(T * B, *obs.shape[2:])).view(T, B, -1)
         # Mixed precision covers the conv trunk only: the LSTM and the heads run in fp32 (on
@@ -83,7 +85,7 @@ class ActorCritic(nn.Module):
             feats = feats.float()
             if self.recurrent:
                 feats, state = self._memory(feats, prev_action, prev_reward, first, state)
-            out = self.critic(feats)
+            out = self.critic(feats, scene) if self.reads_scene else self.critic(feats)
             out["logits"] = self.actor(feats)
         out["state"] = state
         return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 from omegaconf import DictConfig, OmegaConf
 
 from src.config.algorithms import algo_spec
+from src.config.critics import critic_spec
 from src.config.families import family_spec
 from src.envs import env_spec
 from src.models.agent import ActorCritic
@@ -25,7 +26,9 @@ def build_agent(cfg: DictConfig):
         return NavigationAgent(*shape, critic=m.critic, num_basis=m.num_basis, hidden_size=m.hidden_size,
                                dropout=m.dropout, alpha_temperature=m.alpha_temperature)
     options = {"alpha_init_gain": m.alpha_init_gain, "mu_bias_spread": m.mu_bias_spread,
-               "alpha_temperature": m.alpha_temperature}  # the dynamic critic's; the others take none
+               "alpha_temperature": m.alpha_temperature}  # the dynamic critic's
+    if critic_spec(cfg).oracle:  # the family's designed clusters (config checks refuse other families)
+        options = {"cue_step": family_spec(cfg).oracle_alpha(cfg.env)[1]}
     agent = ActorCritic(spec.num_actions, spec.obs_shape, critic=m.critic, num_basis=m.num_basis,
                         recurrent=m.recurrent, rl2_inputs=m.rl2_inputs, channels=tuple(m.channels),
                         hidden_size=m.hidden_size, critic_options=options)

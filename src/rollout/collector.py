@@ -48,7 +48,7 @@ def collect_segment(runner, storage: RolloutStorage, gamma: float, gae_lambda: f
             hooks.tick()
             c = runner.carry
             assign_obs(s.obs, t, c.obs)
-            s.first[t], s.level_seed[t] = c.first, c.level_seed
+            s.first[t], s.level_seed[t], s.episode_step[t] = c.first, c.level_seed, c.episode_step
             s.prev_action[t], s.prev_reward[t] = c.prev_action, c.prev_reward
             out = runner.act(obs=map_obs(lambda x: x[t], s.obs) if on_device else None)
             s.action[t], s.logprob[t], s.value[t] = out.action, out.logprob.detach(), out.value.detach()

@@ -31,13 +31,16 @@ class Carry:
     prev_reward: torch.Tensor     # [B] float: r_{t-1}, raw
     state: Optional[tuple]
     level_seed: Optional[torch.Tensor] = None  # [B] scene of obs
+    episode_step: Optional[torch.Tensor] = None  # [B] long: obs is step t of its episode (0 where `first`)
 
     @classmethod
-    def start(cls, result: StepResult, state: Optional[tuple]) -> "Carry":
-        """The carry of an env batch's current observation, with zero RL^2 inputs."""
+    def start(cls, result: StepResult, state: Optional[tuple], episode_step: Optional[torch.Tensor] = None) -> "Carry":
+        """The carry of an env batch's current observation, with zero RL^2 inputs; its episode
+        steps are `episode_step` (default 0: the envs have just been reset)."""
         B = len(result.first)
+        step = torch.zeros(B, dtype=torch.long) if episode_step is None else episode_step.long().clone()
         return cls(obs_from_numpy(result.obs), torch.from_numpy(result.first), torch.zeros(B, dtype=torch.long),
-                   torch.zeros(B), state, torch.from_numpy(result.level_seed))
+                   torch.zeros(B), state, torch.from_numpy(result.level_seed), step)
 
     @property
     def num_envs(self) -> int:
@@ -47,7 +50,14 @@ class Carry:
         """The carry of the envs `idx` (a copy)."""
         return Carry(map_obs(lambda x: x[idx], self.obs), self.first[idx], self.prev_action[idx],
                      self.prev_reward[idx], None if self.state is None else tuple(s[:, idx] for s in self.state),
-                     None if self.level_seed is None else self.level_seed[idx])
+                     None if self.level_seed is None else self.level_seed[idx],
+                     None if self.episode_step is None else self.episode_step[idx])
+
+    def scene(self) -> tuple:
+        """(level_seed, episode_step) of its observations: what an oracle critic reads."""
+        if self.level_seed is None or self.episode_step is None:
+            raise ValueError("this carry does not know its scenes and episode steps (an oracle critic reads them)")
+        return self.level_seed, self.episode_step
 
     def advance(self, action: torch.Tensor, result: StepResult, state: Optional[tuple], active=None) -> None:
         """After env.step(action): the next step's inputs. `state` is the policy's new state, for
@@ -57,6 +67,8 @@ class Carry:
         self.prev_action = action.clone()
         self.prev_reward = torch.from_numpy(result.reward)
         self.level_seed = torch.from_numpy(result.level_seed)
+        if self.episode_step is not None:
+            self.episode_step = torch.where(self.first, 0, self.episode_step + 1)
         if active is None or state is None:
             self.state = state
         else:
@@ -105,7 +117,8 @@ def policy_step(agent, carry: Carry, action: Optional[torch.Tensor] = None,
     to = lambda x: x.unsqueeze(0).to(device)  # noqa: E731
     state = None if carry.state is None else tuple(s.to(device) for s in carry.state)
     obs = map_obs(to, carry.obs if obs is None else obs)
-    out = agent(obs, to(carry.prev_action), to(carry.prev_reward.float()), to(carry.first), state)
+    scene = {"scene": tuple(to(x) for x in carry.scene())} if getattr(agent, "reads_scene", False) else {}
+    out = agent(obs, to(carry.prev_action), to(carry.prev_reward.float()), to(carry.first), state, **scene)
     kept = kept_outputs(out)
     logits = kept["logits"]
     if action is None:

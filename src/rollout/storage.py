@@ -15,7 +15,8 @@ class RolloutStorage:
 
     Step t holds the observation o_t, its `first` flag, the RL^2 inputs (a_{t-1}, r_{t-1}),
     the action a_t taken from it, log pi(a_t|.), V_hat(o_t), the reward r_t (normalized; raw
-    kept in `raw_reward`), the scene `level_seed` of o_t, and, after GAE, advantages and returns.
+    kept in `raw_reward`), the scene `level_seed` of o_t and its step in its episode `episode_step`,
+    and, after GAE, advantages and returns.
     Extra per-step critic outputs (the dynamic critic's alpha and mu) are stored by name.
     `obs_shape`/`obs_dtype` are a tuple/str, or dicts name -> tuple/str (EnvSpec's). The initial
     state is the agent's own tuple, each tensor [1, B, ...]: pass `initial_state` (e.g.
@@ -25,7 +26,8 @@ class RolloutStorage:
     SEQUENCE_KEYS = ("obs", "prev_action", "prev_reward", "first", "action", "logprob",
                      "value", "advantages", "returns")
     REPLAYED = ("dropout_masks",)  # extras an agent takes back when it replays a stored step
-    FIELDS = SEQUENCE_KEYS + ("reward", "raw_reward", "level_seed")  # the [T, B, ...] buffers
+    SCENE_KEYS = ("level_seed", "episode_step")  # what an oracle critic reads (`scene_inputs`)
+    FIELDS = SEQUENCE_KEYS + ("reward", "raw_reward") + SCENE_KEYS  # the [T, B, ...] buffers
 
     def __init__(self, num_steps: int, num_envs: int, obs_shape, hidden_size: Optional[int] = None,
                  obs_dtype="uint8", initial_state: Optional[tuple] = None):
@@ -42,6 +44,7 @@ class RolloutStorage:
         self.reward = torch.zeros((T, B))
         self.raw_reward = torch.zeros((T, B))
         self.level_seed = torch.zeros((T, B), dtype=torch.long)
+        self.episode_step = torch.zeros((T, B), dtype=torch.long)
         self.advantages = torch.zeros((T, B))
         self.returns = torch.zeros((T, B))
         self.next_first = torch.zeros(B, dtype=torch.bool)
@@ -105,7 +108,7 @@ class RolloutStorage:
         the extras a replay feeds back to the agent (REPLAYED; see `replay_inputs`), gathered on
         the storage's device."""
         env_idx = env_idx.to(self.device)
-        batch = {k: map_obs(lambda x: x[:, env_idx], getattr(self, k)) for k in self.SEQUENCE_KEYS}
+        batch = {k: map_obs(lambda x: x[:, env_idx], getattr(self, k)) for k in self.SEQUENCE_KEYS + self.SCENE_KEYS}
         batch.update({k: self.extras[k][:, env_idx] for k in self.REPLAYED if k in self.extras})
         if self.init_state is not None:
             batch["state"] = tuple(s[:, env_idx] for s in self.init_state)
@@ -119,7 +122,7 @@ class RolloutStorage:
             raise ValueError("step minibatches are for a feed-forward agent: this storage holds a recurrent state")
         step_idx = step_idx.to(self.device)
         pick = lambda x: x.reshape(-1, *x.shape[2:])[step_idx].unsqueeze(0)  # noqa: E731
-        batch = {k: map_obs(pick, getattr(self, k)) for k in self.SEQUENCE_KEYS}
+        batch = {k: map_obs(pick, getattr(self, k)) for k in self.SEQUENCE_KEYS + self.SCENE_KEYS}
         batch.update({k: pick(self.extras[k]) for k in self.REPLAYED if k in self.extras})
         return batch
 
@@ -146,7 +149,11 @@ class RolloutStorage:
         return s
 
 
-def replay_inputs(batch: dict) -> dict:
+def replay_inputs(batch: dict, agent=None) -> dict:
     """The keyword arguments that make an agent's forward pass on a stored minibatch replay the
-    acting pass: the dropout masks it drew then (src/models/nav_agent.py), when there are any."""
-    return {k: batch[k] for k in RolloutStorage.REPLAYED if k in batch}
+    acting pass: the dropout masks it drew then (src/models/nav_agent.py), when there are any, and
+    for an `agent` whose critic reads them (the oracle critic) the steps' scenes and episode steps."""
+    out = {k: batch[k] for k in RolloutStorage.REPLAYED if k in batch}
+    if getattr(agent, "reads_scene", False):
+        out["scene"] = tuple(batch[k] for k in RolloutStorage.SCENE_KEYS)
+    return out

@@ -113,10 +113,11 @@ def warmup(cfg: DictConfig, device: str = "cpu") -> dict:
     obs = map_obs(lambda x: x.to(device), allocate_obs((T, batch), spec.obs_shape, spec.obs_dtype))
     zeros = torch.zeros((T, batch), device=device)
     half = {"bf16-mixed": torch.bfloat16, "16-mixed": torch.float16}.get(cfg.trainer.precision)
+    scene = {"scene": (zeros.long(), zeros.long())} if getattr(agent, "reads_scene", False) else {}  # the oracle critic's
 
     def forward_backward():
         with torch.autocast(device, dtype=half or torch.bfloat16, enabled=half is not None):
-            out = agent(obs, zeros.long(), zeros, zeros.bool(), agent.initial_state(batch, device))
+            out = agent(obs, zeros.long(), zeros, zeros.bool(), agent.initial_state(batch, device), **scene)
         (out["logits"].float().sum() + out["value"].float().sum()).backward()
 
     forward_backward()  # first pass: lazy init, not timed

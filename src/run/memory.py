@@ -75,12 +75,14 @@ def _forward_probe(cfg: DictConfig, spec, params: int) -> tuple[int, dict]:
     if hasattr(agent, "trunk") and (4 * params > GB or on_cuda(cfg.trainer.accelerator)):
         run = lambda: agent.trunk(torch.zeros((1, *spec.obs_shape), dtype=torch.uint8, device="meta"))  # noqa: E731
         feats = torch.zeros((1, 1, agent.hidden_size), device="meta")  # what the heads read: [T, B, hidden]
-        heads = lambda: {**agent.critic(feats), "logits": agent.actor(feats)}  # noqa: E731
+        scene = (torch.zeros((1, 1), dtype=torch.long, device="meta"),) * 2 if getattr(agent, "reads_scene", False) else None
+        heads = lambda: {**(agent.critic(feats, scene) if scene else agent.critic(feats)), "logits": agent.actor(feats)}  # noqa: E731
     else:
         agent = build_agent(_uncompiled(cfg))
         zeros = torch.zeros((1, 1))
+        scene = {"scene": (zeros.long(), zeros.long())} if getattr(agent, "reads_scene", False) else {}
         run = lambda: agent(allocate_obs((1, 1), spec.obs_shape, spec.obs_dtype), zeros.long(), zeros,  # noqa: E731
-                            zeros.bool(), agent.initial_state(1))
+                            zeros.bool(), agent.initial_state(1), **scene)
     hooks = [m.register_forward_hook(hook) for m in agent.modules() if not list(m.children())]
     try:
         with torch.no_grad():

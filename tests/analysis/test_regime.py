@@ -83,7 +83,7 @@ def test_measures_and_the_paired_comparison_against_a_hand_computation(tmp_path)
     assert np.isclose(cmp["p_greater"], np.mean([(a > b) + 0.5 * (a == b) for a in dyn for b in base]))
     md = regime.markdown(result, [])
     assert "| default | dynamic − baseline | 3 | " in md and f"{cmp['p_greater']:.2f}" in md
-    assert "Family: 6 tests." in md and "Surviving Holm (family-wise 5%)" in md
+    assert "Family: 6 tests." in md and "Surviving Holm (family-wise 5%, on p_t)" in md
     assert f"Runs finished: 7 of 8; by the parent run (store) they were measured in: {parent} 7." in md
     regime.plot(result, tmp_path / "map.png")
     assert (tmp_path / "map.png").stat().st_size > 10_000
@@ -145,8 +145,32 @@ def test_a_table_with_control_compares_dynamic_with_control_too_and_adjusts_over
     assert found == [("dynamic − baseline", "return_auc"), ("dynamic − control", "return_auc")]
     md = regime.markdown(result, [])
     assert "Family: 18 tests." in md and md.count("**") == 2 * 4  # two bold cells in the table, the same two in the leads
-    assert "Surviving Holm (family-wise 5%): 2 (default dynamic − baseline return_auc; default dynamic − control return_auc)." in md
+    assert "Surviving Holm (family-wise 5%, on p_t): 2 (default dynamic − baseline return_auc; default dynamic − control return_auc)." in md
     (tmp_path / "map.json").write_text(json.dumps(record))
     assert regime_map.main(["--render", str(tmp_path / "map.json")]) == 0
     assert json.loads((tmp_path / "map.json").read_text())["settings"][0]["vs_control"]["dynamic"]["return_auc"]["p_holm"] < 0.05
     assert (tmp_path / "map.md").read_text() == md and (tmp_path / "map.png").stat().st_size > 10_000
+
+
+def test_a_pre_registered_analysis_takes_one_family_per_measure_the_sign_flip_p_and_log_ratios():
+    rng = np.random.default_rng(3)
+    settings, critics = ("default", "delayed_cue"), ("baseline", "dynamic", "oracle_after_cue")
+    runs = [{"setting": g, "critic": c, "seed": s, **{m: float(rng.uniform(0.5, 2.0)) for m in regime.MEASURES}}
+            for g in settings for c in critics for s in range(6)]
+    analysis = {"families": "measure", "p_key": "p_signflip", "log_ratio": ["pred_error_auc"]}
+    rows = regime.tabulate(runs, settings, critics, analysis)
+    labels = [label for label, _ in regime.comparisons(rows[0])]
+    assert labels == ["dynamic − baseline", "oracle_after_cue − baseline", "oracle_after_cue − dynamic"]
+    by = {(r["setting"], r["critic"], r["seed"]): r for r in runs}
+    cmp = rows[1]["vs_dynamic"]["oracle_after_cue"]["pred_error_auc"]
+    d = np.array([np.log(by[("delayed_cue", "oracle_after_cue", s)]["pred_error_auc"])
+                  - np.log(by[("delayed_cue", "dynamic", s)]["pred_error_auc"]) for s in range(6)])
+    assert np.isclose(cmp["diff"], d.mean()) and cmp["log_ratio"]
+    # each measure's family is its 2 settings x 3 contrasts, adjusted on the sign-flip p
+    family = [per["pred_error_auc"] for row in rows for _, per in regime.comparisons(row)]
+    assert len(family) == 6
+    assert np.isclose(min(c["p_holm"] for c in family), min(1.0, 6 * min(c["p_signflip"] for c in family)))
+    md = regime.markdown({"settings": rows, "runs": [], "analysis": analysis, "critics": list(critics)}, [])
+    assert "Family pred_error_auc: 6 tests." in md and "exact sign-flip test survives Holm's correction over its measure's family" in md
+    with pytest.raises(ConfigError, match="families is table or measure"):
+        regime.tabulate(runs, settings, critics, {"families": "setting"})

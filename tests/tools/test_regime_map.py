@@ -12,6 +12,7 @@ from pathlib import Path
 import mlflow
 import pytest
 
+from src.config.critics import CRITICS
 from src.errors import ConfigError
 from src.config import load_config
 from src.analysis import regime
@@ -28,6 +29,10 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_every_setting_of_the_fixed_grid_loads_for_every_critic_and_cells_are_ordered():
     for name, (overrides, _) in regime.SETTINGS.items():
         for critic in regime.CRITICS:
+            if CRITICS[critic].oracle and any("num_clusters" in o for o in overrides):
+                with pytest.raises(ConfigError, match="one basis per designed cluster"):  # num_basis follows K
+                    load_config(f"multiscene_{critic}.yaml", list(overrides))
+                continue
             cfg = load_config(f"multiscene_{critic}.yaml", list(overrides))
             assert cfg.model.critic == critic
     args = rm.parse_args(["--settings", "no_cue,shared_goal", "--seeds", "3", "--tracking-uri", "sqlite:///x.db"])
