@@ -2,6 +2,7 @@
 
     python -m tools.replication --new small_net=RECORD.json --new delayed_cue=RECORD.json
         [--original docs/regime_map/regime_map.json] [--out outputs/replication]
+    python -m tools.replication --hypothesis no_cue:pred_error_final --new no_cue=RECORD.json ...
 
 Each --new is the regime_map.json of one replication sweep (tools.regime_map --first-seed 100 ...);
 --original the map whose leads are tested. The analysis is the plan's (src/analysis/replication.py):
@@ -15,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from src.analysis import replication
+from src.analysis import regime, replication
 from src.cli import ArgumentParser
 from src.errors import ConfigError
 from tools.cli import one_line_errors
@@ -35,6 +36,9 @@ def parse_args(argv):
     p.add_argument("--original", type=Path, default=Path("docs/regime_map/regime_map.json"),
                    help="the regime map whose leads are tested")
     p.add_argument("--out", type=Path, default=Path("outputs/replication"), help="where replication.{md,json} go")
+    p.add_argument("--hypothesis", action="append", default=[], metavar="SETTING:MEASURE",
+                   help="a plan's hypothesis, dynamic - baseline on SETTING's MEASURE (repeatable; default the "
+                        "first plan's: " + ", ".join(f"{g}:{m}" for g, m in replication.HYPOTHESES) + ")")
     args = p.parse_args(argv)
     args.records = {}
     for item in args.new:
@@ -42,7 +46,15 @@ def parse_args(argv):
         if not sep or not path:
             raise ConfigError(f"--new {item!r}: expected SETTING=FILE")
         args.records[setting] = _record(Path(path))
-    wanted = [g for g, _ in replication.HYPOTHESES]
+    args.hypotheses = []
+    for item in args.hypothesis:
+        setting, sep, measure = item.partition(":")
+        if not sep or measure not in regime.MEASURES or setting not in regime.SETTINGS:
+            raise ConfigError(f"--hypothesis {item!r}: SETTING:MEASURE, a setting of tools.regime_map --list and one of "
+                              f"{', '.join(regime.MEASURES)}")
+        args.hypotheses.append((setting, measure))
+    args.hypotheses = tuple(args.hypotheses) or replication.HYPOTHESES
+    wanted = [g for g, _ in args.hypotheses]
     if sorted(args.records) != sorted(wanted):
         raise ConfigError(f"--new: one record for each of {', '.join(wanted)}; got {', '.join(args.records) or 'none'}")
     for g, rec in args.records.items():
@@ -55,7 +67,7 @@ def parse_args(argv):
 @one_line_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
-    rows = replication.analyse(args.original_record, args.records)
+    rows = replication.analyse(args.original_record, args.records, args.hypotheses)
     md = replication.markdown(rows)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "replication.json").write_text(json.dumps(rows, indent=1))

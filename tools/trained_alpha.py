@@ -7,10 +7,13 @@ Each checkpoint (a folder: every update<N>.ckpt and last.ckpt in it, in step ord
 episodes of its train and test scenes; alpha is taken at every step from the cue on
 (src/analysis/trained_alpha.py). One line per checkpoint and split: env steps, steps measured,
 argmax alpha's accuracy beside the largest cluster's share, the NMI, the clusters with a basis of
-their own, and each cluster's top basis with its mean alpha. --out writes the whole record as
+their own, each against the random-readout null (its mean, 95% range and the share of its 16
+layers the trained alpha beats), the held-out probe of the cluster from h, and each cluster's top
+basis with its mean alpha. A checkpoint of a critic without a learned alpha (baseline, control, an
+oracle) gets the probe alone. --out writes the whole record as
 JSON. --curve summarises the checkpoints along training (several runs' folders: the runs' mean and
 t-interval per env-step count, test and train splits) as a markdown table, with the curve beside
-it as FILE.png. Exit 0; 2 on bad arguments or a checkpoint that is not a multi-scene dynamic run's.
+it as FILE.png. Exit 0; 2 on bad arguments or a checkpoint that is not a multi-scene run's.
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from src.analysis.trained_alpha import measure_checkpoint, write_curve
+from src.analysis.trained_alpha import TABLE_HEAD, measure_checkpoint, table_row, write_curve
 from src.cli import ArgumentParser
 from src.errors import ConfigError
 from src.evaluate import run_checkpoints
@@ -58,16 +61,12 @@ def main(argv=None) -> int:
     quiet_third_party()
     torch.set_num_threads(args.threads)
     records = []
-    print("| checkpoint | env steps | split | steps | accuracy | largest share | NMI | own basis | top basis: mean α |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(TABLE_HEAD)
     for path in args.checkpoints:
         rec = measure_checkpoint(path, args.episodes)
         records.append(rec)
         for split in ("train", "test"):
-            a = rec[split]
-            tops = ", ".join(f"{b}: {x:.2f}" for b, x in zip(a["top_basis"], a["top_alpha"]))
-            print(f"| {path} | {rec['env_steps']} | {split} | {a['steps']} | {a['accuracy']:.2f} | "
-                  f"{a['largest_share']:.2f} | {a['nmi']:.2f} | {a['own_basis']} | {tops} |")
+            print(table_row(rec, split))
     if args.out:
         args.out.write_text(json.dumps(records, indent=1))
     if args.curve:

@@ -15,23 +15,27 @@ from scipy import stats as sps
 
 from src import stats
 
-HYPOTHESES = (("small_net", "return_auc"), ("delayed_cue", "return_auc"))
+HYPOTHESES = (("small_net", "return_auc"), ("delayed_cue", "return_auc"))  # the first plan's
+LOG_RATIO = ("pred_error_auc", "pred_error_final")  # positive measures reported as ln-ratios beside
 
 
-def differences(record: dict, setting: str, measure: str) -> tuple[dict, int]:
-    """{seed: dynamic - baseline} of a regime_map record's setting, and how many seeds lack a pair."""
+def differences(record: dict, setting: str, measure: str, log: bool = False) -> tuple[dict, int]:
+    """{seed: dynamic - baseline} (`log`: ln dynamic - ln baseline) of a regime_map record's
+    setting, and how many seeds lack a pair."""
     by = {c: {r["seed"]: r.get(measure) for r in record["runs"] if r["setting"] == setting and r["critic"] == c}
           for c in ("baseline", "dynamic")}
     seeds = set(by["baseline"]) | set(by["dynamic"])
-    pairs = {s: by["dynamic"][s] - by["baseline"][s] for s in seeds
+    f = np.log if log else (lambda x: x)
+    pairs = {s: f(by["dynamic"][s]) - f(by["baseline"][s]) for s in seeds
              if by["baseline"].get(s) is not None and by["dynamic"].get(s) is not None}
     return pairs, len(seeds) - len(pairs)
 
 
-def analyse(original: dict, new: dict) -> list:
-    """The plan's test of each hypothesis: `new` = {setting: the replication's regime_map record}."""
+def analyse(original: dict, new: dict, hypotheses=HYPOTHESES) -> list:
+    """The plan's test of each hypothesis (setting, measure): `new` = {setting: the replication's
+    regime_map record}. Beside a positive measure (a prediction error), its log-ratio too."""
     rows = []
-    for setting, measure in HYPOTHESES:
+    for setting, measure in hypotheses:
         old, _ = differences(original, setting, measure)
         fresh, left_out = differences(new[setting], setting, measure)
         d = np.array([fresh[s] for s in sorted(fresh)])
@@ -44,6 +48,9 @@ def analyse(original: dict, new: dict) -> list:
                      "original": stats.paired_test(np.array(list(old.values()))).as_dict(),
                      "p_ttest_rel": float(sps.ttest_rel(d, np.zeros_like(d)).pvalue) if len(d) > 1 else float("nan"),
                      **t.as_dict(), "pooled": pooled.as_dict()})
+        logs, _ = differences(new[setting], setting, measure, log=True) if measure in LOG_RATIO else ({}, 0)
+        if logs:
+            rows[-1]["log_ratio"] = stats.paired_test(np.array([logs[s] for s in sorted(logs)])).as_dict()
     stats.adjust_family(rows, key="p_ttest_rel")
     for r in rows:
         r["replicated"] = bool(r["p_holm"] < 0.05 and np.sign(r["mean"]) == np.sign(r["original"]["mean"]))

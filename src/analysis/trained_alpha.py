@@ -16,6 +16,16 @@ cluster k(M) = M mod K; no weighting by confusion or by value. Per split:
                      no other cluster shares
   top_basis, top_alpha  per cluster its top basis and that basis' mean alpha
 
+Against the right chance level: h, which alpha reads, encodes the cluster, so any softmax readout
+of h names clusters to some degree. `null` replaces the trained alpha layer by NULL_LAYERS random
+layers of the trained weight's Frobenius norm (bias 0, the trained temperature) on the same steps
+(alpha does not act: the episodes are the same) and gives, for accuracy, NMI and own_basis, the
+null's mean, its 95% range (2.5th-97.5th percentiles) and the share of null layers the trained alpha
+beats (ties count a half). `probe` is the ceiling of what h allows a linear readout: a logistic
+regression of the cluster on h, its accuracy held out by episode (5-fold GroupKFold), beside the
+largest cluster's share. A checkpoint whose critic has no learned alpha (baseline, control, an
+oracle) gets the probe alone.
+
 curve() summarises several runs' checkpoints along training: each measure's mean over the runs
 per env-step count, with its t-interval, beside the return and prediction error the runs logged
 by then.
@@ -28,7 +38,11 @@ import mlflow
 import numpy as np
 import torch
 from mlflow.exceptions import MlflowException
+from sklearn.linear_model import LogisticRegression
 from sklearn.metrics import normalized_mutual_info_score
+from sklearn.model_selection import GroupKFold, cross_val_score
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
 
 from src.analysis.outputs import save_figure
 from src.runtime.runs import metric_history
@@ -43,6 +57,8 @@ from src.runtime.tracking import tracking_uri
 from src.stats import mean_ci
 
 SEED_OFFSET = 7_919  # the measure's env seeds, apart from training's and the evaluation's
+NULL_LAYERS = 16     # random alpha layers per checkpoint and split
+NULL_MEASURES = ("accuracy", "nmi", "own_basis")
 
 
 def cue_start(env_cfg) -> int:
@@ -51,26 +67,71 @@ def cue_start(env_cfg) -> int:
     return int(m.cue_delay) if m.cue == "delayed" else 0
 
 
+def learned_alpha(agent):
+    """The critic's learned alpha layer (the dynamic critic's), else None."""
+    return getattr(getattr(agent, "critic", None), "alpha_logits", None)
+
+
 @torch.no_grad()
-def play(agent, cfg, split: str, episodes: int, num_envs: int = 32, seed: int = 0) -> dict:
-    """alpha [N, N_b] and cluster [N] of every step from the cue on, over `episodes` fresh episodes
-    per split (whole batches of `num_envs`, rounded up)."""
+def play(agent, cfg, split: str, episodes: int, num_envs: int = 32, seed: int = 0, need_alpha: bool = True) -> dict:
+    """Of every step from the cue on, over `episodes` fresh episodes per split (whole batches of
+    `num_envs`, rounded up): alpha [N, N_b] (None where the critic has none and not `need_alpha`),
+    h [N, hidden] (the critic's input), cluster [N] and episode [N] (an index per episode)."""
     env = make_env(cfg, split, num_envs, seed_offset=SEED_OFFSET + seed)
     start, horizon = cue_start(cfg.env), int(cfg.env.multiscene.horizon)
-    alphas, clusters = [], []
+    alphas, clusters, feats, episode = [], [], [], []
     torch.manual_seed(SEED_OFFSET + seed)
     with acting(agent) as policy:
-        runner = RecurrentRunner(env, policy)
-        for _ in range(-(-episodes // num_envs) * horizon):
-            t, cluster = env.t.copy(), env.cluster[env.scene]
-            out = runner.act()
-            if "alpha" not in out.extras:
-                raise ConfigError(f"model.critic={cfg.model.critic!r}: only the dynamic critic has an alpha to measure")
-            keep = t >= start
-            alphas.append(out.extras["alpha"].numpy()[keep])
-            clusters.append(cluster[keep])
-            runner.step(out)
-    return {"alpha": np.concatenate(alphas), "cluster": np.concatenate(clusters)}
+        seen = []
+        hook = policy.critic.register_forward_pre_hook(lambda _, args: seen.append(args[0][0].clone()))
+        try:
+            runner = RecurrentRunner(env, policy)
+            for step in range(-(-episodes // num_envs) * horizon):
+                t, cluster = env.t.copy(), env.cluster[env.scene]
+                seen.clear()
+                out = runner.act()
+                if "alpha" not in out.extras and need_alpha:
+                    raise ConfigError(f"model.critic={cfg.model.critic!r}: only the dynamic critic has an alpha to measure")
+                keep = t >= start
+                if "alpha" in out.extras:
+                    alphas.append(out.extras["alpha"].numpy()[keep])
+                feats.append(seen[0].float().cpu().numpy()[keep])
+                clusters.append(cluster[keep])
+                episode.append(((step // horizon) * num_envs + np.arange(num_envs))[keep])
+                runner.step(out)
+        finally:
+            hook.remove()
+    return {"alpha": np.concatenate(alphas) if alphas else None, "h": np.concatenate(feats),
+            "cluster": np.concatenate(clusters), "episode": np.concatenate(episode)}
+
+
+def null(h: np.ndarray, cluster: np.ndarray, trained: dict, weight_norm: float, num_basis: int,
+         num_clusters: int, temperature: float = 1.0, layers: int = NULL_LAYERS, seed: int = 0) -> dict:
+    """The random-readout null of the module docstring: per NULL_MEASURES the null's mean, 95% range
+    and the share of its layers the `trained` measures beat."""
+    rng = np.random.default_rng(seed)
+    values = {m: [] for m in NULL_MEASURES}
+    for _ in range(layers):
+        w = rng.standard_normal((num_basis, h.shape[1]))
+        logits = h @ (w * weight_norm / np.linalg.norm(w)).T / temperature
+        alpha = np.exp(logits - logits.max(1, keepdims=True))
+        m = measures(alpha / alpha.sum(1, keepdims=True), cluster, num_clusters)
+        for k in NULL_MEASURES:
+            values[k].append(m[k])
+    out = {"layers": layers}
+    for k, v in values.items():
+        v = np.array(v, dtype=float)
+        out[k] = {"mean": float(v.mean()), "low": float(np.percentile(v, 2.5)), "high": float(np.percentile(v, 97.5)),
+                  "beaten": float(np.mean((trained[k] > v) + 0.5 * (trained[k] == v)))}
+    return out
+
+
+def probe(h: np.ndarray, cluster: np.ndarray, episode: np.ndarray, folds: int = 5) -> dict:
+    """A logistic regression of the cluster on h (standardised), accuracy held out by episode."""
+    model = make_pipeline(StandardScaler(), LogisticRegression(max_iter=2000))
+    scores = cross_val_score(model, h, cluster, groups=episode, cv=GroupKFold(min(folds, len(np.unique(episode)))))
+    return {"accuracy": float(scores.mean()), "folds": len(scores),
+            "largest_share": float(np.bincount(cluster).max() / len(cluster))}
 
 
 def measures(alpha: np.ndarray, cluster: np.ndarray, num_clusters: int) -> dict:
@@ -91,14 +152,27 @@ def measures(alpha: np.ndarray, cluster: np.ndarray, num_clusters: int) -> dict:
             "top_basis": top, "top_alpha": [float(row[b]) if b >= 0 else float("nan") for row, b in zip(mean, top)]}
 
 
-def measure_agent(agent, cfg, episodes: int = 256, num_envs: int = 32, seed: int = 0) -> dict:
-    """{split: measures} for train and test of a dynamic agent on its multi-scene config."""
+def measure_agent(agent, cfg, episodes: int = 256, num_envs: int = 32, seed: int = 0,
+                  probe_only: bool = False) -> dict:
+    """{split: measures, with the null and the probe} for train and test of a dynamic agent on its
+    multi-scene config; `probe_only` (any critic): {split: {"steps", "probe"}}."""
     if not family_spec(cfg).designed_scenes:
         raise ConfigError(f"env.name={cfg.env.name!r}: the trained-alpha measure needs the multi-scene benchmark, "
                           "whose scenes have designed clusters")
     k = int(cfg.env.multiscene.num_clusters)
-    return {split: measures(**play(agent, cfg, split, episodes, num_envs, seed), num_clusters=k)
-            for split in ("train", "test")}
+    layer = learned_alpha(agent)
+    out = {}
+    for split in ("train", "test"):
+        p = play(agent, cfg, split, episodes, num_envs, seed, need_alpha=not probe_only)
+        found = {"steps": int(len(p["cluster"])), "probe": probe(p["h"], p["cluster"], p["episode"])}
+        if not probe_only:
+            if layer is None:
+                raise ConfigError(f"model.critic={cfg.model.critic!r}: only the dynamic critic has a learned alpha to measure")
+            m = measures(p["alpha"], p["cluster"], k)
+            found = {**m, **found, "null": null(p["h"], p["cluster"], m, float(layer.weight.detach().norm()), layer.out_features, k,
+                                               float(agent.critic.temperature), seed=seed)}
+        out[split] = found
+    return out
 
 
 LOGGED = {"return": "eval/train_levels/episode_return", "pred_error": "variance/prediction_error"}
@@ -118,12 +192,34 @@ def logged_at(ckpt: dict, cfg, env_steps: int) -> dict:
 
 
 def measure_checkpoint(path: Path, episodes: int = 256, num_envs: int = 32, seed: int = 0) -> dict:
-    """measure_agent on a checkpoint's agent, with the env steps it was taken at and what its run
-    logged by then (logged_at)."""
+    """measure_agent on a checkpoint's agent (the probe alone where its critic learns no alpha),
+    with its critic, the env steps it was taken at and what its run logged by then (logged_at)."""
     cfg, agent, ckpt = load_checkpoint(Path(path))
     env_steps = int(datamodule_state(ckpt).get("env_steps", 0))
-    return {"checkpoint": str(path), "env_steps": env_steps, "logged": logged_at(ckpt, cfg, env_steps),
-            **measure_agent(agent, cfg, episodes, num_envs, seed)}
+    return {"checkpoint": str(path), "critic": str(cfg.model.critic), "env_steps": env_steps,
+            "logged": logged_at(ckpt, cfg, env_steps),
+            **measure_agent(agent, cfg, episodes, num_envs, seed, probe_only=learned_alpha(agent) is None)}
+
+
+TABLE_HEAD = ("| checkpoint | critic | env steps | split | steps | accuracy (null mean [95% range], beats) | "
+              "largest share | NMI (null mean [95% range], beats) | own basis (null mean, beats) | "
+              "probe of h (held out) | top basis: mean α |\n|---|---|---|---|---|---|---|---|---|---|---|")
+
+
+def table_row(rec: dict, split: str) -> str:
+    """One line of TABLE_HEAD: a checkpoint's split; "–" where its critic learns no alpha."""
+    a = rec[split]
+    probe_cell = f"{a['probe']['accuracy']:.2f}"
+    if "null" not in a:
+        return (f"| {rec['checkpoint']} | {rec.get('critic', '')} | {rec['env_steps']} | {split} | {a['steps']} | – | "
+                f"{a['probe']['largest_share']:.2f} | – | – | {probe_cell} | – |")
+    n = a["null"]
+    cell = lambda k, d=2: (f"{a[k]:.{d}f} ({n[k]['mean']:.{d}f} [{n[k]['low']:.{d}f}, {n[k]['high']:.{d}f}], "  # noqa: E731
+                           f"{n[k]['beaten']:.2f})")
+    tops = ", ".join(f"{b}: {x:.2f}" for b, x in zip(a["top_basis"], a["top_alpha"]))
+    return (f"| {rec['checkpoint']} | {rec.get('critic', 'dynamic')} | {rec['env_steps']} | {split} | {a['steps']} | "
+            f"{cell('accuracy')} | {a['largest_share']:.2f} | {cell('nmi')} | {a['own_basis']} "
+            f"({n['own_basis']['mean']:.1f}, {n['own_basis']['beaten']:.2f}) | {probe_cell} | {tops} |")
 
 
 CURVE_MEASURES = ("accuracy", "largest_share", "nmi", "own_basis")
@@ -140,6 +236,10 @@ def curve(records: list, split: str = "test") -> list:
     rows = []
     for steps, recs in sorted(by_steps.items()):
         row = {"env_steps": steps, "n": len(recs), **{m: mean_ci([r[split][m] for r in recs]) for m in CURVE_MEASURES}}
+        nulls = [r[split].get("null") for r in recs]
+        row["null_accuracy"] = mean_ci([n["accuracy"]["mean"] for n in nulls]) if all(nulls) else None
+        probes = [r[split].get("probe") for r in recs]
+        row["probe"] = mean_ci([p["accuracy"] for p in probes]) if all(probes) else None
         for k in LOGGED:
             values = [(r.get("logged") or {}).get(k) for r in recs]
             row[k] = mean_ci(values) if all(v is not None for v in values) else None
@@ -154,10 +254,13 @@ def curve_markdown(rows: list, split: str = "test") -> str:
             return "–"
         mean, low, high = v
         return f"{mean:.{digits}f}" if not np.isfinite(low) else f"{mean:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+    extra = any(r.get("null_accuracy") or r.get("probe") for r in rows)  # records with the null and the probe
     head = (f"| env steps | runs | accuracy ({split}) | largest share | NMI | clusters with a basis of their own "
-            "| return (the run's last evaluation, train scenes) | prediction error (the run's last) |\n"
-            "|---|---|---|---|---|---|---|---|")
+            + ("| random-readout accuracy (the null's mean) | probe of h (held out) " if extra else "")
+            + "| return (the run's last evaluation, train scenes) | prediction error (the run's last) |\n"
+            + "|---" * (10 if extra else 8) + "|")
     return "\n".join([head, *(f"| {r['env_steps']:,} | {r['n']} | " + " | ".join(cell(r[m]) for m in CURVE_MEASURES)
+                              + (f" | {cell(r.get('null_accuracy'))} | {cell(r.get('probe'))}" if extra else "")
                               + f" | {cell(r['return'])} | {cell(r['pred_error'], 3)} |" for r in rows)])
 
 

@@ -61,3 +61,42 @@ def test_the_curve_averages_the_runs_per_env_step_count():
     table = trained_alpha.curve_markdown(rows).splitlines()
     assert len(table) == 4 and table[2].startswith("| 100 | 2 | 0.45 [") and table[2].endswith("| 0.200 [0.200, 0.200] |")
     assert table[3].endswith("| – | – |")
+
+
+def test_the_null_is_random_layers_of_the_trained_norm_on_the_same_features():
+    rng = np.random.default_rng(0)
+    cluster = np.repeat(np.arange(3), 200)
+    h = rng.standard_normal((600, 8))
+    trained = {"accuracy": 0.5, "nmi": 0.2, "own_basis": 1}
+    one = trained_alpha.null(h, cluster, trained, weight_norm=2.0, num_basis=3, num_clusters=3, layers=1, seed=5)
+    w = np.random.default_rng(5).standard_normal((3, 8))
+    logits = h @ (2.0 * w / np.linalg.norm(w)).T  # by hand: the layer scaled to norm 2, bias 0
+    by_hand = trained_alpha.measures(np.exp(logits) / np.exp(logits).sum(1, keepdims=True), cluster, 3)
+    assert one["accuracy"]["mean"] == pytest.approx(by_hand["accuracy"]) and one["nmi"]["mean"] == pytest.approx(by_hand["nmi"])
+    assert one["accuracy"]["beaten"] == (1.0 if 0.5 > by_hand["accuracy"] else 0.0)
+    # features that carry no cluster: random readouts name nothing; features that encode it: they do
+    blind = trained_alpha.null(h, cluster, trained, 5.0, 3, 3, seed=1)
+    coded = trained_alpha.null(np.eye(3)[cluster] * 3 + 0.1 * h[:, :3], cluster, trained, 5.0, 3, 3, seed=1)
+    assert blind["layers"] == trained_alpha.NULL_LAYERS and blind["nmi"]["mean"] < 0.02
+    assert coded["nmi"]["mean"] > 0.3 and coded["accuracy"]["high"] > 0.9
+    for k in trained_alpha.NULL_MEASURES:
+        assert coded[k]["low"] <= coded[k]["mean"] <= coded[k]["high"]
+
+
+def test_the_probe_is_held_out_by_episode_and_reads_what_h_encodes():
+    rng = np.random.default_rng(1)
+    cluster, episode = np.repeat(np.arange(3), 100), np.arange(300) // 10
+    coded = trained_alpha.probe(np.eye(3)[cluster] + 0.3 * rng.standard_normal((300, 3)), cluster, episode)
+    blind = trained_alpha.probe(rng.standard_normal((300, 3)), cluster, episode)
+    assert coded["accuracy"] > 0.95 and coded["folds"] == 5 and blind["accuracy"] < 0.5
+    assert blind["largest_share"] == pytest.approx(1 / 3)
+
+
+def test_a_critic_without_a_learned_alpha_gets_the_probe_alone():
+    cfg = load_config("multiscene_baseline.yaml")
+    torch.manual_seed(0)
+    m = trained_alpha.measure_agent(build_agent(cfg), cfg, episodes=32, num_envs=16, probe_only=True)
+    assert set(m["test"]) == {"steps", "probe"} and 0 <= m["test"]["probe"]["accuracy"] <= 1
+    dyn = load_config("multiscene_dynamic.yaml")
+    full = trained_alpha.measure_agent(build_agent(dyn), dyn, episodes=32, num_envs=16)
+    assert {"accuracy", "null", "probe"} <= set(full["train"]) and full["train"]["null"]["layers"] == 16

@@ -40,3 +40,27 @@ def test_the_plans_test_holm_over_two_and_the_verdict(tmp_path):
     assert "| small_net | return_auc |" in (tmp_path / "out" / "replication.md").read_text()
     with pytest.raises(ConfigError, match="one record for each"):
         tool.parse_args(argv[:4])
+
+
+def test_a_later_plans_hypothesis_with_its_log_ratio_and_a_bad_one_refused(tmp_path):
+    rng = np.random.default_rng(2)
+    def record(seeds, factor):
+        runs = []
+        for s in seeds:
+            base = float(rng.uniform(0.8, 1.5))
+            runs += [{"setting": "no_cue", "critic": "baseline", "seed": s, "pred_error_final": base},
+                     {"setting": "no_cue", "critic": "dynamic", "seed": s, "pred_error_final": base * factor * float(rng.uniform(0.9, 1.1))}]
+        return {"runs": runs}
+    (tmp_path / "orig.json").write_text(json.dumps(record(range(10), 0.8)))
+    new = record(range(100, 130), 0.8)
+    (tmp_path / "new.json").write_text(json.dumps(new))
+    assert tool.main(["--hypothesis", "no_cue:pred_error_final", "--original", str(tmp_path / "orig.json"),
+                      "--new", f"no_cue={tmp_path}/new.json", "--out", str(tmp_path / "out")]) == 0
+    row, = json.loads((tmp_path / "out" / "replication.json").read_text())
+    by = {(r["critic"], r["seed"]): r["pred_error_final"] for r in new["runs"]}
+    logs = np.array([np.log(by[("dynamic", s)]) - np.log(by[("baseline", s)]) for s in range(100, 130)])
+    assert row["pairs"] == 30 and row["p_holm"] == pytest.approx(row["p_ttest_rel"]) and row["replicated"]
+    assert row["log_ratio"]["mean"] == pytest.approx(logs.mean()) and row["mean"] < 0
+    for bad in ("no_cue", "no_cue:nope", "nowhere:pred_error_final"):
+        with pytest.raises(ConfigError, match="--hypothesis"):
+            tool.parse_args(["--hypothesis", bad, "--new", f"no_cue={tmp_path}/new.json"])

@@ -37,3 +37,12 @@ def test_every_checkpoint_of_a_run_folder_in_step_order(tmp_path, capsys):
                        ([folder, "--curve", "c.txt"], "a .md file")]:
         with pytest.raises(ConfigError, match=says):
             trained_alpha.parse_args(argv)
+
+
+def test_a_baseline_checkpoint_gets_the_probe_alone_and_a_dynamic_one_its_null(tmp_path, capsys):
+    folder = tiny_multiscene_run(tmp_path / "b", "trainer.total_steps=1024", "model.critic=baseline")
+    assert trained_alpha.main([str(folder), "--episodes", "8", "--out", str(tmp_path / "b.json")]) == 0
+    rec, = json.loads((tmp_path / "b.json").read_text())
+    assert rec["critic"] == "baseline" and set(rec["test"]) == {"steps", "probe"}
+    out = capsys.readouterr().out
+    assert "| baseline | 1024 | test |" in out and "| – |" in out
