@@ -101,16 +101,52 @@ def _one_sample(x, what: str) -> np.ndarray:
     return x
 
 
-def mean_ci(x, alpha: float = 0.05) -> tuple[float, float, float]:
+def mean_ci(x, alpha: float = 0.05, bounds: tuple | None = None) -> tuple[float, float, float]:
     """(mean, low, high): the mean of one sample (seeds) and its (1-alpha) Student t-interval
-    (scipy.stats.ttest_1samp); NaN bounds for one value, (x, x) for identical values."""
+    (scipy.stats.ttest_1samp); NaN bounds for one value, (x, x) for identical values. `bounds`
+    (lo, hi): a bounded measure's range (an accuracy, a count of bases), which the interval is
+    clipped to (the mean cannot leave it, so neither may its interval)."""
     x = _one_sample(x, "mean_ci")
     if x.size < 2:
         return float(x.mean()), float("nan"), float("nan")
     if np.all(x == x[0]):
         return float(x[0]), float(x[0]), float(x[0])
     ci = sps.ttest_1samp(x, 0.0).confidence_interval(1 - alpha)
-    return float(x.mean()), float(ci.low), float(ci.high)
+    low, high = float(ci.low), float(ci.high)
+    if bounds is not None:
+        low, high = max(low, bounds[0]), min(high, bounds[1])
+    return float(x.mean()), low, high
+
+
+def resampled_coverage(x, reps: int = 2000, alpha: float = 0.05, seed: int = 0) -> float:
+    """How often mean_ci's interval covers the mean for data of this sample's own shape: the
+    sample centred on its mean, resampled with replacement at its size `reps` times; the share of
+    resamples whose t-interval covers 0. Near 1 - alpha for normal-like data, lower for skewed or
+    two-point data at few seeds (tests/test_stats.py measures it). NaN below 3 values."""
+    x = _one_sample(x, "resampled_coverage")
+    if x.size < 3 or np.ptp(x) == 0:
+        return float("nan")
+    rng = np.random.default_rng(seed)
+    r = (x - x.mean())[rng.integers(0, x.size, (reps, x.size))]
+    sd = r.std(axis=1, ddof=1)
+    half = sps.t.ppf(1 - alpha / 2, x.size - 1) * sd / np.sqrt(x.size)
+    return float(np.mean((np.abs(r.mean(axis=1)) <= half) & (sd > 0)))
+
+
+def detectable_difference(sd: float, n: int, alpha: float = 0.05, power: float = 0.8) -> float:
+    """The smallest mean difference a two-sided one-sample t-test at level `alpha` detects with
+    `power`, for n differences of standard deviation `sd` (the noncentral t, scipy.stats.nct)."""
+    if n < 2 or not np.isfinite(sd):
+        return float("nan")
+    df, crit = n - 1, sps.t.ppf(1 - alpha / 2, n - 1)
+    def reach(d):  # power at d minus the target; scipy's nct returns NaN far in the tail, where power is 1
+        got = sps.nct.sf(crit, df, d * np.sqrt(n)) + sps.nct.cdf(-crit, df, d * np.sqrt(n))
+        return float(np.nan_to_num(got, nan=1.0)) - power
+    hi = 1.0
+    while reach(hi) < 0:
+        hi *= 2
+    from scipy.optimize import brentq  # noqa: PLC0415 (only here)
+    return float(brentq(reach, 0.0, hi) * sd)
 
 
 def bootstrap_mean_ci(x, reps: int = 2000, alpha: float = 0.05, seed: int = 0) -> tuple[float, float, float]:

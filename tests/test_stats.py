@@ -37,6 +37,44 @@ def test_coverage_at_the_seed_counts_we_run(dist, n):
     assert np.mean(old) < 0.93
 
 
+@pytest.mark.parametrize("dist, low, high", [("lognormal_1", 0.80, 0.88), ("lognormal_1.5", 0.66, 0.75),
+                                              ("two_point", 0.86, 0.92)])
+def test_the_t_interval_undercovers_skewed_data_at_10_seeds(dist, low, high):
+    """What the t-interval's coverage is at n = 10 for skewed differences of true mean 0 (4,000
+    samples): about 0.84 for lognormal sigma = 1, 0.70 for sigma = 1.5, 0.89 for a two-point
+    mixture (4 with probability 0.2, else -1): below its nominal 0.95. Tables flag such cells by
+    their own resampled coverage (resampled_coverage) and give the exact sign-flip p there."""
+    rng = np.random.default_rng(10)
+    if dist == "two_point":
+        x = np.where(rng.random((4000, 10)) < 0.2, 4.0, -1.0)
+    else:
+        sigma = float(dist.split("_")[1])
+        x = rng.lognormal(0, sigma, (4000, 10)) - np.exp(sigma ** 2 / 2)
+    covers = [np.ptp(r) > 0 and (lambda m: m[1] <= 0 <= m[2])(stats.mean_ci(r)) for r in x]
+    assert low <= np.mean(covers) <= high
+
+
+def test_resampled_coverage_flags_skewed_samples_and_passes_normal_ones():
+    rng = np.random.default_rng(4)
+    skewed = [stats.resampled_coverage(rng.lognormal(0, 1.5, 10), reps=500) for _ in range(100)]
+    normal = [stats.resampled_coverage(rng.normal(size=10), reps=500) for _ in range(100)]
+    assert np.mean(np.array(skewed) < 0.90) > 0.5 and np.mean(np.array(normal) < 0.90) < 0.1
+    assert np.isnan(stats.resampled_coverage([1.0, 2.0])) and np.isnan(stats.resampled_coverage([1.0] * 5))
+
+
+def test_the_detectable_difference_has_the_power_it_claims():
+    d = stats.detectable_difference(1.0, 10, alpha=0.05 / 9)
+    assert d == pytest.approx(1.46, abs=0.01) and stats.detectable_difference(2.0, 10) == pytest.approx(2 * 0.996, abs=0.01)
+    rng = np.random.default_rng(0)
+    hits = np.mean([ttest_1samp(rng.normal(d, 1.0, 10), 0).pvalue < 0.05 / 9 for _ in range(4000)])
+    assert 0.78 <= hits <= 0.82 and np.isnan(stats.detectable_difference(1.0, 1))
+
+
+def test_a_bounded_measures_interval_stays_inside_its_bounds():
+    mean, low, high = stats.mean_ci([1.0, 1.0, 0.9, 1.0, 0.7], bounds=(0.0, 1.0))
+    assert high == 1.0 and low < mean < high and stats.mean_ci([1.0, 1.0, 0.9, 1.0, 0.7])[2] > 1.0
+
+
 def test_the_sign_flip_test_is_exact_at_10_pairs_and_holds_its_size():
     d = np.array([0.5, 0.2, 0.9, 0.1, 0.3, 0.7, 0.4, 0.6, 0.8, 1.0])
     t = stats.paired_test(d)

@@ -164,7 +164,7 @@ def compare(base: dict, other: dict, log: bool = False) -> dict:
     return {"pairs": len(seeds), "diff": t.mean, "ci_low": t.ci_low, "ci_high": t.ci_high, "median": t.median,
             "p_t": t.p_t, "p_signflip": t.p_perm, "base_mean": float(b.mean()),
             "p_greater": stats.probability_of_improvement(o, b), "detectable": Z_POWER * sd / np.sqrt(len(d)),
-            **({"log_ratio": True} if log else {})}
+            "sd": sd, "coverage": stats.resampled_coverage(d), **({"log_ratio": True} if log else {})}
 
 
 def comparisons(row: dict) -> list:
@@ -201,7 +201,11 @@ def tabulate(runs: list, settings, critics, analysis: dict | None = None) -> lis
         rows.append(row)
     tests = [(m, cmp) for row in rows for _, per in comparisons(row) for m, cmp in per.items() if cmp.get("pairs")]
     for family in ([None] if a["families"] == "table" else MEASURES):
-        stats.adjust_family([cmp for m, cmp in tests if family in (None, m)], key=a["p_key"])
+        members = [cmp for m, cmp in tests if family in (None, m)]
+        stats.adjust_family(members, key=a["p_key"])
+        for cmp in members:  # what Holm's first threshold (0.05 / the family's size) can detect
+            cmp["detectable_corrected"] = stats.detectable_difference(cmp.get("sd", float("nan")), cmp["pairs"],
+                                                                      0.05 / len(members))
     return rows
 
 
@@ -271,11 +275,17 @@ def collect(grid: Grid, client, done: dict, parent: str, previous: list = (), an
             "critics": list(grid.critics), "overrides": list(grid.overrides), "runs": runs, "settings": settings, "paper_return_effect": PAPER_RETURN_EFFECT}
 
 
+COVERAGE_FLAG = 0.90  # a cell whose t-interval covers less than this for its own data's shape is flagged
+
+
 def _fmt(c: dict) -> str:
     if not c.get("pairs"):
         return "n/a"
     cell = f"{c['diff']:+.3g} [{c['ci_low']:+.3g}, {c['ci_high']:+.3g}]"
-    return f"**{cell}**" if c.get("p_holm", 1.0) < 0.05 else cell
+    cell = f"**{cell}**" if c.get("p_holm", 1.0) < 0.05 else cell
+    if c.get("coverage", 1.0) < COVERAGE_FLAG:  # NaN compares False: no flag
+        cell += f" † (covers {c['coverage']:.2f}; sign-flip p {_p(c['p_signflip'])})"
+    return cell
 
 
 def _p(x) -> str:
@@ -326,7 +336,9 @@ def markdown(result: dict, failures: list) -> str:
     test = "paired t-test" if a["p_key"] == "p_t" else "exact sign-flip test"
     logs = (f" {', '.join(a['log_ratio'])}: ln a − ln b (exp of it is the ratio a / b)." if a["log_ratio"] else "")
     lines += ["", f"Differences a − b are paired by seed: mean and 95% t-interval; bold: its {test} "
-              f"survives Holm's correction over {over}.{logs} The paper's return effects: "
+              f"survives Holm's correction over {over}.{logs} †: the t-interval covers less than "
+              f"{COVERAGE_FLAG:.2f} for data of that cell's own shape (its centred differences resampled), so its "
+              "exact sign-flip p is given beside it. The paper's return effects: "
               + ", ".join(f"{k} {100 * v:+.1f}%" for k, v in PAPER_RETURN_EFFECT.items()) + ".", "", summary]
     leads = sorted((t for t in tests if min(t[3]["p_t"], t[3]["p_signflip"]) < 0.05), key=lambda t: t[3]["p_t"])
     if leads:

@@ -235,7 +235,11 @@ def curve(records: list, split: str = "test") -> list:
         by_steps.setdefault(int(rec["env_steps"]), []).append(rec)
     rows = []
     for steps, recs in sorted(by_steps.items()):
-        row = {"env_steps": steps, "n": len(recs), **{m: mean_ci([r[split][m] for r in recs]) for m in CURVE_MEASURES}}
+        shape = np.shape(recs[0][split].get("mean_alpha", []))  # K x N_b: own_basis counts at most min(K, N_b)
+        bases = min(shape) if len(shape) == 2 else np.inf
+        bounds = {"own_basis": (0, bases)}
+        row = {"env_steps": steps, "n": len(recs),
+               **{m: mean_ci([r[split][m] for r in recs], bounds=bounds.get(m, (0.0, 1.0))) for m in CURVE_MEASURES}}
         nulls = [r[split].get("null") for r in recs]
         row["null_accuracy"] = mean_ci([n["accuracy"]["mean"] for n in nulls]) if all(nulls) else None
         probes = [r[split].get("probe") for r in recs]

@@ -50,8 +50,7 @@ def test_the_curve_averages_the_runs_per_env_step_count():
     rows = trained_alpha.curve(records)
     assert [(r["env_steps"], r["n"]) for r in rows] == [(100, 2), (200, 2)]
     mean, low, high = rows[1]["accuracy"]
-    half = 12.706 * 0.1  # t_{0.975, 1} x s / sqrt(n), s = 0.1414, n = 2
-    assert mean == pytest.approx(0.7) and (low, high) == pytest.approx((0.7 - half, 0.7 + half), rel=1e-4)
+    assert mean == pytest.approx(0.7) and (low, high) == (0.0, 1.0)  # 0.7 -+ 1.27, inside the accuracy's bounds
     assert rows[0]["own_basis"] == (1.0, 1.0, 1.0) and rows[0]["largest_share"][0] == pytest.approx(0.4)
     assert trained_alpha.curve(records, "train")[1]["accuracy"][0] == pytest.approx(0.35)
     assert rows[0]["return"] is None  # no run logged anything
