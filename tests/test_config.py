@@ -311,3 +311,11 @@ def test_zero_levels_is_procgens_unlimited_and_a_negative_count_is_refused():
     assert load_config("coinrun_baseline.yaml", ["env.num_levels=0"]).env.num_levels == 0
     with pytest.raises(ConfigError, match=r"env.num_levels=-1 must be >= 0 \(0: Procgen's unlimited levels\)"):
         load_config("coinrun_baseline.yaml", ["env.num_levels=-1"])
+
+
+def test_an_integer_past_int64_is_refused_in_one_line():
+    with pytest.raises(ConfigError, match=r"trainer.total_steps=99999999999999999999 is past what a run can count"):
+        load_config("multiscene_dynamic.yaml", ["trainer.total_steps=99999999999999999999"])
+    with pytest.raises(ConfigError, match=r"model.channels\[1\]=.* is past what a run can count"):
+        load_config("multiscene_dynamic.yaml", ["model.channels=[8,99999999999999999999,16]"])
+    assert load_config("multiscene_dynamic.yaml", [f"trainer.total_steps={2**63 - 1}"]).trainer.total_steps == 2**63 - 1

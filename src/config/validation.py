@@ -47,8 +47,21 @@ _RANGES = {"model.num_basis": (1, 64, "the paper's N_b: a GMM/AIC choice over 1.
            "eval.video_size": (64, 1024, "the video picture's side in pixels")}
 
 
+INT64_MAX = 2**63 - 1  # env-step counters, MLflow steps and torch's long tensors count in int64
+
+
+def _validate_int64(cfg, name: str = "") -> None:
+    """Every integer of the config fits in int64: past it no counter of a run can count."""
+    items = cfg.items() if isinstance(cfg, dict) else enumerate(cfg) if isinstance(cfg, list) else ()
+    for key, value in items:
+        _validate_int64(value, f"{name}.{key}".lstrip(".") if isinstance(cfg, dict) else f"{name}[{key}]")
+    if isinstance(cfg, int) and not isinstance(cfg, bool) and not -INT64_MAX - 1 <= cfg <= INT64_MAX:
+        raise ConfigError(f"{name}={cfg} is past what a run can count: at most {INT64_MAX} (int64)")
+
+
 def validate(cfg: DictConfig) -> None:
     """Value checks that the types alone cannot express."""
+    _validate_int64(OmegaConf.to_container(cfg, resolve=True))
     for key, choices in _CHOICES.items():
         if key == "env.game" and not family_spec(cfg).procgen_game:
             continue  # other env families name their own task

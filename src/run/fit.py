@@ -19,10 +19,10 @@ from src.errors import ConfigError
 from src.run.resume import plan_resume
 from src.run.trainer import build_trainer, prepare_run
 from src.runtime.distributed import CollectiveFailure, OtherRankRun, collective_failure, stop_launched_ranks
-from src.runtime.faults import FaultCallback, NonFiniteError, SignalGuard, TrainingInterrupted
+from src.runtime.faults import FaultCallback, NonFiniteError, SignalGuard, TrainingInterrupted, this_python
 from src.runtime.progress import RunConsole
 from src.runtime.quiet import quiet_third_party
-from src.runtime.tracking import TrackingError, experiment_name, log_config, make_logger, tracking_uri
+from src.runtime.tracking import StoreLost, TrackingError, experiment_name, log_config, make_logger, tracking_uri
 
 # Rank zero creates the MLflow run; the ranks that Lightning's DDP launcher starts inherit its id.
 RUN_ID_ENV = "DVE_MLFLOW_RUN_ID"
@@ -86,7 +86,7 @@ def _fit_run(cfg, module, datamodule, logger, checkpoint_dir: Path, guard, callb
             if hasattr(logger, "experiment"):
                 failure = type(failure)(f"{failure}; MLflow run {logger.run_id} marked FAILED")
             raise failure from None
-        _raise_stop_or_failure(exc, logger, guard, faults)
+        _raise_stop_or_failure(exc, logger, guard, faults, cfg.trainer.total_steps)
     else:
         failed = False
     finally:
@@ -98,11 +98,13 @@ def _fit_run(cfg, module, datamodule, logger, checkpoint_dir: Path, guard, callb
             "metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
 
 
-def _raise_stop_or_failure(exc: BaseException, logger, guard, faults) -> None:
+def _raise_stop_or_failure(exc: BaseException, logger, guard, faults, total_steps: int | None = None) -> None:
     """Mark the run for what ended trainer.fit, and raise it as this project's exception."""
     if isinstance(exc, NonFiniteError):
         _set_status(logger, "FAILED", failure=exc)
         raise exc
+    if isinstance(exc, StoreLost):  # nothing can be marked in a store that failed
+        raise StoreLost(exc.uri, exc.cause, faults.last_checkpoint, this_python()) from None
     if isinstance(exc, MisconfigurationException):
         _set_status(logger, "FAILED", failure=exc)
         raise ConfigError(f"Lightning rejects this config: {str(exc).splitlines()[0]}") from None
@@ -114,7 +116,7 @@ def _raise_stop_or_failure(exc: BaseException, logger, guard, faults) -> None:
     if signum is None:
         _set_status(logger, "FAILED", failure=f"{type(exc).__name__}: {exc}")
         raise exc
-    stop = TrainingInterrupted(signum, logger.run_id, faults.saved_env_steps, faults.last_checkpoint)
+    stop = TrainingInterrupted(signum, logger.run_id, faults.saved_env_steps, faults.last_checkpoint, total_steps)
     _set_status(logger, "KILLED", interrupted=stop, resume_checkpoint=stop.checkpoint or "")
     raise stop from None
 
@@ -195,6 +197,8 @@ def exit_code(exc: BaseException) -> tuple[int, str] | None:
         return exc.exit_code, f"stopped: {exc}"
     if isinstance(exc, NonFiniteError):
         return 3, f"error: {exc}"
+    if isinstance(exc, StoreLost):
+        return exc.exit_code, f"error: {exc}"
     if isinstance(exc, (CollectiveFailure, WorkerFailure)):
         return exc.exit_code, f"error: {exc}"
     return None

@@ -27,7 +27,7 @@ from src.run.checkpoints import (
     datamodule_state,
     read_checkpoint,
 )
-from src.runtime.tracking import TrackingError, check_tracking_uri, experiment_name, sqlite_path, tracking_uri
+from src.runtime.tracking import TrackingError, check_tracking_uri, experiment_name, store_exists, tracking_uri
 
 RESUME_OVERRIDES = ("trainer.total_steps",)  # the budget; anything else would change the run
 HISTORY_METRIC = "losses/policy"             # logged once per update at the env-step count
@@ -59,10 +59,12 @@ def apply_overrides(cfg: DictConfig, overrides) -> DictConfig:
 def find_last_checkpoint(cfg: DictConfig) -> Path:
     """last.ckpt of the newest run of cfg's experiment, variant and seed that has one."""
     uri, name = tracking_uri(cfg), experiment_name(cfg)
+    what = f"experiment '{name}' (variant {cfg.model.critic}, seed {cfg.seed}) in {uri}"
+    if not store_exists(uri):  # opening it would create an empty store: a refused resume leaves nothing
+        raise ConfigError(f"--resume last: no {what}: the store does not exist (logger.tracking_uri picks another)")
     check_tracking_uri(uri)
     client = MlflowClient(uri)
     experiment = client.get_experiment_by_name(name)
-    what = f"experiment '{name}' (variant {cfg.model.critic}, seed {cfg.seed}) in {uri}"
     if experiment is None:
         raise ConfigError(f"--resume last: no {what}")
     runs = client.search_runs([experiment.experiment_id], max_results=200, order_by=["attributes.start_time DESC"],
@@ -102,7 +104,7 @@ def plan_resume(target: str, config: str | None = None, overrides=()) -> ResumeP
         check_tracking_uri(uri)
     except TrackingError as exc:
         raise TrackingError(f"checkpoint '{path}' logs to run {run_id}, but: {exc}") from None
-    if (db := sqlite_path(uri)) is not None and not db.is_file():
+    if not store_exists(uri):
         # a client would create an empty store there: a refused resume must leave nothing behind
         raise CheckpointError(f"checkpoint '{path}' belongs to MLflow run {run_id} in {uri}, a store that does not "
                               "exist (moved? put the store, or a link to it, back at that path)")

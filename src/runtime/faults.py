@@ -15,12 +15,23 @@
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 from pathlib import Path
 
 import lightning as L
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 import torch
+
+
+def this_python() -> str:
+    """The interpreter running this, as a command to type: relative to the working folder where it
+    lies under it (.venv/bin/python), else its full path."""
+    exe = Path(sys.executable)
+    try:
+        return str(exe.relative_to(Path.cwd()))
+    except ValueError:
+        return str(exe)
 
 
 class NonFiniteError(RuntimeError):
@@ -30,10 +41,17 @@ class NonFiniteError(RuntimeError):
 class TrainingInterrupted(Exception):
     """Training stopped on SIGINT/SIGTERM; the run is KILLED and `checkpoint` resumes it."""
 
-    def __init__(self, signum: int, run_id: str, env_steps: int, checkpoint: Path | None):
+    def __init__(self, signum: int, run_id: str, env_steps: int, checkpoint: Path | None,
+                 total_steps: int | None = None):
         self.signum, self.run_id, self.env_steps, self.checkpoint = signum, run_id, env_steps, checkpoint
         name = signal.Signals(signum).name
-        where = f"resume with: python -m src.train --resume {checkpoint}" if checkpoint else "no checkpoint was written"
+        python = this_python()
+        if total_steps is not None and env_steps >= total_steps:  # stopped in the final evaluation
+            where = f"training had finished; evaluate it with: {python} -m src.evaluate --run-id {run_id}"
+        elif checkpoint:
+            where = f"resume with: {python} -m src.train --resume {checkpoint}"
+        else:
+            where = "no checkpoint was written"
         super().__init__(f"interrupted by {name} at env step {env_steps}; MLflow run {run_id} marked KILLED; {where}")
 
     @property

@@ -47,6 +47,7 @@ from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
 from lightning.pytorch.loggers import MLFlowLogger
 
 from src.config.families import reports_success
+from src.runtime.tracking import StoreLost
 
 LOSSES = ("policy", "value", "entropy")  # losses/<term>: PPO, A2C and A3C all log these
 # (label, metric) per env family: the training episodes' means, then the last evaluation's
@@ -152,8 +153,8 @@ class RunConsole:
 
     def upload(self, logger) -> None:
         """The file as the MLflow run's artifact `train.log` (a resume's replaces it: same file, appended)."""
-        if self.path is None or not self.path.is_file() or not hasattr(logger, "experiment"):
-            return
+        if self.path is None or not self.path.is_file() or not hasattr(logger, "experiment") or getattr(logger, "lost", False):
+            return  # (a lost store: the log stays beside the checkpoints, nothing is written where the store was)
         try:
             logger.experiment.log_artifact(logger.run_id, str(self.path))
         except Exception as exc:  # the run's outcome is already decided; say so, do not hide it
@@ -168,10 +169,20 @@ class RunLogger(MLFlowLogger):
         super().__init__(*args, **kwargs)
         self.listeners: list = []
 
+    lost = False  # the store failed while the run logged to it (StoreLost)
+
     def log_metrics(self, metrics, step=None) -> None:
-        super().log_metrics(metrics, step)
+        try:
+            super().log_metrics(metrics, step)
+        except Exception as exc:  # the store failed (removed, full, unreachable): stop the run, in one line
+            self.lost = True
+            raise StoreLost(self._tracking_uri, exc) from None
         for listener in list(self.listeners):
             listener(metrics, step)
+
+    def finalize(self, status: str = "success") -> None:
+        if not self.lost:  # a lost store cannot be marked; the run's end is the StoreLost line
+            super().finalize(status)
 
 
 class RunProgressBar(TQDMProgressBar):

@@ -11,6 +11,8 @@ warning or error from these libraries still shows.
               pytree helper triggers
   Gym         the four-line "unmaintained" notice printed on import (procgen imports gym 0.26)
   MLflow      the "Downloading artifacts" bar of a tool that reads artifacts back
+  MLflow      the sqlite store's traceback of a failed write, logged before it raises: a run stops on
+              that exception in one line that names the store and the checkpoint to resume from
   Lightning   the hint that `srun` is on PATH but not used, on any machine with SLURM installed: a
               run started outside SLURM is not a SLURM run, and the sweep engine's SLURM cells start
               their training inside an srun task (src/sweep_cell.py), where Lightning does not warn
@@ -42,6 +44,8 @@ def quiet_third_party() -> None:
 
     quiet_loggers()
     logging.getLogger("lightning.pytorch.loggers.mlflow").setLevel(logging.ERROR)
+    logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)  # a failed store's traceback: the
+    # run stops on the exception it re-raises, in one line (src/runtime/tracking.py StoreLost)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     for message in WARNING_MESSAGES:
         warnings.filterwarnings("ignore", message=message)

@@ -111,3 +111,17 @@ class SlowFigures(L.Callback):
 
         for name in ("alpha_over_time", "confusion_over_time", "contribution_bars", "confusion_histogram"):
             setattr(figures, name, slowed(name, getattr(figures, name)))
+
+
+class RemoveStore(L.Callback):
+    """Remove the folder `folder` (the run's sqlite store) when update `at_update` (0-based) starts:
+    the run's next metrics go to a store that is gone."""
+
+    def __init__(self, folder: str, at_update: int = 1):
+        self.folder, self.at_update = folder, at_update
+
+    def on_train_epoch_start(self, trainer, pl_module):
+        if trainer.current_epoch == self.at_update:
+            import shutil
+
+            shutil.rmtree(self.folder)

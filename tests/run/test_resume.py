@@ -214,3 +214,11 @@ def test_a_file_store_is_refused_before_anything_is_created(tmp_path, monkeypatc
     assert not (tmp_path / "mlruns").exists()
     monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")  # MLflow's own opt-out
     check_tracking_uri(f"file://{tmp_path}/mlruns")
+
+
+def test_resume_last_against_a_missing_store_creates_nothing(tmp_path, capsys):
+    gone = tmp_path / "nowhere" / "mlflow.db"
+    assert main(["--resume", "last", "--config", CONFIG, f"logger.tracking_uri=sqlite:///{gone}"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "the store does not exist" in err[0], err
+    assert not gone.exists() and not gone.parent.exists()

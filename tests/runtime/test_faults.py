@@ -25,6 +25,12 @@ NAN_AT_UPDATE_1 = "trainer.callbacks=[{_target_: tests.helpers.faults.InjectNaN,
 HANG_S = 60  # wall-clock bounds here are hang guards (docs/testing.md), far above a loaded 1-core machine's need
 
 
+def _typed_python() -> str:
+    """The interpreter as a stop hint names it for a run started in ROOT (src/runtime/faults.py)."""
+    exe = Path(sys.executable)
+    return str(exe.relative_to(ROOT)) if exe.is_relative_to(ROOT) else str(exe)
+
+
 def _cli(*args: str, **kwargs):
     return subprocess.Popen([sys.executable, "-m", "src.train", *args], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, **kwargs)
@@ -191,6 +197,9 @@ def test_sigterm_during_an_evaluation_stops_within_seconds(tmp_path, mlflow_uri,
     assert torch.load(last, weights_only=True)["RolloutDataModule"]["env_steps"] == STEPS_PER_UPDATE
     if updates == 2:
         assert plan_resume(str(last)).env_steps == STEPS_PER_UPDATE
+        assert f"resume with: {_typed_python()} -m src.train --resume" in err
+    else:  # training had finished: the hint evaluates the run, which a resume would refuse
+        assert f"evaluate it with: {_typed_python()} -m src.evaluate --run-id {run.info.run_id}" in err
 
 
 def _sigterm_when_marked(tmp_path, mlflow_uri, marker: str, callback: str, *extra: str):
@@ -214,7 +223,7 @@ def _sigterm_when_marked(tmp_path, mlflow_uri, marker: str, callback: str, *extr
     assert "interrupted by SIGTERM" in err.strip().splitlines()[-1]
     client = mlflow.MlflowClient(mlflow_uri)
     (run,) = client.search_runs([client.get_experiment_by_name("bossfight").experiment_id])
-    assert run.info.status == "KILLED" and "resume with: python -m src.train --resume" in run.data.tags["interrupted"]
+    assert run.info.status == "KILLED" and "-m src.train --resume" in run.data.tags["interrupted"]
     log = Path(client.download_artifacts(run.info.run_id, "train.log", str(tmp_path))).read_text()
     assert log.splitlines()[-1].startswith("stopped: interrupted by SIGTERM at env step 128")
     return client, run
@@ -255,3 +264,19 @@ def test_sigterm_while_figures_are_drawn_skips_the_rest(tmp_path, mlflow_uri):
     assert image.ndim == 3 and min(image.shape[:2]) > 100  # a whole PNG
     assert metric_steps(mlflow_uri) == [STEPS_PER_UPDATE]
     _resumable_at_first_update(run)
+
+
+def test_a_store_removed_during_a_run_stops_it_in_one_line_with_its_checkpoint_kept(tmp_path):
+    """A real run whose sqlite store's folder is removed as its second update starts: exit 6 with one
+    line naming the store and the checkpoint to resume from, no traceback, the checkpoint there."""
+    store = tmp_path / "store"
+    uri = f"sqlite:///{store}/mlflow.db"
+    remove = f"trainer.callbacks=[{{_target_: tests.helpers.faults.RemoveStore, folder: {store}, at_update: 1}}]"
+    proc = _cli("--config", CONFIG, *tiny_overrides(tmp_path, uri, 4, remove))
+    _, err = proc.communicate(timeout=240)
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert proc.returncode == 6 and "Traceback" not in err, err[-3000:]
+    assert lines[-1].startswith(f"error: the MLflow store {uri} failed during the run") and "resume with:" in lines[-1]
+    checkpoint = Path(lines[-1].rsplit("--resume ", 1)[1])
+    assert checkpoint.is_file() and torch.load(checkpoint, weights_only=True)["RolloutDataModule"]["env_steps"] >= STEPS_PER_UPDATE
+    assert not store.exists()  # nothing recreated it
