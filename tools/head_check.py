@@ -25,6 +25,7 @@ import torch
 from src.analysis import head_check, regime
 from src.analysis.trained_alpha import cue_start
 from src.cli import ArgumentParser
+from src.config.critics import critic_spec
 from src.config.families import family_spec
 from src.errors import ConfigError
 from src.run.checkpoints import datamodule_state, load_checkpoint
@@ -75,11 +76,14 @@ def markdown(results: list, args) -> str:
         for target in ("true_value", "positive_control"):
             t = r["check"][target]
             lines += [f"**{target}** (variance of the target on the held-out states: {t['target_var']:.3g})", "",
-                      "| head | prediction error | accuracy | largest share | NMI | own basis |", "|---|---|---|---|---|---|"]
+                      "| head | prediction error | before the cue | from the cue on | accuracy | largest share | NMI | own basis |",
+                      "|---|---|---|---|---|---|---|---|"]
             for head, recs in t["heads"].items():
                 alpha = [_fmt([x[k] for x in recs]) if "accuracy" in recs[0] else "–"
                          for k in ("accuracy", "largest_share", "nmi", "own_basis")]
-                lines.append(f"| {head} | {_fmt([x['pred_error'] for x in recs])} | " + " | ".join(alpha) + " |")
+                errors = [_fmt([x[k] for x in recs]) if np.isfinite(recs[0].get(k, np.nan)) else "–"
+                          for k in ("pred_error", "pred_error_before_cue", "pred_error_after_cue")]
+                lines.append(f"| {head} | " + " | ".join(errors + alpha) + " |")
             lines.append("")
     return "\n".join(lines) + "\n"
 
@@ -93,7 +97,7 @@ def main(argv=None) -> int:
     for path in args.checkpoints:
         start = time.perf_counter()
         cfg, agent, ckpt = load_checkpoint(path)
-        if not family_spec(cfg).designed_scenes or cfg.model.critic != "dynamic":
+        if not family_spec(cfg).designed_scenes or not critic_spec(cfg).learns_alpha:
             raise ConfigError(f"{path}: a {cfg.env.name} {cfg.model.critic} run; the check takes multi-scene dynamic runs")
         data = head_check.record(agent, cfg, args.states, args.rollouts, seed=int(cfg.seed))
         check = head_check.check(data, int(cfg.env.multiscene.num_clusters), int(cfg.model.num_basis),

@@ -11,12 +11,16 @@ frozen h, to V by mean squared error (Adam, full batch), with `restarts` initial
   dynamic        Eq. 8-9 with this project's init (alpha layer gain 0.01, mu biases 0)
   dynamic_spread alpha layer gain 1, mu biases spread over [-sd(V), +sd(V)]
   control        the parameter-matched FC(h -> 2 N_b) -> ReLU -> FC(-> 1)
-  oracle         Eq. 8-9 with alpha the true one-hot cluster (only mu is fitted)
+  mlp            a flexible head, FC(h -> 128) -> ReLU -> FC(-> 128) -> ReLU -> FC(-> 1): the ceiling of
+                 what the frozen h allows any head
+  oracle         Eq. 8-9 with alpha the true one-hot cluster from the cue's step on, uniform before it
+                 (what the agent could know; the oracle_after_cue critic, src/models/critics.py; only
+                 mu is fitted)
 
 and on a positive control target, y = a_{k(M)} . h + c_{k(M)} with a random linear map per cluster:
 not linear in h, exactly what a dynamic head whose alpha names the cluster can fit. The first half
-of the states fits, the second half measures the prediction error E[(y - y_hat)^2] and, for the
-heads with an alpha, its separation of the clusters (src/analysis/trained_alpha.measures, over the
+of the states fits, the second half measures the prediction error E[(y - y_hat)^2] (over all of
+them, and apart over the states before the cue and from it on) and, for the heads with an alpha, its separation of the clusters (src/analysis/trained_alpha.measures, over the
 held-out states from the cue on). A linear probe (multinomial logistic regression of the cluster on
 h, scikit-learn) says how well h encodes the cluster at all: where the probe names the cluster and
 the dynamic head's alpha does not, the head's fit is what fails; where the probe fails too, the
@@ -34,11 +38,11 @@ from torch import nn
 from src.analysis.trained_alpha import measures
 from src.diagnostics.true_values import monte_carlo_q, sample_on_policy, snapshot_carry
 from src.envs import make_env
-from src.models.critics import BaselineCritic, ControlCritic, DynamicCritic
+from src.models.critics import BaselineCritic, ControlCritic, DynamicCritic, OracleCritic
 from src.rollout.evaluation import acting
 from src.rollout.runner import policy_step
 
-HEADS = ("linear", "dynamic", "dynamic_spread", "control", "oracle")
+HEADS = ("linear", "dynamic", "dynamic_spread", "control", "mlp", "oracle")
 SEED_OFFSET = 104_729  # the check's env seeds, apart from training's and evaluation's
 
 
@@ -68,22 +72,19 @@ def record(agent, cfg, num_states: int, rollouts: int, seed: int = 0, chunk: int
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-class OracleHead(nn.Module):
-    """Eq. 8-9 with alpha = the true one-hot cluster: V_hat = mu_{k(M)}(h)."""
+class MLPHead(nn.Module):
+    """The flexible ceiling: FC(h -> 128) -> ReLU -> FC(-> 128) -> ReLU -> FC(-> 1)."""
 
-    def __init__(self, in_features: int, num_basis: int):
+    def __init__(self, in_features: int, width: int = 128):
         super().__init__()
-        self.mu = nn.Linear(in_features, num_basis)
-        nn.init.orthogonal_(self.mu.weight, 1.0)
-        nn.init.zeros_(self.mu.bias)
+        self.net = nn.Sequential(nn.Linear(in_features, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU(),
+                                 nn.Linear(width, 1))
 
-    def forward(self, h: torch.Tensor, cluster: torch.Tensor) -> dict:
-        alpha = nn.functional.one_hot(cluster, self.mu.out_features).float()
-        mu = self.mu(h)
-        return {"value": (alpha * mu).sum(-1), "alpha": alpha, "mu": mu}
+    def forward(self, h: torch.Tensor) -> dict:
+        return {"value": self.net(h).squeeze(-1)}
 
 
-def make_head(kind: str, in_features: int, num_basis: int, target_sd: float) -> nn.Module:
+def make_head(kind: str, in_features: int, num_basis: int, target_sd: float, cue_from: int = 0) -> nn.Module:
     if kind == "linear":
         return BaselineCritic(in_features)
     if kind == "dynamic":
@@ -92,17 +93,26 @@ def make_head(kind: str, in_features: int, num_basis: int, target_sd: float) -> 
         return DynamicCritic(in_features, num_basis, alpha_init_gain=1.0, mu_bias_spread=target_sd)
     if kind == "control":
         return ControlCritic(in_features, num_basis)
-    if kind == "oracle":
-        return OracleHead(in_features, num_basis)
+    if kind == "mlp":
+        return MLPHead(in_features)
+    if kind == "oracle":  # the cluster's index is its scene number mod N_b when N_b = K (the callers' clusters)
+        return OracleCritic(in_features, num_basis, cue_step=cue_from)
     raise ValueError(f"head {kind!r}: one of {', '.join(HEADS)}")
 
 
-def fit(kind: str, h, y, cluster, num_basis: int, seed: int, steps: int = 2000, lr: float = 1e-2):
-    """The head fitted to y on h (Adam, full batch, MSE) from seed's initialisation."""
+def _inputs(kind: str, h, cluster, t) -> tuple:
+    """A head's forward arguments: the oracle reads each state's cluster and step too."""
+    return (h, (cluster, t)) if kind == "oracle" else (h,)
+
+
+def fit(kind: str, h, y, cluster, num_basis: int, seed: int, steps: int = 2000, lr: float = 1e-2,
+        t=None, cue_from: int = 0):
+    """The head fitted to y on h (Adam, full batch, MSE) from seed's initialisation; `t`, `cue_from`:
+    the states' steps and the cue's, for the oracle."""
     torch.manual_seed(seed)
-    head = make_head(kind, h.shape[1], num_basis, float(y.std()))
+    head = make_head(kind, h.shape[1], num_basis, float(y.std()), cue_from)
     opt = torch.optim.Adam(head.parameters(), lr=lr)
-    args = (h, cluster) if kind == "oracle" else (h,)
+    args = _inputs(kind, h, cluster, torch.zeros_like(cluster) + cue_from if t is None else t)
     for _ in range(steps):
         opt.zero_grad()
         loss = ((head(*args)["value"] - y) ** 2).mean()
@@ -128,6 +138,8 @@ def check(data: dict, num_clusters: int, num_basis: int, cue_from: int, restarts
     fit_idx, test_idx = np.arange(n // 2), np.arange(n // 2, n)
     h = torch.as_tensor(data["h"], dtype=torch.float32)
     cluster = torch.as_tensor(data["cluster"], dtype=torch.long)
+    t = torch.as_tensor(data["t"], dtype=torch.long)
+    before = torch.as_tensor(data["t"][test_idx] < cue_from)
     targets = {"true_value": data["v"],
                "positive_control": positive_target(data["h"], data["cluster"], num_clusters, float(data["v"].std()))}
     after_cue = test_idx[data["t"][test_idx] >= cue_from]
@@ -138,10 +150,14 @@ def check(data: dict, num_clusters: int, num_basis: int, cue_from: int, restarts
         for kind in heads:
             results = []
             for r in range(restarts):
-                head = fit(kind, h[fit_idx], y[fit_idx], cluster[fit_idx], num_basis, seed=r, steps=steps)
+                head = fit(kind, h[fit_idx], y[fit_idx], cluster[fit_idx], num_basis, seed=r, steps=steps,
+                           t=t[fit_idx], cue_from=cue_from)
                 with torch.no_grad():
-                    pred = head(h, cluster) if kind == "oracle" else head(h)
-                rec = {"pred_error": float(((pred["value"][test_idx] - y[test_idx]) ** 2).mean())}
+                    pred = head(*_inputs(kind, h, cluster, t))
+                err = (pred["value"][test_idx] - y[test_idx]) ** 2
+                rec = {"pred_error": float(err.mean()),  # all held-out states, then before the cue and from it
+                       "pred_error_before_cue": float(err[before].mean()) if before.any() else float("nan"),
+                       "pred_error_after_cue": float(err[~before].mean()) if (~before).any() else float("nan")}
                 if "alpha" in pred and kind != "oracle":
                     rec.update(measures(pred["alpha"][after_cue].numpy(), data["cluster"][after_cue], num_clusters))
                 results.append(rec)

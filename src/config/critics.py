@@ -17,6 +17,11 @@ class CriticSpec:
                                   # step, so only a family with designed clusters takes it (FamilySpec.oracle_alpha)
     after_cue: bool = False       # oracle: uniform until the cue's step, then the true cluster
 
+    @property
+    def learns_alpha(self) -> bool:
+        """Its alpha is learned (the dynamic critic's): what the trained-alpha measures are of."""
+        return self.mixture and not self.oracle
+
 
 CRITICS = {
     "baseline": CriticSpec(mixture=False),

@@ -51,3 +51,24 @@ def test_the_check_shows_a_head_separating_where_the_features_name_the_cluster()
     assert out["probe_accuracy"] == 1.0  # the cluster is written into h
     noise = {**data, "h": rng.normal(size=(n, 8)).astype(np.float32)}
     assert head_check.probe_accuracy(noise["h"], cluster, np.arange(300), np.arange(300, n)) < 0.5
+
+
+def test_the_oracle_knows_the_cluster_only_from_the_cue_and_errors_are_split_at_it():
+    """The cue at t = 4: before it the oracle's alpha is uniform, so on the positive control its
+    error before the cue is far above its error after; the MLP ceiling fits the control everywhere."""
+    rng = np.random.default_rng(1)
+    n, cluster = 800, rng.integers(0, 3, 800)
+    h = np.c_[4.0 * np.eye(3)[cluster], rng.normal(size=(n, 5))].astype(np.float32)
+    data = {"h": h, "cluster": cluster, "t": rng.integers(0, 16, n), "v": rng.normal(size=n), "v_hat": np.zeros(n)}
+    torch.set_num_threads(1)
+    out = head_check.check(data, 3, 3, cue_from=4, restarts=1, steps=1500, heads=("linear", "mlp", "oracle"))
+    pos = {k: v[0] for k, v in out["positive_control"]["heads"].items()}
+    assert pos["oracle"]["pred_error_after_cue"] < 0.05 * pos["oracle"]["pred_error_before_cue"]
+    assert pos["mlp"]["pred_error"] < 0.2 * pos["linear"]["pred_error"]
+    held = data["t"][n // 2:]
+    weighted = (np.mean(held < 4) * pos["linear"]["pred_error_before_cue"]
+                + np.mean(held >= 4) * pos["linear"]["pred_error_after_cue"])
+    assert pos["linear"]["pred_error"] == pytest.approx(weighted, rel=1e-4)
+    oracle = head_check.make_head("oracle", 8, 3, 1.0, cue_from=4)
+    alpha = oracle(torch.as_tensor(h[:4]), (torch.as_tensor(cluster[:4]), torch.tensor([0, 3, 4, 9])))["alpha"]
+    assert torch.allclose(alpha[:2], torch.full((2, 3), 1 / 3)) and alpha[2:].argmax(-1).tolist() == cluster[2:4].tolist()
