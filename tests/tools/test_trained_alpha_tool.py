@@ -46,3 +46,21 @@ def test_a_baseline_checkpoint_gets_the_probe_alone_and_a_dynamic_one_its_null(t
     assert rec["critic"] == "baseline" and set(rec["test"]) == {"steps", "probe"}
     out = capsys.readouterr().out
     assert "| baseline | 1024 | test |" in out and "| – |" in out
+
+
+def test_a_regime_map_record_is_measured_through_its_runs_checkpoint_folders(tmp_path, capsys):
+    folder = tiny_multiscene_run(tmp_path, "trainer.total_steps=2048", "trainer.checkpoint_every_n_updates=1")
+    _, _, ckpt = load_checkpoint(folder / "last.ckpt")
+    run_id, uri = ckpt["mlflow"]["run_id"], trained_alpha_uri(folder / "last.ckpt")
+    record = tmp_path / "regime_map.json"
+    record.write_text(json.dumps({"runs": [{"run_id": run_id, "critic": "dynamic"},
+                                           {"run_id": None, "critic": "baseline"}]}))  # unfinished: left out
+    assert trained_alpha.record_checkpoints(record, uri) == [folder]
+    assert trained_alpha.main(["--record", str(record), "--tracking-uri", uri, "--episodes", "8",
+                               "--out", str(tmp_path / "r.json")]) == 0
+    assert [r["env_steps"] for r in json.loads((tmp_path / "r.json").read_text())] == [1024, 2048]
+    for argv, says in [(["--record", str(record), "--tracking-uri", f"sqlite:///{tmp_path}/none/mlflow.db"], "does not exist"),
+                       (["--record", str(record), str(folder)], "not both")]:
+        with pytest.raises(ConfigError, match=says):
+            trained_alpha.parse_args(argv)
+    assert not (tmp_path / "none").exists()
