@@ -40,9 +40,11 @@ def _epilog() -> str:
     names = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml") if not p.stem.endswith("base"))
     games = sorted({n.rsplit("_", 1)[0] for n in names if n.endswith(("_baseline", "_dynamic", "_control"))}
                    - {n for n, f in FAMILIES.items() if not f.procgen_game})
-    nav = [n for n in names if n.startswith("navigation_")]
+    variants = {f"{g}_{v}" for g in games for v in ("baseline", "dynamic", "control")}
+    multi = sorted(n.split("_", 1)[1] for n in names if n.startswith("multiscene_"))
+    others = [n for n in names if n not in variants and not n.startswith("multiscene_")]  # navigation, starpilot_cleanrl
     return (f"configs (configs/): <game>_{{baseline,dynamic,control}} for the Procgen games {', '.join(games)}; "
-            f"multiscene_{{baseline,dynamic,control}}; {', '.join(nav)}. Runs are tracked in the MLflow store "
+            f"multiscene_{{{','.join(multi)}}}; {', '.join(others)}. Runs are tracked in the MLflow store "
             f"logger.tracking_uri (default $MLFLOW_TRACKING_URI, else {DEFAULT_TRACKING_URI}), checkpoints under "
             "output_dir (default outputs/).")
 

@@ -54,3 +54,17 @@ def test_a_module_left_out_or_named_in_another_folder_is_found(tmp_path):
     assert unnamed(tmp_path, text) == ["src/algos/base.py"]  # base.py is named, but in src/envs/'s entry
     assert unnamed(tmp_path, text.replace("benchmarks/loop.py", "benchmarks/")) == ["src/algos/base.py",
                                                                                    "tools/benchmarks/loop.py"]
+
+
+def test_the_license_and_the_citation_file_name_the_project_and_the_paper():
+    import tomllib
+
+    import yaml
+
+    assert (ROOT / "LICENSE").read_text().startswith("MIT License")
+    assert tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["license"] == "MIT"
+    cff = yaml.safe_load((ROOT / "CITATION.cff").read_text())
+    paper = cff["preferred-citation"]
+    assert cff["license"] == "MIT" and paper["year"] == 2020
+    assert paper["title"] == "Dynamic Value Estimation for Single-Task Multi-Scene Reinforcement Learning"
+    assert [a["family-names"] for a in paper["authors"]] == ["Singh", "Zheng"]

@@ -1,4 +1,6 @@
-"""Ablation sweeps on the sweep engine (src/sweep.py, launched through submitit).
+"""Table 1 or Table 2 as a resumable sweep: games or navigation systems x critics x seeds.
+
+On the sweep engine (src/sweep.py, launched through submitit, locally or as a SLURM array).
 
     python -m tools.sweep --games coinrun,caveflyer --variants baseline,dynamic,control --seeds 4 \\
         --steps 50000000 [--launcher local --jobs 2 | --launcher slurm --time MIN --partition P --gpus-per-task 1 ...]

@@ -233,6 +233,11 @@ def time_estimate(cfg: DictConfig, w: dict) -> str:
             (f"\n  recording: at most {_duration(media)} ({media_what})" if media else ""))
 
 
+def _count(n: int, noun: str) -> str:
+    """'1 torch thread', '2 torch threads'."""
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
 def busy_note(cfg: DictConfig) -> str:
     """A line when other work loads the machine (load average against the usable cores). With more
     torch threads than idle cores the run slows far more than the short warm-up does (measured on
@@ -246,7 +251,7 @@ def busy_note(cfg: DictConfig) -> str:
     head = f"\n  machine busy: load average {load:.1f} on {cores} usable cores before the warm-up"
     if threads <= idle:
         return head + ", timed under that load"
-    return (head + f"; with {threads} torch threads and about {idle} idle cores the run can take several times "
+    return (head + f"; with {_count(threads, 'torch thread')} and about {_count(idle, 'idle core')} the run can take several times "
             f"this estimate (threads wait for busy cores): trainer.torch_threads={idle} keeps it near the estimate")
 
 
@@ -302,8 +307,8 @@ def _report(cfg: DictConfig, work: DictConfig, note: str, verbose: bool) -> tupl
                       "(a CPU warm-up would not tell the GPU's speed)"]
     else:
         busy = busy_note(cfg)
-        threads = cfg.trainer.torch_threads or "torch's default"
-        lines += ["", f"# time (estimate from a warm-up on {device}, {threads} torch threads: {WARMUP_STEPS} env "
+        threads = _count(cfg.trainer.torch_threads, "torch thread") if cfg.trainer.torch_threads else "torch's default threads"
+        lines += ["", f"# time (estimate from a warm-up on {device}, {threads}: {WARMUP_STEPS} env "
                   f"steps, {FB_REPEATS} forward/backward passes, a checkpoint; diagnostics not included){note}",
                   "  " + time_estimate(cfg, warmup(work, device)) + busy]
         if cfg.trainer.compile == "auto" and compile_choice.timed(cfg):

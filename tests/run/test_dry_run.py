@@ -164,7 +164,7 @@ def test_a_busy_machine_is_named_with_the_thread_count_that_keeps_the_estimate(m
     default = load_config("coinrun_dynamic.yaml")  # torch_threads 0: as many threads as cores
     monkeypatch.setattr(os, "getloadavg", lambda: (1.2, 1.0, 1.0))
     note = busy_note(default)
-    assert "load average 1.2 on 2 usable cores" in note and "with 2 torch threads and about 1 idle cores" in note
+    assert "load average 1.2 on 2 usable cores" in note and "with 2 torch threads and about 1 idle core the run" in note
     assert note.endswith("trainer.torch_threads=1 keeps it near the estimate")
     one = load_config("coinrun_dynamic.yaml", ["trainer.torch_threads=1"])
     assert busy_note(one).endswith("before the warm-up, timed under that load")
