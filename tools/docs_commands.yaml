@@ -30,6 +30,16 @@ docs/analysis.md:
   check: 'test: tests/tools/test_variance_saturation.py::test_slurm_style_cells_then_collect'
 - cmd: sbatch --dependency=afterany:$jid --wrap ".venv/bin/python -m tools.variance_saturation $SWEEP --collect"
   check: 'test: tests/tools/test_variance_saturation.py::test_slurm_style_cells_then_collect'
+docs/multiscene/functional_plan.md:
+- cmd: .venv/bin/python -m tools.regime_map --settings default,delayed_cue,shared_goal --critics baseline,dynamic,oracle_after_cue --seeds 1 --first-seed S --steps 327680 --families measure --p-key p_signflip --log-ratio pred_error_auc,pred_error_final --name functional_sS --jobs 2 --docs docs/multiscene/functional/seed_S trainer.checkpoint_every_n_updates=40 trainer.torch_threads=1
+  check: 'test: tests/tools/test_regime_map.py::test_seed_blocks_with_the_oracle_arm_merge_into_one_pre_registered_test'
+- cmd: .venv/bin/python -m tools.regime_map --settings default,delayed_cue,shared_goal --critics baseline,dynamic,oracle_after_cue --seeds 10 --steps 327680 --families measure --p-key p_signflip --log-ratio pred_error_auc,pred_error_final --name functional --docs docs/multiscene/functional --previous docs/multiscene/functional/seed_0/regime_map.json ... (one per block) trainer.checkpoint_every_n_updates=40 trainer.torch_threads=1
+  check: 'test: tests/tools/test_regime_map.py::test_seed_blocks_with_the_oracle_arm_merge_into_one_pre_registered_test'
+docs/multiscene/replication_no_cue_plan.md:
+- cmd: .venv/bin/python -m tools.regime_map --settings no_cue --seeds 30 --first-seed 100 --name replication_no_cue --jobs 2 --docs docs/multiscene/replication_no_cue trainer.torch_threads=1
+  check: 'test: tests/tools/test_regime_map.py::test_a_tiny_real_regime_map_writes_its_table_figure_and_parent_artifacts'
+- cmd: .venv/bin/python -m tools.replication --hypothesis no_cue:pred_error_final --new no_cue=docs/multiscene/replication_no_cue/regime_map.json --out docs/multiscene/replication_no_cue
+  check: 'test: tests/tools/test_replication.py::test_a_later_plans_hypothesis_with_its_log_ratio_and_a_bad_one_refused'
 docs/multiscene/replication_plan.md:
 - cmd: .venv/bin/python -m tools.regime_map --settings small_net --seeds 20 --first-seed 100 --name replication_small_net --jobs 1 trainer.torch_threads=1
   check: 'test: tests/tools/test_regime_map.py::test_a_tiny_real_regime_map_writes_its_table_figure_and_parent_artifacts'

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import mlflow
+import numpy as np
 import pytest
 
 from src.config.critics import CRITICS
@@ -106,6 +107,41 @@ def test_a_tiny_real_regime_map_writes_its_table_figure_and_parent_artifacts(tmp
     controls = [r for r in wider["runs"] if r["critic"] == "control"]
     assert len(controls) == 2 and all(r["run_id"] and r["parent_run_id"] == wider["parent_run_id"] for r in controls)
     assert "| shared_goal | control − baseline | 1 |" in (docs / "regime_map.md").read_text()
+
+
+@pytest.mark.slow  # ~1-2 min: nine tiny real cells; the analysis options and --previous are unit-tested too
+def test_seed_blocks_with_the_oracle_arm_merge_into_one_pre_registered_test(tmp_path, mlflow_uri):
+    """The functional plan's shape, tiny: two one-seed blocks of baseline, dynamic and oracle_after_cue
+    on delayed_cue, each its own sweep; then the two-seed grid with both blocks as --previous trains
+    nothing and writes the test with its families per measure, the sign-flip p and log-ratios."""
+    tiny = ["--steps", "512", "--tracking-uri", mlflow_uri, "--jobs", "2", "env.num_envs=8", "algo.num_steps=32",
+            "algo.num_minibatches=2", "algo.update_epochs=1", "eval.every_n_updates=0",
+            "diagnostics.true_values_states=4", "diagnostics.true_values_final_states=4",
+            "diagnostics.true_values_rollouts=2", "trainer.torch_threads=1", f"output_dir={tmp_path}/ck"]
+    plan = ["--settings", "delayed_cue", "--critics", "baseline,dynamic,oracle_after_cue", "--families", "measure",
+            "--p-key", "p_signflip", "--log-ratio", "pred_error_auc,pred_error_final"]
+    for seed in (0, 1):
+        argv = [*plan, "--seeds", "1", "--first-seed", str(seed), "--name", f"block{seed}", "--out",
+                str(tmp_path / f"out{seed}"), "--docs", str(tmp_path / f"seed_{seed}"), *tiny]
+        proc = subprocess.run([sys.executable, "-m", "tools.regime_map", *argv], cwd=ROOT, capture_output=True,
+                              text=True, timeout=900)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    argv = [*plan, "--seeds", "2", "--name", "merged", "--out", str(tmp_path / "merged"), "--docs", str(tmp_path / "all"),
+            "--previous", str(tmp_path / "seed_0" / "regime_map.json"), "--previous", str(tmp_path / "seed_1" / "regime_map.json"),
+            *tiny]
+    proc = subprocess.run([sys.executable, "-m", "tools.regime_map", *argv], cwd=ROOT, capture_output=True, text=True,
+                          timeout=900)
+    assert proc.returncode == 0 and "cells measured elsewhere [0, 1, 2, 3, 4, 5]" in proc.stderr, proc.stderr[-3000:]
+    merged = json.loads((tmp_path / "all" / "regime_map.json").read_text())
+    assert merged["analysis"] == {"families": "measure", "p_key": "p_signflip",
+                                  "log_ratio": ["pred_error_auc", "pred_error_final"]}
+    row, = merged["settings"]
+    oracle = row["vs_dynamic"]["oracle_after_cue"]["pred_error_auc"]
+    by = {(r["critic"], r["seed"]): r for r in merged["runs"]}
+    logs = [np.log(by[("oracle_after_cue", s)]["pred_error_auc"]) - np.log(by[("dynamic", s)]["pred_error_auc"]) for s in (0, 1)]
+    assert oracle["pairs"] == 2 and oracle["diff"] == pytest.approx(np.mean(logs)) and oracle["log_ratio"]
+    md = (tmp_path / "all" / "regime_map.md").read_text()
+    assert "| delayed_cue | oracle_after_cue − dynamic | 2 |" in md and "Family pred_error_auc: 3 tests." in md
 
 
 @pytest.mark.slow  # ~1-2 min: two real tiny cells, the second stopped by SIGTERM and resumed
