@@ -51,7 +51,7 @@ from src.cli import ArgumentParser
 ROOT = Path(__file__).resolve().parents[1]
 REGISTRY = ROOT / "tools" / "docs_commands.yaml"
 SHELL_BLOCKS = {"bash", "sh", "shell", ""}
-STARTERS = {"python", "python3", "pip", "bash", "sh", "git", "cd", "torchrun", "srun", "sbatch", "mlflow"}
+STARTERS = {"python", "python3", "python3.11", "python3.12", "pip", "bash", "sh", "git", "cd", "torchrun", "srun", "sbatch", "mlflow"}
 KINDS = ("run", "tiny", "test", "hours")
 TIMEOUT_S = 1800
 

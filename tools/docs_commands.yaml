@@ -1,10 +1,12 @@
 # Every command of the README and the docs (tools/docs_commands.py's rule) and how it is checked:
 # run | tiny: COMMAND | test: FILE::NAME | hours: REASON.  python -m tools.docs_commands --list
 README.md:
-- cmd: python3 -m venv .venv && .venv/bin/pip install -e . && .venv/bin/python -m src.train --config coinrun_dynamic.yaml
-  check: 'tiny: python3 -m venv --without-pip "$TMPDIR/venv" && .venv/bin/pip install --dry-run --no-deps --no-build-isolation -q -e . && .venv/bin/python -m src.train --config coinrun_dynamic.yaml trainer.total_steps=64 env.num_envs=2 algo.num_steps=16 algo.num_minibatches=2 algo.update_epochs=1 eval.num_episodes=1 eval.num_envs=1 eval.video_episodes=0 diagnostics.frame_figures=false trainer.torch_threads=1 trainer.progress_bar=false'
-- cmd: python3 -m venv .venv && .venv/bin/pip install -q -e ".[test]" && .venv/bin/python -m pytest
+- cmd: python3.11 -m venv .venv && .venv/bin/pip install -e . && .venv/bin/python -m src.train --config coinrun_dynamic.yaml
+  check: 'tiny: python3.11 -m venv --without-pip "$TMPDIR/venv" && .venv/bin/pip install --dry-run --no-deps --no-build-isolation -q -e . && .venv/bin/python -m src.train --config coinrun_dynamic.yaml trainer.total_steps=64 env.num_envs=2 algo.num_steps=16 algo.num_minibatches=2 algo.update_epochs=1 eval.num_episodes=1 eval.num_envs=1 eval.video_episodes=0 diagnostics.frame_figures=false trainer.torch_threads=1 trainer.progress_bar=false'
+- cmd: python3.11 -m venv .venv && .venv/bin/pip install -q -e ".[test]" && .venv/bin/python -m pytest
   check: 'hours: the whole default suite (about 17 min on 2 cores, beside the venv and install); .ci/run runs exactly this line on every CI run'
+- cmd: python3.11 -m venv .venv && .venv/bin/pip install -e .
+  check: 'tiny: python3.11 -m venv --without-pip "$TMPDIR/venv" && .venv/bin/pip install --dry-run --no-deps --no-build-isolation -q -e .'
 - cmd: .venv/bin/python -m src.train --config coinrun_dynamic.yaml trainer.total_steps=4096 env.num_envs=8 algo.num_steps=256
   check: 'tiny: .venv/bin/python -m src.train --config coinrun_dynamic.yaml trainer.total_steps=64 env.num_envs=2 algo.num_steps=16 algo.num_minibatches=2 algo.update_epochs=1 eval.num_episodes=1 eval.num_envs=1 eval.video_episodes=0 diagnostics.frame_figures=false trainer.torch_threads=1 trainer.progress_bar=false'
 - cmd: .venv/bin/python -m src.train --config coinrun_dynamic.yaml trainer.total_steps=4096 env.num_envs=8 algo.num_steps=256 --dry-run
