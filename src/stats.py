@@ -139,11 +139,14 @@ def detectable_difference(sd: float, n: int, alpha: float = 0.05, power: float =
     if n < 2 or not np.isfinite(sd):
         return float("nan")
     df, crit = n - 1, sps.t.ppf(1 - alpha / 2, n - 1)
-    def reach(d):  # power at d minus the target; scipy's nct returns NaN far in the tail, where power is 1
-        got = sps.nct.sf(crit, df, d * np.sqrt(n)) + sps.nct.cdf(-crit, df, d * np.sqrt(n))
-        return float(np.nan_to_num(got, nan=1.0)) - power
+    def reach(d):  # power at d >= 0 minus the target
+        nc = d * np.sqrt(n)
+        upper = sps.nct.sf(crit, df, nc) if d > 0 else alpha / 2
+        lower = sps.nct.cdf(-crit, df, nc) if d > 0 else alpha / 2  # at most alpha / 2 for d >= 0
+        # scipy's nct returns NaN far in a tail: the lower tail's share is then ~0, the upper's ~1
+        return float(np.nan_to_num(upper, nan=1.0) + np.nan_to_num(lower, nan=0.0)) - power
     hi = 1.0
-    while reach(hi) < 0:
+    while reach(hi) < 0 and hi < 1e6:
         hi *= 2
     from scipy.optimize import brentq  # noqa: PLC0415 (only here)
     return float(brentq(reach, 0.0, hi) * sd)

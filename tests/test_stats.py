@@ -68,6 +68,9 @@ def test_the_detectable_difference_has_the_power_it_claims():
     rng = np.random.default_rng(0)
     hits = np.mean([ttest_1samp(rng.normal(d, 1.0, 10), 0).pvalue < 0.05 / 9 for _ in range(4000)])
     assert 0.78 <= hits <= 0.82 and np.isnan(stats.detectable_difference(1.0, 1))
+    few = stats.detectable_difference(1.0, 5, alpha=0.05 / 90)  # the ablation's 5 pairs under Holm over 90 tests
+    hits = np.mean([ttest_1samp(rng.normal(few, 1.0, 5), 0).pvalue < 0.05 / 90 for _ in range(4000)])
+    assert few == pytest.approx(5.5, abs=0.1) and 0.77 <= hits <= 0.83
 
 
 def test_a_bounded_measures_interval_stays_inside_its_bounds():
