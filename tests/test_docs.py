@@ -288,3 +288,42 @@ def test_the_slug_follows_githubs_rule():
     assert _slug("Before a long run: `--dry-run` and the memory preflight") == "before-a-long-run---dry-run-and-the-memory-preflight"
     assert _slug("Is it the paper's mechanism? The trained α") == "is-it-the-papers-mechanism-the-trained-α"
     assert _slug("Differences from allenai/savn and from the paper") == "differences-from-allenaisavn-and-from-the-paper"
+
+
+def test_the_functional_tests_alpha_table_is_its_blocks_records():
+    """multiscene.md's table of the functional test's runs (trained alpha beside its random-readout
+    null, the probe of h) is final_summary of the committed block records; every block's
+    checkpoints.md lists each checkpoint of its record as the tool prints it; each block ran the
+    plan's arms, settings, seed and budget."""
+    from src.analysis.trained_alpha import final_summary, load_blocks, table_row
+
+    folder = ROOT / "docs" / "multiscene" / "functional"
+    blocks = load_blocks(folder)
+    assert blocks, "no block of the functional test is recorded"
+    page = (ROOT / "docs" / "multiscene.md").read_text()
+    table = re.search(r"<!-- functional-alpha:begin -->\n(.*?)<!-- functional-alpha:end -->", page, re.S).group(1)
+    assert table == final_summary(blocks)
+    for seed, (record, alpha) in blocks.items():
+        assert record["critics"] == ["baseline", "dynamic", "oracle_after_cue"] and record["steps"] == 327680
+        assert [r["setting"] for r in record["settings"]] == ["default", "delayed_cue", "shared_goal"]
+        assert {r["seed"] for r in record["runs"]} == {int(seed)} and "trainer.checkpoint_every_n_updates=40" in record["overrides"]
+        assert record["analysis"] == {"families": "measure", "p_key": "p_signflip",
+                                      "log_ratio": ["pred_error_auc", "pred_error_final"]}
+        listed = (folder / f"seed_{seed}" / "checkpoints.md").read_text()
+        assert all(table_row(rec, split) in listed for rec in alpha for split in ("train", "test"))
+
+
+def test_the_functional_plan_was_committed_before_its_first_record():
+    """The plan's commit precedes every commit that touches a block's record (git log)."""
+    def first_commit(path: str) -> int:
+        out = subprocess.run(["git", "log", "--format=%ct", "--reverse", "--", path], cwd=ROOT, capture_output=True,
+                             text=True).stdout.split()
+        return int(out[0]) if out else None
+
+    plan = first_commit("docs/multiscene/functional_plan.md")
+    records = first_commit("docs/multiscene/functional")
+    if plan is None or records is None:
+        pytest.skip("no git history here (an exported tree)")
+    assert plan <= records
+    replication = first_commit("docs/multiscene/replication_no_cue")
+    assert replication is None or first_commit("docs/multiscene/replication_no_cue_plan.md") <= replication

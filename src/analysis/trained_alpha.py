@@ -222,6 +222,48 @@ def table_row(rec: dict, split: str) -> str:
             f"({n['own_basis']['mean']:.1f}, {n['own_basis']['beaten']:.2f}) | {probe_cell} | {tops} |")
 
 
+def final_summary(blocks: dict, split: str = "test") -> str:
+    """{label: (a regime-map record, the trained-alpha records of its runs' checkpoints)} as one
+    markdown table: per run its setting, critic and seed and its last checkpoint's measures, a
+    learned alpha beside its random-readout null (mean [95% range], share beaten), and the probe of
+    h for every critic."""
+    lines = ["| block | setting | critic | seed | env steps | accuracy (null mean [95% range], beats) | NMI (null mean "
+             "[95% range], beats) | clusters with a basis of their own (null mean) | probe of h (largest share) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for label, (regime_record, records) in blocks.items():
+        runs = {r["run_id"]: r for r in regime_record["runs"] if r.get("run_id")}
+        last = {}
+        for rec in records:  # a run's checkpoints lie in <output>/<run id>/checkpoints/: its last one
+            run_id = Path(rec["checkpoint"]).parent.parent.name
+            if run_id not in last or rec["env_steps"] > last[run_id]["env_steps"]:
+                last[run_id] = rec
+        for run_id, rec in sorted(last.items(), key=lambda kv: runs[kv[0]]["cell"]):
+            a, r = rec[split], runs[run_id]
+            p = f"{a['probe']['accuracy']:.2f} ({a['probe']['largest_share']:.2f})"
+            if "null" in a:
+                n = a["null"]
+                cell = lambda k: f"{a[k]:.2f} ({n[k]['mean']:.2f} [{n[k]['low']:.2f}, {n[k]['high']:.2f}], {n[k]['beaten']:.2f})"  # noqa: E731
+                cols = [cell("accuracy"), cell("nmi"), f"{a['own_basis']} ({n['own_basis']['mean']:.1f})"]
+            else:
+                cols = ["–", "–", "–"]
+            lines.append(f"| {label} | {r['setting']} | {r['critic']} | {r['seed']} | {rec['env_steps']:,} | "
+                         + " | ".join(cols) + f" | {p} |")
+    return "\n".join(lines) + "\n"
+
+
+def load_blocks(folder: Path) -> dict:
+    """final_summary's input from a folder of seed blocks (<folder>/seed_S/regime_map.json and
+    trained_alpha.json, as the functional test's plan writes them), in seed order."""
+    import json
+
+    blocks = {}
+    for d in sorted(Path(folder).glob("seed_*"), key=lambda p: int(p.name.split("_")[1])):
+        if (d / "trained_alpha.json").is_file():
+            blocks[d.name.split("_")[1]] = (json.loads((d / "regime_map.json").read_text()),
+                                            json.loads((d / "trained_alpha.json").read_text()))
+    return blocks
+
+
 CURVE_MEASURES = ("accuracy", "largest_share", "nmi", "own_basis")
 
 
