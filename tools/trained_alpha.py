@@ -25,13 +25,17 @@ import json
 import sys
 from pathlib import Path
 
+import mlflow
 import torch
 
 from src.analysis.trained_alpha import TABLE_HEAD, measure_checkpoint, table_row, write_curve
 from src.cli import ArgumentParser
+from src.config import load_config
+from src.config.critics import critic_spec
 from src.errors import ConfigError
 from src.evaluate import run_checkpoints
 from src.runtime.quiet import quiet_third_party
+from src.runtime.tracking import store_exists, tracking_uri
 from tools.cli import one_line_errors, require_positive
 
 
@@ -68,12 +72,6 @@ def parse_args(argv):
 def record_checkpoints(path: Path, uri: str | None) -> list:
     """Per finished run of a regime_map.json: its checkpoint folder (a critic that learns alpha) or
     its last.ckpt (the others), in the record's order, from the runs' checkpoint_dir tags."""
-    import mlflow
-
-    from src.config import load_config
-    from src.config.critics import critic_spec
-    from src.runtime.tracking import store_exists, tracking_uri
-
     try:
         runs = [r for r in json.loads(path.read_text())["runs"] if r.get("run_id")]
     except (OSError, ValueError, KeyError, TypeError) as e:

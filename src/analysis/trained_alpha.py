@@ -32,6 +32,7 @@ by then.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import mlflow
@@ -254,8 +255,6 @@ def final_summary(blocks: dict, split: str = "test") -> str:
 def load_blocks(folder: Path) -> dict:
     """final_summary's input from a folder of seed blocks (<folder>/seed_S/regime_map.json and
     trained_alpha.json, as the functional test's plan writes them), in seed order."""
-    import json
-
     blocks = {}
     for d in sorted(Path(folder).glob("seed_*"), key=lambda p: int(p.name.split("_")[1])):
         if (d / "trained_alpha.json").is_file():

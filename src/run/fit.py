@@ -15,14 +15,14 @@ from lightning.pytorch.utilities.rank_zero import rank_zero_only
 from omegaconf import DictConfig
 
 from src.algos.worker_pool import WorkerFailure
-from src.errors import ConfigError
+from src.errors import ConfigError, StoreLost
 from src.run.resume import plan_resume
 from src.run.trainer import build_trainer, prepare_run
 from src.runtime.distributed import CollectiveFailure, OtherRankRun, collective_failure, stop_launched_ranks
 from src.runtime.faults import FaultCallback, NonFiniteError, SignalGuard, TrainingInterrupted, this_python
 from src.runtime.progress import RunConsole
 from src.runtime.quiet import quiet_third_party
-from src.runtime.tracking import StoreLost, TrackingError, experiment_name, log_config, make_logger, tracking_uri
+from src.runtime.tracking import TrackingError, experiment_name, log_config, make_logger, tracking_uri
 
 # Rank zero creates the MLflow run; the ranks that Lightning's DDP launcher starts inherit its id.
 RUN_ID_ENV = "DVE_MLFLOW_RUN_ID"

@@ -47,7 +47,7 @@ from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
 from lightning.pytorch.loggers import MLFlowLogger
 
 from src.config.families import reports_success
-from src.runtime.tracking import StoreLost
+from src.errors import StoreLost
 
 LOSSES = ("policy", "value", "entropy")  # losses/<term>: PPO, A2C and A3C all log these
 # (label, metric) per env family: the training episodes' means, then the last evaluation's

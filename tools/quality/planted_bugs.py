@@ -129,7 +129,7 @@ BUGS = [
   "return shortest_path + 1 >= min_states", "return shortest_path >= min_states",
   "tests/envs/test_nav_metrics.py::test_the_long_bucket_starts_at_a_shortest_path_of_four_actions"),
  ("the A3C replay draws new dropout masks", "src/algos/a3c.py",
-  "batch.get(\"state\"),\n                         **replay_inputs(batch))", "batch.get(\"state\"))",
+  "batch.get(\"state\"),\n                         **replay_inputs(batch, self.agent))", "batch.get(\"state\"))",
   "tests/algos/test_a3c.py::test_the_loss_replays_the_acting_steps_exactly"),
  ("every eval env plays the fixed list from its start", "src/envs/navigation.py",
   "mine[i::self.num_envs] if len(mine[i::self.num_envs])", "mine[0::self.num_envs] if len(mine[i::self.num_envs])",
