@@ -48,6 +48,10 @@ docs/multiscene/replication_plan.md:
 - cmd: .venv/bin/python -m tools.regime_map --settings delayed_cue --seeds 30 --first-seed 100 --name replication_delayed_cue --jobs 1 trainer.torch_threads=1
   check: 'test: tests/tools/test_regime_map.py::test_a_tiny_real_regime_map_writes_its_table_figure_and_parent_artifacts'
 docs/multiscene.md:
+- cmd: .venv/bin/python -m tools.regime_map --settings no_cue --seeds 30 --first-seed 100 --name replication_no_cue --jobs 2 --docs docs/multiscene/replication_no_cue trainer.torch_threads=1
+  check: 'test: tests/tools/test_regime_map.py::test_a_tiny_real_regime_map_writes_its_table_figure_and_parent_artifacts'
+- cmd: .venv/bin/python -m tools.replication --hypothesis no_cue:pred_error_final --new no_cue=docs/multiscene/replication_no_cue/regime_map.json --out docs/multiscene/replication_no_cue
+  check: 'test: tests/tools/test_replication.py::test_a_later_plans_hypothesis_with_its_log_ratio_and_a_bad_one_refused'
 - cmd: .venv/bin/python -m tools.regime_map --list
   check: run
 - cmd: .venv/bin/python -m tools.regime_map --jobs 2 --docs docs/regime_map trainer.torch_threads=1
