@@ -6,10 +6,12 @@
 For each multi-scene dynamic checkpoint (a run's last.ckpt): on-policy states of its train scenes,
 the LSTM features h_t, the scenes' clusters and the Monte Carlo true values V(s, M); then only a
 head is fitted on the frozen h, `--restarts` times each (linear, dynamic as initialised here,
-dynamic with alpha gain 1 and spread mu biases, control, oracle dynamic with the true one-hot
-alpha), to V and to a positive control that a cluster-naming alpha fits and a linear head cannot
-(src/analysis/head_check.py). Per checkpoint and target: each head's held-out prediction error and
-its alpha separation (src/analysis/trained_alpha.py's measures). Writes <out>/head_check.{json,md}.
+dynamic with alpha gain 1 and spread mu biases, control, an MLP as the ceiling of what h allows,
+and the oracle: Eq. 8-9 with the true one-hot alpha from the cue's step on, uniform before it), to
+V and to a positive control that a cluster-naming alpha fits and a linear head cannot
+(src/analysis/head_check.py). Per checkpoint and target: each head's held-out prediction error, over
+all states and apart before the cue and from it on, and its alpha separation
+(src/analysis/trained_alpha.py's measures). Writes <out>/head_check.{json,md}.
 Exit 0; 2 on bad arguments or a checkpoint that is not a multi-scene dynamic run's.
 """
 from __future__ import annotations
