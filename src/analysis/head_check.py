@@ -30,12 +30,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from sklearn.linear_model import LogisticRegression
-from sklearn.pipeline import make_pipeline
-from sklearn.preprocessing import StandardScaler
 from torch import nn
 
-from src.analysis.trained_alpha import measures
+from src.analysis.trained_alpha import cluster_probe, measures
 from src.diagnostics.true_values import monte_carlo_q, sample_on_policy, snapshot_carry
 from src.envs import make_env
 from src.models.critics import BaselineCritic, ControlCritic, DynamicCritic, OracleCritic
@@ -171,6 +168,6 @@ def probe_accuracy(h: np.ndarray, cluster: np.ndarray, fit_idx: np.ndarray, test
     """Held-out accuracy of a linear probe of the cluster on h (standardised; logistic regression)."""
     if len(set(cluster[fit_idx])) < 2:
         return float(np.mean(cluster[test_idx] == cluster[fit_idx][0])) if len(fit_idx) else float("nan")
-    probe = make_pipeline(StandardScaler(), LogisticRegression(max_iter=2000))
+    probe = cluster_probe()
     probe.fit(h[fit_idx], cluster[fit_idx])
     return float(probe.score(h[test_idx], cluster[test_idx]))

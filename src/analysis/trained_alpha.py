@@ -127,10 +127,14 @@ def null(h: np.ndarray, cluster: np.ndarray, trained: dict, weight_norm: float, 
     return out
 
 
+def cluster_probe():
+    """The linear probe of the cluster on h: a logistic regression on standardised features."""
+    return make_pipeline(StandardScaler(), LogisticRegression(max_iter=2000))
+
+
 def probe(h: np.ndarray, cluster: np.ndarray, episode: np.ndarray, folds: int = 5) -> dict:
-    """A logistic regression of the cluster on h (standardised), accuracy held out by episode."""
-    model = make_pipeline(StandardScaler(), LogisticRegression(max_iter=2000))
-    scores = cross_val_score(model, h, cluster, groups=episode, cv=GroupKFold(min(folds, len(np.unique(episode)))))
+    """cluster_probe's accuracy held out by episode (GroupKFold), beside the largest cluster's share."""
+    scores = cross_val_score(cluster_probe(), h, cluster, groups=episode, cv=GroupKFold(min(folds, len(np.unique(episode)))))
     return {"accuracy": float(scores.mean()), "folds": len(scores),
             "largest_share": float(np.bincount(cluster).max() / len(cluster))}
 
@@ -207,6 +211,12 @@ TABLE_HEAD = ("| checkpoint | critic | env steps | split | steps | accuracy (nul
               "probe of h (held out) | top basis: mean α |\n|---|---|---|---|---|---|---|---|---|---|---|")
 
 
+def _null_cell(a: dict, k: str) -> str:
+    """A measure beside its random-readout null: 'value (null mean [95% range], share beaten)'."""
+    n = a["null"][k]
+    return f"{a[k]:.2f} ({n['mean']:.2f} [{n['low']:.2f}, {n['high']:.2f}], {n['beaten']:.2f})"
+
+
 def table_row(rec: dict, split: str) -> str:
     """One line of TABLE_HEAD: a checkpoint's split; "–" where its critic learns no alpha."""
     a = rec[split]
@@ -215,11 +225,9 @@ def table_row(rec: dict, split: str) -> str:
         return (f"| {rec['checkpoint']} | {rec.get('critic', '')} | {rec['env_steps']} | {split} | {a['steps']} | – | "
                 f"{a['probe']['largest_share']:.2f} | – | – | {probe_cell} | – |")
     n = a["null"]
-    cell = lambda k, d=2: (f"{a[k]:.{d}f} ({n[k]['mean']:.{d}f} [{n[k]['low']:.{d}f}, {n[k]['high']:.{d}f}], "  # noqa: E731
-                           f"{n[k]['beaten']:.2f})")
     tops = ", ".join(f"{b}: {x:.2f}" for b, x in zip(a["top_basis"], a["top_alpha"]))
     return (f"| {rec['checkpoint']} | {rec.get('critic', 'dynamic')} | {rec['env_steps']} | {split} | {a['steps']} | "
-            f"{cell('accuracy')} | {a['largest_share']:.2f} | {cell('nmi')} | {a['own_basis']} "
+            f"{_null_cell(a, 'accuracy')} | {a['largest_share']:.2f} | {_null_cell(a, 'nmi')} | {a['own_basis']} "
             f"({n['own_basis']['mean']:.1f}, {n['own_basis']['beaten']:.2f}) | {probe_cell} | {tops} |")
 
 
@@ -242,9 +250,7 @@ def final_summary(blocks: dict, split: str = "test") -> str:
             a, r = rec[split], runs[run_id]
             p = f"{a['probe']['accuracy']:.2f} ({a['probe']['largest_share']:.2f})"
             if "null" in a:
-                n = a["null"]
-                cell = lambda k: f"{a[k]:.2f} ({n[k]['mean']:.2f} [{n[k]['low']:.2f}, {n[k]['high']:.2f}], {n[k]['beaten']:.2f})"  # noqa: E731
-                cols = [cell("accuracy"), cell("nmi"), f"{a['own_basis']} ({n['own_basis']['mean']:.1f})"]
+                cols = [_null_cell(a, "accuracy"), _null_cell(a, "nmi"), f"{a['own_basis']} ({a['null']['own_basis']['mean']:.1f})"]
             else:
                 cols = ["–", "–", "–"]
             lines.append(f"| {label} | {r['setting']} | {r['critic']} | {r['seed']} | {rec['env_steps']:,} | "
